@@ -1,0 +1,52 @@
+# dad-hil default rig: the emulated Drive-Anti-Drive pendulum rig of DESIGN.md §4.
+# Units are in the key names. Every run of `dad-hil simulate|compare|run|emulate` reads
+# this file unless --config names another. `dad-hil check-config FILE` validates a file.
+
+rig:
+  pendulum:
+    configuration: inverted        # inverted (upright, unstable; the paper's rig) | hanging
+    kind: point                    # point (mass at length_m) | rod (uniform rod of length_m)
+    mass_kg: 0.3
+    length_m: 0.3
+    viscous_friction_nms: 0.002    # load-side viscous friction b_L [N·m·s/rad]
+    initial_angle_rad: 0.1
+    initial_velocity_rad_s: 0.0
+  gear:
+    ratio: 66.0                    # motor turns per load turn, N
+    efficiency: 1.0                # 0 < η ≤ 1, applied against the direction of power flow
+    backlash_deg: 1.0              # total gap 2α, measured at the load
+    stiffness_nm_per_rad: 300.0    # mesh stiffness k (load side)
+    damping_nms: 0.2               # mesh damping c (load side), never allowed to pull
+    grab_friction_per_nm: 0.0      # paper's k_g: extra load friction k_g·τ_g·ω from the opposed preload
+  motor:                           # both motors are identical (maxon RE 25 class)
+    torque_constant_nm_per_a: 0.0234
+    resistance_ohm: 2.32
+    inductance_h: 0.00024
+    rotor_inertia_kgm2: 1.1e-6
+    viscous_friction_nms: 1.0e-6
+    coulomb_friction_nm: 0.3e-3
+    coulomb_smoothing_rad_s: 0.5   # tanh(ω/ω_s) smoothing of Coulomb friction, motor side
+  drive:
+    supply_voltage_v: 24.0
+    current_limit_a: 3.0
+    current_loop_bandwidth_hz: 1500.0
+  sensors:
+    load_encoder_cpr: 4000         # counts per load revolution
+    motor_encoder_cpr: 4096        # counts per motor revolution
+  substep_s: 0.0001                # fixed physics step; must divide control.period_s
+
+control:
+  period_s: 0.001                  # 1 kHz SYNC / control cycle
+  allocation: dad-constant         # single | dad-constant
+  preload_nm: 0.1                  # τ_g at the load, used by dad-constant
+  gains:
+    k1: 25.0                       # [1/s²]  ω_n = 5 rad/s
+    k2: 10.0                       # [1/s]   ζ = 1
+    ki: 10.0                       # [1/s³]  integral of the error; 0 disables it
+  velocity_filter_hz: 50.0         # low-pass on the finite-difference load velocity
+  reference:
+    type: step                     # step | sine | chirp
+    initial_rad: 0.1
+    final_rad: 0.0
+    step_time_s: 0.0
+  duration_s: 60.0

@@ -1,0 +1,472 @@
+"""Rig and controller configuration: YAML parsed once, at the edge, into frozen typed objects.
+
+Every value a run uses comes from one YAML file (``config/default.yaml`` unless ``--config``
+names another). :func:`load_config` reads it, checks every key against the schema below and
+returns a :class:`Config` tree of frozen dataclasses. Anything wrong -- an unknown key, a
+missing value, a wrong type, a physically impossible number -- raises :class:`ConfigError`
+whose message is one line naming the file, the dotted key and what is wrong, e.g.::
+
+    my.yaml: rig.pendulum.mass_kg: must be > 0, got -0.3
+
+The schema is the dataclasses themselves: a field without a default is required, each
+field's ``metadata["check"]`` states the physical constraint, nested dataclasses are
+sections. Cross-field rules (the physics substep must divide the control period, the
+velocity filter must sit below Nyquist, ...) live in :func:`_check_cross_fields`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+__all__ = [
+    "BusConfig",
+    "Config",
+    "ConfigError",
+    "ControlConfig",
+    "DriveNodeConfig",
+    "RealtimeConfig",
+    "ReferenceConfig",
+    "RigConfig",
+    "default_config_path",
+    "load_config",
+    "parse_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid; ``str(err)`` is one line for the user."""
+
+
+# --- field constraints --------------------------------------------------------------------
+
+Check = Callable[[Any], str | None]
+
+
+def _positive(v: Any) -> str | None:
+    return None if v > 0 else f"must be > 0, got {v}"
+
+
+def _nonnegative(v: Any) -> str | None:
+    return None if v >= 0 else f"must be >= 0, got {v}"
+
+
+def _fraction(v: Any) -> str | None:
+    return None if 0 < v <= 1 else f"must be in (0, 1], got {v}"
+
+
+def _node_id(v: Any) -> str | None:
+    return None if 1 <= v <= 0x7F else f"must be a CAN node id 1..127, got {v}"
+
+
+def _pos(doc: str = "") -> Any:
+    return field(metadata={"check": _positive, "doc": doc})
+
+
+def _nonneg(doc: str = "", default: Any = dataclasses.MISSING) -> Any:
+    return field(default=default, metadata={"check": _nonnegative, "doc": doc})
+
+
+# --- schema ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class PendulumConfig:
+    """The load: a pendulum about the output shaft."""
+
+    configuration: Literal["inverted", "hanging"]
+    mass_kg: float = _pos()
+    length_m: float = _pos()
+    viscous_friction_nms: float = _nonneg()
+    kind: Literal["point", "rod"] = "point"
+    initial_angle_rad: float = 0.0
+    initial_velocity_rad_s: float = 0.0
+
+    @property
+    def inertia_kgm2(self) -> float:
+        """Moment of inertia about the pivot."""
+        if self.kind == "point":
+            return self.mass_kg * self.length_m**2
+        return self.mass_kg * self.length_m**2 / 3.0
+
+    @property
+    def com_distance_m(self) -> float:
+        """Distance from the pivot to the centre of mass."""
+        return self.length_m if self.kind == "point" else self.length_m / 2.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class GearConfig:
+    """Gear train between each motor and the load, with backlash."""
+
+    ratio: float = _pos("motor turns per load turn")
+    backlash_deg: float = _nonneg("total gap 2·alpha at the load")
+    stiffness_nm_per_rad: float = _pos()
+    damping_nms: float = _nonneg()
+    efficiency: float = field(default=1.0, metadata={"check": _fraction})
+    grab_friction_per_nm: float = _nonneg(default=0.0)
+
+    @property
+    def half_gap_rad(self) -> float:
+        """alpha: half the total backlash, in load radians."""
+        return math.radians(self.backlash_deg) / 2.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotorConfig:
+    """One DC motor (both are identical)."""
+
+    torque_constant_nm_per_a: float = _pos()
+    resistance_ohm: float = _pos()
+    inductance_h: float = _pos()
+    rotor_inertia_kgm2: float = _pos()
+    viscous_friction_nms: float = _nonneg()
+    coulomb_friction_nm: float = _nonneg()
+    coulomb_smoothing_rad_s: float = field(default=0.5, metadata={"check": _positive})
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveConfig:
+    """The current-controlled amplifier in front of each motor."""
+
+    supply_voltage_v: float = _pos()
+    current_limit_a: float = _pos()
+    current_loop_bandwidth_hz: float = _pos()
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorConfig:
+    """Encoders: finite counts per revolution."""
+
+    load_encoder_cpr: int = field(metadata={"check": _positive})
+    motor_encoder_cpr: int = field(metadata={"check": _positive})
+
+
+@dataclass(frozen=True, kw_only=True)
+class RigConfig:
+    """The physical rig: what the emulator simulates and the controller's nominal model."""
+
+    pendulum: PendulumConfig
+    gear: GearConfig
+    motor: MotorConfig
+    drive: DriveConfig
+    sensors: SensorConfig
+    substep_s: float = _pos("fixed physics step")
+
+    @property
+    def reflected_motor_inertia_kgm2(self) -> float:
+        """One rotor's inertia seen at the load, J_m·N²."""
+        return self.motor.rotor_inertia_kgm2 * self.gear.ratio**2
+
+    @property
+    def mesh_frequency_rad_s(self) -> float:
+        """Mesh resonance sqrt(k·(1/(J_m N²) + 1/J_load)) of one engaged mesh."""
+        k = self.gear.stiffness_nm_per_rad
+        return math.sqrt(k * (1.0 / self.reflected_motor_inertia_kgm2 + 1.0 / self.pendulum.inertia_kgm2))
+
+
+@dataclass(frozen=True, kw_only=True)
+class GainsConfig:
+    """Tracking-law gains: e'' + k2 e' + k1 e (+ ki ∫e) = 0."""
+
+    k1: float = _pos()
+    k2: float = _pos()
+    ki: float = _nonneg(default=0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReferenceConfig:
+    """Reference trajectory r(t); which fields matter depends on ``type``."""
+
+    type: Literal["step", "sine", "chirp"]
+    initial_rad: float = 0.0
+    final_rad: float = 0.0
+    step_time_s: float = _nonneg(default=0.0)
+    amplitude_rad: float = _nonneg(default=0.0)
+    frequency_hz: float = _nonneg(default=0.0)
+    offset_rad: float = 0.0
+    start_frequency_hz: float = _nonneg(default=0.0)
+    end_frequency_hz: float = _nonneg(default=0.0)
+    sweep_time_s: float = _nonneg(default=0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlConfig:
+    """The controller: cycle period, law, allocation, reference."""
+
+    period_s: float = _pos("control / SYNC period")
+    allocation: Literal["single", "dad-constant"] = field(default="dad-constant")
+    preload_nm: float = _nonneg(default=0.0)
+    gains: GainsConfig = field(default_factory=lambda: GainsConfig(k1=25.0, k2=10.0))
+    velocity_filter_hz: float = _pos()
+    reference: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(type="step"))
+    duration_s: float = _pos()
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriveNodeConfig:
+    """One amplifier on the bus."""
+
+    name: str
+    node_id: int = field(metadata={"check": _node_id})
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusConfig:
+    """The CAN bus. ``interface`` is any python-can interface name; ``embedded`` runs the
+    emulator in-process on a python-can virtual bus (no hardware, no kernel modules)."""
+
+    interface: str = "embedded"
+    channel: str = "dad-hil"
+    bitrate: int = field(default=1_000_000, metadata={"check": _positive})
+    fd: bool = False
+    data_bitrate: int = field(default=5_000_000, metadata={"check": _positive})
+    max_load: float = field(default=0.7, metadata={"check": _fraction})
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RealtimeConfig:
+    """Real-time loop behaviour and the optional OS switches (each degrades with a warning)."""
+
+    feedback_deadline_fraction: float = field(default=0.6, metadata={"check": _fraction})
+    stale_feedback_cycles: int = field(default=3, metadata={"check": _positive})
+    startup_timeout_s: float = field(default=2.0, metadata={"check": _positive})
+    sched_fifo_priority: int = _nonneg(default=0)
+    cpu: int = field(default=-1)
+    gc_freeze: bool = True
+    spin_s: float = _nonneg(default=0.0002)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FirmwareConfig:
+    """Behaviour of the (emulated) drive firmware."""
+
+    watchdog_s: float = field(default=0.02, metadata={"check": _positive})
+    heartbeat_s: float = field(default=0.1, metadata={"check": _positive})
+
+
+def _default_drives() -> tuple[DriveNodeConfig, ...]:
+    return (DriveNodeConfig(name="drive1", node_id=1), DriveNodeConfig(name="drive2", node_id=2))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Config:
+    """A whole dad-hil configuration."""
+
+    rig: RigConfig
+    control: ControlConfig
+    bus: BusConfig = field(default_factory=BusConfig)
+    drives: tuple[DriveNodeConfig, ...] = field(default_factory=_default_drives)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
+    source: str = field(default="<memory>", compare=False, metadata={"internal": True})
+
+    @property
+    def substeps_per_period(self) -> int:
+        """Physics substeps per control period (validated to be an integer)."""
+        return round(self.control.period_s / self.rig.substep_s)
+
+    def with_changes(self, **sections: Any) -> Config:
+        """Return a copy with dotted overrides, e.g. ``with_changes(**{"control.allocation": "single"})``.
+
+        The result is validated like a file would be.
+        """
+        raw = to_dict(self)
+        for dotted, value in sections.items():
+            node = raw
+            *parents, leaf = dotted.split(".")
+            for p in parents:
+                node = node[p]
+            node[leaf] = value
+        return parse_config(raw, source=self.source)
+
+
+# --- parsing --------------------------------------------------------------------------------
+
+
+def default_config_path() -> Path:
+    """Path of the shipped default rig config (package data when installed, else ./config)."""
+    try:
+        p = Path(str(resources.files("dad_hil.data").joinpath("default.yaml")))
+        if p.is_file():
+            return p
+    except ModuleNotFoundError:
+        pass
+    return Path(__file__).resolve().parent.parent / "config" / "default.yaml"
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate a YAML config file (the shipped default when ``path`` is None)."""
+    p = Path(path) if path is not None else default_config_path()
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config file: {exc.strerror}") from exc
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{p}: invalid YAML{where}: {problem}") from exc
+    return parse_config(raw, source=str(p))
+
+
+def parse_config(raw: Any, source: str = "<memory>") -> Config:
+    """Validate an already-parsed mapping (as from YAML) into a :class:`Config`."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{source}: top level must be a mapping of sections, got {type(raw).__name__}")
+    cfg = _build(Config, raw, source, "")
+    cfg = dataclasses.replace(cfg, source=source)
+    _check_cross_fields(cfg, source)
+    return cfg
+
+
+def _fail(source: str, key: str, msg: str) -> ConfigError:
+    return ConfigError(f"{source}: {key or '<top>'}: {msg}")
+
+
+def _build(cls: type, raw: Any, source: str, prefix: str) -> Any:
+    if not isinstance(raw, Mapping):
+        raise _fail(source, prefix, f"must be a mapping, got {_describe(raw)}")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    for key in raw:
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise _fail(source, _join(prefix, str(key)), f"unknown key (known here: {known})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = _join(prefix, name)
+        if name not in raw:
+            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                raise _fail(source, key, "missing required value")
+            continue
+        value = _coerce(hints[name], raw[name], source, key)
+        check = f.metadata.get("check")
+        if check is not None:
+            problem = check(value)
+            if problem:
+                raise _fail(source, key, problem)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def _describe(v: Any) -> str:
+    return "nothing (null)" if v is None else f"{type(v).__name__} {v!r}"
+
+
+def _coerce(tp: Any, value: Any, source: str, key: str) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, source, key)  # type: ignore[arg-type]
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise _fail(source, key, f"must be one of {', '.join(map(str, choices))}; got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise _fail(source, key, f"must be true or false, got {_describe(value)}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _fail(source, key, f"must be an integer, got {_describe(value)}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise _fail(source, key, f"must be a number, got {_describe(value)}")
+        if not math.isfinite(value):
+            raise _fail(source, key, f"must be finite, got {value}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise _fail(source, key, f"must be a string, got {_describe(value)}")
+        return value
+    if origin is tuple:
+        (item_tp, _ellipsis) = get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise _fail(source, key, f"must be a list, got {_describe(value)}")
+        return tuple(_coerce(item_tp, v, source, f"{key}[{i}]") for i, v in enumerate(value))
+    if origin in (Union, types.UnionType):
+        raise _fail(source, key, "internal: unions are not supported in the schema")
+    if origin in (Mapping, dict) or tp is Mapping:
+        if not isinstance(value, Mapping):
+            raise _fail(source, key, f"must be a mapping, got {_describe(value)}")
+        return dict(value)
+    raise _fail(source, key, f"internal: unsupported schema type {tp!r}")
+
+
+def _check_cross_fields(cfg: Config, source: str) -> None:
+    """Rules that involve more than one key."""
+    period, dt = cfg.control.period_s, cfg.rig.substep_s
+    n = period / dt
+    if dt > period or abs(n - round(n)) > 1e-6 * n:
+        raise _fail(source, "rig.substep_s", f"must divide control.period_s ({period:g} s) into whole steps; got {dt:g} s")
+    wdt = cfg.rig.mesh_frequency_rad_s * dt
+    if cfg.rig.gear.backlash_deg >= 90.0:
+        raise _fail(source, "rig.gear.backlash_deg", f"must be < 90 degrees, got {cfg.rig.gear.backlash_deg}")
+    if wdt > 0.5:
+        raise _fail(
+            source,
+            "rig.substep_s",
+            f"too coarse for the mesh resonance: omega*dt = {wdt:.3f} (> 0.5, the fixed-step integrator"
+            " would be inaccurate or unstable); use a smaller substep",
+        )
+    nyquist = 0.5 / period
+    if cfg.control.velocity_filter_hz >= nyquist:
+        raise _fail(
+            source,
+            "control.velocity_filter_hz",
+            f"must be below the control Nyquist frequency {nyquist:g} Hz, got {cfg.control.velocity_filter_hz:g}",
+        )
+    if cfg.control.allocation == "dad-constant" and cfg.control.preload_nm <= 0:
+        raise _fail(source, "control.preload_nm", "must be > 0 for allocation dad-constant (it is what keeps the mesh closed)")
+    ref = cfg.control.reference
+    if ref.type == "sine" and ref.frequency_hz <= 0:
+        raise _fail(source, "control.reference.frequency_hz", "must be > 0 for a sine reference")
+    if ref.type == "chirp":
+        if ref.sweep_time_s <= 0:
+            raise _fail(source, "control.reference.sweep_time_s", "must be > 0 for a chirp reference")
+        if ref.end_frequency_hz <= 0:
+            raise _fail(source, "control.reference.end_frequency_hz", "must be > 0 for a chirp reference")
+    if len(cfg.drives) != 2:
+        raise _fail(source, "drives", f"must list exactly two drives (drive and anti-drive), got {len(cfg.drives)}")
+    ids = [d.node_id for d in cfg.drives]
+    if len(set(ids)) != len(ids):
+        raise _fail(source, "drives", f"node ids must differ, got {ids}")
+    names = [d.name for d in cfg.drives]
+    if len(set(names)) != len(names):
+        raise _fail(source, "drives", f"names must differ, got {names}")
+    if cfg.firmware.watchdog_s < period:
+        raise _fail(source, "firmware.watchdog_s", f"must be at least one control period ({period:g} s)")
+
+
+def to_dict(obj: Any) -> Any:
+    """Plain-data (YAML/JSON-able) form of a config object."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {
+            f.name: to_dict(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not f.metadata.get("internal")
+        }
+    if isinstance(obj, tuple | list):
+        return [to_dict(v) for v in obj]
+    if isinstance(obj, Mapping):
+        return {k: to_dict(v) for k, v in obj.items()}
+    return obj
