@@ -25,7 +25,7 @@ rig:
     rotor_inertia_kgm2: 1.1e-6
     viscous_friction_nms: 1.0e-6
     coulomb_friction_nm: 0.3e-3
-    coulomb_smoothing_rad_s: 0.5   # tanh(ω/ω_s) smoothing of Coulomb friction, motor side
+    coulomb_smoothing_rad_s: 0.1   # tanh(ω/ω_s) smoothing of Coulomb friction, motor side (≈1 rpm)
   drive:
     supply_voltage_v: 24.0
     current_limit_a: 3.0
@@ -39,10 +39,10 @@ control:
   period_s: 0.001                  # 1 kHz SYNC / control cycle
   allocation: dad-constant         # single | dad-constant
   preload_nm: 0.1                  # τ_g at the load, used by dad-constant
-  gains:
-    k1: 25.0                       # [1/s²]  ω_n = 5 rad/s
-    k2: 10.0                       # [1/s]   ζ = 1
-    ki: 10.0                       # [1/s³]  integral of the error; 0 disables it
+  gains:                           # error dynamics λ³ + k2 λ² + k1 λ + ki = (λ + 5)³
+    k1: 75.0                       # [1/s²]  (with ki = 0, k1 = 25, k2 = 10 gives ω_n = 5, ζ = 1)
+    k2: 15.0                       # [1/s]
+    ki: 125.0                      # [1/s³]  integral of the error; 0 disables it
   velocity_filter_hz: 50.0         # low-pass on the finite-difference load velocity
   reference:
     type: step                     # step | sine | chirp

@@ -130,7 +130,7 @@ class MotorConfig:
     rotor_inertia_kgm2: float = _pos()
     viscous_friction_nms: float = _nonneg()
     coulomb_friction_nm: float = _nonneg()
-    coulomb_smoothing_rad_s: float = field(default=0.5, metadata={"check": _positive})
+    coulomb_smoothing_rad_s: float = field(default=0.1, metadata={"check": _positive})
 
 
 @dataclass(frozen=True, kw_only=True)

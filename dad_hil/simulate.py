@@ -1,0 +1,199 @@
+"""Offline simulator: the rig physics and the control law in one jitted loop, no bus.
+
+This is the fast path for design studies (``dad-hil simulate`` / ``compare``). It runs exactly the
+cycle the real bus runs (DESIGN §3), so a lockstep run over CAN reproduces it:
+
+    at SYNC k (t_k = k·T):  drives latch encoders/current  →  feedback y_k
+                            drives apply the setpoint u_{k−1} received in cycle k−1
+                            physics advances one period under u_{k−1}
+                            controller computes u_k from y_k (one cycle of actuation delay)
+
+The quantisation is the wire's: positions in whole encoder counts, measured currents and
+current setpoints in the protocol's current LSB. The controller sees only y_k.
+
+It imports both sides (physics from :mod:`firmware_model`, the law from :mod:`dad_hil.control`)
+because it *is* the harness that connects them; the law itself never imports the emulator.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from dad_hil._jit import njit
+from dad_hil.config import Config
+from dad_hil.control import law
+from dad_hil.control.law import control_step, make_controller_params, new_controller_state
+from dad_hil.control.reference import make_reference_params
+from dad_hil.protocol import CURRENT_LSB_A
+from firmware_model import physics
+from firmware_model.physics import advance, initial_state, make_params, sample_counts
+
+__all__ = ["SIGNALS", "SimResult", "simulate"]
+
+# Recorded signals, one row each, in this order. Measured = what the controller saw / sent;
+# "true_" = plant truth, available only in simulation (figures and checks, never the law).
+SIGNALS = (
+    "t",
+    "r",
+    "theta",
+    "error",
+    "omega_est",
+    "tau_d",
+    "tau1_cmd",
+    "tau2_cmd",
+    "i1_cmd",
+    "i2_cmd",
+    "i1_meas",
+    "i2_meas",
+    "load_counts",
+    "motor1_counts",
+    "motor2_counts",
+    "clamped",
+    "true_theta",
+    "true_omega",
+    "true_mesh_tau1",
+    "true_mesh_tau2",
+    "true_gap_open_fraction",
+    "true_saturated_fraction",
+    "true_peak_mesh_tau",
+)
+_IDX = {name: i for i, name in enumerate(SIGNALS)}
+
+
+@dataclass
+class SimResult:
+    """Named time series of one run, shaped (signal, time), plus the config that produced it."""
+
+    config: Config
+    allocation: str
+    data: npt.NDArray[np.float64]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> npt.NDArray[np.float64]:
+        return self.data[_IDX[name]]
+
+    @property
+    def signals(self) -> tuple[str, ...]:
+        """Names of the recorded signals."""
+        return SIGNALS
+
+    def as_dict(self) -> dict[str, npt.NDArray[np.float64]]:
+        """Signal name → 1-D array."""
+        return {name: self.data[i] for i, name in enumerate(SIGNALS)}
+
+
+@njit(cache=True)
+def _run(
+    x: npt.NDArray[np.float64],
+    p: npt.NDArray[np.float64],
+    c: npt.NDArray[np.float64],
+    s: npt.NDArray[np.float64],
+    q: npt.NDArray[np.float64],
+    n_sub: int,
+    period: float,
+    lsb: float,
+    u: npt.NDArray[np.float64],
+    k0: int,
+    k1: int,
+    rec: npt.NDArray[np.float64],
+) -> None:
+    diag = np.zeros(physics.N_DIAG)
+    out = np.zeros(law.N_OUT)
+    for k in range(k0, k1):
+        t = k * period
+        # 1. Drives latch their sensors at SYNC.
+        lc, m1, m2 = sample_counts(x, p)
+        i1m = round(x[4] / lsb) * lsb
+        i2m = round(x[7] / lsb) * lsb
+        # 2. ... apply the setpoints of the previous cycle and the plant moves one period.
+        advance(x, p, u[0], u[1], n_sub, diag)
+        # 3. The controller answers this cycle's feedback (applied at the next SYNC).
+        control_step(c, s, q, t, float(lc), out)
+        u[0] = out[law.O_I1]
+        u[1] = out[law.O_I2]
+        rec[0, k] = t
+        rec[1, k] = out[law.O_R]
+        rec[2, k] = out[law.O_THETA]
+        rec[3, k] = out[law.O_E]
+        rec[4, k] = out[law.O_OMEGA]
+        rec[5, k] = out[law.O_TAU_D]
+        rec[6, k] = out[law.O_T1]
+        rec[7, k] = out[law.O_T2]
+        rec[8, k] = out[law.O_I1]
+        rec[9, k] = out[law.O_I2]
+        rec[10, k] = i1m
+        rec[11, k] = i2m
+        rec[12, k] = lc
+        rec[13, k] = m1
+        rec[14, k] = m2
+        rec[15, k] = out[law.O_CLAMPED]
+        rec[16, k] = x[0]
+        rec[17, k] = x[1]
+        rec[18, k] = diag[physics.D_TAU1]
+        rec[19, k] = diag[physics.D_TAU2]
+        rec[20, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
+        rec[21, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
+        rec[22, k] = diag[physics.D_PEAK_MESH]
+
+
+def simulate(
+    cfg: Config,
+    allocation: str | None = None,
+    duration_s: float | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
+    """Run the rig offline for ``duration_s`` (default: the config's) and return the time series.
+
+    ``allocation`` overrides ``control.allocation``; ``single`` also disengages motor 2 (a
+    single-drive rig is the same physics with one motor). ``progress`` is called with the
+    fraction done, about once per simulated second.
+    """
+    alloc = allocation or cfg.control.allocation
+    if alloc not in ("single", "dad-constant"):
+        raise ValueError(f"unknown allocation {alloc!r} (single | dad-constant)")
+    if alloc == "dad-constant" and cfg.control.preload_nm <= 0:
+        raise ValueError("allocation dad-constant needs control.preload_nm > 0")
+    duration = cfg.control.duration_s if duration_s is None else duration_s
+    if not (duration > 0 and math.isfinite(duration)):
+        raise ValueError(f"duration must be a positive number of seconds, got {duration}")
+    period = cfg.control.period_s
+    n_cycles = max(1, round(duration / period))
+    engaged = (True, alloc != "single")
+    p = make_params(cfg.rig, engaged=engaged)
+    x = initial_state(cfg.rig)
+    c = make_controller_params(cfg, CURRENT_LSB_A, allocation=alloc)
+    s = new_controller_state()
+    q = make_reference_params(cfg.control.reference)
+    u = np.zeros(2)
+    rec = np.zeros((len(SIGNALS), n_cycles))
+    chunk = max(1, round(1.0 / period))
+    for k0 in range(0, n_cycles, chunk):
+        k1 = min(n_cycles, k0 + chunk)
+        _run(x, p, c, s, q, cfg.substeps_per_period, period, CURRENT_LSB_A, u, k0, k1, rec)
+        if progress is not None:
+            progress(k1 / n_cycles)
+    return SimResult(config=cfg, allocation=alloc, data=rec, extra={"clamp_cycles": int(s[law.S_CLAMPS])})
+
+
+def progress_bar(label: str, stream: Any = None) -> Callable[[float], None] | None:
+    """A minimal terminal progress bar (None when the stream is not a terminal)."""
+    out = stream if stream is not None else sys.stderr
+    if not getattr(out, "isatty", lambda: False)():
+        return None
+
+    def update(frac: float) -> None:
+        width = 30
+        n = round(frac * width)
+        out.write(f"\r{label} [{'#' * n}{'.' * (width - n)}] {frac * 100:5.1f}%")
+        if frac >= 1.0:
+            out.write("\n")
+        out.flush()
+
+    return update
