@@ -27,6 +27,8 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
+from dad_hil.errors import DadHilError
+
 __all__ = [
     "BusConfig",
     "Config",
@@ -42,7 +44,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(DadHilError, ValueError):
     """A configuration file or value is invalid; ``str(err)`` is one line for the user."""
 
 

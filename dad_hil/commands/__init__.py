@@ -1,0 +1,17 @@
+"""CLI subcommands; each module exposes ``add_subparser(subparsers)`` (cantools' pattern)."""
+
+from __future__ import annotations
+
+import argparse
+from types import ModuleType
+
+from dad_hil.commands import check_config, compare, simulate
+
+COMMANDS: tuple[ModuleType, ...] = (simulate, compare, check_config)
+
+
+def common_parent() -> argparse.ArgumentParser:
+    """Options every subcommand accepts."""
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    return parent

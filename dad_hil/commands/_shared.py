@@ -1,0 +1,68 @@
+"""Helpers shared by the subcommands: config loading with overrides, output folders, printing."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from dad_hil.config import Config, load_config
+from dad_hil.output import json_safe
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return v
+
+
+def add_config_arg(p: argparse.ArgumentParser) -> None:
+    """``--config FILE`` (default: the shipped emulated rig)."""
+    p.add_argument("--config", "-c", metavar="FILE", help="rig config YAML (default: the shipped emulated rig)")
+
+
+def load(args: argparse.Namespace) -> Config:
+    """Load the config named by ``--config`` (or the default)."""
+    return load_config(getattr(args, "config", None))
+
+
+def default_out(command: str) -> Path:
+    """Default output folder: ./dad-hil-runs/<command>-<timestamp>."""
+    return Path("dad-hil-runs") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def print_json(obj: Any) -> None:
+    """Strict JSON on stdout, nothing else."""
+    sys.stdout.write(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
+
+
+def fmt_value(v: Any) -> str:
+    """Human formatting of a metric value."""
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, list):
+        return " / ".join(fmt_value(x) for x in v)
+    return str(v)
+
+
+def print_metrics_table(columns: Mapping[str, Mapping[str, Any]], keys: tuple[str, ...]) -> None:
+    """Metrics side by side, one row per key."""
+    names = list(columns)
+    width = max(len(k) for k in keys) + 2
+    print(" " * width + "".join(f"{n:>22}" for n in names))
+    for k in keys:
+        print(f"{k:<{width}}" + "".join(f"{fmt_value(columns[n].get(k)):>22}" for n in names))

@@ -1,0 +1,83 @@
+"""Writing a run's results: named time series (NPZ or CSV), the metrics JSON, the figures.
+
+Layout of an output folder (one prefix per run, so ``compare`` writes both allocations side by side)::
+
+    <prefix>.npz | <prefix>.csv    time series, one named column per signal
+    <prefix>.metrics.json          metrics (same keys for simulate, run and analyze)
+    <prefix>.position.png          angle, reference and error
+    <prefix>.torques.png           net torque and the two drive torques
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from dad_hil.errors import DadHilError
+from dad_hil.plots import plot_position, plot_torques
+
+__all__ = ["ensure_out_dir", "json_safe", "write_metrics", "write_series"]
+
+
+def ensure_out_dir(path: Path) -> Path:
+    """Create the output folder (and parents); one clear error if that is impossible."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DadHilError(f"{path}: cannot create output folder: {exc.strerror}") from exc
+    if not path.is_dir():
+        raise DadHilError(f"{path}: output path exists and is not a folder")
+    return path
+
+
+def json_safe(obj: Any) -> Any:
+    """Convert numpy scalars/arrays and non-finite floats into strict-JSON values."""
+    if isinstance(obj, Mapping):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [json_safe(v) for v in obj.tolist()]
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    return obj
+
+
+def write_series(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Path, fmt: str) -> Path:
+    """Write the time series as ``.npz`` (compressed) or ``.csv`` (header = signal names)."""
+    if fmt == "npz":
+        path = path_prefix.with_suffix(".npz")
+        np.savez_compressed(path, **{k: np.asarray(v) for k, v in series.items()})
+        return path
+    if fmt == "csv":
+        path = path_prefix.with_suffix(".csv")
+        names = list(series)
+        table = np.column_stack([np.asarray(series[n], dtype=float) for n in names])
+        np.savetxt(path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+        return path
+    raise ValueError(f"unknown series format {fmt!r} (npz | csv)")
+
+
+def write_metrics(metrics: Mapping[str, Any], path: Path) -> Path:
+    """Write metrics as pretty, strict JSON."""
+    path.write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+def write_figures(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Path, title: str) -> list[Path]:
+    """The per-run figures (position/error and torques)."""
+    return [
+        plot_position(series, path_prefix.parent / f"{path_prefix.name}.position.png", title),
+        plot_torques(series, path_prefix.parent / f"{path_prefix.name}.torques.png", title),
+    ]
