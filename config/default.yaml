@@ -44,6 +44,7 @@ control:
     k2: 15.0                       # [1/s]
     ki: 125.0                      # [1/s³]  integral of the error; 0 disables it
   velocity_filter_hz: 50.0         # low-pass on the finite-difference load velocity
+  friction_feedforward: true       # motors' nameplate Coulomb friction, switched by the reference velocity
   reference:
     type: step                     # step | sine | chirp
     initial_rad: 0.1

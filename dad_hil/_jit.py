@@ -9,19 +9,50 @@ Python: identical results, only slower -- useful for debugging and coverage.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
 
 JIT_ENABLED = os.environ.get("DAD_HIL_NO_JIT", "") in ("", "0")
 
+
+def _source_digest() -> str:
+    """Hash of every source file of both packages.
+
+    numba's on-disk cache only notices changes to the file that defines a jitted function,
+    not to the jitted functions it calls from other modules (the simulator loop calls the law
+    and the physics), so a stale cache could silently run old code. Keying the cache folder
+    by this digest makes any source change recompile everything.
+    """
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha1()
+    for pkg in ("dad_hil", "firmware_model"):
+        for path in sorted((root / pkg).rglob("*.py")):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "dad-hil", f"numba-{_source_digest()}")
+
+
 if JIT_ENABLED:
+    if "NUMBA_CACHE_DIR" not in os.environ:
+        os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
     try:
         import numba as _numba
+        import numba.core.config as _numba_config
     except ImportError:  # pragma: no cover - numba is a declared dependency
         JIT_ENABLED = False
+    else:
+        # numba may have been imported (and read its environment) before us.
+        _numba_config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
 
 def njit(*, cache: bool = True) -> Callable[[F], F]:

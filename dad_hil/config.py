@@ -211,6 +211,7 @@ class ControlConfig:
     velocity_filter_hz: float = _pos()
     reference: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(type="step"))
     duration_s: float = _pos()
+    friction_feedforward: bool = True
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -423,11 +424,11 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
     wdt = cfg.rig.mesh_frequency_rad_s * dt
     if cfg.rig.gear.backlash_deg >= 90.0:
         raise _fail(source, "rig.gear.backlash_deg", f"must be < 90 degrees, got {cfg.rig.gear.backlash_deg}")
-    if wdt > 0.5:
+    if wdt > 0.2:
         raise _fail(
             source,
             "rig.substep_s",
-            f"too coarse for the mesh resonance: omega*dt = {wdt:.3f} (> 0.5, the fixed-step integrator"
+            f"too coarse for the mesh resonance: omega*dt = {wdt:.3f} (> 0.2, the fixed-step integrator"
             " would be inaccurate or unstable); use a smaller substep",
         )
     nyquist = 0.5 / period

@@ -9,16 +9,18 @@ Derivation of the law (paper §3, re-derived with consistent signs)
 Rigid-gear model of the load as the controller sees it (θ = 0 is upright for the ``inverted``
 pendulum, hanging straight down for ``hanging``; s = +1 / −1 respectively)::
 
-    J θ̈ = τ_d + s·m·g·l·sin θ − b·ω − k_g·τ_g·ω                                   (1)
+    J θ̈ = τ_d + s·m·g·l·sin θ − b·ω − k_g·τ_g·ω − T_c·sgn(ω)                       (1)
 
 with τ_d the net driving torque at the load (τ_1 − τ_2 for D-AD), J = J_load + n·J_m·N² the
 inertia seen at the load with n engaged rotors, b = b_load + n·b_m·N² the viscous friction seen
 there, and k_g·τ_g·ω the paper's grabbing friction of the opposed preload (zero for a single
-drive). The paper writes u for τ_d/J and drops signs; here it is kept in torque.
+drive), T_c = n·T_c,motor·N the engaged rotors' Coulomb friction at the load. The paper writes
+u for τ_d/J and drops signs; here it is kept in torque.
 
 Tracking errors e1 = θ − r, e2 = ω − ṙ, and (optional) z = ∫e1 dt. Choosing::
 
-    τ_d = J·(r̈ − k1·e1 − k2·e2 − ki·z) − s·m·g·l·sin θ + b·ω + k_g·τ_g·ω            (2)
+    τ_d = J·(r̈ − k1·e1 − k2·e2 − ki·z) − s·m·g·l·sin θ + b·ω + k_g·τ_g·ω
+          + T_c·tanh(ṙ/ω_s)                                                         (2)
 
 cancels gravity and friction in (1) (feedback linearisation) and leaves the error dynamics::
 
@@ -26,9 +28,12 @@ cancels gravity and friction in (1) (feedback linearisation) and leaves the erro
 
 i.e. characteristic polynomial λ³ + k2·λ² + k1·λ + ki, Hurwitz iff k1, k2, ki > 0 and
 k1·k2 > ki (ki = 0: λ² + k2·λ + k1, ω_n = √k1, ζ = k2/(2√k1)). The defaults k1 = 25, k2 = 10
-give ω_n = 5 rad/s, ζ = 1. What (2) cannot cancel -- backlash, Coulomb friction in the motors,
-encoder quantisation, the one-cycle actuation delay -- is exactly what the comparison studies;
-the integral term removes the steady offset Coulomb friction would otherwise leave.
+give ω_n = 5 rad/s, ζ = 1. The Coulomb term is a feed-forward on the *reference* velocity (an
+extension beyond the paper, ``control.friction_feedforward``): it removes the friction lag
+while tracking and, being zero for a fixed set-point, does nothing during regulation. What (2)
+cannot cancel -- backlash, stiction near rest, encoder quantisation, the one-cycle actuation
+delay -- is exactly what the comparison studies; the integral term removes the steady offset
+that friction would otherwise leave at a set-point.
 
 θ is the load encoder angle; ω is a first-order low-pass (cut-off ``velocity_filter_hz``) of
 the finite difference of θ over one period, as a drive estimates speed from an encoder.
@@ -100,8 +105,10 @@ _ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT}
     C_CPR_L,
     C_ALLOC,
     C_LSB,
-) = range(18)
-N_PARAM = 18
+    C_TC,
+    C_WS,
+) = range(20)
+N_PARAM = 20
 
 # Controller state indices.
 S_PREV_THETA, S_OMEGA, S_INTEGRAL, S_INIT, S_CLAMPS, S_LAST_CLAMPED = range(6)
@@ -143,6 +150,10 @@ def make_controller_params(
     c[C_CPR_L] = rig.sensors.load_encoder_cpr
     c[C_ALLOC] = _ALLOC[alloc]
     c[C_LSB] = current_lsb_a
+    # Coulomb-friction feed-forward: the engaged rotors' nameplate friction seen at the load,
+    # switched by the *reference* velocity (not the measured one, which would chatter at rest).
+    c[C_TC] = n_engaged * rig.motor.coulomb_friction_nm * n if ctl.friction_feedforward else 0.0
+    c[C_WS] = rig.motor.coulomb_smoothing_rad_s / n
     return c
 
 
@@ -194,6 +205,7 @@ def control_step(
         - c[C_SGN] * c[C_MGL] * math.sin(theta)
         + c[C_B] * omega
         + c[C_KG] * preload * omega
+        + c[C_TC] * math.tanh(rd / c[C_WS])
     )
 
     if int(c[C_ALLOC]) == ALLOC_SINGLE:
