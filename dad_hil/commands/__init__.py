@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from types import ModuleType
 
-from dad_hil.commands import check_config, compare, simulate
+from dad_hil.commands import check_config, compare, emulate, run, simulate
 
-COMMANDS: tuple[ModuleType, ...] = (simulate, compare, check_config)
+COMMANDS: tuple[ModuleType, ...] = (run, simulate, compare, check_config, emulate)
 
 
 def common_parent() -> argparse.ArgumentParser:

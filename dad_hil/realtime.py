@@ -1,0 +1,513 @@
+"""The real-time control loop over CAN: SYNC → feedback (with a deadline) → law → setpoints.
+
+One cycle, every ``control.period_s`` on an absolute schedule (deadline_k = start + k·T, never
+"sleep one period")::
+
+    wait for deadline_k (sleep until ~spin_s before it, then spin)
+    send SYNC(counter = k mod 256)
+    collect FEEDBACK(cycle = k mod 16) from every drive until deadline_k + f·T
+    run the tracking law on the load encoder (same jitted code as the offline simulator)
+    send one SETPOINT per drive (applied by the drives at SYNC k+1)
+
+In **lockstep** mode (with a lockstep emulator) there are no deadlines: each cycle waits for the
+feedback, so a run over the bus is deterministic and equals ``dad-hil simulate`` point by point.
+
+Safety: anything that can hurt the rig ends in :meth:`Controller.shutdown` -- zero setpoints,
+then DISABLE to every drive -- at the end, on Ctrl-C/SIGTERM and on any error. Missing or stale
+feedback for ``realtime.stale_feedback_cycles`` cycles, a drive reporting FAULT or leaving
+ENABLED, or a bus that keeps refusing frames stops the run (:class:`SafetyStop`) with a line
+naming the drive and the reason. Error frames are counted and never decoded as data; foreign
+and malformed frames are counted and ignored.
+
+The law never sees the plant: only the frames on the bus.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from dad_hil.busload import ScheduleLoad, schedule_load_from_config
+from dad_hil.config import Config
+from dad_hil.control import law
+from dad_hil.control.law import control_step, make_controller_params, new_controller_state
+from dad_hil.control.reference import make_reference_params
+from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.protocol import (
+    Command,
+    DriveState,
+    ErrorFrameError,
+    FaultCode,
+    FeedbackFrame,
+    Protocol,
+    ProtocolError,
+    StatusFrame,
+)
+
+__all__ = ["Controller", "LoopStats", "RunResult", "percentiles"]
+
+# Recorded per cycle, in this order (a superset of the simulator's measured signals).
+RT_SIGNALS = (
+    "t",
+    "r",
+    "theta",
+    "error",
+    "omega_est",
+    "tau_d",
+    "tau1_cmd",
+    "tau2_cmd",
+    "i1_cmd",
+    "i2_cmd",
+    "i1_meas",
+    "i2_meas",
+    "load_counts",
+    "motor1_counts",
+    "motor2_counts",
+    "clamped",
+    "lateness_s",
+    "compute_s",
+    "feedback_ok",
+    "feedback_latency_s",
+)
+_R = {name: i for i, name in enumerate(RT_SIGNALS)}
+
+SEND_RETRIES = 3
+"""Attempts per frame within one cycle before a send counts as failed (ENOBUFS is transient)."""
+
+
+def percentiles(values: npt.NDArray[np.float64]) -> dict[str, float | None]:
+    """p50 / p99 / max of a sample (None when empty)."""
+    if len(values) == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {
+        "p50": float(np.percentile(values, 50)),
+        "p99": float(np.percentile(values, 99)),
+        "max": float(np.max(values)),
+    }
+
+
+@dataclass
+class LoopStats:
+    """Counters of one run (all JSON-able through :meth:`as_dict`)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    missed_feedback: dict[str, int] = field(default_factory=dict)
+    stale_feedback: int = 0
+    error_frames: int = 0
+    malformed_frames: int = 0
+    foreign_frames: int = 0
+    tx_retries: int = 0
+    tx_failures: int = 0
+    frames_sent: int = 0
+    frames_received: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-data form."""
+        return {k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v) for k, v in vars(self).items()}
+
+
+@dataclass
+class RunResult:
+    """What a run produced: the series, the loop statistics, the reason it ended."""
+
+    series: dict[str, npt.NDArray[np.float64]]
+    stats: LoopStats
+    timing: dict[str, Any]
+    bus_load: dict[str, Any]
+    stop_reason: str
+    error: DadHilError | None = None
+
+
+class Controller:
+    """The controller side of a run, over one python-can bus.
+
+    ``clock``/``sleep`` are injectable so tests can drive it; the law and the protocol are the
+    same objects the offline simulator and the emulator use.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        *,
+        lockstep: bool = False,
+        protocol: Protocol | None = None,
+        recorder: Callable[[can.Message], None] | None = None,
+        allocation: str | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+        status_stream: TextIO | None = None,
+        bus_name: str = "bus",
+        clear_faults: bool = False,
+        share_gil: bool = False,
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.lockstep = lockstep
+        self.proto = protocol or Protocol.from_config(cfg)
+        self.recorder = recorder
+        self.allocation = allocation or cfg.control.allocation
+        self.clock = clock
+        self.bus_name = bus_name
+        self.clear_faults = clear_faults
+        self.share_gil = share_gil
+        self.nodes = [d.node_id for d in cfg.drives]
+        self.names = {d.node_id: d.name for d in cfg.drives}
+        self.stats = LoopStats(missed_feedback={d.name: 0 for d in cfg.drives})
+        self.period = cfg.control.period_s
+        self.load: ScheduleLoad = schedule_load_from_config(cfg)
+        self._c = make_controller_params(cfg, self.proto.current_lsb_a, allocation=self.allocation)
+        self._s = new_controller_state()
+        self._q = make_reference_params(cfg.control.reference)
+        self._out = np.zeros(law.N_OUT)
+        # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
+        control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, np.zeros(law.N_OUT))
+        self._load_unwrap = {n: self.proto.load_unwrapper() for n in self.nodes}
+        self._motor_unwrap = {n: self.proto.motor_unwrapper() for n in self.nodes}
+        self._last_status: dict[int, StatusFrame] = {}
+        self._status_stream = status_stream
+        self._enabled = False
+        self._wall_offset = time.time() - time.perf_counter()
+
+    # --- frames ---------------------------------------------------------------------------
+
+    def _send(self, msg: can.Message, deadline: float | None = None) -> bool:
+        """Send with bounded retries (ENOBUFS on SocketCAN is transient); True when sent."""
+        msg.timestamp = time.time()
+        for attempt in range(SEND_RETRIES):
+            try:
+                self.bus.send(msg, timeout=0.0005 if deadline is not None else 0.05)
+            except can.CanOperationError:
+                self.stats.tx_retries += 1
+                if attempt + 1 == SEND_RETRIES or (deadline is not None and self.clock() >= deadline):
+                    self.stats.tx_failures += 1
+                    return False
+                continue
+            self.stats.frames_sent += 1
+            if self.recorder is not None:
+                self.recorder(msg)
+            return True
+        return False
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        msg = self.bus.recv(timeout=max(0.0, timeout))
+        if msg is not None:
+            self.stats.frames_received += 1
+            if self.recorder is not None:
+                self.recorder(msg)
+        return msg
+
+    def _classify(self, msg: can.Message) -> Any:
+        """Parse a received frame; count and drop what is not usable data."""
+        try:
+            parsed = self.proto.parse(msg)
+        except ErrorFrameError:
+            self.stats.error_frames += 1
+            return None
+        except ProtocolError:
+            self.stats.malformed_frames += 1
+            return None
+        if parsed is None:
+            self.stats.foreign_frames += 1
+            return None
+        if isinstance(parsed, StatusFrame):
+            self._last_status[parsed.node] = parsed
+            if self._enabled and parsed.state != DriveState.ENABLED:
+                raise SafetyStop(self._drive_problem(parsed.node, parsed.state, parsed.fault))
+        return parsed
+
+    def _drive_problem(self, node: int, state: DriveState, fault: FaultCode | None = None) -> str:
+        if fault is None:
+            st = self._last_status.get(node)
+            fault = st.fault if st is not None else None
+        name = self.names.get(node, f"node {node}")
+        if state == DriveState.FAULT:
+            return f"{name} (node {node}) reported fault {fault.name if fault is not None else 'UNKNOWN'}"
+        return f"{name} (node {node}) left ENABLED (state {state.name})"
+
+    # --- start-up and shutdown ----------------------------------------------------------
+
+    def startup(self, clear_faults: bool = False) -> None:
+        """Enable every drive and wait until each reports ENABLED, or fail naming the missing ones."""
+        timeout = self.cfg.realtime.startup_timeout_s
+        if clear_faults:
+            for n in self.nodes:
+                self._send(self.proto.command(n, Command.FAULT_CLEAR))
+        for n in self.nodes:
+            if not self._send(self.proto.command(n, Command.ENABLE)):
+                raise DadHilError(f"{self.bus_name}: cannot send ENABLE to {self.names[n]} (node {n})")
+        state: dict[int, DriveState | None] = dict.fromkeys(self.nodes)
+        end = self.clock() + timeout
+        keepalive = 0.0
+        while self.clock() < end and any(s != DriveState.ENABLED for s in state.values()):
+            now = self.clock()
+            if now >= keepalive:
+                # Zero setpoints while waiting keep each drive's watchdog fed from the moment
+                # it enables, however slowly the others answer.
+                keepalive = now + 0.4 * self.cfg.firmware.watchdog_s
+                for n in self.nodes:
+                    self._send(self.proto.setpoint(n, 0.0, 0))
+            msg = self._recv(min(end, keepalive) - self.clock())
+            if msg is None:
+                continue
+            parsed = self._classify(msg)
+            if isinstance(parsed, StatusFrame | FeedbackFrame) and parsed.node in state:
+                state[parsed.node] = parsed.state
+                if parsed.state == DriveState.FAULT:
+                    fault = parsed.fault if isinstance(parsed, StatusFrame) else None
+                    raise SafetyStop(
+                        f"{self._drive_problem(parsed.node, DriveState.FAULT, fault)} at start-up;"
+                        " clear it with --clear-faults once the cause is fixed"
+                    )
+        missing = [f"{self.names[n]} (node {n})" for n, s in state.items() if s != DriveState.ENABLED]
+        if missing:
+            seen = [f"{self.names[n]}: {s.name}" for n, s in state.items() if s is not None]
+            raise SafetyStop(
+                f"no ENABLED answer within {timeout:g} s from {', '.join(missing)} on {self.bus_name}"
+                f" (seen: {', '.join(seen) or 'nothing'}); is the drive powered and on this bus?"
+            )
+        self._enabled = True
+        for n in self.nodes:  # a first zero setpoint also starts each drive's watchdog cleanly
+            self._send(self.proto.setpoint(n, 0.0, 0))
+
+    def shutdown(self) -> None:
+        """Zero both setpoints, then disable every drive; never raises."""
+        was = self._enabled
+        self._enabled = False
+        with contextlib.suppress(Exception):
+            for n in self.nodes:
+                self._send(self.proto.setpoint(n, 0.0, 0))
+            for n in self.nodes:
+                self._send(self.proto.command(n, Command.DISABLE))
+        if was:
+            # Drain briefly so the recording contains the drives' answers.
+            end = self.clock() + 0.05
+            with contextlib.suppress(Exception):
+                while self.clock() < end:
+                    if self._recv(end - self.clock()) is None:
+                        break
+
+    # --- the loop -------------------------------------------------------------------------
+
+    def _apply_os_switches(self) -> list[str]:
+        rt = self.cfg.realtime
+        warn: list[str] = []
+        if rt.sched_fifo_priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.sched_fifo_priority))
+            except (PermissionError, OSError, AttributeError) as exc:
+                warn.append(f"SCHED_FIFO priority {rt.sched_fifo_priority} not applied ({exc}); running normal")
+        if rt.cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {rt.cpu})
+            except (OSError, ValueError, AttributeError) as exc:
+                warn.append(f"CPU pinning to {rt.cpu} not applied ({exc})")
+        return warn
+
+    def run(self, duration_s: float, should_stop: Callable[[], bool] = lambda: False) -> RunResult:
+        """Start up, run ``duration_s`` seconds of cycles, shut down. Never leaves drives enabled.
+
+        Errors that stop the run are returned in ``RunResult.error`` (after shutdown), so the
+        caller can still write everything that was recorded.
+        """
+        n_cycles = max(1, round(duration_s / self.period))
+        rec = np.full((len(RT_SIGNALS), n_cycles), np.nan)
+        error: DadHilError | None = None
+        reason = "completed"
+        k = 0
+        for w in self._apply_os_switches():
+            self.stats.warnings.append(w)
+            print(f"dad-hil: warning: {w}", file=sys.stderr)
+        gc_frozen = False
+        try:
+            if self.cfg.realtime.gc_freeze:
+                # Before enabling: a full collection takes tens of ms, longer than the watchdog.
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+                gc_frozen = True
+            self.startup(clear_faults=self.clear_faults)
+            old_switch = sys.getswitchinterval()
+            if self.share_gil:
+                sys.setswitchinterval(1e-4)  # hand the GIL to the emulator thread promptly
+            try:
+                k = self._cycles(rec, n_cycles, should_stop)
+            finally:
+                sys.setswitchinterval(old_switch)
+            if k < n_cycles:
+                reason = "stopped by signal"
+        except SafetyStop as exc:
+            error, reason = exc, "safety stop"
+        except DadHilError as exc:
+            error, reason = exc, "error"
+        except (can.CanError, OSError) as exc:
+            error, reason = DadHilError(f"{self.bus_name}: {exc}"), "bus error"
+        finally:
+            if gc_frozen:
+                gc.enable()
+                gc.unfreeze()
+            self.shutdown()
+        done = int(np.count_nonzero(~np.isnan(rec[0])))
+        rec = rec[:, :done]
+        self.stats.cycles = done
+        series = {name: rec[i] for i, name in enumerate(RT_SIGNALS)}
+        timing = {
+            "lateness_s": percentiles(series["lateness_s"]),
+            "compute_s": percentiles(series["compute_s"]),
+            "feedback_latency_s": percentiles(series["feedback_latency_s"][~np.isnan(series["feedback_latency_s"])]),
+            "period_s": self.period,
+            "lockstep": self.lockstep,
+        }
+        load = {
+            "worst_case_load": self.load.worst_load,
+            "nominal_load": self.load.nominal_load,
+            "bitrate": self.cfg.bus.bitrate,
+            "describe": self.load.describe(),
+        }
+        return RunResult(series, self.stats, timing, load, reason, error)
+
+    def _cycles(self, rec: npt.NDArray[np.float64], n_cycles: int, should_stop: Callable[[], bool]) -> int:
+        proto, period, clock = self.proto, self.period, self.clock
+        nodes = self.nodes
+        n1, n2 = nodes[0], nodes[1]
+        rt = self.cfg.realtime
+        deadline_frac = rt.feedback_deadline_fraction
+        stale_limit = rt.stale_feedback_cycles
+        spin = rt.spin_s
+        lockstep_wait = max(rt.startup_timeout_s, 1.0)
+        missing_run = dict.fromkeys(nodes, 0)
+        tx_fail_run = 0
+        u = [0.0, 0.0]
+        fb: dict[int, FeedbackFrame] = {}
+        counts = {n: (0, 0) for n in nodes}
+        c, s, q, out = self._c, self._s, self._q, self._out
+        status_next = 0.0
+        share_gil = self.share_gil
+        start = clock() + 0.001
+        for k in range(n_cycles):
+            if should_stop():
+                return k
+            t_nominal = k * period
+            deadline = start + t_nominal
+            if not self.lockstep:
+                # Absolute schedule: sleep until just before the deadline, then spin.
+                now = clock()
+                if deadline - now > spin:
+                    time.sleep(deadline - now - spin)
+                while clock() < deadline:
+                    if share_gil:
+                        # An in-process emulator thread needs the GIL to answer; a bare spin
+                        # would hold it for a whole switch interval.
+                        time.sleep(0)
+            t_sync = clock()
+            lateness = t_sync - deadline if not self.lockstep else 0.0
+            if lateness > period:
+                self.stats.overruns += 1
+            if not self._send(proto.sync(k & 0xFF), deadline + period):
+                tx_fail_run += 1
+            cyc = k & 0xF
+            fb.clear()
+            latency = math.nan
+            collect_end = (t_sync + lockstep_wait) if self.lockstep else (deadline + deadline_frac * period)
+            compute = 0.0
+            while len(fb) < len(nodes):
+                remaining = collect_end - clock()
+                if remaining <= 0:
+                    break
+                msg = self._recv(remaining)
+                if msg is None:
+                    continue
+                t0 = clock()
+                parsed = self._classify(msg)
+                if isinstance(parsed, FeedbackFrame) and parsed.node in missing_run:
+                    if parsed.cycle != cyc:
+                        self.stats.stale_feedback += 1
+                    else:
+                        fb[parsed.node] = parsed
+                        latency = t0 - t_sync
+                compute += clock() - t0
+            t0 = clock()
+            ok = True
+            for n in nodes:
+                f = fb.get(n)
+                if f is None:
+                    missing_run[n] += 1
+                    self.stats.missed_feedback[self.names[n]] += 1
+                    ok = False
+                    if missing_run[n] >= stale_limit:
+                        raise SafetyStop(
+                            f"no fresh feedback from {self.names[n]} (node {n}) for {missing_run[n]} cycles"
+                            f" (limit {stale_limit}); stopped the rig"
+                        )
+                    continue
+                missing_run[n] = 0
+                if f.state != DriveState.ENABLED:
+                    raise SafetyStop(self._drive_problem(n, f.state))
+                counts[n] = (self._load_unwrap[n].update(f.load_counts), self._motor_unwrap[n].update(f.motor_counts))
+            if ok:
+                control_step(c, s, q, t_nominal, float(counts[n1][0]), out)
+                u[0] = out[law.O_I1]
+                u[1] = out[law.O_I2]
+            # else: hold the previous setpoints for this cycle (no new information)
+            sent = self._send(proto.setpoint(n1, u[0], cyc), deadline + period)
+            sent &= self._send(proto.setpoint(n2, u[1], cyc), deadline + period)
+            tx_fail_run = 0 if sent else tx_fail_run + 1
+            if tx_fail_run >= stale_limit:
+                raise DadHilError(
+                    f"{self.bus_name}: frames refused for {tx_fail_run} cycles in a row"
+                    f" ({self.stats.tx_failures} send failures); is the interface down?"
+                )
+            compute += clock() - t0
+            col = rec[:, k]
+            col[_R["t"]] = t_nominal
+            col[_R["r"]] = out[law.O_R]
+            col[_R["theta"]] = out[law.O_THETA]
+            col[_R["error"]] = out[law.O_E]
+            col[_R["omega_est"]] = out[law.O_OMEGA]
+            col[_R["tau_d"]] = out[law.O_TAU_D]
+            col[_R["tau1_cmd"]] = out[law.O_T1]
+            col[_R["tau2_cmd"]] = out[law.O_T2]
+            col[_R["i1_cmd"]] = u[0]
+            col[_R["i2_cmd"]] = u[1]
+            f1, f2 = fb.get(n1), fb.get(n2)
+            col[_R["i1_meas"]] = f1.current_a if f1 is not None else rec[_R["i1_meas"], k - 1] if k else 0.0
+            col[_R["i2_meas"]] = f2.current_a if f2 is not None else rec[_R["i2_meas"], k - 1] if k else 0.0
+            col[_R["load_counts"]] = counts[n1][0]
+            col[_R["motor1_counts"]] = counts[n1][1]
+            col[_R["motor2_counts"]] = counts[n2][1]
+            col[_R["clamped"]] = out[law.O_CLAMPED]
+            col[_R["lateness_s"]] = lateness
+            col[_R["compute_s"]] = compute
+            col[_R["feedback_ok"]] = 1.0 if ok else 0.0
+            col[_R["feedback_latency_s"]] = latency
+            if self._status_stream is not None and t_sync >= status_next:
+                status_next = t_sync + 0.2
+                self._status_line(rec, k)
+        if self._status_stream is not None:
+            self._status_stream.write("\n")
+        return n_cycles
+
+    def _status_line(self, rec: npt.NDArray[np.float64], k: int) -> None:
+        late = rec[_R["lateness_s"], : k + 1]
+        p99 = float(np.percentile(late[-2000:], 99)) * 1e3 if k else 0.0
+        line = (
+            f"\rt={rec[_R['t'], k]:7.2f}s θ={rec[_R['theta'], k]:+.4f} e={rec[_R['error'], k]:+.4f} rad"
+            f" i=({rec[_R['i1_cmd'], k]:+.3f},{rec[_R['i2_cmd'], k]:+.3f}) A"
+            f" late p99={p99:.2f} ms overruns={self.stats.overruns}"
+            f" missed={sum(self.stats.missed_feedback.values())} errfr={self.stats.error_frames}  "
+        )
+        assert self._status_stream is not None
+        self._status_stream.write(line)
+        self._status_stream.flush()

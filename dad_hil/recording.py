@@ -1,0 +1,90 @@
+"""Recording every CAN frame of a run with python-can's own writers, off the control thread.
+
+The format follows the file suffix, exactly as python-can's ``can.Logger`` chooses it
+(``.blf .asc .log .csv .trc .mf4 .db`` ...), so candump, Vector and PCAN tools read our logs.
+Frames go through a queue to a writer thread (the control cycle only pays a ``put``), which
+flushes the file every ``flush_s`` so that a run killed mid-way (even with SIGKILL) leaves a
+log that reads back up to the last flush.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+from pathlib import Path
+from typing import Any
+
+import can
+
+from dad_hil.errors import DadHilError
+
+__all__ = ["Recorder"]
+
+_STOP = object()
+
+
+class Recorder:
+    """Writes frames to ``path`` in the background; use as a context manager."""
+
+    def __init__(self, path: str | Path, flush_s: float = 0.2) -> None:
+        self.path = Path(path)
+        try:
+            self._writer: Any = can.Logger(str(self.path))
+        except ValueError as exc:  # python-can: unknown suffix
+            raise DadHilError(f"{self.path}: cannot record in this format: {exc}") from exc
+        except ImportError as exc:  # e.g. .mf4 needs asammdf
+            raise DadHilError(f"{self.path}: this log format needs an extra package: {exc}") from exc
+        except OSError as exc:
+            raise DadHilError(f"{self.path}: cannot create log file: {exc.strerror}") from exc
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._flush_s = flush_s
+        self.frames = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="dad-hil-recorder", daemon=True)
+        self._thread.start()
+
+    def __call__(self, msg: can.Message) -> None:
+        """Queue one frame (cheap; safe from the control thread)."""
+        self._queue.put(msg)
+
+    def _work(self) -> None:
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=self._flush_s)
+                except queue.Empty:
+                    self._flush()
+                    continue
+                if item is _STOP:
+                    break
+                self._writer.on_message_received(item)
+                self.frames += 1
+                if self._queue.empty():
+                    self._flush()
+        except BaseException as exc:  # reported by close(); the run itself must go on
+            self.error = exc
+
+    def _flush(self) -> None:
+        # BLF keeps a compressed container in memory; its writer flushes it on request too.
+        flush = getattr(self._writer, "flush", None)
+        if flush is not None:
+            flush()
+        file = getattr(self._writer, "file", None)
+        if file is not None and hasattr(file, "flush"):
+            with contextlib.suppress(ValueError):
+                file.flush()
+
+    def close(self) -> None:
+        """Write what is queued, finish the file and stop the writer thread."""
+        self._queue.put(_STOP)
+        self._thread.join(timeout=10.0)
+        self._writer.stop()
+        if self.error is not None:
+            raise DadHilError(f"{self.path}: recording failed: {self.error}") from self.error
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
