@@ -51,3 +51,33 @@ control:
     final_rad: 0.0
     step_time_s: 0.0
   duration_s: 60.0
+
+# --- the bus and the drives (dad-hil run / emulate) ------------------------------------------
+bus:
+  interface: embedded              # embedded = emulator in this process (no hardware); or any
+                                   # python-can interface: socketcan, pcan, kvaser, gs_usb, slcan, virtual...
+  channel: dad-hil                 # e.g. vcan0 / can0 for socketcan, PCAN_USBBUS1 for pcan
+  bitrate: 1000000                 # the schedule's worst-case load is checked against this
+  fd: false
+  data_bitrate: 5000000            # CAN FD data phase, when fd: true
+  max_load: 0.7                    # refuse a schedule whose worst-case bus load exceeds this
+  options: {}                      # passed to python-can's Bus(...) as keyword arguments
+
+drives:                            # drive (pushes +) and anti-drive (pushes −)
+  - name: drive1
+    node_id: 1
+  - name: drive2
+    node_id: 2
+
+realtime:
+  feedback_deadline_fraction: 0.8  # wait for feedback until this fraction of the period after SYNC
+  stale_feedback_cycles: 10        # this many cycles in a row without fresh feedback: safe stop
+  startup_timeout_s: 2.0           # every drive must report ENABLED within this time
+  sched_fifo_priority: 0           # > 0: try SCHED_FIFO at this priority (warns if not permitted)
+  cpu: -1                          # >= 0: pin the loop to this CPU (warns if not permitted)
+  gc_freeze: true                  # gc.freeze() + gc.disable() while the loop runs
+  spin_s: 0.0002                   # sleep until this long before each deadline, then spin
+
+firmware:                          # the (emulated) drives
+  watchdog_s: 0.02                 # no valid setpoint for this long: zero current, WATCHDOG fault
+  heartbeat_s: 0.1                 # STATUS frame period

@@ -241,7 +241,7 @@ class RealtimeConfig:
     """Real-time loop behaviour and the optional OS switches (each degrades with a warning)."""
 
     feedback_deadline_fraction: float = field(default=0.8, metadata={"check": _fraction})
-    stale_feedback_cycles: int = field(default=3, metadata={"check": _positive})
+    stale_feedback_cycles: int = field(default=10, metadata={"check": _positive})
     startup_timeout_s: float = field(default=2.0, metadata={"check": _positive})
     sched_fifo_priority: int = _nonneg(default=0)
     cpu: int = field(default=-1)

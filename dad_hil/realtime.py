@@ -103,6 +103,7 @@ class LoopStats:
 
     cycles: int = 0
     overruns: int = 0
+    skipped_cycles: int = 0
     missed_feedback: dict[str, int] = field(default_factory=dict)
     stale_feedback: int = 0
     error_frames: int = 0
@@ -359,9 +360,8 @@ class Controller:
                 gc.enable()
                 gc.unfreeze()
             self.shutdown()
-        done = int(np.count_nonzero(~np.isnan(rec[0])))
-        rec = rec[:, :done]
-        self.stats.cycles = done
+        rec = rec[:, ~np.isnan(rec[0])]  # drop skipped slots (overruns) and the unrun tail
+        self.stats.cycles = rec.shape[1]
         series = {name: rec[i] for i, name in enumerate(RT_SIGNALS)}
         timing = {
             "lateness_s": percentiles(series["lateness_s"]),
@@ -390,17 +390,19 @@ class Controller:
         missing_run = dict.fromkeys(nodes, 0)
         tx_fail_run = 0
         u = [0.0, 0.0]
+        i_meas = [0.0, 0.0]
         fb: dict[int, FeedbackFrame] = {}
         counts = {n: (0, 0) for n in nodes}
         c, s, q, out = self._c, self._s, self._q, self._out
         status_next = 0.0
         share_gil = self.share_gil
         start = clock() + 0.001
-        for k in range(n_cycles):
+        k = -1
+        while k + 1 < n_cycles:
+            k += 1
             if should_stop():
                 return k
-            t_nominal = k * period
-            deadline = start + t_nominal
+            deadline = start + k * period
             if not self.lockstep:
                 # Absolute schedule: sleep until just before the deadline, then spin.
                 now = clock()
@@ -414,20 +416,32 @@ class Controller:
             t_sync = clock()
             lateness = t_sync - deadline if not self.lockstep else 0.0
             if lateness > period:
+                # Overrun (the process was not scheduled in time): skip the slots that have
+                # passed instead of firing them back to back with no time for the drives.
                 self.stats.overruns += 1
+                skipped = int(lateness // period)
+                self.stats.skipped_cycles += skipped
+                k += skipped
+                if k >= n_cycles:
+                    break
+                deadline = start + k * period
+                lateness = t_sync - deadline
+            t_nominal = k * period
             if not self._send(proto.sync(k & 0xFF), deadline + period):
                 tx_fail_run += 1
             cyc = k & 0xF
             fb.clear()
             latency = math.nan
-            collect_end = (t_sync + lockstep_wait) if self.lockstep else (deadline + deadline_frac * period)
+            # The drives always get their share of the period after the SYNC actually left.
+            collect_end = (t_sync + lockstep_wait) if self.lockstep else (t_sync + deadline_frac * period)
             compute = 0.0
             while len(fb) < len(nodes):
-                remaining = collect_end - clock()
-                if remaining <= 0:
-                    break
-                msg = self._recv(remaining)
+                # Past the deadline this only polls: frames that arrived while this thread was
+                # not scheduled are still taken, nothing is waited for.
+                msg = self._recv(collect_end - clock())
                 if msg is None:
+                    if clock() >= collect_end:
+                        break
                     continue
                 t0 = clock()
                 parsed = self._classify(msg)
@@ -482,8 +496,12 @@ class Controller:
             col[_R["i1_cmd"]] = u[0]
             col[_R["i2_cmd"]] = u[1]
             f1, f2 = fb.get(n1), fb.get(n2)
-            col[_R["i1_meas"]] = f1.current_a if f1 is not None else rec[_R["i1_meas"], k - 1] if k else 0.0
-            col[_R["i2_meas"]] = f2.current_a if f2 is not None else rec[_R["i2_meas"], k - 1] if k else 0.0
+            if f1 is not None:
+                i_meas[0] = f1.current_a
+            if f2 is not None:
+                i_meas[1] = f2.current_a
+            col[_R["i1_meas"]] = i_meas[0]
+            col[_R["i2_meas"]] = i_meas[1]
             col[_R["load_counts"]] = counts[n1][0]
             col[_R["motor1_counts"]] = counts[n1][1]
             col[_R["motor2_counts"]] = counts[n2][1]
