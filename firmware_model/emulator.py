@@ -1,0 +1,474 @@
+"""The emulated rig on a CAN bus: two drive firmwares plus the rig physics behind one bus.
+
+:class:`Emulator` answers the controller exactly as the two amplifiers, the gearbox with
+backlash and the pendulum would: it parses every received frame with the shared
+:class:`~dad_hil.protocol.Protocol`, runs one :class:`~firmware_model.drive.DriveFirmware` per
+configured drive (``cfg.drives[0]`` drives motor 1, ``cfg.drives[1]`` motor 2) and advances
+:mod:`firmware_model.physics`. It does not know the controller: it imports no control code.
+
+The cycle (the same as :func:`dad_hil.simulate._run`, which is what lets "lockstep over the bus
+equals the offline simulator" hold point by point). On SYNC with counter ``c``:
+
+1. the drives latch their sensors from the current physics state: load encoder, own motor
+   encoder (:func:`~firmware_model.physics.sample_counts`) and the state's motor current
+   (quantised to the protocol's current LSB when the FEEDBACK frame is built);
+2. each drive sends FEEDBACK (cycle = ``c`` mod 16, its state); both report the load encoder;
+3. each drive applies its pending setpoint (:meth:`DriveFirmware.on_sync`: the setpoint
+   received after the previous SYNC when ENABLED, 0 otherwise);
+4. *lockstep*: the physics advances exactly one control period
+   (``cfg.substeps_per_period`` substeps) under those applied currents.
+   *real time*: the physics instead follows the wall clock in whole fixed substeps; it catches
+   up before every frame is handled (so before the latch at SYNC) and whenever the receive
+   times out (every control period), holding the currents applied at the last SYNC -- or 0
+   from the moment a drive is disabled or faults.
+
+Sessions: the physics is held at the configured initial condition until the first SYNC of a
+session; a new session starts when a drive is ENABLEd while all drives are DISABLED, and it
+resets the plant to the initial condition. So each ``dad-hil run`` against a long-running
+``dad-hil emulate`` starts from the configured state, as the offline simulator does.
+
+Clocks. The firmware's time is the wall clock in real time and ``SYNC count x period`` in
+lockstep (deterministic: the watchdog and heartbeat fire at the same SYNC on every run; the
+heartbeat every ``round(heartbeat_s / period)`` SYNCs). Lockstep time stops when SYNCs stop, so
+lockstep also runs a wall-clock watchdog of ``max(watchdog_s, 0.5 s)`` since the last accepted
+setpoint or enable: a controller killed mid-run still gets its drives cut to zero current with
+FAULT/WATCHDOG. It is checked in :meth:`Emulator.poll` (receive timeouts, and at least every
+poll interval while frames keep arriving).
+
+Robustness: a malformed frame of our ids (:class:`~dad_hil.protocol.ProtocolError`: wrong DLC,
+out-of-range setpoint, undefined enum value, remote frame...) is counted -- in the drive's
+``rx_errors`` when it is a COMMAND or SETPOINT to that drive, and in the emulator totals -- and
+ignored with no state change. Foreign ids and error frames are counted. A ``send`` that raises
+(e.g. ENOBUFS on SocketCAN with a short tx queue) is retried a few times, then counted as a tx
+error. Every command is answered with a STATUS (an acknowledgement, even when refused), besides
+the heartbeat and the STATUS at every state change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+import can
+import numpy as np
+
+from dad_hil.config import Config
+from dad_hil.protocol import (
+    Command,
+    CommandFrame,
+    DriveState,
+    ErrorFrameError,
+    FaultCode,
+    FeedbackFrame,
+    MessageKind,
+    Protocol,
+    ProtocolError,
+    SetpointFrame,
+    StatusFrame,
+    SyncFrame,
+)
+from firmware_model import physics
+from firmware_model.drive import DriveFirmware, DriveStats
+from firmware_model.physics import advance, initial_state, make_params, sample_counts
+
+__all__ = [
+    "LOCKSTEP_POLL_S",
+    "LOCKSTEP_WALL_WATCHDOG_MIN_S",
+    "MAX_CATCHUP_S",
+    "MAX_RX_AGE_S",
+    "SEND_ATTEMPTS",
+    "Emulator",
+    "EmulatorStats",
+    "arrival_time",
+]
+
+SEND_ATTEMPTS: Final = 3
+"""Tries per frame before it counts as a tx error (a full SocketCAN queue drains in ~0.1 ms)."""
+SEND_RETRY_WAIT_S: Final = 100e-6
+"""Pause between send tries: about one 8-byte frame time at 1 Mbit/s."""
+LOCKSTEP_WALL_WATCHDOG_MIN_S: Final = 0.5
+"""Floor of the lockstep wall-clock watchdog (a lockstep controller may be slow, never silent)."""
+LOCKSTEP_POLL_S: Final = 0.05
+"""Receive timeout / poll interval in lockstep (only the wall watchdog depends on it)."""
+MAX_CATCHUP_S: Final = 1.0
+"""Real time: the most plant time integrated at once; a longer stall of the emulator process is
+skipped (counted in ``physics_skipped_s``) rather than replayed in one burst."""
+SUBSTEP_EPS: Final = 1e-6
+"""Fraction of a substep forgiven when counting elapsed substeps (float rounding of t/dt)."""
+MAX_CONSECUTIVE_RECV_ERRORS: Final = 10
+"""Receive failures in a row after which the bus is considered gone and :meth:`Emulator.run` raises."""
+MAX_RX_AGE_S: Final = 0.25
+"""A receive timestamp is trusted as the frame's arrival time only if it is at most this old;
+otherwise (another epoch, e.g. boot-relative hardware stamps) the frame is taken as arriving now."""
+
+_ADDRESSED_TO_DRIVE: Final = frozenset({MessageKind.COMMAND, MessageKind.SETPOINT})
+"""Frame kinds a drive receives; a malformed one of these counts in that drive's rx_errors."""
+
+
+@dataclass
+class EmulatorStats:
+    """Counters of one emulator, plus a snapshot of each drive (``drives``)."""
+
+    lockstep: bool
+    frames_rx: int = 0
+    """Every frame received, whatever it was."""
+    syncs: int = 0
+    commands: int = 0
+    setpoints: int = 0
+    foreign_frames: int = 0
+    """Frames with ids that are not ours (ignored)."""
+    unexpected_frames: int = 0
+    """Well-formed FEEDBACK/STATUS of our node ids: another device on the bus uses our node ids."""
+    malformed_frames: int = 0
+    """Frames of our ids that the protocol rejected (all of them, per drive or not)."""
+    error_frames: int = 0
+    recv_errors: int = 0
+    """Failed receive calls (the bus reported an error)."""
+    tx_frames: int = 0
+    tx_retries: int = 0
+    tx_errors: int = 0
+    """Frames dropped after :data:`SEND_ATTEMPTS` failed sends."""
+    feedback_frames: int = 0
+    status_frames: int = 0
+    sessions: int = 0
+    """Sessions started (plant reset to its initial condition)."""
+    wall_watchdog_trips: int = 0
+    """Lockstep only: drives cut by the wall-clock watchdog (the controller went silent)."""
+    physics_substeps: int = 0
+    physics_skipped_s: float = 0.0
+    """Real time only: plant time skipped because the emulator stalled longer than MAX_CATCHUP_S."""
+    last_rx_error: str = ""
+    """Reason of the last malformed frame (one line)."""
+    last_tx_error: str = ""
+    drives: tuple[DriveStats, ...] = ()
+
+
+class Emulator:
+    """Two emulated drives and the rig physics on ``bus`` (see the module docstring).
+
+    ``lockstep=True`` advances the physics one period per SYNC (deterministic, as fast as the
+    controller goes); ``False`` follows the wall clock. ``protocol`` defaults to
+    ``Protocol.from_config(cfg)``. Not thread-safe: one thread calls :meth:`handle` /
+    :meth:`poll` (normally :meth:`run`); :attr:`stats` may be read from any thread.
+    """
+
+    def __init__(
+        self, cfg: Config, bus: can.BusABC, *, lockstep: bool, protocol: Protocol | None = None
+    ) -> None:
+        if len(cfg.drives) != 2:
+            raise ValueError(
+                f"the rig has two motors; the emulator needs exactly two drives, got {len(cfg.drives)}"
+            )
+        self.cfg: Config = cfg
+        self.bus: can.BusABC = bus
+        self.lockstep: bool = lockstep
+        self.protocol: Protocol = protocol if protocol is not None else Protocol.from_config(cfg)
+        missing = [d.node_id for d in cfg.drives if d.node_id not in self.protocol.node_ids]
+        if missing:
+            raise ValueError(f"protocol has no frames for drive node ids {missing}")
+        self._period = cfg.control.period_s
+        self._dt = cfg.rig.substep_s
+        self._n_sub = cfg.substeps_per_period
+        heartbeat = cfg.firmware.heartbeat_s
+        if lockstep:
+            # Lockstep time advances in whole periods: make the heartbeat a whole number of SYNCs.
+            heartbeat = max(1, round(heartbeat / self._period)) * self._period
+        self.drives: tuple[DriveFirmware, ...] = tuple(
+            DriveFirmware.from_config(cfg, node, heartbeat_s=heartbeat) for node in cfg.drives
+        )
+        self._by_node = {d.node_id: d for d in self.drives}
+        # The cycle field's width comes from the DBC (4 bits: SYNC counter mod 16).
+        fb = self.protocol.database.get_message_by_frame_id(
+            self.protocol.frame_id(MessageKind.FEEDBACK, self.drives[0].node_id)
+        )
+        self._cycle_modulus = 1 << fb.get_signal_by_name("cycle").length
+        # A single-drive rig is the same physics with motor 2 disengaged (as dad_hil.simulate).
+        self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation != "single"))
+        self._x = initial_state(cfg.rig)
+        self._diag = np.zeros(physics.N_DIAG)
+        self._ticks = 0  # SYNCs received: the lockstep clock
+        self._last_counter: int | None = None  # SYNC counter of this session's latest SYNC
+        self._running = False  # physics started in this session (first SYNC seen)
+        self._phys_t0 = 0.0  # real time: wall time of the session's first SYNC
+        self._phys_done = 0  # real time: substeps integrated (or skipped) since then
+        self._wall_watchdog_s = max(cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
+        self._wall_ref = {d.node_id: -math.inf for d in self.drives}
+        self._last_poll = -math.inf
+        self._stats = EmulatorStats(lockstep=lockstep)
+        self.poll_interval_s: float = LOCKSTEP_POLL_S if lockstep else self._period
+        """Receive timeout of :meth:`run` and the longest time between two :meth:`poll` calls."""
+        # Load (or compile) the jitted kernels now, not at the first SYNC, where the delay
+        # would look like a dead drive to the controller.
+        sample_counts(self._x, self._params)
+        advance(self._x.copy(), self._params, 0.0, 0.0, 0, self._diag)
+
+    # --- public view -------------------------------------------------------------------------
+
+    @property
+    def stats(self) -> EmulatorStats:
+        """A copy of the counters with a fresh snapshot of each drive."""
+        return dataclasses.replace(self._stats, drives=tuple(d.snapshot() for d in self.drives))
+
+    @property
+    def plant_state(self) -> np.ndarray:
+        """A copy of the true physics state (``physics`` layout); for tests and diagnostics only."""
+        return self._x.copy()
+
+    @property
+    def physics_running(self) -> bool:
+        """True once the current session's first SYNC has started the physics."""
+        return self._running
+
+    def firmware_time(self, now: float) -> float:
+        """The drives' clock at wall time ``now``: ``now`` in real time, SYNC count x period in lockstep."""
+        return self._ticks * self._period if self.lockstep else now
+
+    # --- events ------------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, now: float) -> None:
+        """Process one received frame at wall time ``now`` (seconds, monotonic, e.g. perf_counter).
+
+        Never raises for bad traffic: malformed, foreign and error frames are counted and ignored.
+        """
+        st = self._stats
+        st.frames_rx += 1
+        if not self.lockstep:
+            # Integrate up to the frame's arrival under the currents that were in force.
+            self._catch_up(now)
+        try:
+            frame = self.protocol.parse(msg)
+        except ErrorFrameError:
+            st.error_frames += 1
+            return
+        except ProtocolError as exc:
+            self._malformed(msg, exc)
+            return
+        if frame is None:
+            st.foreign_frames += 1
+            return
+        if isinstance(frame, SyncFrame):
+            self._on_sync(frame, now)
+        elif isinstance(frame, SetpointFrame):
+            self._on_setpoint(frame, now)
+        elif isinstance(frame, CommandFrame):
+            self._on_command(frame, now)
+        elif isinstance(frame, FeedbackFrame | StatusFrame):
+            st.unexpected_frames += 1
+        self._send_due_status(self.firmware_time(now))
+
+    def poll(self, now: float) -> None:
+        """Housekeeping at wall time ``now``: physics catch-up (real time), watchdogs, heartbeats.
+
+        :meth:`run` calls it on every receive timeout and at least every :attr:`poll_interval_s`.
+        """
+        self._last_poll = now
+        t = self.firmware_time(now)
+        if self.lockstep:
+            for d in self.drives:
+                if d.state == DriveState.ENABLED and now - self._wall_ref[d.node_id] > self._wall_watchdog_s:
+                    d.trip(FaultCode.WATCHDOG)
+                    self._stats.wall_watchdog_trips += 1
+        else:
+            self._catch_up(now)
+            for d in self.drives:
+                d.check_watchdog(t)
+        self._send_due_status(t)
+
+    def shutdown(self, now: float) -> None:
+        """The emulated drives power off: DISABLED, zero current, a last STATUS each (best effort)."""
+        if not self.lockstep:
+            self._catch_up(now)
+        for d in self.drives:
+            d.power_off()
+        self._send_due_status(self.firmware_time(now))
+
+    def run(
+        self,
+        stop_event: threading.Event,
+        duration_s: float | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        """Receive loop: handle frames until ``stop_event`` is set or ``duration_s`` wall seconds pass.
+
+        Sends the boot-up STATUS first and powers the drives off at the end (:meth:`shutdown`),
+        also when it ends by an exception. Raises ``can.CanOperationError`` only if receiving
+        fails :data:`MAX_CONSECUTIVE_RECV_ERRORS` times in a row (the bus is gone).
+
+        Times handed to :meth:`handle` and :meth:`poll` are "how far the traffic has been seen":
+        a frame's arrival time (:func:`arrival_time`), and after a receive timeout the moment the
+        queue was known empty (call time + timeout), not the later moment this thread got to run
+        again. So a reader delayed by scheduling (GIL, steal time) never trips a watchdog that
+        the frames themselves would have fed in time.
+        """
+        start = clock()
+        end = math.inf if duration_s is None else start + duration_s
+        failures = 0
+        try:
+            self.poll(start)
+            while not stop_event.is_set():
+                now = clock()
+                if now >= end:
+                    break
+                timeout = min(self.poll_interval_s, end - now)
+                try:
+                    msg = self.bus.recv(timeout)
+                except can.CanOperationError as exc:
+                    failures += 1
+                    self._stats.recv_errors += 1
+                    self._stats.last_rx_error = f"receive failed: {exc}"
+                    if failures >= MAX_CONSECUTIVE_RECV_ERRORS:
+                        raise
+                    stop_event.wait(self.poll_interval_s)
+                    continue
+                failures = 0
+                later = clock()
+                if msg is None:
+                    self.poll(min(later, now + timeout))
+                    continue
+                seen = arrival_time(msg, later, time.time() - later)
+                self.handle(msg, seen)
+                if seen - self._last_poll >= self.poll_interval_s:
+                    # Frames keep arriving (no timeout): still run the watchdogs and heartbeats.
+                    self.poll(seen)
+        finally:
+            self.shutdown(clock())
+
+    # --- frame handlers ----------------------------------------------------------------------
+
+    def _malformed(self, msg: can.Message, exc: ProtocolError) -> None:
+        st = self._stats
+        st.malformed_frames += 1
+        st.last_rx_error = str(exc)
+        owner = self.protocol.kind_of(msg.arbitration_id)
+        if owner is not None and owner[0] in _ADDRESSED_TO_DRIVE:
+            drive = self._by_node.get(owner[1])
+            if drive is not None:
+                drive.on_rx_error()
+
+    def _on_sync(self, frame: SyncFrame, now: float) -> None:
+        self._stats.syncs += 1
+        self._ticks += 1
+        t = self.firmware_time(now)
+        if not self._running:
+            # First SYNC of the session: the plant leaves its initial condition from here.
+            self._running = True
+            self._phys_t0 = now
+            self._phys_done = 0
+        # An expired watchdog is seen before the sample, so FEEDBACK reports the true state.
+        for d in self.drives:
+            d.check_watchdog(t)
+        # 1. Latch the sensors.
+        x = self._x
+        load, motor1, motor2 = sample_counts(x, self._params)
+        measured = (float(x[physics.X_I1]), float(x[physics.X_I2]))
+        # 2. FEEDBACK, one per drive, both from the same latched sample.
+        cycle = frame.counter % self._cycle_modulus
+        for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
+            if self._send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
+                self._stats.feedback_frames += 1
+        # 3. Apply the setpoints received in the previous cycle.
+        i1, i2 = (d.on_sync(t) for d in self.drives)
+        self._last_counter = frame.counter
+        # 4. Lockstep: one control period under those currents (real time: the wall clock moves it).
+        if self.lockstep:
+            advance(x, self._params, i1, i2, self._n_sub, self._diag)
+            self._stats.physics_substeps += self._n_sub
+
+    def _on_setpoint(self, frame: SetpointFrame, now: float) -> None:
+        self._stats.setpoints += 1
+        drive = self._by_node[frame.node]
+        last = self._last_counter
+        late = last is not None and frame.cycle != last % self._cycle_modulus
+        if drive.on_setpoint(frame.current_a, self.firmware_time(now), late=late):
+            self._wall_ref[drive.node_id] = now
+
+    def _on_command(self, frame: CommandFrame, now: float) -> None:
+        self._stats.commands += 1
+        drive = self._by_node[frame.node]
+        new_session = frame.command == Command.ENABLE and all(
+            d.state == DriveState.DISABLED for d in self.drives
+        )
+        before = drive.state
+        drive.on_command(frame.command, self.firmware_time(now))
+        if before != DriveState.ENABLED and drive.state == DriveState.ENABLED:
+            self._wall_ref[drive.node_id] = now
+            if new_session:
+                self._new_session()
+        # Every command is acknowledged with a STATUS, so a controller can confirm even a no-op.
+        drive.request_status()
+
+    def _new_session(self) -> None:
+        self._x[:] = initial_state(self.cfg.rig)
+        self._diag[:] = 0.0
+        self._running = False
+        self._last_counter = None
+        self._stats.sessions += 1
+
+    # --- physics and transmission ------------------------------------------------------------
+
+    def _catch_up(self, now: float) -> None:
+        """Real time: integrate whole substeps up to ``now`` under the drives' applied currents."""
+        if not self._running:
+            return
+        target = math.floor((now - self._phys_t0) / self._dt + SUBSTEP_EPS)
+        n = target - self._phys_done
+        if n <= 0:
+            return
+        limit = max(1, round(MAX_CATCHUP_S / self._dt))
+        if n > limit:
+            skipped = n - limit
+            self._stats.physics_skipped_s += skipped * self._dt
+            self._phys_done += skipped
+            n = limit
+        d1, d2 = self.drives
+        advance(self._x, self._params, d1.applied_current_a, d2.applied_current_a, n, self._diag)
+        self._phys_done += n
+        self._stats.physics_substeps += n
+
+    def _send_due_status(self, t: float) -> None:
+        for d in self.drives:
+            if d.status_due(t):
+                msg = self.protocol.status(d.node_id, d.state, d.fault, d.status_rx_errors)
+                if self._send(msg):
+                    self._stats.status_frames += 1
+                # Marked sent even if the bus refused it: the next heartbeat retries, no tight loop.
+                d.mark_status_sent(t)
+
+    def _send(self, msg: can.Message) -> bool:
+        """Send with a few retries; a frame that still fails is counted, never raised."""
+        st = self._stats
+        for attempt in range(SEND_ATTEMPTS):
+            try:
+                self.bus.send(msg)
+            except can.CanError as exc:
+                st.last_tx_error = str(exc)
+                if attempt + 1 < SEND_ATTEMPTS:
+                    st.tx_retries += 1
+                    time.sleep(SEND_RETRY_WAIT_S)
+                continue
+            st.tx_frames += 1
+            return True
+        st.tx_errors += 1
+        return False
+
+
+def arrival_time(msg: can.Message, now: float, epoch_offset: float) -> float:
+    """When ``msg`` arrived, on the run clock: its receive timestamp when plausible, else ``now``.
+
+    python-can stamps received frames in ``time.time()`` seconds (SocketCAN: the kernel's
+    receive time; virtual: the send time). ``epoch_offset`` is ``time.time() - now`` read
+    together with ``now``. Using the arrival time matters when the emulator thread was late to
+    read its queue (a busy controller thread holding the GIL, a VM's steal time): the frames did
+    arrive in time, so the watchdog, the sensor latch and the physics catch-up must not see the
+    reader's delay. The result is never later than ``now`` and never older than MAX_RX_AGE_S.
+    """
+    stamped = msg.timestamp - epoch_offset
+    if now - MAX_RX_AGE_S <= stamped <= now:
+        return stamped
+    # A stamp slightly in the future is software-timestamp jitter; anything else is another epoch.
+    return now
