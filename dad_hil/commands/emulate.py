@@ -1,0 +1,124 @@
+"""``dad-hil emulate``: stand in for the two drives, the gearbox and the pendulum on a CAN bus.
+
+Run it on one bus (``--bus vcan0`` = SocketCAN vcan0; ``--interface`` for any other python-can
+interface; default: the config's ``bus`` section) and point ``dad-hil run`` (or any controller
+speaking the DBC) at the same bus. ``--lockstep`` advances the physics one control period per
+SYNC (deterministic; the run equals ``dad-hil simulate``); without it the physics follows the
+wall clock. Each controller session (an ENABLE while all drives are disabled) starts the plant
+from the configured initial condition. SIGINT/SIGTERM stop it cleanly: drives off (zero
+current, a last STATUS), bus closed, counters printed (``--json``: only JSON on stdout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from types import FrameType
+from typing import Any
+
+from dad_hil.bus import DEFAULT_CHANNEL_INTERFACE, EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
+from dad_hil.commands import _shared
+from dad_hil.errors import DadHilError
+from firmware_model.emulator import Emulator, EmulatorStats
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def add_subparser(sub: Any) -> None:
+    """Register ``emulate``."""
+    from dad_hil.commands import common_parent
+
+    p = sub.add_parser(
+        "emulate",
+        parents=[common_parent()],
+        help="emulate the two drives and the rig on a CAN bus (e.g. vcan0)",
+        description=__doc__,
+    )
+    p.add_argument("--bus", metavar="CHANNEL", help="CAN channel, e.g. vcan0 (default: the config's bus)")
+    p.add_argument(
+        "--interface",
+        metavar="NAME",
+        help=f"python-can interface (default: {DEFAULT_CHANNEL_INTERFACE} with --bus, else the config's)",
+    )
+    _shared.add_config_arg(p)
+    p.add_argument(
+        "--lockstep", action="store_true", help="advance one control period per SYNC (deterministic)"
+    )
+    p.add_argument("--duration", type=_shared.positive_float, metavar="S", help="stop after S wall seconds")
+    p.add_argument("--json", action="store_true", help="print only JSON (the counters) on stdout")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``emulate``."""
+    cfg = _shared.load(args)
+    spec = resolve_bus(cfg, args.bus, args.interface)
+    if spec.interface == EMBEDDED_INTERFACE:
+        raise DadHilError(
+            f"emulate needs a bus other programs can reach, but the interface is '{EMBEDDED_INTERFACE}'"
+            f" (in-process only; from {cfg.source} bus.interface or --interface);"
+            " pass --bus CHANNEL, e.g. --bus vcan0"
+        )
+    if spec.interface == "virtual":
+        _note("python-can 'virtual' buses exist only inside one process: no other program can reach it")
+    stop = threading.Event()
+    # Signals are caught from here on, so a SIGTERM during start-up also ends cleanly.
+    with _stop_on_signals(stop):
+        bus = open_bus(*spec)
+        try:
+            emulator = Emulator(cfg, bus, lockstep=args.lockstep)
+            clock = "lockstep" if args.lockstep else "real time"
+            names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
+            _note(f"emulating {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
+            emulator.run(stop, args.duration)
+        finally:
+            bus.shutdown()
+    report(emulator.stats, spec, as_json=args.json)
+    return 0
+
+
+def report(stats: EmulatorStats, spec: BusSpec, *, as_json: bool) -> None:
+    """Print the counters: JSON on stdout, or a short human summary."""
+    data = dataclasses.asdict(stats)
+    if as_json:
+        _shared.print_json({"interface": spec.interface, "channel": spec.channel, **data})
+        return
+    drives = data.pop("drives")
+    for key, value in data.items():
+        if value not in ("", 0, 0.0) or key in ("frames_rx", "syncs", "tx_frames"):
+            print(f"{key:<22}{_shared.fmt_value(value)}")
+    for d in drives:
+        counters = ", ".join(f"{k} {v}" for k, v in d["counters"].items() if v)
+        print(
+            f"{d['name']} (node {d['node_id']}): {d['state']}, fault {d['fault']}"
+            f"{'; ' + counters if counters else ''}"
+        )
+
+
+def _note(text: str) -> None:
+    # Progress and warnings go to stderr so that --json output stays pure JSON.
+    print(f"dad-hil emulate: {text}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT/SIGTERM set ``stop`` (the receive loop ends within one poll interval)."""
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous: dict[signal.Signals, Any] = {}
+    try:
+        for sig in _STOP_SIGNALS:
+            # Outside the main thread signal() raises ValueError; the caller then stops us via ``stop``.
+            with contextlib.suppress(ValueError):
+                previous[sig] = signal.signal(sig, handler)
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
