@@ -81,6 +81,29 @@ RT_SIGNALS = (
     "feedback_latency_s",
 )
 _R = {name: i for i, name in enumerate(RT_SIGNALS)}
+# Plain-int column indices for the per-cycle writes (a dict lookup per value costs µs per cycle).
+(
+    _T,
+    _RR,
+    _THETA,
+    _ERR,
+    _OMEGA,
+    _TAUD,
+    _TAU1,
+    _TAU2,
+    _I1C,
+    _I2C,
+    _I1M,
+    _I2M,
+    _LC,
+    _M1C,
+    _M2C,
+    _CLAMP,
+    _LATE,
+    _COMP,
+    _FBOK,
+    _FBLAT,
+) = range(len(RT_SIGNALS))
 
 SEND_RETRIES = 3
 """Attempts per frame within one cycle before a send counts as failed (ENOBUFS is transient)."""
@@ -180,7 +203,7 @@ class Controller:
         self._last_status: dict[int, StatusFrame] = {}
         self._status_stream = status_stream
         self._enabled = False
-        self._wall_offset = time.time() - time.perf_counter()
+        self._fault_code_pending: int | None = None
 
     # --- frames ---------------------------------------------------------------------------
 
@@ -235,7 +258,11 @@ class Controller:
             fault = st.fault if st is not None else None
         name = self.names.get(node, f"node {node}")
         if state == DriveState.FAULT:
-            return f"{name} (node {node}) reported fault {fault.name if fault is not None else 'UNKNOWN'}"
+            if fault is None or fault == FaultCode.NONE:
+                # FEEDBACK says FAULT before the STATUS with the code has arrived.
+                self._fault_code_pending = node
+                return f"{name} (node {node}) reported FAULT (fault code not received)"
+            return f"{name} (node {node}) reported fault {fault.name}"
         return f"{name} (node {node}) left ENABLED (state {state.name})"
 
     # --- start-up and shutdown ----------------------------------------------------------
@@ -360,6 +387,12 @@ class Controller:
                 gc.enable()
                 gc.unfreeze()
             self.shutdown()
+        node = self._fault_code_pending
+        if isinstance(error, SafetyStop) and node is not None:
+            # The drain in shutdown() usually brings the drive's STATUS with the fault code.
+            st = self._last_status.get(node)
+            if st is not None and st.fault != FaultCode.NONE:
+                error = SafetyStop(f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}")
         rec = rec[:, ~np.isnan(rec[0])]  # drop skipped slots (overruns) and the unrun tail
         self.stats.cycles = rec.shape[1]
         series = {name: rec[i] for i, name in enumerate(RT_SIGNALS)}
@@ -485,31 +518,31 @@ class Controller:
                 )
             compute += clock() - t0
             col = rec[:, k]
-            col[_R["t"]] = t_nominal
-            col[_R["r"]] = out[law.O_R]
-            col[_R["theta"]] = out[law.O_THETA]
-            col[_R["error"]] = out[law.O_E]
-            col[_R["omega_est"]] = out[law.O_OMEGA]
-            col[_R["tau_d"]] = out[law.O_TAU_D]
-            col[_R["tau1_cmd"]] = out[law.O_T1]
-            col[_R["tau2_cmd"]] = out[law.O_T2]
-            col[_R["i1_cmd"]] = u[0]
-            col[_R["i2_cmd"]] = u[1]
+            col[_T] = t_nominal
+            col[_RR] = out[law.O_R]
+            col[_THETA] = out[law.O_THETA]
+            col[_ERR] = out[law.O_E]
+            col[_OMEGA] = out[law.O_OMEGA]
+            col[_TAUD] = out[law.O_TAU_D]
+            col[_TAU1] = out[law.O_T1]
+            col[_TAU2] = out[law.O_T2]
+            col[_I1C] = u[0]
+            col[_I2C] = u[1]
             f1, f2 = fb.get(n1), fb.get(n2)
             if f1 is not None:
                 i_meas[0] = f1.current_a
             if f2 is not None:
                 i_meas[1] = f2.current_a
-            col[_R["i1_meas"]] = i_meas[0]
-            col[_R["i2_meas"]] = i_meas[1]
-            col[_R["load_counts"]] = counts[n1][0]
-            col[_R["motor1_counts"]] = counts[n1][1]
-            col[_R["motor2_counts"]] = counts[n2][1]
-            col[_R["clamped"]] = out[law.O_CLAMPED]
-            col[_R["lateness_s"]] = lateness
-            col[_R["compute_s"]] = compute
-            col[_R["feedback_ok"]] = 1.0 if ok else 0.0
-            col[_R["feedback_latency_s"]] = latency
+            col[_I1M] = i_meas[0]
+            col[_I2M] = i_meas[1]
+            col[_LC] = counts[n1][0]
+            col[_M1C] = counts[n1][1]
+            col[_M2C] = counts[n2][1]
+            col[_CLAMP] = out[law.O_CLAMPED]
+            col[_LATE] = lateness
+            col[_COMP] = compute
+            col[_FBOK] = 1.0 if ok else 0.0
+            col[_FBLAT] = latency
             if self._status_stream is not None and t_sync >= status_next:
                 status_next = t_sync + 0.2
                 self._status_line(rec, k)
@@ -518,11 +551,11 @@ class Controller:
         return n_cycles
 
     def _status_line(self, rec: npt.NDArray[np.float64], k: int) -> None:
-        late = rec[_R["lateness_s"], : k + 1]
+        late = rec[_LATE, : k + 1]
         p99 = float(np.percentile(late[-2000:], 99)) * 1e3 if k else 0.0
         line = (
-            f"\rt={rec[_R['t'], k]:7.2f}s θ={rec[_R['theta'], k]:+.4f} e={rec[_R['error'], k]:+.4f} rad"
-            f" i=({rec[_R['i1_cmd'], k]:+.3f},{rec[_R['i2_cmd'], k]:+.3f}) A"
+            f"\rt={rec[_T, k]:7.2f}s θ={rec[_THETA, k]:+.4f} e={rec[_ERR, k]:+.4f} rad"
+            f" i=({rec[_I1C, k]:+.3f},{rec[_I2C, k]:+.3f}) A"
             f" late p99={p99:.2f} ms overruns={self.stats.overruns}"
             f" missed={sum(self.stats.missed_feedback.values())} errfr={self.stats.error_frames}  "
         )
