@@ -33,7 +33,10 @@ heartbeat every ``round(heartbeat_s / period)`` SYNCs). Lockstep time stops when
 lockstep also runs a wall-clock watchdog of ``max(watchdog_s, 0.5 s)`` since the last accepted
 setpoint or enable: a controller killed mid-run still gets its drives cut to zero current with
 FAULT/WATCHDOG. It is checked in :meth:`Emulator.poll` (receive timeouts, and at least every
-poll interval while frames keep arriving).
+poll interval while frames keep arriving). Frames are timed by their arrival (the receive
+timestamp when plausible, :func:`arrival_time`), not by when this thread got round to reading
+them, so a reader delayed by the GIL or the hypervisor neither trips the watchdog falsely nor
+latches the sensors late.
 
 Robustness: a malformed frame of our ids (:class:`~dad_hil.protocol.ProtocolError`: wrong DLC,
 out-of-range setpoint, undefined enum value, remote frame...) is counted -- in the drive's
@@ -231,7 +234,8 @@ class Emulator:
     # --- events ------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message, now: float) -> None:
-        """Process one received frame at wall time ``now`` (seconds, monotonic, e.g. perf_counter).
+        """Process one received frame that arrived at wall time ``now`` (seconds on a monotonic
+        clock, e.g. perf_counter; :meth:`run` passes :func:`arrival_time`).
 
         Never raises for bad traffic: malformed, foreign and error frames are counted and ignored.
         """
