@@ -117,9 +117,9 @@ class FrameChunk:
 
     The fields mirror `can.Message` so that row ``i`` carries what python-can's reader yields:
 
-    * ``timestamp`` float64 — seconds, as python-can computes them (bit-identical: for ``.log`` timestamps with
-      up to 15-16 digits, e.g. candump's microseconds, are parsed exactly like float(); others are given to
-      float() itself).
+    * ``timestamp`` float64 — seconds, bit-identical to python-can's: ``.log`` timestamps whose digits
+      form an integer below 2**53 (candump's microseconds) are converted exactly as float() does, others
+      by float() itself; BLF timestamps follow python-can's arithmetic.
     * ``arbitration_id`` uint32 — the 11/29-bit identifier (0 for candump error frames, as python-can).
     * ``is_extended``, ``is_remote``, ``is_error``, ``is_fd``, ``is_rx``, ``bitrate_switch``,
       ``error_state_indicator`` — bool, python-can's flags of the same meaning.
@@ -369,7 +369,8 @@ def iter_chunks(
         path: the log; its suffix selects the reader (``.log`` and ``.blf``: our fast readers; any other
             suffix ``can.LogReader`` knows: python-can's reader, batched).
         chunk_frames: frames per chunk (the last chunk, and a chunk cut short by damage, have fewer).
-            Memory is proportional to it: about 40 bytes a frame (+64 for chunks holding CAN FD frames).
+            Memory is proportional to it: a chunk takes about 32 bytes a frame (about 100 if it holds
+            CAN FD frames of more than 8 bytes), plus ~6 MiB of read buffers, whatever the file size.
         fast: False forces python-can's reader for every suffix (for comparison, or as an escape hatch).
 
     Yields:
@@ -377,7 +378,7 @@ def iter_chunks(
 
     Raises:
         LogFormatError: the file is truncated or corrupt — raised only after every complete frame before
-            the damage has been yielded.
+            the damage has been yielded. Reading stops at the first damage.
         ValueError: the suffix is not a format python-can can read (raised by ``can.LogReader``).
         OSError: the file cannot be opened or read.
     """
