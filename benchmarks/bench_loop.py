@@ -29,7 +29,9 @@ def us(v: float | None) -> str:
 
 def show(title: str, report: dict[str, Any]) -> None:
     loop = report["loop"]
-    print(f"== {title}: {loop['cycles']} cycles, {loop['stop_reason']}{' — ' + loop['error'] if loop['error'] else ''}")
+    print(
+        f"== {title}: {loop['cycles']} cycles, {loop['stop_reason']}{' — ' + loop['error'] if loop['error'] else ''}"
+    )
     for key in ("compute_s", "lateness_s", "feedback_latency_s"):
         p = loop[key]
         print(f"  {key:<20} p50 {us(p['p50'])}  p99 {us(p['p99'])}  max {us(p['max'])}")

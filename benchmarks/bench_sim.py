@@ -111,7 +111,9 @@ def versus_scipy(seconds: float) -> None:
     print(f"reference: our RK4 at 5 us substep ({t_ref:.1f} s)")
     check_s = min(seconds, 5.0)
     chk, _ = scipy_run(cfg, check_s, "DOP853", 1e-10, 1e-12)
-    print(f"  cross-check over {check_s:g} s vs scipy DOP853 rtol 1e-10: max diff {np.max(np.abs(chk - ref[: len(chk)])):.2e} rad")
+    print(
+        f"  cross-check over {check_s:g} s vs scipy DOP853 rtol 1e-10: max diff {np.max(np.abs(chk - ref[: len(chk)])):.2e} rad"
+    )
     print(f"ours   RK4 {cfg.rig.substep_s * 1e6:.0f} us fixed: max |err| {err_mine:.2e} rad, {t_mine:.3f} s")
     # Search the cheapest scipy setting that is no less accurate than ours (coarse to fine).
     best: tuple[float, str, float] | None = None

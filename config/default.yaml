@@ -79,5 +79,7 @@ realtime:
   spin_s: 0.0002                   # sleep until this long before each deadline, then spin
 
 firmware:                          # the (emulated) drives
-  watchdog_s: 0.02                 # no valid setpoint for this long: zero current, WATCHDOG fault
+  watchdog_s: 0.1                  # no valid setpoint for this long: zero current, WATCHDOG fault.
+                                   # 100 ms survives the 30-70 ms scheduling stalls of a shared VM;
+                                   # on a real-time kernel with real drives use 10-20 ms.
   heartbeat_s: 0.1                 # STATUS frame period

@@ -52,7 +52,7 @@ if JIT_ENABLED:
         JIT_ENABLED = False
     else:
         # numba may have been imported (and read its environment) before us.
-        _numba_config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+        _numba_config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # type: ignore[attr-defined]
 
 
 def njit(*, cache: bool = True) -> Callable[[F], F]:
@@ -61,6 +61,7 @@ def njit(*, cache: bool = True) -> Callable[[F], F]:
     def wrap(fn: F) -> F:
         if not JIT_ENABLED:
             return fn
-        return _numba.njit(cache=cache, nogil=True)(fn)  # type: ignore[no-any-return]
+        compiled: Any = _numba.njit(cache=cache, nogil=True)(fn)
+        return compiled
 
     return wrap

@@ -253,7 +253,7 @@ class RealtimeConfig:
 class FirmwareConfig:
     """Behaviour of the (emulated) drive firmware."""
 
-    watchdog_s: float = field(default=0.02, metadata={"check": _positive})
+    watchdog_s: float = field(default=0.1, metadata={"check": _positive})
     heartbeat_s: float = field(default=0.1, metadata={"check": _positive})
 
 
@@ -420,7 +420,11 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
     period, dt = cfg.control.period_s, cfg.rig.substep_s
     n = period / dt
     if dt > period or abs(n - round(n)) > 1e-6 * n:
-        raise _fail(source, "rig.substep_s", f"must divide control.period_s ({period:g} s) into whole steps; got {dt:g} s")
+        raise _fail(
+            source,
+            "rig.substep_s",
+            f"must divide control.period_s ({period:g} s) into whole steps; got {dt:g} s",
+        )
     wdt = cfg.rig.mesh_frequency_rad_s * dt
     if cfg.rig.gear.backlash_deg >= 90.0:
         raise _fail(source, "rig.gear.backlash_deg", f"must be < 90 degrees, got {cfg.rig.gear.backlash_deg}")
@@ -439,7 +443,11 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
             f"must be below the control Nyquist frequency {nyquist:g} Hz, got {cfg.control.velocity_filter_hz:g}",
         )
     if cfg.control.allocation == "dad-constant" and cfg.control.preload_nm <= 0:
-        raise _fail(source, "control.preload_nm", "must be > 0 for allocation dad-constant (it is what keeps the mesh closed)")
+        raise _fail(
+            source,
+            "control.preload_nm",
+            "must be > 0 for allocation dad-constant (it is what keeps the mesh closed)",
+        )
     ref = cfg.control.reference
     if ref.type == "sine" and ref.frequency_hz <= 0:
         raise _fail(source, "control.reference.frequency_hz", "must be > 0 for a sine reference")
@@ -449,7 +457,9 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
         if ref.end_frequency_hz <= 0:
             raise _fail(source, "control.reference.end_frequency_hz", "must be > 0 for a chirp reference")
     if len(cfg.drives) != 2:
-        raise _fail(source, "drives", f"must list exactly two drives (drive and anti-drive), got {len(cfg.drives)}")
+        raise _fail(
+            source, "drives", f"must list exactly two drives (drive and anti-drive), got {len(cfg.drives)}"
+        )
     ids = [d.node_id for d in cfg.drives]
     if len(set(ids)) != len(ids):
         raise _fail(source, "drives", f"node ids must differ, got {ids}")

@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import lfilter
 
+from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.reference import step_size
 
@@ -118,8 +118,20 @@ class MetricSpec:
             preload_nm=cfg.control.preload_nm if alloc != "single" else 0.0,
             grab_coeff=cfg.rig.gear.grab_friction_per_nm,
             viscous_b=cfg.rig.pendulum.viscous_friction_nms,
-            velocity_beta=1.0 - math.exp(-2.0 * math.pi * cfg.control.velocity_filter_hz * cfg.control.period_s),
+            velocity_beta=1.0
+            - math.exp(-2.0 * math.pi * cfg.control.velocity_filter_hz * cfg.control.period_s),
         )
+
+
+@njit(cache=True)
+def _lowpass(x: Array, beta: float) -> Array:
+    """y_k = y_{k-1} + β(x_k − y_{k-1}), y_{-1} = 0: the controller's velocity filter."""
+    y = np.empty_like(x)
+    acc = 0.0
+    for k in range(len(x)):
+        acc += beta * (x[k] - acc)
+        y[k] = acc
+    return y
 
 
 def _dt(t: Array) -> Array:
@@ -249,7 +261,7 @@ def compute_metrics(series: Mapping[str, Array], spec: MetricSpec) -> dict[str, 
 
     # Velocity as the controller estimates it: filtered finite difference of the encoder angle.
     raw_w = np.diff(theta, prepend=theta[0]) / np.where(dt > 0, dt, 1.0)
-    omega = lfilter([spec.velocity_beta], [1.0, -(1.0 - spec.velocity_beta)], raw_w)
+    omega = _lowpass(np.ascontiguousarray(raw_w, dtype=np.float64), spec.velocity_beta)
     aw = np.abs(omega)
     p_mech = spec.preload_nm * (1.0 + spec.grab_coeff * aw) * aw + spec.viscous_b * omega**2
 

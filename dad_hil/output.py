@@ -58,7 +58,8 @@ def write_series(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Pat
     """Write the time series as ``.npz`` (compressed) or ``.csv`` (header = signal names)."""
     if fmt == "npz":
         path = path_prefix.with_suffix(".npz")
-        np.savez_compressed(path, **{k: np.asarray(v) for k, v in series.items()})
+        arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
+        np.savez_compressed(path, **arrays)
         return path
     if fmt == "csv":
         path = path_prefix.with_suffix(".csv")

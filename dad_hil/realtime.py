@@ -140,7 +140,10 @@ class LoopStats:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain-data form."""
-        return {k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v) for k, v in vars(self).items()}
+        return {
+            k: (dict(v) if isinstance(v, dict) else list(v) if isinstance(v, list) else v)
+            for k, v in vars(self).items()
+        }
 
 
 @dataclass
@@ -336,7 +339,9 @@ class Controller:
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.sched_fifo_priority))
             except (PermissionError, OSError, AttributeError) as exc:
-                warn.append(f"SCHED_FIFO priority {rt.sched_fifo_priority} not applied ({exc}); running normal")
+                warn.append(
+                    f"SCHED_FIFO priority {rt.sched_fifo_priority} not applied ({exc}); running normal"
+                )
         if rt.cpu >= 0:
             try:
                 os.sched_setaffinity(0, {rt.cpu})
@@ -392,14 +397,18 @@ class Controller:
             # The drain in shutdown() usually brings the drive's STATUS with the fault code.
             st = self._last_status.get(node)
             if st is not None and st.fault != FaultCode.NONE:
-                error = SafetyStop(f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}")
+                error = SafetyStop(
+                    f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}"
+                )
         rec = rec[:, ~np.isnan(rec[0])]  # drop skipped slots (overruns) and the unrun tail
         self.stats.cycles = rec.shape[1]
         series = {name: rec[i] for i, name in enumerate(RT_SIGNALS)}
         timing = {
             "lateness_s": percentiles(series["lateness_s"]),
             "compute_s": percentiles(series["compute_s"]),
-            "feedback_latency_s": percentiles(series["feedback_latency_s"][~np.isnan(series["feedback_latency_s"])]),
+            "feedback_latency_s": percentiles(
+                series["feedback_latency_s"][~np.isnan(series["feedback_latency_s"])]
+            ),
             "period_s": self.period,
             "lockstep": self.lockstep,
         }
@@ -439,13 +448,16 @@ class Controller:
             if not self.lockstep:
                 # Absolute schedule: sleep until just before the deadline, then spin.
                 now = clock()
-                if deadline - now > spin:
-                    time.sleep(deadline - now - spin)
-                while clock() < deadline:
-                    if share_gil:
-                        # An in-process emulator thread needs the GIL to answer; a bare spin
-                        # would hold it for a whole switch interval.
-                        time.sleep(0)
+                if share_gil:
+                    # An in-process emulator thread needs the GIL and a CPU to answer: no spin,
+                    # sleep to the deadline (costs ~0.1 ms of lateness, not the emulator's cycle).
+                    if deadline > now:
+                        time.sleep(deadline - now)
+                else:
+                    if deadline - now > spin:
+                        time.sleep(deadline - now - spin)
+                    while clock() < deadline:
+                        pass
             t_sync = clock()
             lateness = t_sync - deadline if not self.lockstep else 0.0
             if lateness > period:
@@ -502,7 +514,10 @@ class Controller:
                 missing_run[n] = 0
                 if f.state != DriveState.ENABLED:
                     raise SafetyStop(self._drive_problem(n, f.state))
-                counts[n] = (self._load_unwrap[n].update(f.load_counts), self._motor_unwrap[n].update(f.motor_counts))
+                counts[n] = (
+                    self._load_unwrap[n].update(f.load_counts),
+                    self._motor_unwrap[n].update(f.motor_counts),
+                )
             if ok:
                 control_step(c, s, q, t_nominal, float(counts[n1][0]), out)
                 u[0] = out[law.O_I1]

@@ -304,9 +304,9 @@ def advance(
 def sample_counts(x: npt.NDArray[np.float64], p: npt.NDArray[np.float64]) -> tuple[int, int, int]:
     """Encoder readings (load, motor 1, motor 2) in whole counts, as the drives latch them at SYNC."""
     two_pi = 2.0 * math.pi
-    load = int(math.floor(x[X_TL] * p[P_CPR_L] / two_pi))
-    m1 = int(math.floor(x[X_TM1] * p[P_CPR_M] / two_pi))
-    m2 = int(math.floor(x[X_TM2] * p[P_CPR_M] / two_pi))
+    load = math.floor(x[X_TL] * p[P_CPR_L] / two_pi)
+    m1 = math.floor(x[X_TM1] * p[P_CPR_M] / two_pi)
+    m2 = math.floor(x[X_TM2] * p[P_CPR_M] / two_pi)
     return load, m1, m2
 
 
@@ -363,7 +363,7 @@ class Rig:
 
     def counts(self) -> tuple[int, int, int]:
         """Encoder counts (load, motor 1, motor 2) of the current state."""
-        return sample_counts(self.state, self.params)  # type: ignore[no-any-return]
+        return sample_counts(self.state, self.params)
 
     def energy(self) -> float:
         """Total mechanical energy of the current state (J)."""

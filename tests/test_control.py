@@ -24,7 +24,13 @@ ROOT = Path(__file__).resolve().parent.parent
     "ref",
     [
         {"type": "sine", "amplitude_rad": 0.7, "frequency_hz": 0.3, "offset_rad": 0.1},
-        {"type": "chirp", "amplitude_rad": 0.2, "start_frequency_hz": 0.1, "end_frequency_hz": 2.0, "sweep_time_s": 5},
+        {
+            "type": "chirp",
+            "amplitude_rad": 0.2,
+            "start_frequency_hz": 0.1,
+            "end_frequency_hz": 2.0,
+            "sweep_time_s": 5,
+        },
     ],
 )
 def test_reference_derivatives_are_consistent(cfg_with, ref) -> None:  # type: ignore[no-untyped-def]
@@ -129,13 +135,18 @@ def comparison(default_cfg: Config) -> dict[str, dict]:  # type: ignore[type-arg
 
 
 def test_dad_settles_at_least_twice_as_fast(comparison) -> None:  # type: ignore[no-untyped-def]
-    single, dad = comparison["single"]["settling_time_2pct_s"], comparison["dad-constant"]["settling_time_2pct_s"]
+    single, dad = (
+        comparison["single"]["settling_time_2pct_s"],
+        comparison["dad-constant"]["settling_time_2pct_s"],
+    )
     assert dad is not None, "D-AD must settle within 2 %"
     assert single is None or dad <= single / 2
 
 
 def test_dad_steady_error_at_most_a_fifth(comparison) -> None:  # type: ignore[no-untyped-def]
-    assert comparison["dad-constant"]["rms_error_steady_rad"] <= comparison["single"]["rms_error_steady_rad"] / 5
+    assert (
+        comparison["dad-constant"]["rms_error_steady_rad"] <= comparison["single"]["rms_error_steady_rad"] / 5
+    )
 
 
 def test_single_drive_hunts_in_a_limit_cycle_of_the_gap_size(comparison, default_cfg: Config) -> None:  # type: ignore[no-untyped-def]

@@ -96,7 +96,10 @@ def test_motor_turns_through_the_gap_before_torque_reaches_load(default_cfg: Con
     plus, minus, before = _locked_load_contact_angles(default_cfg)
     gear = default_cfg.rig.gear
     expected_counts = (
-        math.radians(gear.backlash_deg) * gear.ratio * default_cfg.rig.sensors.motor_encoder_cpr / (2 * math.pi)
+        math.radians(gear.backlash_deg)
+        * gear.ratio
+        * default_cfg.rig.sensors.motor_encoder_cpr
+        / (2 * math.pi)
     )
     assert abs((plus - minus) - expected_counts) <= 1.0
     assert all(v == 0.0 for v in before)  # inside the gap, exactly no torque

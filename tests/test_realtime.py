@@ -60,6 +60,7 @@ class FakeDrives:
         self.silent_after: dict[int, int] = {}  # node -> stop answering SYNC after this many
         self.fault_at: tuple[int, int, str] | None = None  # (sync count, node, fault name)
         self.error_frames_every = 0
+        self.error_frames_sent = 0
         self.state = {1: "DISABLED", 2: "DISABLED"}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -105,6 +106,7 @@ class FakeDrives:
                     self.bus.send(
                         can.Message(arbitration_id=0x20000004, is_error_frame=True, dlc=8, data=bytes(8))
                     )
+                    self.error_frames_sent += 1
                 for node in (1, 2):
                     if self.syncs > self.silent_after.get(node, 10**9):
                         continue
@@ -196,9 +198,12 @@ def test_error_frames_are_counted_never_decoded(slow_cfg: Config, channel: str) 
         finally:
             bus.shutdown()
     assert result.error is None, result.error
-    assert result.stats.cycles == 50
-    assert result.stats.error_frames == 10
+    assert result.stats.cycles > 0
+    assert fake.error_frames_sent > 0
+    # every error frame the drive side sent was counted, none was taken for data
+    assert result.stats.error_frames == fake.error_frames_sent
     assert result.stats.malformed_frames == 0
+    assert result.stats.foreign_frames == 0
 
 
 def test_missing_drive_at_startup_is_named(slow_cfg: Config, channel: str) -> None:

@@ -28,7 +28,9 @@ def positive_float(text: str) -> float:
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
     """``--config FILE`` (default: the shipped emulated rig)."""
-    p.add_argument("--config", "-c", metavar="FILE", help="rig config YAML (default: the shipped emulated rig)")
+    p.add_argument(
+        "--config", "-c", metavar="FILE", help="rig config YAML (default: the shipped emulated rig)"
+    )
 
 
 def load(args: argparse.Namespace) -> Config:

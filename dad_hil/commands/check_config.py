@@ -14,7 +14,9 @@ def add_subparser(sub: Any) -> None:
     """Register ``check-config``."""
     from dad_hil.commands import common_parent
 
-    p = sub.add_parser("check-config", parents=[common_parent()], help="validate a config file", description=__doc__)
+    p = sub.add_parser(
+        "check-config", parents=[common_parent()], help="validate a config file", description=__doc__
+    )
     p.add_argument("file", metavar="FILE", help="config YAML to check")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=main)
@@ -29,7 +31,9 @@ def summary(cfg: Any) -> dict[str, Any]:
         "file": cfg.source,
         "pendulum": f"{rig.pendulum.configuration} {rig.pendulum.kind}, m={rig.pendulum.mass_kg:g} kg, "
         f"l={rig.pendulum.length_m:g} m, J={rig.pendulum.inertia_kgm2:.4g} kg·m²",
-        "small_angle_period_s": 2 * math.pi * math.sqrt(
+        "small_angle_period_s": 2
+        * math.pi
+        * math.sqrt(
             rig.pendulum.inertia_kgm2 / (rig.pendulum.mass_kg * 9.80665 * rig.pendulum.com_distance_m)
         ),
         "gear": f"N={n:g}, backlash {rig.gear.backlash_deg:g}° total, k={rig.gear.stiffness_nm_per_rad:g} N·m/rad",

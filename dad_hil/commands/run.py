@@ -40,17 +40,35 @@ def add_subparser(sub: Any) -> None:
         "run", parents=[common_parent()], help="control the rig over CAN in real time", description=__doc__
     )
     _shared.add_config_arg(p)
-    p.add_argument("--bus", metavar="CHANNEL", help="CAN channel, e.g. vcan0 or can0 (SocketCAN unless --interface)")
-    p.add_argument("--interface", metavar="NAME", help="python-can interface (socketcan, pcan, kvaser, virtual, ...)")
-    p.add_argument("--duration", type=_shared.positive_float, metavar="S", help="seconds to run (default: config)")
-    p.add_argument("--log", metavar="FILE", help="record every frame; format by suffix (.blf .asc .log .csv .trc .mf4)")
+    p.add_argument(
+        "--bus", metavar="CHANNEL", help="CAN channel, e.g. vcan0 or can0 (SocketCAN unless --interface)"
+    )
+    p.add_argument(
+        "--interface", metavar="NAME", help="python-can interface (socketcan, pcan, kvaser, virtual, ...)"
+    )
+    p.add_argument(
+        "--duration", type=_shared.positive_float, metavar="S", help="seconds to run (default: config)"
+    )
+    p.add_argument(
+        "--log", metavar="FILE", help="record every frame; format by suffix (.blf .asc .log .csv .trc .mf4)"
+    )
     p.add_argument("--out", metavar="DIR", help="write series, metrics and figures here")
     p.add_argument("--series", choices=("npz", "csv"), default="npz", help="time-series file format")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
-    p.add_argument("--lockstep", action="store_true", help="no deadlines: wait for each cycle's feedback (lockstep emulator)")
-    p.add_argument("--allocation", choices=("single", "dad-constant"), help="torque allocation (default: config)")
-    p.add_argument("--clear-faults", action="store_true", help="send FAULT_CLEAR to the drives before enabling")
-    p.add_argument("--json", action="store_true", help="print only JSON (metrics + loop statistics) on stdout")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="no deadlines: wait for each cycle's feedback (lockstep emulator)",
+    )
+    p.add_argument(
+        "--allocation", choices=("single", "dad-constant"), help="torque allocation (default: config)"
+    )
+    p.add_argument(
+        "--clear-faults", action="store_true", help="send FAULT_CLEAR to the drives before enabling"
+    )
+    p.add_argument(
+        "--json", action="store_true", help="print only JSON (metrics + loop statistics) on stdout"
+    )
     p.set_defaults(func=main)
 
 
@@ -178,7 +196,9 @@ def main(args: argparse.Namespace) -> int:
         write_series(result.series, prefix, args.series)
         write_metrics(report, out / "run.metrics.json")
         if not args.no_plots:
-            write_figures(result.series, prefix, f"dad-hil run: {report['allocation']} ({report['loop']['bus']})")
+            write_figures(
+                result.series, prefix, f"dad-hil run: {report['allocation']} ({report['loop']['bus']})"
+            )
     if args.json:
         _shared.print_json(report)
     else:

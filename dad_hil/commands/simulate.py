@@ -37,7 +37,9 @@ def add_subparser(sub: Any) -> None:
 def add_run_args(p: argparse.ArgumentParser) -> None:
     """Options shared by simulate and compare."""
     _shared.add_config_arg(p)
-    p.add_argument("--duration", type=_shared.positive_float, metavar="S", help="rig seconds (default: config)")
+    p.add_argument(
+        "--duration", type=_shared.positive_float, metavar="S", help="rig seconds (default: config)"
+    )
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./dad-hil-runs/<command>-<time>)")
     p.add_argument("--series", choices=("npz", "csv"), default="npz", help="time-series file format")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
