@@ -115,7 +115,9 @@ def execute(
         if embedded:
             from firmware_model.embedded import EmbeddedEmulator  # the harness, not the law
 
-            channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}"
+            # No trailing digits: python-can's log writers read them as a channel number
+            # (BLF fails on "...-a1234567" > 65535); this way every frame logs on one channel.
+            channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
             emu = stack.enter_context(EmbeddedEmulator(cfg, channel, lockstep=lockstep))
             bus = open_bus("virtual", channel, spec.bitrate, spec.fd, {"receive_own_messages": False})
             name = "embedded emulator"
