@@ -567,7 +567,9 @@ class Controller:
 
     def _status_line(self, rec: npt.NDArray[np.float64], k: int) -> None:
         late = rec[_LATE, : k + 1]
-        p99 = float(np.percentile(late[-2000:], 99)) * 1e3 if k else 0.0
+        recent = late[-2000:]
+        recent = recent[~np.isnan(recent)]
+        p99 = float(np.percentile(recent, 99)) * 1e3 if len(recent) else 0.0
         line = (
             f"\rt={rec[_T, k]:7.2f}s θ={rec[_THETA, k]:+.4f} e={rec[_ERR, k]:+.4f} rad"
             f" i=({rec[_I1C, k]:+.3f},{rec[_I2C, k]:+.3f}) A"
