@@ -1,0 +1,905 @@
+"""Offline analysis of recorded CAN logs: frames → named time series → the run's metrics and figures.
+
+:func:`analyze_log` streams one log (any python-can format, by suffix) chunk by chunk through
+the vectorized decoder and the cycle reconstruction of :mod:`dad_hil.logs.decode`, and returns
+the same metrics (:func:`dad_hil.metrics.compute_metrics`, same JSON keys) that ``simulate`` and
+``run`` report, plus what only a log shows: frame counts per message, foreign / malformed / error
+frames, cycle timing from the SYNC timestamps (period p50/p99/max, jitter, gaps), feedback
+latency, bus load over time, drive states, faults and commands. :func:`analyze_logs` does
+several logs in parallel processes.
+
+Reading: ``.log`` and ``.blf`` use the fast numba readers of :mod:`dad_hil.logs.frames`; the text
+formats ``.asc .trc .csv`` go through python-can's own readers behind a line checker, because
+python-can skips lines it does not understand in ASC and TRC without a word: here a line that
+is not part of the format, or a last line cut short, ends the read with a
+:class:`~dad_hil.logs.frames.LogFormatError` naming the line; every other suffix python-can
+reads (``.mf4 .db``, ``*.gz``, ...) goes through its reader unchanged.
+
+Damage: a truncated or corrupt file is analysed up to the damage -- the report holds the metrics
+of the part before it and ``error`` names the position -- so the caller can show both and exit
+non-zero. A log that does not match the CAN database (every frame of one of our messages with the
+wrong length, or no SYNC at all) raises :class:`~dad_hil.errors.LogError`: there is nothing
+meaningful to report.
+
+Memory: frames are never all in memory -- one chunk (``chunk_frames``, ~40 bytes a frame) at a
+time; what grows with the log is the per-cycle series (~120 bytes a cycle while decoding, the
+float series the metrics need at the end), the bus-load bins and a few counters.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import math
+import multiprocessing as mp
+import os
+import re
+import struct
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, TextIO
+
+import can
+import numpy as np
+from can.io.player import MESSAGE_READERS
+from numpy.typing import NDArray
+
+from dad_hil.busload import frame_time_s, schedule_load_from_config
+from dad_hil.config import Config
+from dad_hil.control.reference import make_reference_params
+from dad_hil.errors import LogError
+from dad_hil.logs.decode import (
+    CycleBuilder,
+    CycleRows,
+    DecodedChunk,
+    VectorDecoder,
+)
+from dad_hil.logs.frames import (
+    DEFAULT_CHUNK_FRAMES,
+    FrameChunk,
+    LogFormatError,
+    frames_from_messages,
+    iter_chunks,
+)
+from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.protocol import Command, DriveState, FaultCode, MessageKind, Protocol
+
+__all__ = [
+    "BUS_LOAD_BIN_S",
+    "LogAnalysis",
+    "analyze_log",
+    "analyze_logs",
+    "estimate_frames",
+    "read_chunks",
+    "reconstruct",
+]
+
+BUS_LOAD_BIN_S: Final = 0.1
+"""Width of the bus-load-over-time bins, seconds (coarsened for very long logs)."""
+_MAX_BUS_LOAD_BINS: Final = 1 << 20
+"""Bins kept at most; beyond, neighbouring bins are merged (bounded memory for any log span)."""
+_MAX_EVENTS: Final = 200
+"""Drive state transitions / commands listed per drive in a report (the rest are only counted)."""
+_TEXT_SAMPLE_BYTES: Final = 1 << 20
+"""Bytes of a text log read to estimate its number of frames (for the progress bar)."""
+_FALLBACK_BYTES_PER_FRAME: Final = 40
+_PROGRESS_CAP: Final = 0.99
+"""An estimate can be short; the bar stops here until the read really ends."""
+_PROGRESS_POLL_S: Final = 0.2
+
+# Vector BLF file header (python-can's layout): the object count is its 13th field.
+_BLF_HEADER: Final = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
+_BLF_OBJECT_COUNT_FIELD: Final = 12
+
+# --- reading ------------------------------------------------------------------------------------
+
+# ASC lines python-can reads or deliberately skips: header, comments, trigger blocks, and every
+# event line (they start with a timestamp). Anything else is not ASC.
+_ASC_LINE: Final = re.compile(
+    r"(?:$|//|date\s|base\s|(?:no\s+)?internal\s+events\s+logged|begin\s+triggerblock"
+    r"|end\s+triggerblock|\d+(?:\.\d*)?(?:\s|$))",
+    re.IGNORECASE,
+)
+# TRC: header/comment lines start with ';'; data lines with the message number then the time offset.
+_TRC_LINE: Final = re.compile(r"(?:$|;|\d+\)?\s+-?\d+(?:\.\d*)?\s+\S)")
+
+
+def _asc_problem(line: str) -> str | None:
+    return None if _ASC_LINE.match(line.strip()) else "not an ASC line"
+
+
+def _trc_problem(line: str) -> str | None:
+    return None if _TRC_LINE.match(line.strip()) else "not a TRC line"
+
+
+_TEXT_READERS: Final[
+    dict[str, tuple[type[can.io.generic.MessageReader], Callable[[str], str | None] | None]]
+] = {
+    ".asc": (can.ASCReader, _asc_problem),
+    ".trc": (can.TRCReader, _trc_problem),
+    ".csv": (can.CSVReader, None),
+}
+
+
+class _CheckedLines:
+    """A text file's lines for a python-can reader, stopping at the first line that is not the format.
+
+    python-can's readers iterate ``self.file``; this iterator ends early at a bad or cut line and
+    keeps the error, so the reader yields exactly the frames before the damage.
+    """
+
+    def __init__(self, f: TextIO, path: str, check: Callable[[str], str | None] | None) -> None:
+        self._f = f
+        self._path = path
+        self._check = check
+        self.line_no = 0
+        self.error: LogFormatError | None = None
+
+    def __iter__(self) -> _CheckedLines:
+        return self
+
+    def __next__(self) -> str:
+        if self.error is not None:
+            raise StopIteration
+        line = self._f.readline()
+        if not line:
+            raise StopIteration
+        self.line_no += 1
+        if not line.endswith("\n"):
+            if line.strip():
+                self.fail(f"file ends inside the line {_shown(line)} (truncated?)")
+                raise StopIteration
+            return line
+        problem = self._check(line) if self._check is not None else None
+        if problem is not None:
+            self.fail(f"{problem}: {_shown(line)}")
+            raise StopIteration
+        return line
+
+    def fail(self, message: str, line_no: int | None = None) -> None:
+        """Record the first problem (at the current line unless given) and stop at the next line."""
+        if self.error is None:
+            self.error = LogFormatError(
+                self._path, self.line_no if line_no is None else line_no, message, "line"
+            )
+
+    @property
+    def closed(self) -> bool:
+        return self._f.closed
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _shown(line: str, width: int = 60) -> str:
+    text = line.strip()
+    return repr(text if len(text) <= width else text[:width] + "...")
+
+
+class _WarningCatcher(logging.Handler):
+    """python-can's TRC reader only logs a line it cannot parse; turn that into an error at the line."""
+
+    def __init__(self, lines: _CheckedLines) -> None:
+        super().__init__(logging.WARNING)
+        self.lines = lines
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if "failed to parse" in record.getMessage().lower():
+            self.lines.fail(f"python-can cannot parse the line: {record.getMessage()}")
+
+
+def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk]:
+    reader_cls, check = _TEXT_READERS[suffix]
+    f = open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 (closed by the reader's stop())
+    lines = _CheckedLines(f, path, check)
+    catcher = _WarningCatcher(lines)
+    py_logger = logging.getLogger(reader_cls.__module__)
+    py_logger.addHandler(catcher)
+    batch: list[can.Message] = []
+    try:
+        reader = reader_cls(lines)  # type: ignore[arg-type]
+        it = iter(reader)
+        while True:
+            try:
+                msg = next(it)
+            except StopIteration:
+                break
+            except Exception as exc:  # python-can raises ValueError, IndexError, ... on a bad line
+                lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {type(exc).__name__}: {exc}")
+                break
+            if lines.error is not None:
+                break  # the warning came from this line: its frame (if any) is not trusted
+            batch.append(msg)
+            if len(batch) == chunk_frames:
+                yield frames_from_messages(batch)
+                batch = []
+    finally:
+        py_logger.removeHandler(catcher)
+        lines.close()
+    if batch:
+        yield frames_from_messages(batch)
+    if lines.error is not None:
+        raise lines.error
+
+
+def read_chunks(
+    path: str | os.PathLike[str], chunk_frames: int = DEFAULT_CHUNK_FRAMES
+) -> Iterator[FrameChunk]:
+    """Stream a log of any python-can format (by suffix) as `FrameChunk` objects.
+
+    Raises:
+        LogFormatError: truncated or corrupt file, after every frame before the damage was yielded.
+        LogError: the file cannot be opened or its suffix is no log format python-can reads.
+    """
+    p = os.fspath(path)
+    if not os.path.isfile(p):
+        raise LogError(f"{p}: no such log file")
+    suffixes = [s.lower() for s in Path(p).suffixes]
+    suffix = suffixes[-1] if suffixes else ""
+    # python-can reads compressed logs as <name>.<format>.gz
+    fmt = suffixes[-2] if suffix == ".gz" and len(suffixes) > 1 else suffix
+    if fmt not in MESSAGE_READERS:
+        known = " ".join(sorted(MESSAGE_READERS))
+        raise LogError(
+            f"{p}: no log format for the suffix {''.join(suffixes[-2:]) or '(none)'!r} (python-can reads {known})"
+        )
+    if suffix in _TEXT_READERS:
+        return _iter_text(p, suffix, chunk_frames)
+    return iter_chunks(p, chunk_frames)
+
+
+def estimate_frames(path: str | os.PathLike[str]) -> int:
+    """A quick estimate of the frames in a log (for a progress bar; never exact, never 0)."""
+    p = os.fspath(path)
+    size = os.path.getsize(p)
+    suffix = os.path.splitext(p)[1].lower()
+    try:
+        with open(p, "rb") as f:
+            head = f.read(_TEXT_SAMPLE_BYTES)
+    except OSError:
+        return 1
+    if suffix == ".blf" and len(head) >= _BLF_HEADER.size and head[:4] == b"LOGG":
+        count = int(_BLF_HEADER.unpack_from(head)[_BLF_OBJECT_COUNT_FIELD])
+        if count > 0:
+            return count
+    if suffix in (".log", ".asc", ".trc", ".csv") and head:
+        lines = head.count(b"\n")
+        if lines:
+            return max(1, round(size * lines / len(head)))
+    return max(1, size // _FALLBACK_BYTES_PER_FRAME)
+
+
+# --- what a log shows besides the cycles ------------------------------------------------------------
+
+
+class _BusLoad:
+    """Bus time per bin from every frame's length (nominal: unstuffed; worst case: maximum stuffing)."""
+
+    def __init__(self, bitrate: int, data_bitrate: int, bin_s: float = BUS_LOAD_BIN_S) -> None:
+        self.bitrate = bitrate
+        self.bin_s = bin_s
+        # frame time by (extended, fd, brs, bytes); classical frames carry at most 8 bytes
+        self.tables: dict[str, NDArray[np.float64]] = {}
+        for label, worst in (("nominal", False), ("worst_case", True)):
+            table = np.zeros((2, 2, 2, 65))
+            for ext in (0, 1):
+                for n in range(65):
+                    table[ext, 0, :, n] = frame_time_s(
+                        min(n, 8), bitrate, extended=bool(ext), worst_case=worst
+                    )
+                    table[ext, 1, 0, n] = frame_time_s(
+                        n, bitrate, fd=True, data_bitrate=bitrate, extended=bool(ext), worst_case=worst
+                    )
+                    table[ext, 1, 1, n] = frame_time_s(
+                        n, bitrate, fd=True, data_bitrate=data_bitrate, extended=bool(ext), worst_case=worst
+                    )
+            self.tables[label] = table.reshape(-1)
+        self.busy = {k: np.zeros(0) for k in self.tables}
+        self.t0: float | None = None
+        self.t_last = -math.inf
+
+    def add(self, chunk: FrameChunk) -> None:
+        if len(chunk) == 0:
+            return
+        if self.t0 is None:
+            self.t0 = float(chunk.timestamp[0])
+        self.t_last = max(self.t_last, float(chunk.timestamp.max()))
+        idx = (
+            chunk.is_extended.astype(np.intp) * 260
+            + chunk.is_fd.astype(np.intp) * 130
+            + chunk.bitrate_switch.astype(np.intp) * 65
+            + np.minimum(chunk.length, 64)
+        )
+        bins = np.floor((chunk.timestamp - self.t0) / self.bin_s)
+        bins = np.clip(np.nan_to_num(bins, nan=0.0), 0, None).astype(np.int64)
+        while len(bins) and int(bins.max()) >= _MAX_BUS_LOAD_BINS:
+            self._coarsen()
+            bins //= 2
+        size = int(bins.max()) + 1 if len(bins) else 0
+        for label, table in self.tables.items():
+            w = table[idx]
+            w[chunk.is_error] = 0.0  # error frames have no length we know; not counted
+            got = np.bincount(bins, weights=w, minlength=size)
+            cur = self.busy[label]
+            if len(got) > len(cur):
+                cur = np.concatenate([cur, np.zeros(len(got) - len(cur))])
+            cur[: len(got)] += got
+            self.busy[label] = cur
+
+    def _coarsen(self) -> None:
+        for label, cur in self.busy.items():
+            if len(cur) % 2:
+                cur = np.append(cur, 0.0)
+            self.busy[label] = cur[0::2] + cur[1::2]
+        self.bin_s *= 2
+
+    def series(self) -> dict[str, NDArray[np.float64]]:
+        """Load fraction per bin (t = bin start relative to the first frame)."""
+        n = len(self.busy["nominal"])
+        return {
+            "t": np.arange(n, dtype=np.float64) * self.bin_s,
+            "nominal": self.busy["nominal"] / self.bin_s,
+            "worst_case": self.busy["worst_case"] / self.bin_s,
+        }
+
+    def summary(self) -> dict[str, Any]:
+        s = self.series()
+        span = self.t_last - self.t0 if self.t0 is not None else 0.0
+        out: dict[str, Any] = {"bitrate": self.bitrate, "bin_s": self.bin_s, "span_s": span}
+        full = max(0, int(span // self.bin_s))  # the last, partial bin would understate the load
+        for label in ("nominal", "worst_case"):
+            load = s[label][:full] if full else s[label]
+            total = float(self.busy[label].sum())
+            out[label] = {
+                "mean": total / span if span > 0 else None,
+                **_pct(load),
+            }
+        return out
+
+
+def _pct(values: NDArray[np.float64]) -> dict[str, float | None]:
+    """p50 / p99 / max (None when empty), as the real-time loop reports its timing."""
+    v = values[np.isfinite(values)] if len(values) else values
+    if len(v) == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(np.max(v)),
+    }
+
+
+@dataclass
+class _DriveEvents:
+    """STATUS transitions (state, fault) and DRIVE_COMMANDs of one drive."""
+
+    name: str
+    node: int
+    last: tuple[int, int] | None = None
+    transitions: list[dict[str, Any]] = field(default_factory=list)
+    transitions_total: int = 0
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    faults_total: int = 0
+    commands: dict[str, int] = field(default_factory=dict)
+    command_events: list[dict[str, Any]] = field(default_factory=list)
+    rx_errors_last: int | None = None
+    status_frames: int = 0
+
+
+class _Events:
+    """Drive states, faults and commands over the whole log (bounded lists, full counts)."""
+
+    def __init__(self, decoder: VectorDecoder, cfg: Config) -> None:
+        self.drives = [_DriveEvents(d.name, d.node_id) for d in cfg.drives]
+        self.status = {d.node: decoder.layout(MessageKind.STATUS, d.node).name for d in self.drives}
+        self.command = {d.node: decoder.layout(MessageKind.COMMAND, d.node).name for d in self.drives}
+        self.t0: float | None = None
+        """Timestamp of the first SYNC: event times are reported on the series' time axis."""
+
+    def add(self, dc: DecodedChunk) -> None:
+        for d in self.drives:
+            st = dc.messages.get(self.status[d.node])
+            if st is not None:
+                self._status(d, st.timestamp, st.raw["state"], st.raw["fault_code"], st.raw["rx_errors"])
+            cmd = dc.messages.get(self.command[d.node])
+            if cmd is not None:
+                values, counts = np.unique(cmd.raw["command"], return_counts=True)
+                for v, c in zip(values.tolist(), counts.tolist(), strict=True):
+                    key = Command(v).name
+                    d.commands[key] = d.commands.get(key, 0) + int(c)
+                room = _MAX_EVENTS - len(d.command_events)
+                for t, v in zip(
+                    cmd.timestamp[:room].tolist(), cmd.raw["command"][:room].tolist(), strict=True
+                ):
+                    d.command_events.append({"timestamp": t, "command": Command(v).name})
+
+    def _status(
+        self,
+        d: _DriveEvents,
+        ts: NDArray[np.float64],
+        state: NDArray[np.int64],
+        fault: NDArray[np.int64],
+        rx: NDArray[np.int64],
+    ) -> None:
+        d.status_frames += len(ts)
+        d.rx_errors_last = int(rx[-1])
+        key = state * 256 + fault
+        prev = np.concatenate(([-1 if d.last is None else d.last[0] * 256 + d.last[1]], key[:-1]))
+        changed = np.flatnonzero(key != prev)
+        d.transitions_total += len(changed)
+        into_fault = changed[state[changed] == DriveState.FAULT]
+        d.faults_total += len(into_fault)
+        for i in changed[: max(0, _MAX_EVENTS - len(d.transitions))].tolist():
+            d.transitions.append(
+                {
+                    "timestamp": float(ts[i]),
+                    "state": DriveState(int(state[i])).name,
+                    "fault": FaultCode(int(fault[i])).name,
+                }
+            )
+        for i in into_fault[: max(0, _MAX_EVENTS - len(d.faults))].tolist():
+            d.faults.append({"timestamp": float(ts[i]), "fault": FaultCode(int(fault[i])).name})
+        d.last = (int(state[-1]), int(fault[-1]))
+
+    def summary(self, rows: CycleRows, t0: float | None) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for j, d in enumerate(self.drives):
+            states = {}
+            if j < rows.state.shape[1] and len(rows):
+                values, counts = np.unique(rows.state[:, j], return_counts=True)
+                states = {_state_name(int(v)): int(c) for v, c in zip(values, counts, strict=True)}
+
+            def rel(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+                # times on the series axis: seconds since the first SYNC
+                return [{**e, "t_s": e["timestamp"] - t0 if t0 is not None else None} for e in events]
+
+            out[d.name] = {
+                "node_id": d.node,
+                "feedback_states": states,
+                "status_frames": d.status_frames,
+                "status_transitions": rel(d.transitions),
+                "status_transitions_total": d.transitions_total,
+                "faults": rel(d.faults),
+                "faults_total": d.faults_total,
+                "last_state": None if d.last is None else DriveState(d.last[0]).name,
+                "last_fault": None if d.last is None else FaultCode(d.last[1]).name,
+                "rx_errors_last": d.rx_errors_last,
+                "commands": d.commands,
+                "command_events": rel(d.command_events),
+            }
+        return out
+
+
+def _state_name(v: int) -> str:
+    try:
+        return DriveState(v).name
+    except ValueError:
+        return str(v)
+
+
+# --- the pipeline ----------------------------------------------------------------------------------
+
+
+@dataclass
+class LogAnalysis:
+    """Everything :func:`analyze_log` found in one log."""
+
+    path: str
+    report: dict[str, Any]
+    """Metrics (the keys of :data:`dad_hil.metrics.METRIC_KEYS`) plus log, cycles, timing, bus load,
+    drives, warnings and ``error`` (None, or the one-line reason the read stopped early)."""
+    series: dict[str, NDArray[np.float64]]
+    """Per-cycle named series (t, r, theta, i1_cmd, ..., sync_time_s, feedback_latency_s)."""
+    rows: CycleRows
+    bus_load: dict[str, NDArray[np.float64]]
+    """Bus load over time: ``t`` (s since the first frame), ``nominal`` and ``worst_case`` fractions."""
+    error: LogFormatError | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when the whole file was read."""
+        return self.error is None
+
+
+@dataclass
+class _Reconstruction:
+    decoder: VectorDecoder
+    builder: CycleBuilder
+    rows: CycleRows
+    bus: _BusLoad
+    events: _Events
+    error: LogFormatError | None
+
+
+def reconstruct(
+    path: str | os.PathLike[str],
+    cfg: Config,
+    *,
+    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    progress: Callable[[float], None] | None = None,
+) -> _Reconstruction:
+    """Stream a log through decode and cycle reconstruction (the shared first half of analyze and replay).
+
+    A damaged file stops the read; the damage is returned in ``error`` with what came before it.
+    Raises :class:`LogError` when the log does not match the CAN database or has no SYNC.
+    """
+    p = os.fspath(path)
+    proto = Protocol.from_config(cfg)
+    decoder = VectorDecoder(proto)
+    builder = CycleBuilder(decoder, cfg.control.period_s)
+    bus = _BusLoad(cfg.bus.bitrate, cfg.bus.data_bitrate)
+    events = _Events(decoder, cfg)
+    estimate = estimate_frames(p) if progress is not None else 1
+    error: LogFormatError | None = None
+    try:
+        for chunk in read_chunks(p, chunk_frames):
+            dc = decoder.decode(chunk)
+            builder.feed(dc)
+            bus.add(chunk)
+            events.add(dc)
+            if progress is not None:
+                progress(min(_PROGRESS_CAP, decoder.stats.frames / estimate))
+    except LogFormatError as exc:
+        error = exc
+    except (OSError, UnicodeError) as exc:
+        raise LogError(f"{p}: cannot read: {exc}") from exc
+    rows = builder.finish()
+    _check_matches_dbc(p, decoder, builder, error)
+    if progress is not None:
+        progress(1.0)
+    return _Reconstruction(decoder, builder, rows, bus, events, error)
+
+
+def _check_matches_dbc(
+    path: str, decoder: VectorDecoder, builder: CycleBuilder, error: LogFormatError | None
+) -> None:
+    """Refuse a log that is not ours: a message whose every frame has the wrong length, or no SYNC."""
+    st = decoder.stats
+    problems = []
+    for name, per in st.malformed.items():
+        if per.get("length", 0) and not st.messages.get(name):
+            layout = decoder.by_name[name]
+            seen = ", ".join(f"{n} bytes ×{c}" for n, c in sorted(st.lengths_seen.get(name, {}).items()))
+            problems.append(
+                f"{name} (id 0x{layout.frame_id:03X}) has {seen}, the DBC says {layout.dlc} bytes"
+            )
+    if problems:
+        raise LogError(
+            f"{path}: the log does not match the CAN database {decoder.proto.dbc_path.name}: "
+            + "; ".join(problems)
+        )
+    damage = f" ({error})" if error is not None else ""
+    if st.frames == 0:
+        raise LogError(f"{path}: no CAN frames{damage}" if error is None else str(error))
+    sync = decoder.layout(MessageKind.SYNC)
+    if builder.syncs == 0:
+        raise LogError(
+            f"{path}: no SYNC frame (id 0x{sync.frame_id:03X}) in {st.frames} frames: not a dad-hil control"
+            f" log, or recorded with another CAN database{damage}"
+        )
+
+
+def analyze_log(
+    path: str | os.PathLike[str],
+    cfg: Config,
+    *,
+    allocation: str | None = None,
+    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    progress: Callable[[float], None] | None = None,
+) -> LogAnalysis:
+    """Decode one log into named series and compute the run's metrics (see the module docstring).
+
+    ``cfg`` must be the rig config of the run (period, drives' node ids, reference, rig facts);
+    ``allocation`` overrides its ``control.allocation``. Raises :class:`LogError` when the log is
+    unusable; a damaged file gives a report of the part before the damage with ``error`` set.
+    """
+    p = os.fspath(path)
+    rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress)
+    rows, builder, decoder = rec.rows, rec.builder, rec.decoder
+    alloc = allocation or cfg.control.allocation
+    if len(rows) == 0:
+        why = f" before the damage ({rec.error})" if rec.error is not None else ""
+        raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT){why}")
+    proto = decoder.proto
+    series = builder.series(
+        rows,
+        2.0 * math.pi / float(cfg.rig.sensors.load_encoder_cpr),
+        make_reference_params(cfg.control.reference),
+    )
+    # Commanded torques at the load, back from the setpoints (clamped and quantised, unlike the
+    # law's internal τ): i = τ/(N·K_t·η), so τ = i·N·K_t·η.
+    torque_per_a = cfg.rig.gear.ratio * cfg.rig.motor.torque_constant_nm_per_a * cfg.rig.gear.efficiency
+    series["tau1_cmd"] = series["i1_cmd"] * torque_per_a
+    series["tau2_cmd"] = series["i2_cmd"] * torque_per_a
+    series["tau_d"] = series["tau1_cmd"] + series["tau2_cmd"]
+    report: dict[str, Any] = dict(
+        compute_metrics(series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a))
+    )
+    report["allocation"] = alloc
+    report.update(_log_sections(p, cfg, rec, series))
+    report["error"] = str(rec.error) if rec.error is not None else None
+    bus = rec.bus.series()
+    return LogAnalysis(p, report, series, rows, bus, rec.error)
+
+
+def _log_sections(path: str, cfg: Config, rec: _Reconstruction, series: dict[str, Any]) -> dict[str, Any]:
+    rows, builder, decoder = rec.rows, rec.builder, rec.decoder
+    counters = builder.counters()
+    names = [d.name for d in cfg.drives]
+    period = cfg.control.period_s
+    warnings: list[str] = []
+    st = decoder.stats
+    for name, per in st.malformed.items():
+        bad = ", ".join(f"{v} {k}" for k, v in per.items() if v)
+        warnings.append(f"{name}: {sum(per.values())} frames rejected ({bad})")
+    if counters["unanswered_cycles_dropped"]:
+        warnings.append(
+            "the last SYNC was not answered by a setpoint (run stopped there); that cycle is not counted"
+        )
+    if counters["duplicate_syncs"]:
+        warnings.append(f"{counters['duplicate_syncs']} SYNC frames repeat the previous counter (ignored)")
+
+    # Cycle timing from the SYNC timestamps.
+    ts, k = rows.sync_time, rows.k
+    dt = np.diff(ts)
+    dk = np.diff(k)
+    single = dk == 1
+    sched = ts - ts[0] - (k - k[0]) * period
+    span_cycles = int(k[-1] - k[0]) if len(k) else 0
+    wall = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
+    rtf = span_cycles * period / wall if wall > 0 else None
+    timing = {
+        "nominal_period_s": period,
+        "period_s": {**_pct(dt[single]), "min": float(dt[single].min()) if single.any() else None},
+        "jitter_s": _pct(np.abs(dt[single] - period)),
+        "schedule_offset_s": _pct(sched),
+        "gaps": int(np.count_nonzero(dk > 1)),
+        "feedback_latency_s": _pct(rows.feedback_latency),
+        "real_time_factor": rtf,
+    }
+    if rtf is not None and rtf > 2.0:
+        warnings.append(
+            f"SYNC ran {rtf:.1f}× faster than the period (a lockstep run?):"
+            " timing and bus load are not those of a real-time run"
+        )
+    cycles = {
+        "recorded": len(rows),
+        "first_k": int(k[0]),
+        "last_k": int(k[-1]),
+        "skipped_cycles": counters["skipped_cycles"],
+        "duplicate_syncs": counters["duplicate_syncs"],
+        "law_steps": int(np.count_nonzero(rows.fb_mask == 3)),
+        "missed_feedback": dict(zip(names, counters["missed_feedback"], strict=False)),
+        "stale_feedback": counters["stale_feedback"],
+        "duplicate_feedback": counters["duplicate_feedback"],
+        "cycles_without_setpoint": counters["cycles_without_setpoint"],
+        "setpoints_for_other_cycles": counters["setpoints_for_other_cycles"],
+        "frames_before_first_sync": counters["frames_before_first_sync"],
+        "unanswered_cycles_dropped": counters["unanswered_cycles_dropped"],
+    }
+    sched_load = schedule_load_from_config(cfg)
+    bus_load = rec.bus.summary()
+    bus_load["schedule_nominal"] = sched_load.nominal_load
+    bus_load["schedule_worst_case"] = sched_load.worst_load
+    log = {
+        "path": path,
+        "format": Path(path).suffix.lower().lstrip("."),
+        **st.as_dict(),
+        "complete": rec.error is None,
+    }
+    t0 = float(ts[0]) if len(ts) else None
+    return {
+        "log": log,
+        "cycle_stats": cycles,
+        "timing": timing,
+        "bus_load": bus_load,
+        "drives": rec.events.summary(rows, t0),
+        "warnings": warnings,
+    }
+
+
+# --- outputs and several logs -------------------------------------------------------------------
+
+
+def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
+    """Bus load over time and the SYNC-to-SYNC interval (cycle timing) of one log."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5))
+    b = analysis.bus_load
+    ax1.step(b["t"], b["nominal"] * 100.0, where="post", color="C0", lw=0.9, label="nominal (no stuffing)")
+    ax1.step(b["t"], b["worst_case"] * 100.0, where="post", color="C3", lw=0.7, label="worst-case stuffing")
+    ax1.set_ylabel(f"bus load [%] per {analysis.report['bus_load']['bin_s']:g} s")
+    ax1.set_xlabel("time since the first frame [s]")
+    ax1.grid(True, alpha=0.3)
+    ax1.legend(loc="best")
+    ax1.set_title(title)
+    s = analysis.series
+    if len(s["t"]) > 1:
+        interval = np.diff(s["sync_time_s"]) * 1e3
+        ax2.plot(s["t"][1:], interval, "C2", lw=0.6)
+    ax2.axhline(analysis.report["timing"]["nominal_period_s"] * 1e3, color="k", ls="--", lw=0.8)
+    ax2.set_ylabel("SYNC interval [ms]")
+    ax2.set_xlabel("time [s]")
+    ax2.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass(frozen=True)
+class OutputOptions:
+    """Where :func:`analyze_one` writes figures (``plot_dir``) and series + metrics (``out_dir``)."""
+
+    plot_dir: Path | None = None
+    out_dir: Path | None = None
+    series_format: str = "npz"
+    prefix: str | None = None
+
+
+def analyze_one(
+    path: str,
+    cfg: Config,
+    allocation: str | None = None,
+    outputs: OutputOptions = OutputOptions(),
+    progress: Callable[[float], None] | None = None,
+) -> dict[str, Any]:
+    """Analyse one log and write its outputs; always returns a JSON-able report.
+
+    An unusable log gives ``{"log": {"path": ...}, "error": "...", "fatal": True}`` instead of raising,
+    so that one bad file among several does not hide the others' results.
+    """
+    from dad_hil.output import write_figures, write_metrics, write_series
+
+    try:
+        a = analyze_log(path, cfg, allocation=allocation, progress=progress)
+    except LogError as exc:
+        return {"log": {"path": path}, "error": str(exc), "fatal": True}
+    prefix = outputs.prefix or Path(path).stem
+    written: list[str] = []
+    if outputs.out_dir is not None:
+        written.append(str(write_series(a.series, outputs.out_dir / prefix, outputs.series_format)))
+        written.append(str(write_metrics(a.report, outputs.out_dir / f"{prefix}.metrics.json")))
+    if outputs.plot_dir is not None:
+        title = f"dad-hil analyze: {Path(path).name} ({a.report['allocation']})"
+        written += [str(x) for x in write_figures(a.series, outputs.plot_dir / prefix, title)]
+        written.append(str(plot_bus(a, outputs.plot_dir / f"{prefix}.bus.png", title)))
+    if written:
+        a.report["written"] = written
+    return a.report
+
+
+# Shared progress of the worker processes: one fraction per log (set by the initializer).
+_SHARED_PROGRESS: Any = None
+
+
+def _init_worker(shared: Any) -> None:
+    global _SHARED_PROGRESS
+    _SHARED_PROGRESS = shared
+
+
+def _worker(
+    index: int, path: str, cfg: Config, allocation: str | None, outputs: OutputOptions
+) -> dict[str, Any]:
+    shared = _SHARED_PROGRESS
+
+    def progress(frac: float) -> None:
+        if shared is not None:
+            shared[index] = frac
+
+    return analyze_one(path, cfg, allocation, outputs, progress)
+
+
+def _prefixes(paths: Sequence[str]) -> list[str]:
+    """Output name prefixes, unique even when two logs share a file name."""
+    seen: dict[str, int] = {}
+    out = []
+    for p in paths:
+        stem = Path(p).stem
+        n = seen.get(stem, 0)
+        seen[stem] = n + 1
+        out.append(stem if n == 0 else f"{stem}-{n + 1}")
+    return out
+
+
+def analyze_logs(
+    paths: Sequence[str | os.PathLike[str]],
+    cfg: Config,
+    *,
+    jobs: int = 1,
+    allocation: str | None = None,
+    plot_dir: Path | None = None,
+    out_dir: Path | None = None,
+    series_format: str = "npz",
+    progress: Callable[[float], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Analyse several logs, ``jobs`` at a time in separate processes; reports in the order given.
+
+    ``progress`` receives the overall fraction done (of all logs). Each report is what
+    :func:`analyze_one` returns.
+    """
+    names = [os.fspath(p) for p in paths]
+    prefixes = _prefixes(names)
+    opts = [OutputOptions(plot_dir, out_dir, series_format, prefix) for prefix in prefixes]
+    if jobs <= 1 or len(names) <= 1:
+        reports = []
+        for i, (path, o) in enumerate(zip(names, opts, strict=True)):
+
+            def part(frac: float, i: int = i) -> None:
+                if progress is not None:
+                    progress((i + frac) / len(names))
+
+            reports.append(analyze_one(path, cfg, allocation, o, part if progress is not None else None))
+        return reports
+    shared = mp.Array("d", len(names), lock=False)
+    workers = min(jobs, len(names))
+    with cf.ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(shared,)) as pool:
+        futures = [
+            pool.submit(_worker, i, path, cfg, allocation, o)
+            for i, (path, o) in enumerate(zip(names, opts, strict=True))
+        ]
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=_PROGRESS_POLL_S)
+            for f in done:
+                shared[futures.index(f)] = 1.0
+            if progress is not None:
+                progress(sum(shared) / len(names))
+        return [f.result() for f in futures]
+
+
+def summary_lines(report: dict[str, Any]) -> list[str]:
+    """A few human lines about one analysed log (besides the metrics table)."""
+    log, cyc, tim, bus = report["log"], report["cycle_stats"], report["timing"], report["bus_load"]
+
+    def ms(v: float | None) -> str:
+        return "—" if v is None else f"{v * 1e3:.3f} ms"
+
+    def pc(v: float | None) -> str:
+        return "—" if v is None else f"{v * 100:.1f} %"
+
+    per = tim["period_s"]
+    lines = [
+        f"{log['path']}: {log['frames']} frames, {cyc['recorded']} cycles ({cyc['law_steps']} with feedback from"
+        f" both drives), skipped {cyc['skipped_cycles']}, missed feedback {cyc['missed_feedback']},"
+        f" stale {cyc['stale_feedback']}",
+        f"  frames: foreign {log['foreign_frames']}, malformed {log['malformed_frames']},"
+        f" error frames {log['error_frames']}",
+        f"  SYNC period p50/p99/max {ms(per['p50'])} / {ms(per['p99'])} / {ms(per['max'])},"
+        f" jitter p99 {ms(tim['jitter_s']['p99'])}, gaps {tim['gaps']},"
+        f" feedback latency p99 {ms(tim['feedback_latency_s']['p99'])}",
+        f"  bus load (nominal) mean {pc(bus['nominal']['mean'])}, max {pc(bus['nominal']['max'])}"
+        f" per {bus['bin_s']:g} s; schedule {pc(bus['schedule_nominal'])}",
+    ]
+    for name, d in report["drives"].items():
+        if d["faults_total"]:
+            first = d["faults"][0]
+            lines.append(
+                f"  {name}: {d['faults_total']} fault(s), first {first['fault']} at t={first['t_s']:.3f} s"
+            )
+    lines += [f"  warning: {w}" for w in report["warnings"]]
+    return lines
+
+
+def metric_columns(reports: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Metrics of several reports keyed by a short column name (for a side-by-side table)."""
+    cols: dict[str, dict[str, Any]] = {}
+    for r in reports:
+        name = Path(r["log"]["path"]).name
+        while name in cols:
+            name += "'"
+        cols[name] = {k: r.get(k) for k in METRIC_KEYS}
+    return cols
+
+
+def stderr_progress(label: str) -> Callable[[float], None] | None:
+    """The terminal progress bar (stderr, only when it is a TTY)."""
+    from dad_hil.simulate import progress_bar
+
+    return progress_bar(label, sys.stderr)
