@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from types import ModuleType
 
-from dad_hil.commands import check_config, compare, emulate, run, simulate
+from dad_hil.commands import analyze, check_config, compare, emulate, replay, run, simulate
 
-COMMANDS: tuple[ModuleType, ...] = (run, simulate, compare, check_config, emulate)
+COMMANDS: tuple[ModuleType, ...] = (run, simulate, compare, check_config, emulate, analyze, replay)
 
 
 def common_parent() -> argparse.ArgumentParser:

@@ -1,0 +1,106 @@
+"""``dad-hil analyze``: decode recorded CAN logs into time series, metrics and figures.
+
+Any log python-can reads (``.blf .asc .log .csv .trc .mf4 .db``, by suffix) -- ours from
+``dad-hil run --log``, or a capture from candump, PCAN-View or Vector tools. The metrics are
+those of ``simulate`` and ``run`` (same JSON keys); for a log of our own they equal what the run
+reported. Besides, the report gives frame counts, foreign / malformed / error frames, cycle timing
+from the SYNC timestamps, bus load over time, drive states and faults. Pass the run's config
+(``--config``): the period, drives, reference and rig facts come from it. Several logs are
+analysed in parallel (``--jobs``). A damaged file is analysed up to the damage; the error names
+the position and the exit status is non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from dad_hil.commands import _shared
+from dad_hil.logs.analysis import analyze_logs, metric_columns, stderr_progress, summary_lines
+from dad_hil.metrics import METRIC_KEYS
+from dad_hil.output import ensure_out_dir
+
+__all__ = ["add_subparser", "main"]
+
+
+def _jobs(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def add_subparser(sub: Any) -> None:
+    """Register ``analyze``."""
+    from dad_hil.commands import common_parent
+
+    p = sub.add_parser(
+        "analyze",
+        parents=[common_parent()],
+        help="decode CAN logs into series, metrics and figures",
+        description=__doc__,
+    )
+    p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
+    _shared.add_config_arg(p)
+    p.add_argument(
+        "--allocation", choices=("single", "dad-constant"), help="allocation of the run (default: config)"
+    )
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print only JSON on stdout (one object, or a list for several logs)",
+    )
+    p.add_argument("--plot", metavar="DIR", help="write the figures (position, torques, bus) here")
+    p.add_argument("--out", metavar="DIR", help="write the series and the metrics JSON here")
+    p.add_argument(
+        "--series", choices=("npz", "csv"), default="npz", help="time-series file format for --out"
+    )
+    p.add_argument(
+        "--jobs",
+        "-j",
+        type=_jobs,
+        metavar="N",
+        help="logs analysed in parallel (default: one per core, at most one per log)",
+    )
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``analyze``."""
+    cfg = _shared.load(args)
+    plot_dir = ensure_out_dir(Path(args.plot)) if args.plot else None
+    out_dir = ensure_out_dir(Path(args.out)) if args.out else None
+    jobs = args.jobs or min(len(args.logs), os.cpu_count() or 1)
+    label = "analyze" if len(args.logs) > 1 else f"analyze {Path(args.logs[0]).name}"
+    bar = stderr_progress(label)
+    reports = analyze_logs(
+        args.logs,
+        cfg,
+        jobs=jobs,
+        allocation=args.allocation,
+        plot_dir=plot_dir,
+        out_dir=out_dir,
+        series_format=args.series,
+        progress=bar,
+    )
+    if args.json:
+        _shared.print_json(reports[0] if len(reports) == 1 else reports)
+    else:
+        usable = [r for r in reports if not r.get("fatal")]
+        if usable:
+            _shared.print_metrics_table(metric_columns(usable), METRIC_KEYS)
+            for r in usable:
+                for line in summary_lines(r):
+                    print(line)
+                for path in r.get("written", []):
+                    print(f"  wrote {path}")
+    failed = [r for r in reports if r.get("error")]
+    for r in failed:
+        print(f"dad-hil: error: {r['error']}", file=sys.stderr)
+    return 1 if failed else 0
