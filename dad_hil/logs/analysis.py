@@ -491,7 +491,7 @@ class LogAnalysis:
     """Metrics (the keys of :data:`dad_hil.metrics.METRIC_KEYS`) plus log, cycles, timing, bus load,
     drives, warnings and ``error`` (None, or the one-line reason the read stopped early)."""
     series: dict[str, NDArray[np.float64]]
-    """Per-cycle named series (t, r, theta, i1_cmd, ..., sync_time_s, feedback_latency_s)."""
+    """Per-cycle named series (t, r, theta, i1_cmd, ..., sync_time_s, feedback_latency_s, tau*)."""
     rows: CycleRows
     bus_load: dict[str, NDArray[np.float64]]
     """Bus load over time: ``t`` (s since the first frame), ``nominal`` and ``worst_case`` fractions."""
@@ -588,12 +588,14 @@ def analyze_log(
     allocation: str | None = None,
     chunk_frames: int = DEFAULT_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
+    full_series: bool = True,
 ) -> LogAnalysis:
     """Decode one log into named series and compute the run's metrics (see the module docstring).
 
     ``cfg`` must be the rig config of the run (period, drives' node ids, reference, rig facts);
     ``allocation`` overrides its ``control.allocation``. Raises :class:`LogError` when the log is
     unusable; a damaged file gives a report of the part before the damage with ``error`` set.
+    Without ``full_series`` the result holds only the series the metrics need (less memory).
     """
     p = os.fspath(path)
     rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress)
@@ -607,24 +609,26 @@ def analyze_log(
         rows,
         2.0 * math.pi / float(cfg.rig.sensors.load_encoder_cpr),
         make_reference_params(cfg.control.reference),
+        full=full_series,
     )
-    # Commanded torques at the load, back from the setpoints (clamped and quantised, unlike the
-    # law's internal τ): i = τ/(N·K_t·η), so τ = i·N·K_t·η.
-    torque_per_a = cfg.rig.gear.ratio * cfg.rig.motor.torque_constant_nm_per_a * cfg.rig.gear.efficiency
-    series["tau1_cmd"] = series["i1_cmd"] * torque_per_a
-    series["tau2_cmd"] = series["i2_cmd"] * torque_per_a
-    series["tau_d"] = series["tau1_cmd"] + series["tau2_cmd"]
+    if full_series:
+        # Commanded torques at the load, back from the setpoints (clamped and quantised, unlike
+        # the law's internal τ): i = τ/(N·K_t·η), so τ = i·N·K_t·η.
+        torque_per_a = cfg.rig.gear.ratio * cfg.rig.motor.torque_constant_nm_per_a * cfg.rig.gear.efficiency
+        series["tau1_cmd"] = series["i1_cmd"] * torque_per_a
+        series["tau2_cmd"] = series["i2_cmd"] * torque_per_a
+        series["tau_d"] = series["tau1_cmd"] + series["tau2_cmd"]
     report: dict[str, Any] = dict(
         compute_metrics(series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a))
     )
     report["allocation"] = alloc
-    report.update(_log_sections(p, cfg, rec, series))
+    report.update(_log_sections(p, cfg, rec))
     report["error"] = str(rec.error) if rec.error is not None else None
     bus = rec.bus.series()
     return LogAnalysis(p, report, series, rows, bus, rec.error)
 
 
-def _log_sections(path: str, cfg: Config, rec: _Reconstruction, series: dict[str, Any]) -> dict[str, Any]:
+def _log_sections(path: str, cfg: Config, rec: _Reconstruction) -> dict[str, Any]:
     rows, builder, decoder = rec.rows, rec.builder, rec.decoder
     counters = builder.counters()
     names = [d.name for d in cfg.drives]
@@ -721,7 +725,7 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     ax1.set_title(title)
     s = analysis.series
     if len(s["t"]) > 1:
-        interval = np.diff(s["sync_time_s"]) * 1e3
+        interval = np.diff(analysis.rows.sync_time) * 1e3
         ax2.plot(s["t"][1:], interval, "C2", lw=0.6)
     ax2.axhline(analysis.report["timing"]["nominal_period_s"] * 1e3, color="k", ls="--", lw=0.8)
     ax2.set_ylabel("SYNC interval [ms]")
@@ -757,8 +761,9 @@ def analyze_one(
     """
     from dad_hil.output import write_figures, write_metrics, write_series
 
+    wanted = outputs.plot_dir is not None or outputs.out_dir is not None
     try:
-        a = analyze_log(path, cfg, allocation=allocation, progress=progress)
+        a = analyze_log(path, cfg, allocation=allocation, progress=progress, full_series=wanted)
     except LogError as exc:
         return {"log": {"path": path}, "error": str(exc), "fatal": True}
     prefix = outputs.prefix or Path(path).stem

@@ -151,7 +151,7 @@ class SignalLayout:
             raw -= (raw & sign) << np.int64(1)
         return raw
 
-    def physical(self, raw: NDArray[np.int64]) -> NDArray[np.float64]:
+    def physical(self, raw: NDArray[np.signedinteger[Any]]) -> NDArray[np.float64]:
         """``raw·scale + offset``, the same float arithmetic as cantools' decode."""
         return np.asarray(raw * self.scale + self.offset, dtype=np.float64)
 
@@ -432,6 +432,8 @@ def decode_signals(decoder: VectorDecoder, chunks: Iterable[FrameChunk]) -> dict
 EV_NONE, EV_SYNC, EV_FB0, EV_FB1, EV_SP0, EV_SP1, EV_CMD0, EV_CMD1 = -1, 0, 1, 2, 3, 4, 5, 6
 
 _SYNC_COUNTER_MOD: Final = 256
+_RAW_CURRENT_BITS: Final = 32
+"""Raw currents are kept as int32 per cycle (the DBC's are 16 bits)."""
 _CYCLE_MOD: Final = 16
 
 # Integer state of the kernel (carried from chunk to chunk).
@@ -737,7 +739,7 @@ def _references(q: NDArray[np.float64], law_k: NDArray[np.int64], period: float)
 
 @dataclass(frozen=True)
 class CycleRows:
-    """The rebuilt control cycles, one row per recorded cycle (compact integer columns)."""
+    """The rebuilt control cycles, one row per recorded cycle (compact columns: ~92 bytes a cycle)."""
 
     k: NDArray[np.int64]
     """The run's cycle index (t = k·period), from the SYNC counter (see the module docstring)."""
@@ -753,9 +755,9 @@ class CycleRows:
     """Cycle of the last law step (-1 before the first): θ and r(t) are those of that step."""
     theta_counts: NDArray[np.int64]
     """Load counts the last law step ran on."""
-    setpoint_raw: NDArray[np.int64]
+    setpoint_raw: NDArray[np.int32]
     """(n, 2) raw SETPOINT current per drive, as sent (held when no frame)."""
-    measured_raw: NDArray[np.int64]
+    measured_raw: NDArray[np.int32]
     """(n, 2) raw FEEDBACK current per drive (held)."""
     state: NDArray[np.int8]
     """(n, 2) FEEDBACK drive state per drive (held)."""
@@ -787,8 +789,8 @@ class CycleRows:
             motor=out_i[:, C_MOTOR0 : C_MOTOR1 + 1].copy(),
             law_k=out_i[:, C_LAW_K].copy(),
             theta_counts=out_i[:, C_THETA].copy(),
-            setpoint_raw=out_i[:, C_U0 : C_U1 + 1].copy(),
-            measured_raw=out_i[:, C_IM0 : C_IM1 + 1].copy(),
+            setpoint_raw=out_i[:, C_U0 : C_U1 + 1].astype(np.int32),
+            measured_raw=out_i[:, C_IM0 : C_IM1 + 1].astype(np.int32),
             state=out_i[:, C_ST0 : C_ST1 + 1].astype(np.int8),
             sync_time=out_f[:, C_SYNC_TS].copy(),
             feedback_latency=out_f[:, C_LATENCY].copy(),
@@ -831,6 +833,9 @@ class CycleBuilder:
             self._plan.append((cmd[j].name, EV_CMD0 + j, [("command", "a")]))
         self.setpoint_signal = sp[0].signal("current_setpoint")
         self.measured_signal = fb[0].signal("current_measured")
+        for sig in (self.setpoint_signal, self.measured_signal):
+            if sig.length > _RAW_CURRENT_BITS:
+                raise LogError(f"signal {sig.name}: more than {_RAW_CURRENT_BITS} bits is not supported")
         self.sync_name = sync.name
         self._ist = np.zeros(N_ISTATE, np.int64)
         self._fst = np.full(N_FSTATE, np.nan)
@@ -894,32 +899,35 @@ class CycleBuilder:
             "unanswered_cycles_dropped": int(ist[I_DROPPED]),
         }
 
-    def series(self, rows: CycleRows, rad_per_count: float, q: NDArray[np.float64]) -> dict[str, Any]:
+    def series(
+        self, rows: CycleRows, rad_per_count: float, q: NDArray[np.float64], *, full: bool = True
+    ) -> dict[str, NDArray[np.float64]]:
         """Named float series, value for value what the real-time loop records.
 
         ``rad_per_count`` is radians per load count (2π / counts per rev, computed as the law
-        does); ``q`` the packed reference parameters of the config.
+        does); ``q`` the packed reference parameters of the config. Without ``full`` only the
+        series the metrics need (t, r, theta, currents, motor counts), to save memory on long logs.
         """
         sp, fb = self.setpoint_signal, self.measured_signal
-        t = rows.k.astype(np.float64) * self.period
         ran = rows.law_k >= 0
         theta = np.where(ran, rows.theta_counts.astype(np.float64) * rad_per_count, 0.0)
-        r = _references(q, rows.law_k, self.period)
-        return {
-            "t": t,
-            "r": r,
+        out = {
+            "t": rows.k.astype(np.float64) * self.period,
+            "r": _references(q, rows.law_k, self.period),
             "theta": theta,
-            "error": theta - r,
             "i1_cmd": sp.physical(rows.setpoint_raw[:, 0]),
             "i2_cmd": sp.physical(rows.setpoint_raw[:, 1]),
             "i1_meas": fb.physical(rows.measured_raw[:, 0]),
             "i2_meas": fb.physical(rows.measured_raw[:, 1]),
-            "load_counts": rows.load0.astype(np.float64),
             "motor1_counts": rows.motor[:, 0].astype(np.float64),
             "motor2_counts": rows.motor[:, 1].astype(np.float64),
-            "feedback_ok": (rows.fb_mask == 3).astype(np.float64),
-            "state1": rows.state[:, 0].astype(np.float64),
-            "state2": rows.state[:, 1].astype(np.float64),
-            "sync_time_s": rows.sync_time,
-            "feedback_latency_s": rows.feedback_latency,
         }
+        if full:
+            out["error"] = out["theta"] - out["r"]
+            out["load_counts"] = rows.load0.astype(np.float64)
+            out["feedback_ok"] = (rows.fb_mask == 3).astype(np.float64)
+            out["state1"] = rows.state[:, 0].astype(np.float64)
+            out["state2"] = rows.state[:, 1].astype(np.float64)
+            out["sync_time_s"] = rows.sync_time
+            out["feedback_latency_s"] = rows.feedback_latency
+        return out
