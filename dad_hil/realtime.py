@@ -105,6 +105,9 @@ _R = {name: i for i, name in enumerate(RT_SIGNALS)}
     _FBLAT,
 ) = range(len(RT_SIGNALS))
 
+SERVICE_IDLE_S = 50e-6
+"""Idle step while waiting on a serviced in-process emulator that has nothing to say yet."""
+
 SEND_RETRIES = 3
 """Attempts per frame within one cycle before a send counts as failed (ENOBUFS is transient)."""
 
@@ -179,6 +182,7 @@ class Controller:
         bus_name: str = "bus",
         clear_faults: bool = False,
         share_gil: bool = False,
+        service: Callable[[], None] | None = None,
     ) -> None:
         self.cfg = cfg
         self.bus = bus
@@ -190,6 +194,7 @@ class Controller:
         self.bus_name = bus_name
         self.clear_faults = clear_faults
         self.share_gil = share_gil
+        self.service = service
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
         self.stats = LoopStats(missed_feedback={d.name: 0 for d in cfg.drives})
@@ -229,7 +234,19 @@ class Controller:
         return False
 
     def _recv(self, timeout: float) -> can.Message | None:
-        msg = self.bus.recv(timeout=max(0.0, timeout))
+        service = self.service
+        if service is None:
+            msg = self.bus.recv(timeout=max(0.0, timeout))
+        else:
+            # A serviced (inline) peer answers only when it is given the chance: let it handle
+            # what we sent, take what it answered; while nothing comes, idle briefly and retry.
+            end = self.clock() + max(0.0, timeout)
+            while True:
+                service()
+                msg = self.bus.recv(timeout=0.0)
+                if msg is not None or self.clock() >= end:
+                    break
+                time.sleep(SERVICE_IDLE_S)
         if msg is not None:
             self.stats.frames_received += 1
             if self.recorder is not None:

@@ -21,6 +21,7 @@ The physics kernels are numba ``nogil``, so the controller thread runs while the
 from __future__ import annotations
 
 import threading
+import time
 from types import TracebackType
 from typing import Final
 
@@ -29,7 +30,7 @@ import can
 from dad_hil.config import Config
 from firmware_model.emulator import Emulator, EmulatorStats
 
-__all__ = ["EmbeddedEmulator", "EmulatorThreadError"]
+__all__ = ["EmbeddedEmulator", "EmulatorThreadError", "InlineEmulator"]
 
 JOIN_TIMEOUT_S: Final = 5.0
 """How long ``__exit__`` waits for the thread; its receive loop wakes at least every 50 ms."""
@@ -144,3 +145,73 @@ class EmbeddedEmulator:
                 f"emulator thread on channel {self.channel!r} did not stop within {JOIN_TIMEOUT_S} s"
             )
         return None
+
+
+class InlineEmulator:
+    """The emulated rig in the controller's own thread, on a python-can ``virtual`` bus.
+
+    Same emulator, same bus traffic as :class:`EmbeddedEmulator`, but instead of a thread of
+    its own it is *serviced*: :meth:`service` handles every frame waiting on its bus (and the
+    watchdogs and heartbeats), and the controller calls it whenever it is about to wait for
+    frames. Why: in one Python process a second thread competes with the control loop for the
+    GIL and, on a small shared VM, for a CPU, so an emulator thread answers a SYNC anywhere
+    between 0.1 and 10 ms later and real-time runs stop on missing feedback. Serviced inline it
+    answers as soon as the controller waits, so the default ``dad-hil run`` works on any
+    machine. The plant still follows the wall clock (physics catches up to the arrival time of
+    each frame), and the controller still only sees frames.
+    """
+
+    def __init__(self, cfg: Config, channel: str, *, lockstep: bool) -> None:
+        self.cfg: Config = cfg
+        self.channel: str = channel
+        self.lockstep: bool = lockstep
+        self._bus: can.BusABC | None = None
+        self._emulator: Emulator | None = None
+        self._next_poll = 0.0
+
+    def __enter__(self) -> InlineEmulator:
+        bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
+        try:
+            self._emulator = Emulator(self.cfg, bus, lockstep=self.lockstep)
+        except BaseException:
+            bus.shutdown()
+            raise
+        self._bus = bus
+        self._emulator.poll(time.perf_counter())  # boot-up STATUS, like the threaded one
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bus is None:
+            return
+        assert self._emulator is not None
+        self.service()
+        self._emulator.shutdown(time.perf_counter())
+        self._bus.shutdown()
+        self._bus = None
+
+    @property
+    def emulator(self) -> Emulator:
+        """The emulator being serviced."""
+        if self._emulator is None:
+            raise RuntimeError("InlineEmulator is not entered")
+        return self._emulator
+
+    @property
+    def stats(self) -> EmulatorStats:
+        """The emulator's counters."""
+        return self.emulator.stats
+
+    def service(self) -> None:
+        """Handle every frame waiting on the emulator's bus, then its periodic housekeeping."""
+        emu, bus = self._emulator, self._bus
+        if emu is None or bus is None:
+            return
+        while True:
+            msg = bus.recv(0.0)
+            if msg is None:
+                break
+            emu.handle(msg, time.perf_counter())
+        now = time.perf_counter()
+        if now >= self._next_poll:
+            emu.poll(now)
+            self._next_poll = now + emu.poll_interval_s

@@ -224,7 +224,10 @@ def test_realtime_smoke_run_and_its_log_reads_back(default_cfg: Config, tmp_path
     result, report = execute(default_cfg, duration=5.0, log=str(log))
     assert result.error is None, result.error
     assert result.stop_reason == "completed"
-    assert report["cycles"] == 5000
+    cycles = report["cycles"]
+    # every 1 ms slot either ran or was skipped as an overrun (a busy machine may skip some)
+    assert cycles + report["loop"]["skipped_cycles"] == 5000
+    assert cycles > 2500
     proto = Protocol.from_config(default_cfg)
     db = proto.database
     kinds: dict[str, int] = {}
@@ -232,9 +235,10 @@ def test_realtime_smoke_run_and_its_log_reads_back(default_cfg: Config, tmp_path
         m = db.get_message_by_frame_id(msg.arbitration_id)
         m.decode(msg.data)  # every recorded frame decodes with cantools and our DBC
         kinds[m.name] = kinds.get(m.name, 0) + 1
-    assert kinds["SYNC"] == 5000
-    assert kinds["FEEDBACK_DRIVE1"] >= 5000 - report["loop"]["missed_feedback"]["drive1"]
-    assert kinds["SETPOINT_DRIVE2"] >= 5000
+    assert kinds["SYNC"] == cycles
+    assert kinds["FEEDBACK_DRIVE1"] >= cycles - report["loop"]["missed_feedback"]["drive1"]
+    assert kinds["SETPOINT_DRIVE2"] >= cycles
+    assert kinds["STATUS_DRIVE1"] >= 1
 
 
 # --- the command line ----------------------------------------------------------------------

@@ -67,6 +67,12 @@ def add_subparser(sub: Any) -> None:
         "--clear-faults", action="store_true", help="send FAULT_CLEAR to the drives before enabling"
     )
     p.add_argument(
+        "--emulator-thread",
+        action="store_true",
+        help="embedded bus only: run the emulator in its own thread instead of servicing it inline"
+        " (closer to a separate device; needs an idle machine to keep 1 kHz)",
+    )
+    p.add_argument(
         "--json", action="store_true", help="print only JSON (metrics + loop statistics) on stdout"
     )
     p.set_defaults(func=main)
@@ -99,6 +105,7 @@ def execute(
     allocation: str | None = None,
     clear_faults: bool = False,
     status: bool = False,
+    emulator_thread: bool = False,
 ) -> tuple[RunResult, dict[str, Any]]:
     """Run the controller (embedded emulator when configured) and return (result, report)."""
     load = schedule_load_from_config(cfg)
@@ -112,17 +119,22 @@ def execute(
     embedded = spec.interface == EMBEDDED_INTERFACE
     emulator_stats: dict[str, Any] | None = None
     with contextlib.ExitStack() as stack:
+        service = None
+        emu: Any = None
         if embedded:
-            from firmware_model.embedded import EmbeddedEmulator  # the harness, not the law
+            from firmware_model.embedded import EmbeddedEmulator, InlineEmulator  # harness, not law
 
             # No trailing digits: python-can's log writers read them as a channel number
             # (BLF fails on "...-a1234567" > 65535); this way every frame logs on one channel.
             channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
-            emu = stack.enter_context(EmbeddedEmulator(cfg, channel, lockstep=lockstep))
+            if emulator_thread:
+                emu = stack.enter_context(EmbeddedEmulator(cfg, channel, lockstep=lockstep))
+            else:
+                emu = stack.enter_context(InlineEmulator(cfg, channel, lockstep=lockstep))
+                service = emu.service
             bus = open_bus("virtual", channel, spec.bitrate, spec.fd, {"receive_own_messages": False})
             name = "embedded emulator"
         else:
-            emu = None
             bus = open_bus(*spec)
             name = spec.describe()
         stack.callback(bus.shutdown)
@@ -138,6 +150,7 @@ def execute(
             bus_name=name,
             clear_faults=clear_faults,
             share_gil=embedded,
+            service=service,
         )
         result = ctl.run(seconds, should_stop=lambda: bool(got))
         if got:
@@ -192,6 +205,7 @@ def main(args: argparse.Namespace) -> int:
         allocation=args.allocation,
         clear_faults=args.clear_faults,
         status=not args.json,
+        emulator_thread=args.emulator_thread,
     )
     if out is not None and result.stats.cycles:
         prefix = out / "run"
