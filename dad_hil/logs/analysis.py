@@ -21,9 +21,11 @@ non-zero. A log that does not match the CAN database (every frame of one of our 
 wrong length, or no SYNC at all) raises :class:`~dad_hil.errors.LogError`: there is nothing
 meaningful to report.
 
-Memory: frames are never all in memory -- one chunk (``chunk_frames``, ~40 bytes a frame) at a
-time; what grows with the log is the per-cycle series (~120 bytes a cycle while decoding, the
-float series the metrics need at the end), the bus-load bins and a few counters.
+Memory: frames are never all in memory -- one chunk at a time (:data:`ANALYSIS_CHUNK_FRAMES`,
+~40 bytes a frame plus the decode's temporaries). What grows with the log is per *cycle*: the
+rebuilt rows (~92 bytes a cycle), the float series the metrics need and ``compute_metrics``'s own
+temporaries -- about 300 bytes a cycle at the peak, i.e. ~60 bytes per frame of a 1 kHz control
+log (measured by ``benchmarks/bench_analyze.py``), plus the bus-load bins and a few counters.
 """
 
 from __future__ import annotations
@@ -67,6 +69,7 @@ from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
 from dad_hil.protocol import Command, DriveState, FaultCode, MessageKind, Protocol
 
 __all__ = [
+    "ANALYSIS_CHUNK_FRAMES",
     "BUS_LOAD_BIN_S",
     "LogAnalysis",
     "analyze_log",
@@ -76,6 +79,8 @@ __all__ = [
     "reconstruct",
 ]
 
+ANALYSIS_CHUNK_FRAMES: Final = 1 << 18
+"""Frames decoded at a time: as fast as larger chunks, with ~4× less transient memory than 1 M."""
 BUS_LOAD_BIN_S: Final = 0.1
 """Width of the bus-load-over-time bins, seconds (coarsened for very long logs)."""
 _MAX_BUS_LOAD_BINS: Final = 1 << 20
@@ -517,7 +522,7 @@ def reconstruct(
     path: str | os.PathLike[str],
     cfg: Config,
     *,
-    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
 ) -> _Reconstruction:
     """Stream a log through decode and cycle reconstruction (the shared first half of analyze and replay).
@@ -586,7 +591,7 @@ def analyze_log(
     cfg: Config,
     *,
     allocation: str | None = None,
-    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
     full_series: bool = True,
 ) -> LogAnalysis:
@@ -855,7 +860,8 @@ def analyze_logs(
             for f in done:
                 shared[futures.index(f)] = 1.0
             if progress is not None:
-                progress(sum(shared) / len(names))
+                # 1.0 only once, when every log is done (a bar ends its line there)
+                progress(min(_PROGRESS_CAP, sum(shared) / len(names)) if pending else 1.0)
         return [f.result() for f in futures]
 
 
