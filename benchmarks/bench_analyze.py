@@ -35,6 +35,7 @@ import importlib.util
 import json
 import math
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -307,6 +308,7 @@ def child(mode: str, path: str, extra: str) -> None:
         analyze_one(str(sample), cfg)  # load the numba kernels from their cache (or compile them)
     chunks = list(iter_chunks(path)) if mode in ("decode", "decode+cycles") else []
     before = fmt.reset_peak_rss()
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall, cpu = time.perf_counter(), time.process_time()
     frames = 0
     result: Any = None
@@ -333,12 +335,17 @@ def child(mode: str, path: str, extra: str) -> None:
         result = analyze_logs(paths, cfg, jobs=len(paths))
         frames = sum(r["log"]["frames"] for r in result)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    peak = fmt.peak_rss()
+    if mode == "parallel":  # the work ran in worker processes: their CPU time, the largest one's peak
+        done = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu += (done.ru_utime + done.ru_stime) - (kids.ru_utime + kids.ru_stime)
+        peak = max(peak, done.ru_maxrss * 1024)
     metrics = None
     if isinstance(result, dict):
         from dad_hil.metrics import METRIC_KEYS
 
         metrics = {k: result[k] for k in METRIC_KEYS}
-    print(json.dumps({"frames": frames, "wall": wall, "cpu": cpu, "before": before, "peak": fmt.peak_rss(),
+    print(json.dumps({"frames": frames, "wall": wall, "cpu": cpu, "before": before, "peak": peak,
                       "metrics": metrics}))  # fmt: skip
 
 

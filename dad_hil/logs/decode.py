@@ -770,31 +770,39 @@ class CycleRows:
         return len(self.k)
 
     @staticmethod
-    def concat(parts: list[CycleRows]) -> CycleRows:
-        """Join row blocks in order."""
-        if not parts:
-            return CycleRows._from_arrays(np.zeros((0, N_COLS_I), np.int64), np.zeros((0, N_COLS_F)))
-        if len(parts) == 1:
-            return parts[0]
-        names = CycleRows.__dataclass_fields__
-        return CycleRows(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in names})
+    def concat(parts: list[dict[str, NDArray[Any]]]) -> CycleRows:
+        """Join blocks of columns (as :func:`_columns` makes them) in order, emptying ``parts``.
 
-    @staticmethod
-    def _from_arrays(out_i: NDArray[np.int64], out_f: NDArray[np.float64]) -> CycleRows:
-        return CycleRows(
-            k=out_i[:, C_K].copy(),
-            fb_mask=out_i[:, C_FB_MASK].astype(np.int8),
-            sp_mask=out_i[:, C_SP_MASK].astype(np.int8),
-            load0=out_i[:, C_LOAD0].copy(),
-            motor=out_i[:, C_MOTOR0 : C_MOTOR1 + 1].copy(),
-            law_k=out_i[:, C_LAW_K].copy(),
-            theta_counts=out_i[:, C_THETA].copy(),
-            setpoint_raw=out_i[:, C_U0 : C_U1 + 1].astype(np.int32),
-            measured_raw=out_i[:, C_IM0 : C_IM1 + 1].astype(np.int32),
-            state=out_i[:, C_ST0 : C_ST1 + 1].astype(np.int8),
-            sync_time=out_f[:, C_SYNC_TS].copy(),
-            feedback_latency=out_f[:, C_LATENCY].copy(),
-        )
+        Column by column, each block's array is dropped as soon as it is copied, so the peak is
+        the result plus one column, not twice the rows.
+        """
+        if not parts:
+            parts.append(_columns(np.zeros((0, N_COLS_I), np.int64), np.zeros((0, N_COLS_F))))
+        cols = {}
+        for name in CycleRows.__dataclass_fields__:
+            blocks = [p.pop(name) for p in parts]
+            cols[name] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+            del blocks
+        parts.clear()
+        return CycleRows(**cols)
+
+
+def _columns(out_i: NDArray[np.int64], out_f: NDArray[np.float64]) -> dict[str, NDArray[Any]]:
+    """The kernel's output block as CycleRows columns (compact dtypes, own memory)."""
+    return {
+        "k": out_i[:, C_K].copy(),
+        "fb_mask": out_i[:, C_FB_MASK].astype(np.int8),
+        "sp_mask": out_i[:, C_SP_MASK].astype(np.int8),
+        "load0": out_i[:, C_LOAD0].copy(),
+        "motor": out_i[:, C_MOTOR0 : C_MOTOR1 + 1].copy(),
+        "law_k": out_i[:, C_LAW_K].copy(),
+        "theta_counts": out_i[:, C_THETA].copy(),
+        "setpoint_raw": out_i[:, C_U0 : C_U1 + 1].astype(np.int32),
+        "measured_raw": out_i[:, C_IM0 : C_IM1 + 1].astype(np.int32),
+        "state": out_i[:, C_ST0 : C_ST1 + 1].astype(np.int8),
+        "sync_time": out_f[:, C_SYNC_TS].copy(),
+        "feedback_latency": out_f[:, C_LATENCY].copy(),
+    }
 
 
 class CycleBuilder:
@@ -839,7 +847,8 @@ class CycleBuilder:
         self.sync_name = sync.name
         self._ist = np.zeros(N_ISTATE, np.int64)
         self._fst = np.full(N_FSTATE, np.nan)
-        self._parts: list[CycleRows] = []
+        self._parts: list[dict[str, NDArray[Any]]] = []
+        self._rows: CycleRows | None = None
 
     def feed(self, dc: DecodedChunk) -> None:
         """Run one decoded chunk through the kernel."""
@@ -865,7 +874,7 @@ class CycleBuilder:
             self._ist, self._fst, out_i, out_f,
         )  # fmt: skip
         if m:
-            self._parts.append(CycleRows._from_arrays(out_i[:m], out_f[:m]))
+            self._parts.append(_columns(out_i[:m], out_f[:m]))
 
     def finish(self) -> CycleRows:
         """Close the last cycle and return every recorded cycle (call once, at the end of the log)."""
@@ -873,10 +882,10 @@ class CycleBuilder:
         out_f = np.empty((1, N_COLS_F), np.float64)
         m = _finish_kernel(self._ist, self._fst, out_i, out_f, self.load_bits, self.motor_bits)
         if m:
-            self._parts.append(CycleRows._from_arrays(out_i[:m], out_f[:m]))
-        rows = CycleRows.concat(self._parts)
-        self._parts = [rows]
-        return rows
+            self._parts.append(_columns(out_i[:m], out_f[:m]))
+        if self._rows is None:
+            self._rows = CycleRows.concat(self._parts)
+        return self._rows
 
     @property
     def syncs(self) -> int:
