@@ -431,7 +431,10 @@ def main() -> None:
                           "ours_cpu": ours["frames"] / ours["cpu"], "ref_cpu": ref["frames"] / ref["cpu"]}  # fmt: skip
         if args.parallel and len(fmts) == 2:
             rows.append(
-                ("ours .log + .blf with --jobs 2", measure("parallel", f"{log}{os.pathsep}{blf}", warm))
+                (
+                    "ours .log + .blf, --jobs 2 (peak: 1 worker)",
+                    measure("parallel", f"{log}{os.pathsep}{blf}", warm),
+                )
             )
         print(f"\n{'stage':<44}{'frames':>12}{'wall s':>8}{'cpu s':>8}{'M fr/s':>8}{'M fr/cpu-s':>11}"
               f"{'RSS MiB':>9}{'peak':>7}{'added':>7}")  # fmt: skip
