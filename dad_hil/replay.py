@@ -42,6 +42,7 @@ from dad_hil.control.law import (
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import DadHilError, LogError
 from dad_hil.logs.analysis import estimate_frames, read_chunks, reconstruct
+from dad_hil.logs.decode import BOTH_DRIVES
 from dad_hil.logs.frames import FrameChunk, LogFormatError
 
 __all__ = [
@@ -73,8 +74,8 @@ DEFAULT_TOLERANCE_LSB: Final = 1
 _DRIFT_BIN_S: Final = 1e-6
 _DRIFT_BINS: Final = 1_000_000
 """Histogram range of the drift: 1 µs bins up to 1 s; later frames land in the last bin (max kept exactly)."""
-_STD_ID_MAX: Final = 0x7FF
 _EXT_ID_MASK: Final = 0x1FFFFFFF
+"""All 29 bits of an extended id: a bare ``--filter`` id must match exactly."""
 
 
 # --- id filter ----------------------------------------------------------------------------------
@@ -395,7 +396,7 @@ def _rerun(
     u0 = 0.0
     u1 = 0.0
     for i in range(len(k)):
-        if fb_mask[i] == 3:
+        if fb_mask[i] == BOTH_DRIVES:
             control_step(c, s, q, k[i] * period, float(load_counts[i]), out)
             u0 = out[O_I1]
             u1 = out[O_I2]

@@ -187,6 +187,9 @@ def test_cli_analyze_json_has_the_run_keys_and_writes_figures(
         assert (tmp_path / "fig" / name).stat().st_size > 0
     saved = np.load(tmp_path / "out" / "run.npz")
     assert len(saved["t"]) == report["cycles"]
+    assert {"theta", "i1_cmd", "state1", "sync_time_s", "tau_d"} <= set(saved.files)
+    bus = np.load(tmp_path / "out" / "run-busload.npz")
+    assert len(bus["t"]) == len(bus["nominal"]) > 0
     assert json.loads((tmp_path / "out" / "run.metrics.json").read_text())["iae"] == pytest.approx(
         report["iae"]
     )
@@ -626,3 +629,25 @@ def test_progress_estimate_is_sane(blf_run: Recording) -> None:
 
     n = len(read_all(blf_run[0]))
     assert math.isclose(estimate_frames(blf_run[0]), n, rel_tol=0.01)
+
+
+def test_progress_bar_only_on_a_terminal(
+    cfg: Config, blf_run: Recording, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import io
+    import sys
+
+    from dad_hil.logs.analysis import stderr_progress
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty = Terminal()
+    monkeypatch.setattr(sys, "stderr", tty)
+    bar = stderr_progress("analyze")
+    assert bar is not None
+    analyze_log(blf_run[0], cfg, progress=bar)
+    assert "100.0%" in tty.getvalue()
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert stderr_progress("analyze") is None

@@ -48,11 +48,12 @@ import numpy as np
 from can.io.player import MESSAGE_READERS
 from numpy.typing import NDArray
 
-from dad_hil.busload import frame_time_s, schedule_load_from_config
+from dad_hil.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_from_config
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
 from dad_hil.logs.decode import (
+    BOTH_DRIVES,
     CycleBuilder,
     CycleRows,
     DecodedChunk,
@@ -85,6 +86,9 @@ BUS_LOAD_BIN_S: Final = 0.1
 """Width of the bus-load-over-time bins, seconds (coarsened for very long logs)."""
 _MAX_BUS_LOAD_BINS: Final = 1 << 20
 """Bins kept at most; beyond, neighbouring bins are merged (bounded memory for any log span)."""
+_MAX_PAYLOAD: Final = 64
+_TIME_TABLE_SHAPE: Final = (2, 2, 2, _MAX_PAYLOAD + 1)
+"""Frame-time lookup: (extended, CAN FD, bit-rate switch, data bytes)."""
 _MAX_EVENTS: Final = 200
 """Drive state transitions / commands listed per drive in a report (the rest are only counted)."""
 _TEXT_SAMPLE_BYTES: Final = 1 << 20
@@ -288,11 +292,11 @@ class _BusLoad:
         # frame time by (extended, fd, brs, bytes); classical frames carry at most 8 bytes
         self.tables: dict[str, NDArray[np.float64]] = {}
         for label, worst in (("nominal", False), ("worst_case", True)):
-            table = np.zeros((2, 2, 2, 65))
+            table = np.zeros(_TIME_TABLE_SHAPE)
             for ext in (0, 1):
-                for n in range(65):
+                for n in range(_MAX_PAYLOAD + 1):
                     table[ext, 0, :, n] = frame_time_s(
-                        min(n, 8), bitrate, extended=bool(ext), worst_case=worst
+                        min(n, CLASSICAL_MAX_PAYLOAD), bitrate, extended=bool(ext), worst_case=worst
                     )
                     table[ext, 1, 0, n] = frame_time_s(
                         n, bitrate, fd=True, data_bitrate=bitrate, extended=bool(ext), worst_case=worst
@@ -311,11 +315,9 @@ class _BusLoad:
         if self.t0 is None:
             self.t0 = float(chunk.timestamp[0])
         self.t_last = max(self.t_last, float(chunk.timestamp.max()))
-        idx = (
-            chunk.is_extended.astype(np.intp) * 260
-            + chunk.is_fd.astype(np.intp) * 130
-            + chunk.bitrate_switch.astype(np.intp) * 65
-            + np.minimum(chunk.length, 64)
+        idx = np.ravel_multi_index(
+            (chunk.is_extended, chunk.is_fd, chunk.bitrate_switch, np.minimum(chunk.length, _MAX_PAYLOAD)),
+            _TIME_TABLE_SHAPE,
         )
         bins = np.floor((chunk.timestamp - self.t0) / self.bin_s)
         bins = np.clip(np.nan_to_num(bins, nan=0.0), 0, None).astype(np.int64)
@@ -430,9 +432,9 @@ class _Events:
     ) -> None:
         d.status_frames += len(ts)
         d.rx_errors_last = int(rx[-1])
-        key = state * 256 + fault
-        prev = np.concatenate(([-1 if d.last is None else d.last[0] * 256 + d.last[1]], key[:-1]))
-        changed = np.flatnonzero(key != prev)
+        prev_state = np.concatenate(([-1 if d.last is None else d.last[0]], state[:-1]))
+        prev_fault = np.concatenate(([-1 if d.last is None else d.last[1]], fault[:-1]))
+        changed = np.flatnonzero((state != prev_state) | (fault != prev_fault))
         d.transitions_total += len(changed)
         into_fault = changed[state[changed] == DriveState.FAULT]
         d.faults_total += len(into_fault)
@@ -679,7 +681,7 @@ def _log_sections(path: str, cfg: Config, rec: _Reconstruction) -> dict[str, Any
         "last_k": int(k[-1]),
         "skipped_cycles": counters["skipped_cycles"],
         "duplicate_syncs": counters["duplicate_syncs"],
-        "law_steps": int(np.count_nonzero(rows.fb_mask == 3)),
+        "law_steps": int(np.count_nonzero(rows.fb_mask == BOTH_DRIVES)),
         "missed_feedback": dict(zip(names, counters["missed_feedback"], strict=False)),
         "stale_feedback": counters["stale_feedback"],
         "duplicate_feedback": counters["duplicate_feedback"],
@@ -771,10 +773,13 @@ def analyze_one(
         a = analyze_log(path, cfg, allocation=allocation, progress=progress, full_series=wanted)
     except LogError as exc:
         return {"log": {"path": path}, "error": str(exc), "fatal": True}
-    prefix = outputs.prefix or Path(path).stem
+    prefix = outputs.prefix or _prefix(path)
     written: list[str] = []
     if outputs.out_dir is not None:
         written.append(str(write_series(a.series, outputs.out_dir / prefix, outputs.series_format)))
+        written.append(
+            str(write_series(a.bus_load, outputs.out_dir / f"{prefix}-busload", outputs.series_format))
+        )
         written.append(str(write_metrics(a.report, outputs.out_dir / f"{prefix}.metrics.json")))
     if outputs.plot_dir is not None:
         title = f"dad-hil analyze: {Path(path).name} ({a.report['allocation']})"
@@ -806,12 +811,17 @@ def _worker(
     return analyze_one(path, cfg, allocation, outputs, progress)
 
 
+def _prefix(path: str) -> str:
+    """Output name prefix of a log: its stem, without dots (output writers add their own suffix)."""
+    return Path(path).stem.replace(".", "_")
+
+
 def _prefixes(paths: Sequence[str]) -> list[str]:
     """Output name prefixes, unique even when two logs share a file name."""
     seen: dict[str, int] = {}
     out = []
     for p in paths:
-        stem = Path(p).stem
+        stem = _prefix(p)
         n = seen.get(stem, 0)
         seen[stem] = n + 1
         out.append(stem if n == 0 else f"{stem}-{n + 1}")

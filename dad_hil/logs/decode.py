@@ -61,6 +61,7 @@ from dad_hil.logs.frames import FrameChunk
 from dad_hil.protocol import SYNC_NODE, Command, MessageKind, Protocol
 
 __all__ = [
+    "BOTH_DRIVES",
     "CODE_ERROR_FRAME",
     "CODE_FOREIGN",
     "CODE_MALFORMED",
@@ -249,6 +250,7 @@ class DecodeStats:
             "messages": dict(sorted(self.messages.items())),
             "foreign_frames": self.foreign_frames,
             "foreign_ids": {f"0x{i:03X}": n for i, n in ids},
+            "foreign_ids_not_listed": self.foreign_other,
             "error_frames": self.error_frames,
             "malformed_frames": self.malformed_frames,
             "malformed": self.malformed,
@@ -431,6 +433,8 @@ def decode_signals(decoder: VectorDecoder, chunks: Iterable[FrameChunk]) -> dict
 # Event types fed to the kernel (index 0/1 = the first/second configured drive).
 EV_NONE, EV_SYNC, EV_FB0, EV_FB1, EV_SP0, EV_SP1, EV_CMD0, EV_CMD1 = -1, 0, 1, 2, 3, 4, 5, 6
 
+BOTH_DRIVES: Final = 3
+"""``fb_mask`` / ``sp_mask`` value when both drives' frames are there (bits 0 and 1)."""
 _SYNC_COUNTER_MOD: Final = 256
 _RAW_CURRENT_BITS: Final = 32
 """Raw currents are kept as int32 per cycle (the DBC's are 16 bits)."""
@@ -584,7 +588,7 @@ def _close_cycle(
         else:
             ist[I_MISSED0 + j] += 1
     latency = np.nan
-    if fb_mask == 3:  # both drives answered: the law ran on drive 1's load counts at t = k·T
+    if fb_mask == BOTH_DRIVES:  # the law ran on drive 1's load counts at t = k·T
         ist[I_LAW_K] = ist[I_K]
         ist[I_THETA] = ist[I_UNW_LOAD0]
         latency = max(fst[F_FB_TS0], fst[F_FB_TS1]) - fst[F_SYNC_TS]
@@ -744,7 +748,7 @@ class CycleRows:
     k: NDArray[np.int64]
     """The run's cycle index (t = k·period), from the SYNC counter (see the module docstring)."""
     fb_mask: NDArray[np.int8]
-    """Bit j set when drive j's feedback was used this cycle (3 = both: the law ran)."""
+    """Bit j set when drive j's feedback was used this cycle (BOTH_DRIVES: the law ran)."""
     sp_mask: NDArray[np.int8]
     """Bit j set when the log holds drive j's setpoint for this cycle (else it was held)."""
     load0: NDArray[np.int64]
@@ -934,7 +938,7 @@ class CycleBuilder:
         if full:
             out["error"] = out["theta"] - out["r"]
             out["load_counts"] = rows.load0.astype(np.float64)
-            out["feedback_ok"] = (rows.fb_mask == 3).astype(np.float64)
+            out["feedback_ok"] = (rows.fb_mask == BOTH_DRIVES).astype(np.float64)
             out["state1"] = rows.state[:, 0].astype(np.float64)
             out["state2"] = rows.state[:, 1].astype(np.float64)
             out["sync_time_s"] = rows.sync_time
