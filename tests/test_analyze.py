@@ -486,18 +486,26 @@ def test_corrupt_blf_reports_the_part_before_and_the_byte_position(
 
 
 @pytest.mark.skipif(not HAVE_ASAMMDF, reason="python-can's .mf4 support needs asammdf")
-def test_truncated_mf4_is_an_error_not_a_crash(cfg: Config, tmp_path: Path) -> None:
-    path = tmp_path / "run.mf4"
-    record(cfg, path)
-    data = path.read_bytes()
-    cut = tmp_path / "cut.mf4"
-    cut.write_bytes(data[: len(data) // 2])
-    try:
-        a = analyze_log(cut, cfg)
-    except LogError as exc:  # nothing usable before the damage
-        assert str(exc)
+@pytest.mark.parametrize("damage", ["truncated", "corrupt"])
+def test_damaged_mf4_is_a_one_line_error_not_a_crash(
+    cfg: Config, runs: Callable[[str], Recording], tmp_path: Path, damage: str
+) -> None:
+    """asammdf may read an MF4 whole before yielding a frame: then nothing precedes the damage and
+    the error is the whole answer; otherwise the report holds the part before it."""
+    data = bytearray(runs(".mf4")[0].read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
     else:
-        assert a.error is not None
+        mid = len(data) // 2
+        data[mid : mid + 256] = bytes(256)
+    bad = tmp_path / f"{damage}.mf4"
+    bad.write_bytes(bytes(data))
+    try:
+        a = analyze_log(bad, cfg)
+    except LogError as exc:
+        assert str(exc) and "\n" not in str(exc)
+    else:
+        assert a.error is not None or a.report["cycles"] > 0
 
 
 @pytest.mark.parametrize("suffix", TEXT_FORMATS)

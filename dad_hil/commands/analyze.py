@@ -45,6 +45,7 @@ def add_subparser(sub: Any) -> None:
         parents=[common_parent()],
         help="decode CAN logs into series, metrics and figures",
         description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)

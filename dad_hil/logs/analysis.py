@@ -73,6 +73,7 @@ __all__ = [
     "ANALYSIS_CHUNK_FRAMES",
     "BUS_LOAD_BIN_S",
     "LogAnalysis",
+    "Reconstruction",
     "analyze_log",
     "analyze_logs",
     "estimate_frames",
@@ -402,8 +403,6 @@ class _Events:
         self.drives = [_DriveEvents(d.name, d.node_id) for d in cfg.drives]
         self.status = {d.node: decoder.layout(MessageKind.STATUS, d.node).name for d in self.drives}
         self.command = {d.node: decoder.layout(MessageKind.COMMAND, d.node).name for d in self.drives}
-        self.t0: float | None = None
-        """Timestamp of the first SYNC: event times are reported on the series' time axis."""
 
     def add(self, dc: DecodedChunk) -> None:
         for d in self.drives:
@@ -451,17 +450,18 @@ class _Events:
         d.last = (int(state[-1]), int(fault[-1]))
 
     def summary(self, rows: CycleRows, t0: float | None) -> dict[str, Any]:
+        """Per drive: feedback states over the cycles, STATUS transitions and faults, commands."""
+
+        def rel(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+            # times on the series axis too: seconds since the first SYNC
+            return [{**e, "t_s": e["timestamp"] - t0 if t0 is not None else None} for e in events]
+
         out: dict[str, Any] = {}
         for j, d in enumerate(self.drives):
             states = {}
             if j < rows.state.shape[1] and len(rows):
                 values, counts = np.unique(rows.state[:, j], return_counts=True)
                 states = {_state_name(int(v)): int(c) for v, c in zip(values, counts, strict=True)}
-
-            def rel(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
-                # times on the series axis: seconds since the first SYNC
-                return [{**e, "t_s": e["timestamp"] - t0 if t0 is not None else None} for e in events]
-
             out[d.name] = {
                 "node_id": d.node,
                 "feedback_states": states,
@@ -511,13 +511,19 @@ class LogAnalysis:
 
 
 @dataclass
-class _Reconstruction:
+class Reconstruction:
+    """What :func:`reconstruct` rebuilt from one log (the shared first half of analyze and replay)."""
+
     decoder: VectorDecoder
+    """The decoder, with the frame counts of the whole log in ``decoder.stats``."""
     builder: CycleBuilder
+    """The cycle builder (its counters, and the setpoint / current signal layouts)."""
     rows: CycleRows
+    """Every recorded cycle."""
     bus: _BusLoad
     events: _Events
     error: LogFormatError | None
+    """The damage that stopped the read early, if any (``rows`` holds the cycles before it)."""
 
 
 def reconstruct(
@@ -526,7 +532,7 @@ def reconstruct(
     *,
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
-) -> _Reconstruction:
+) -> Reconstruction:
     """Stream a log through decode and cycle reconstruction (the shared first half of analyze and replay).
 
     A damaged file stops the read; the damage is returned in ``error`` with what came before it.
@@ -556,7 +562,7 @@ def reconstruct(
     _check_matches_dbc(p, decoder, builder, error)
     if progress is not None:
         progress(1.0)
-    return _Reconstruction(decoder, builder, rows, bus, events, error)
+    return Reconstruction(decoder, builder, rows, bus, events, error)
 
 
 def _check_matches_dbc(
@@ -635,7 +641,7 @@ def analyze_log(
     return LogAnalysis(p, report, series, rows, bus, rec.error)
 
 
-def _log_sections(path: str, cfg: Config, rec: _Reconstruction) -> dict[str, Any]:
+def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]:
     rows, builder, decoder = rec.rows, rec.builder, rec.decoder
     counters = builder.counters()
     names = [d.name for d in cfg.drives]

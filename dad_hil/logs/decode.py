@@ -308,7 +308,7 @@ class VectorDecoder:
         """
         aid = chunk.arbitration_id
         codes = self._lut[np.minimum(aid, _STD_ID_SPACE)]
-        ours = codes >= _FIRST_MESSAGE_CODE
+        ours = (codes >= _FIRST_MESSAGE_CODE) & ~chunk.is_error  # an error frame is only ever that
         reasons: list[NDArray[np.bool_]] = [
             ours & chunk.is_extended,
             ours & chunk.is_remote,
@@ -351,7 +351,7 @@ class VectorDecoder:
         if value_bad:
             codes[np.concatenate(value_bad)] = CODE_MALFORMED
         if count:
-            self._count(chunk, codes, bounds, messages)
+            self._count(chunk, codes, messages)
         return DecodedChunk(codes, chunk.timestamp, messages)
 
     @staticmethod
@@ -387,11 +387,7 @@ class VectorDecoder:
                         seen[int(ln)] = seen.get(int(ln), 0) + int(c)
 
     def _count(
-        self,
-        chunk: FrameChunk,
-        codes: NDArray[np.int8],
-        bounds: NDArray[np.int64],
-        messages: Mapping[str, DecodedMessage],
+        self, chunk: FrameChunk, codes: NDArray[np.int8], messages: Mapping[str, DecodedMessage]
     ) -> None:
         st = self.stats
         n = len(codes)
