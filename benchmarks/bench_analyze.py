@@ -159,7 +159,7 @@ def generate(decoder: Any, period: float, n_frames: int, log_path: Path, blf_pat
         while written < n_frames:
             cycles = min(BATCH_CYCLES, max(1, math.ceil((n_frames - written) / 5.02)))
             f = synth(decoder, k, cycles, t0, period, seed + k)
-            k = f["next_k"]
+            k = int(f["next_k"])
             us = np.round(f["ts"] * 1e6).astype(np.int64)
             log.write(fmt.candump_bytes(f, us))
             blf.add(f, us / 1e6)  # the same (µs) timestamps in both files
@@ -227,7 +227,14 @@ def baseline(path: str, cfg: Any) -> tuple[int, dict[str, Any]]:
     unw_m = [proto.motor_unwrapper(), proto.motor_unwrapper()]
     rows: list[tuple[float, ...]] = []
     state: dict[str, Any] = {"k": None}
-    held = {"u": [0.0, 0.0], "im": [0.0, 0.0], "motor": [0, 0], "law_k": -1, "theta": 0, "load0": 0}
+    held: dict[str, Any] = {
+        "u": [0.0, 0.0],
+        "im": [0.0, 0.0],
+        "motor": [0, 0],
+        "law_k": -1,
+        "theta": 0,
+        "load0": 0,
+    }
 
     def close(final: bool) -> None:
         if state["k"] is None:
@@ -261,7 +268,7 @@ def baseline(path: str, cfg: Any) -> tuple[int, dict[str, Any]]:
             fid = msg.arbitration_id
             if lengths.get(fid) != len(msg.data):
                 continue
-            sig = db.decode_message(fid, msg.data, decode_choices=False)
+            sig: Any = db.decode_message(fid, bytes(msg.data), decode_choices=False)
             if fid == sync_id:
                 c = int(sig["counter"])
                 if state["k"] is None:

@@ -284,7 +284,7 @@ def test_vectorized_decode_equals_cantools_and_protocol_on_the_same_frames(
     cfg: Config, blf_run: Recording
 ) -> None:
     proto = Protocol.from_config(cfg)
-    db = cantools.database.load_file(str(proto.dbc_path))
+    db: Any = cantools.database.load_file(str(proto.dbc_path))
     msgs = random_frames(proto, 20_000, seed=7) + read_all(blf_run[0])
     decoder = VectorDecoder(proto)
     dc = decoder.decode(frames_from_messages(msgs))
@@ -359,7 +359,7 @@ def test_reconstruction_follows_the_loop_unwraps_and_handles_skips_wraps_misses_
     expected: list[dict[str, Any]] = []
     unwrap_load = {n: proto.load_unwrapper() for n in (n1, n2)}
     unwrap_motor = {n: proto.motor_unwrapper() for n in (n1, n2)}
-    held = {"u": [0, 0], "im": [0, 0], "motor": [0, 0], "load0": 0, "law_k": -1, "theta": 0}
+    held: dict[str, Any] = {"u": [0, 0], "im": [0, 0], "motor": [0, 0], "load0": 0, "law_k": -1, "theta": 0}
     for k in cycles:
         ts = t0 + k * period
         add(proto.sync(k & 0xFF), ts)
