@@ -54,7 +54,8 @@ control:
 
 # --- the bus and the drives (dad-hil run / emulate) ------------------------------------------
 bus:
-  interface: embedded              # embedded = emulator in this process (no hardware); or any
+  interface: embedded              # embedded = emulator in this process (no hardware); auto = python-can's
+                                   # own configuration (CAN_INTERFACE, ~/.canrc); or any
                                    # python-can interface: socketcan, pcan, kvaser, gs_usb, slcan, virtual...
   channel: dad-hil                 # e.g. vcan0 / can0 for socketcan, PCAN_USBBUS1 for pcan
   bitrate: 1000000                 # the schedule's worst-case load is checked against this

@@ -23,10 +23,19 @@ import can
 from dad_hil.config import Config
 from dad_hil.errors import BusOpenError
 
-__all__ = ["DEFAULT_CHANNEL_INTERFACE", "EMBEDDED_INTERFACE", "BusSpec", "open_bus", "resolve_bus"]
+__all__ = [
+    "AUTO_INTERFACE",
+    "DEFAULT_CHANNEL_INTERFACE",
+    "EMBEDDED_INTERFACE",
+    "BusSpec",
+    "open_bus",
+    "resolve_bus",
+]
 
 EMBEDDED_INTERFACE: Final = "embedded"
 """``bus.interface`` value that runs the emulator in-process on a python-can virtual bus."""
+AUTO_INTERFACE: Final = "auto"
+"""``bus.interface`` value that lets python-can's own configuration choose the interface."""
 DEFAULT_CHANNEL_INTERFACE: Final = "socketcan"
 """Interface assumed when only ``--bus CHANNEL`` is given."""
 
@@ -74,6 +83,26 @@ def resolve_bus(cfg: Config, bus_arg: str | None = None, interface_arg: str | No
     else:
         interface = interface_arg or b.interface
         channel = b.channel
+    if interface == AUTO_INTERFACE:
+        # python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE, ~/.canrc,
+        # can.ini) decides what the dad-hil config and command line leave open.
+        try:
+            pc = can.util.load_config()
+        except (can.CanInterfaceNotImplementedError, ValueError) as exc:
+            pc = {}
+            if "None" not in str(exc):  # "Unknown interface type None" = nothing configured
+                raise BusOpenError(f"interface auto: python-can's configuration is unusable: {exc}") from exc
+        interface = str(pc.get("interface") or "")
+        if not interface:
+            raise BusOpenError(
+                "interface auto: python-can's configuration names no interface"
+                " (set CAN_INTERFACE or write ~/.canrc, or name one in the config's bus section)"
+            )
+        if bus_arg is None and pc.get("channel") is not None:
+            channel = str(pc["channel"])
+        if pc.get("bitrate"):
+            return BusSpec(interface, channel, int(pc["bitrate"]), b.fd, {}, b.data_bitrate)
+        return BusSpec(interface, channel, b.bitrate, b.fd, {}, b.data_bitrate)
     options = dict(b.options) if interface == b.interface else {}
     return BusSpec(interface, channel, b.bitrate, b.fd, options, b.data_bitrate)
 
