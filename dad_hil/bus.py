@@ -86,6 +86,7 @@ def resolve_bus(cfg: Config, bus_arg: str | None = None, interface_arg: str | No
     if interface == AUTO_INTERFACE:
         # python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE, ~/.canrc,
         # can.ini) decides what the dad-hil config and command line leave open.
+        pc: Mapping[str, Any]
         try:
             pc = can.util.load_config()
         except (can.CanInterfaceNotImplementedError, ValueError) as exc:
