@@ -32,9 +32,9 @@ def show(title: str, report: dict[str, Any]) -> None:
     print(
         f"== {title}: {loop['cycles']} cycles, {loop['stop_reason']}{' — ' + loop['error'] if loop['error'] else ''}"
     )
-    for key in ("compute_s", "lateness_s", "feedback_latency_s"):
+    for key in ("compute_s", "compute_excluding_send_s", "lateness_s", "feedback_latency_s"):
         p = loop[key]
-        print(f"  {key:<20} p50 {us(p['p50'])}  p99 {us(p['p99'])}  max {us(p['max'])}")
+        print(f"  {key:<26} p50 {us(p['p50'])}  p99 {us(p['p99'])}  max {us(p['max'])}")
     print(
         f"  overruns {loop['overruns']} (skipped slots {loop['skipped_cycles']}), missed feedback"
         f" {loop['missed_feedback']}, stale {loop['stale_feedback']}, tx failures {loop['tx_failures']}"

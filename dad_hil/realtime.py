@@ -79,6 +79,7 @@ RT_SIGNALS = (
     "compute_s",
     "feedback_ok",
     "feedback_latency_s",
+    "send_s",
 )
 _R = {name: i for i, name in enumerate(RT_SIGNALS)}
 # Plain-int column indices for the per-cycle writes (a dict lookup per value costs µs per cycle).
@@ -103,6 +104,7 @@ _R = {name: i for i, name in enumerate(RT_SIGNALS)}
     _COMP,
     _FBOK,
     _FBLAT,
+    _SEND,
 ) = range(len(RT_SIGNALS))
 
 SERVICE_IDLE_S = 50e-6
@@ -212,6 +214,7 @@ class Controller:
         self._status_stream = status_stream
         self._enabled = False
         self._fault_code_pending: int | None = None
+        self._send_time = 0.0  # time spent inside bus.send, accumulated per cycle
 
     # --- frames ---------------------------------------------------------------------------
 
@@ -219,14 +222,17 @@ class Controller:
         """Send with bounded retries (ENOBUFS on SocketCAN is transient); True when sent."""
         msg.timestamp = time.time()
         for attempt in range(SEND_RETRIES):
+            t0 = self.clock()
             try:
                 self.bus.send(msg, timeout=0.0005 if deadline is not None else 0.05)
             except can.CanOperationError:
+                self._send_time += self.clock() - t0
                 self.stats.tx_retries += 1
                 if attempt + 1 == SEND_RETRIES or (deadline is not None and self.clock() >= deadline):
                     self.stats.tx_failures += 1
                     return False
                 continue
+            self._send_time += self.clock() - t0
             self.stats.frames_sent += 1
             if self.recorder is not None:
                 self.recorder(msg)
@@ -423,6 +429,7 @@ class Controller:
         timing = {
             "lateness_s": percentiles(series["lateness_s"]),
             "compute_s": percentiles(series["compute_s"]),
+            "compute_excluding_send_s": percentiles(series["compute_s"] - series["send_s"]),
             "feedback_latency_s": percentiles(
                 series["feedback_latency_s"][~np.isnan(series["feedback_latency_s"])]
             ),
@@ -514,6 +521,7 @@ class Controller:
                         fb[parsed.node] = parsed
                         latency = t0 - t_sync
                 compute += clock() - t0
+            self._send_time = 0.0
             t0 = clock()
             ok = True
             for n in nodes:
@@ -575,6 +583,7 @@ class Controller:
             col[_COMP] = compute
             col[_FBOK] = 1.0 if ok else 0.0
             col[_FBLAT] = latency
+            col[_SEND] = self._send_time
             if self._status_stream is not None and t_sync >= status_next:
                 status_next = t_sync + 0.2
                 self._status_line(rec, k)

@@ -167,6 +167,7 @@ def execute(
         **result.stats.as_dict(),
         "lateness_s": result.timing["lateness_s"],
         "compute_s": result.timing["compute_s"],
+        "compute_excluding_send_s": result.timing["compute_excluding_send_s"],
         "feedback_latency_s": result.timing["feedback_latency_s"],
         "lockstep": lockstep,
         "bus": name,
