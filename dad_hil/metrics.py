@@ -45,7 +45,28 @@ from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.reference import step_size
 
-__all__ = ["METRIC_KEYS", "MetricSpec", "compute_metrics"]
+__all__ = ["MEASURED_SIGNALS", "METRIC_KEYS", "MetricSpec", "compute_metrics"]
+
+# What the controller sees and sends each cycle, recorded under these names by the offline
+# simulator, the real-time loop and log analysis alike (each may add signals of its own).
+MEASURED_SIGNALS = (
+    "t",
+    "r",
+    "theta",
+    "error",
+    "omega_est",
+    "tau_d",
+    "tau1_cmd",
+    "tau2_cmd",
+    "i1_cmd",
+    "i2_cmd",
+    "i1_meas",
+    "i2_meas",
+    "load_counts",
+    "motor1_counts",
+    "motor2_counts",
+    "clamped",
+)
 
 METRIC_KEYS = (
     "settling_time_2pct_s",

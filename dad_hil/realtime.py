@@ -44,6 +44,7 @@ from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import (
     Command,
     DriveState,
@@ -59,22 +60,7 @@ __all__ = ["Controller", "LoopStats", "RunResult", "percentiles"]
 
 # Recorded per cycle, in this order (a superset of the simulator's measured signals).
 RT_SIGNALS = (
-    "t",
-    "r",
-    "theta",
-    "error",
-    "omega_est",
-    "tau_d",
-    "tau1_cmd",
-    "tau2_cmd",
-    "i1_cmd",
-    "i2_cmd",
-    "i1_meas",
-    "i2_meas",
-    "load_counts",
-    "motor1_counts",
-    "motor2_counts",
-    "clamped",
+    *MEASURED_SIGNALS,
     "lateness_s",
     "compute_s",
     "feedback_ok",

@@ -31,6 +31,7 @@ from dad_hil.config import Config
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
+from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import CURRENT_LSB_A
 from firmware_model import physics
 from firmware_model.physics import advance, initial_state, make_params, sample_counts
@@ -40,22 +41,7 @@ __all__ = ["SIGNALS", "SimResult", "simulate"]
 # Recorded signals, one row each, in this order. Measured = what the controller saw / sent;
 # "true_" = plant truth, available only in simulation (figures and checks, never the law).
 SIGNALS = (
-    "t",
-    "r",
-    "theta",
-    "error",
-    "omega_est",
-    "tau_d",
-    "tau1_cmd",
-    "tau2_cmd",
-    "i1_cmd",
-    "i2_cmd",
-    "i1_meas",
-    "i2_meas",
-    "load_counts",
-    "motor1_counts",
-    "motor2_counts",
-    "clamped",
+    *MEASURED_SIGNALS,
     "true_theta",
     "true_omega",
     "true_mesh_tau1",

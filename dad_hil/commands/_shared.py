@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import signal
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -68,3 +70,23 @@ def print_metrics_table(columns: Mapping[str, Mapping[str, Any]], keys: tuple[st
     print(" " * width + "".join(f"{n:>22}" for n in names))
     for k in keys:
         print(f"{k:<{width}}" + "".join(f"{fmt_value(columns[n].get(k)):>22}" for n in names))
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[list[int]]:
+    """SIGINT/SIGTERM are recorded (not raised) so a loop can stop cleanly at a safe point.
+
+    Yields the list the received signal numbers are appended to; the old handlers come back
+    at exit.
+    """
+    got: list[int] = []
+
+    def handler(signum: int, _frame: Any) -> None:
+        got.append(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield got
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

@@ -16,10 +16,7 @@ regression test of the controller.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -79,22 +76,6 @@ def add_subparser(sub: Any) -> None:
     p.set_defaults(func=main)
 
 
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[list[int]]:
-    """SIGINT/SIGTERM end the replay after the frame in flight."""
-    got: list[int] = []
-
-    def handler(signum: int, _frame: Any) -> None:
-        got.append(signum)
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield got
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(args: argparse.Namespace) -> int:
     """Run ``replay``."""
     cfg = _shared.load(args)
@@ -119,7 +100,7 @@ def main(args: argparse.Namespace) -> int:
         raise DadHilError(f"{args.log}: no such log file")
     bus = open_bus(*spec)
     try:
-        with _stop_on_signals() as got:
+        with _shared.stop_on_signals() as got:
             result = replay_log(
                 args.log,
                 bus,

@@ -14,7 +14,6 @@ import contextlib
 import signal
 import sys
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -78,22 +77,6 @@ def add_subparser(sub: Any) -> None:
     p.set_defaults(func=main)
 
 
-@contextlib.contextmanager
-def _stop_on_signals() -> Iterator[list[int]]:
-    """SIGINT/SIGTERM ask the loop to stop at the next cycle (then the drives are disabled)."""
-    got: list[int] = []
-
-    def handler(signum: int, _frame: Any) -> None:
-        got.append(signum)
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield got
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def execute(
     cfg: Config,
     *,
@@ -139,7 +122,7 @@ def execute(
             name = spec.describe()
         stack.callback(bus.shutdown)
         recorder = stack.enter_context(Recorder(log)) if log else None
-        got = stack.enter_context(_stop_on_signals())
+        got = stack.enter_context(_shared.stop_on_signals())
         ctl = Controller(
             cfg,
             bus,
