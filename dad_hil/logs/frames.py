@@ -414,7 +414,16 @@ def frames_from_messages(messages: Iterable[can.Message]) -> FrameChunk:
 def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
     if os.path.getsize(path) == 0:
         return  # python-can's readers disagree on empty files (some raise); an empty log has no frames
-    reader = can.LogReader(path)
+    try:
+        reader = can.LogReader(path)
+    except ValueError as exc:
+        if "unknown log format" in str(exc):
+            raise  # an unsupported suffix, reported as such by the caller
+        raise LogFormatError(path, 0, f"python-can cannot open it: {exc}", unit="frame") from exc
+    except Exception as exc:  # some readers (MF4 via asammdf) parse the whole header on open
+        raise LogFormatError(
+            path, 0, f"python-can cannot open it: {type(exc).__name__}: {exc}", unit="frame"
+        ) from exc
     index: dict[ChannelValue, int] = {}
     table: list[ChannelValue] = []
     arrays = _Arrays(chunk_frames, _first_wide_cap(chunk_frames))
