@@ -284,3 +284,40 @@ def test_bus_load_that_cannot_fit_is_refused(tmp_path: Path, default_cfg: Config
     res = _cli("run", "--config", str(path), "--duration", "1")
     assert res.returncode != 0
     assert "500 kbit/s" in res.stderr and "%" in res.stderr
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".log", ".asc"])
+def test_log_of_a_run_killed_with_sigkill_reads_back(tmp_path: Path, suffix: str) -> None:
+    """The recorder flushes as it goes: a controller killed mid-run leaves a readable log."""
+    import signal
+    import time
+
+    log = tmp_path / f"killed{suffix}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dad_hil", "run", "--duration", "120", "--log", str(log)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        # Wait (bounded: a hang guard, not a timing assertion) until a good part is on disk.
+        for _ in range(1200):
+            if log.exists() and log.stat().st_size > 50_000:
+                break
+            assert proc.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.05)
+        else:
+            pytest.fail("the log never grew")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) > 100
+    db = Protocol.from_config(load_default()).database
+    names = {db.get_message_by_frame_id(m.arbitration_id).name for m in frames}
+    assert {"SYNC", "FEEDBACK_DRIVE1", "SETPOINT_DRIVE2"} <= names
+
+
+def load_default() -> Config:
+    from dad_hil.config import load_config
+
+    return load_config()
