@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 from types import ModuleType
 
-from dad_hil.commands import analyze, check_config, compare, emulate, replay, run, simulate
+from dad_hil.commands import analyze, check_config, compare, emulate, replay, run, simulate, sweep
 
-COMMANDS: tuple[ModuleType, ...] = (run, simulate, compare, check_config, emulate, analyze, replay)
+COMMANDS: tuple[ModuleType, ...] = (run, simulate, compare, sweep, check_config, emulate, analyze, replay)
 
 
 def common_parent() -> argparse.ArgumentParser:
