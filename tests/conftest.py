@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
@@ -31,3 +31,18 @@ def cfg_with(default_cfg: Config) -> Callable[..., Config]:
 def channel() -> str:
     """A unique python-can virtual channel name, so tests never hear each other."""
     return f"dad-hil-test-{uuid.uuid4().hex[:12]}"
+
+
+@pytest.fixture(autouse=True)
+def _no_leaked_virtual_bus() -> Iterator[None]:
+    """Fail any test that leaves a python-can virtual bus open (python-can's own test habit).
+
+    A bus left open keeps its channel in ``can.interfaces.virtual.channels`` and goes on
+    receiving copies of every frame sent on that channel: a leak that later tests would hear.
+    """
+    import can.interfaces.virtual as virtual
+
+    before = {k for k, v in virtual.channels.items() if v}
+    yield
+    leaked = {k for k, v in virtual.channels.items() if v} - before
+    assert not leaked, f"test left python-can virtual bus(es) open on channel(s) {sorted(map(str, leaked))}"
