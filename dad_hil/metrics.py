@@ -29,14 +29,25 @@ and measured currents. Definitions (all angles at the load, radians):
   is the time any setpoint sat at the current limit; ``copper_loss_j`` = ∫R(i1² + i2²) dt.
 - **mechanical_loss_j** (paper §3): ∫[τ_g(1 + k_g|ω|)|ω| + b·ω²] dt with ω the filtered encoder
   velocity, τ_g the configured preload (0 for a single drive) and b the load-side viscous friction.
+
+Memory: :func:`compute_metrics` reads its series :data:`BLOCK_SAMPLES` at a time (they may be
+``np.memmap``s bigger than RAM) and carries every metric's state from block to block: running
+sums, extremes and counts; the settling search (the last sample outside the band); the open
+gap run; the velocity filter; the previous angle and the next block's first timestamp for the
+finite differences. The limit cycle needs the steady window's extremes before it can count
+crossings, so it reads the window twice. The last sample's duration is the median step, found
+exactly by radix selection (see :func:`_median_step`). Elementwise arithmetic is the unblocked
+one operation for operation; sums are numpy's pairwise sums within a block, added up across
+blocks with compensation, so the result does not depend on the block size beyond ~1e-15
+relative, and for a run of one block it is the unblocked computation exactly.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -45,7 +56,7 @@ from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.reference import step_size
 
-__all__ = ["MEASURED_SIGNALS", "METRIC_KEYS", "MetricSpec", "compute_metrics"]
+__all__ = ["BLOCK_SAMPLES", "MEASURED_SIGNALS", "METRIC_KEYS", "MetricSpec", "compute_metrics"]
 
 # What the controller sees and sends each cycle, recorded under these names by the offline
 # simulator, the real-time loop and log analysis alike (each may add signals of its own).
@@ -144,167 +155,387 @@ class MetricSpec:
         )
 
 
+BLOCK_SAMPLES: Final = 1 << 18
+"""Samples processed at a time by :func:`compute_metrics` (its memory is this, not the run's length)."""
+
+_KEY_DIGIT_BITS: Final = 16
+_KEY_DIGITS: Final = 4
+"""Radix selection of the median step: 4 digits of 16 bits cover a 64-bit float key."""
+_SIGN_BIT: Final = np.uint64(1 << 63)
+
+
 @njit(cache=True)
-def _lowpass(x: Array, beta: float) -> Array:
-    """y_k = y_{k-1} + β(x_k − y_{k-1}), y_{-1} = 0: the controller's velocity filter."""
+def _lowpass(x: Array, beta: float, acc: float) -> tuple[Array, float]:
+    """y_k = y_{k-1} + β(x_k − y_{k-1}) from y_{-1} = ``acc``: the controller's velocity filter.
+
+    Returns the block's output and the filter state to start the next block with.
+    """
     y = np.empty_like(x)
-    acc = 0.0
     for k in range(len(x)):
         acc += beta * (x[k] - acc)
         y[k] = acc
-    return y
+    return y, acc
 
 
-def _dt(t: Array) -> Array:
-    """Per-sample durations (forward differences; the last sample gets the median step)."""
-    if len(t) < 2:
-        return np.zeros_like(t)
-    d = np.diff(t)
-    return np.append(d, np.median(d))
+@njit(cache=True)
+def _crossings(e: Array, mean: float, h: float, state: int, crossings: int) -> tuple[int, int]:
+    """Hysteresis crossings of ``e − mean`` through ±h, continuing from (``state``, ``crossings``).
 
-
-def _settling(t: Array, e: Array, band: float, t0: float, t_steady: float) -> float | None:
-    mask = t >= t0
-    tt, ee = t[mask], e[mask]
-    if len(tt) == 0 or band <= 0:
-        return None
-    outside = np.nonzero(np.abs(ee) > band)[0]
-    if len(outside) == 0:
-        return 0.0
-    last = outside[-1]
-    if last + 1 >= len(tt):
-        return None
-    t_settle = float(tt[last + 1])
-    if t_settle > t_steady:
-        return None
-    return t_settle - t0
-
-
-def _limit_cycle(t: Array, e: Array, count_rad: float) -> tuple[float, float | None, bool]:
-    if len(e) < 3:
-        return 0.0, None, False
-    amp = 0.5 * float(e.max() - e.min())
-    if amp <= count_rad:
-        return amp, None, False
-    centred = e - e.mean()
-    h = 0.5 * amp
-    # Hysteresis crossings: count each passage from above +h to below -h and back.
-    state = 0
-    crossings = 0
-    above = centred > h
-    below = centred < -h
-    for up, down in zip(above, below, strict=True):
-        if up and state != 1:
+    Counts each passage from above +h to below −h and back; the state is carried across blocks.
+    """
+    for k in range(len(e)):
+        c = e[k] - mean
+        if c > h and state != 1:
             if state == -1:
                 crossings += 1
             state = 1
-        elif down and state != -1:
+        elif c < -h and state != -1:
             if state == 1:
                 crossings += 1
             state = -1
-    if crossings < 2:
-        return amp, None, False
-    span = float(t[-1] - t[0])
-    return amp, (crossings / 2.0) / span if span > 0 else None, True
+    return state, crossings
 
 
-def _free_in_gap(series: Mapping[str, Array], spec: MetricSpec) -> npt.NDArray[np.bool_]:
-    theta = np.asarray(series["theta"], dtype=float)
-    q_l = 2.0 * math.pi / spec.load_cpr
-    q_m = 2.0 * math.pi / spec.motor_cpr / spec.ratio
-    threshold = spec.half_gap_rad - (q_l + q_m)
-    in_contact = np.zeros(len(theta), dtype=bool)
-    for j, engaged in enumerate(spec.engaged):
-        if not engaged:
-            continue
-        motor = np.asarray(series[f"motor{j + 1}_counts"], dtype=float) * (2.0 * math.pi / spec.motor_cpr)
-        delta = motor / spec.ratio - theta
-        in_contact |= np.abs(delta) >= threshold
-    return ~in_contact
+@njit(cache=True)
+def _runs(
+    free: npt.NDArray[np.bool_], run: int, from_start: bool, count: int, first: bool, min_len: int
+) -> tuple[int, bool, int]:
+    """Entries into ``free`` lasting ≥ ``min_len`` samples, continuing the open run across blocks.
+
+    ``run`` is the length of the run open at the end of the previous block (0: none),
+    ``from_start`` whether it began at the very first sample (not a *loss* of contact), ``first``
+    whether this block starts the series.
+    """
+    for k in range(len(free)):
+        if free[k]:
+            if run == 0:
+                from_start = first and k == 0
+            run += 1
+        else:
+            if run >= min_len and not from_start:
+                count += 1
+            run = 0
+    return run, from_start, count
 
 
-def _count_entries(free: npt.NDArray[np.bool_], min_len: int = 2) -> int:
-    if len(free) == 0:
-        return 0
-    padded = np.concatenate(([False], free, [False]))
-    d = np.diff(padded.astype(np.int8))
-    starts = np.nonzero(d == 1)[0]
-    ends = np.nonzero(d == -1)[0]
-    lengths = ends - starts
-    # An interval already open at the very start is not a *loss* of contact.
-    valid = lengths >= min_len
-    if len(starts) and starts[0] == 0:
-        valid[0] = False
-    return int(np.count_nonzero(valid))
+class _Sum:
+    """A running sum of block sums (Neumaier-compensated, so the order of blocks costs ~1 ulp).
+
+    Within a block numpy's pairwise sum is used, exactly as an unblocked ``np.sum`` would, so one
+    block gives the unblocked result bit for bit and many blocks agree with it to ~1e-15.
+    """
+
+    __slots__ = ("comp", "total")
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self.comp = 0.0
+
+    def add(self, values: Array) -> None:
+        x = float(np.sum(values))
+        t = self.total + x
+        if abs(self.total) >= abs(x):
+            self.comp += (self.total - t) + x
+        else:
+            self.comp += (x - t) + self.total
+        self.total = t
+
+    @property
+    def value(self) -> float:
+        return self.total + self.comp
+
+
+def _nanmax(a: float, b: float) -> float:
+    """max that propagates NaN, as ``np.max`` over the concatenation would."""
+    return float(np.maximum(a, b))
+
+
+def _nanmin(a: float, b: float) -> float:
+    return float(np.minimum(a, b))
+
+
+def _blocks(n: int, block: int) -> Iterator[tuple[int, int]]:
+    for s in range(0, n, block):
+        yield s, min(n, s + block)
+
+
+def _col(series: Mapping[str, Any], name: str) -> npt.NDArray[Any]:
+    """A series as an array without copying (a memmap stays a memmap; lists become arrays)."""
+    x = series[name]
+    return x if isinstance(x, np.ndarray) else np.asarray(x, dtype=float)
+
+
+def _f(x: npt.NDArray[Any], s: int, e: int) -> Array:
+    """Samples [s, e) as float64 (only this block is read from a memmap)."""
+    return np.asarray(x[s:e], dtype=np.float64)
+
+
+def _float_keys(x: Array) -> npt.NDArray[np.uint64]:
+    """Unsigned keys ordered as the floats are (the usual sign-flip trick; NaNs excluded by the caller)."""
+    u = x.view(np.uint64)
+    return np.where((u & _SIGN_BIT) != 0, ~u, u | _SIGN_BIT)
+
+
+def _key_float(key: int) -> float:
+    k = np.uint64(key)
+    u = k & ~_SIGN_BIT if (k & _SIGN_BIT) != 0 else ~k
+    return float(np.array([u], dtype=np.uint64).view(np.float64)[0])
+
+
+def _median_step(t: npt.NDArray[Any], block: int) -> float:
+    """``np.median(np.diff(t))`` exactly, in bounded memory.
+
+    In one block it *is* that call. Beyond, the order statistics it averages are found by radix
+    selection on order-preserving integer keys of the steps: four passes over the steps, each
+    counting one 16-bit digit of the keys that match the digits already fixed (65 536 counters),
+    which pins the k-th smallest step exactly whatever the timestamps -- no histogram of assumed
+    values, no sort, nothing the size of the run.
+    """
+    n = len(t)
+    if n <= block:
+        return float(np.median(np.diff(np.asarray(t, dtype=np.float64))))
+    m = n - 1  # number of steps
+    ranks = [m // 2] if m % 2 else [m // 2 - 1, m // 2]
+    prefixes = [0] * len(ranks)
+    remaining = list(ranks)
+    width = 1 << _KEY_DIGIT_BITS
+    for digit in range(_KEY_DIGITS):
+        shift = _KEY_DIGIT_BITS * (_KEY_DIGITS - 1 - digit)
+        counts = [np.zeros(width, np.int64) for _ in ranks]
+        for s, e in _blocks(m, block):
+            d = np.diff(_f(t, s, e + 1))
+            if np.isnan(d).any():
+                return math.nan  # np.median of anything with a NaN
+            keys = _float_keys(d)
+            digits = ((keys >> np.uint64(shift)) & np.uint64(width - 1)).astype(np.intp)
+            high = keys >> np.uint64(shift + _KEY_DIGIT_BITS) if shift + _KEY_DIGIT_BITS < 64 else None
+            for i in range(len(ranks)):
+                sel = digits if high is None else digits[high == np.uint64(prefixes[i])]
+                counts[i] += np.bincount(sel, minlength=width)
+        for i in range(len(ranks)):
+            cum = np.cumsum(counts[i])
+            dgt = int(np.searchsorted(cum, remaining[i], side="right"))
+            remaining[i] -= int(cum[dgt - 1]) if dgt > 0 else 0
+            prefixes[i] = (prefixes[i] << _KEY_DIGIT_BITS) | dgt
+    values = [_key_float(p) for p in prefixes]
+    return float(np.median(np.array(values)))
 
 
 def _opt(v: float | None) -> float | None:
     return None if v is None else float(v)
 
 
-def compute_metrics(series: Mapping[str, Array], spec: MetricSpec) -> dict[str, Any]:
+@dataclass
+class _Settle:
+    """Settling state for one band: where the error was last outside it, across blocks."""
+
+    band: float
+    outside: bool = False
+    """Some sample after t0 was outside the band."""
+    pending: bool = False
+    """The last outside sample seen so far is the last sample seen so far (its successor not yet)."""
+    t_settle: float = math.nan
+    """Time of the sample after the last outside one."""
+
+    def add(self, ta: Array, ea: Array) -> None:
+        if len(ta) == 0:
+            return
+        out = np.flatnonzero(np.abs(ea) > self.band)
+        if len(out):
+            self.outside = True
+            last = int(out[-1])
+            self.pending = last + 1 >= len(ta)
+            if not self.pending:
+                self.t_settle = float(ta[last + 1])
+        elif self.pending:
+            self.pending = False
+            self.t_settle = float(ta[0])
+
+    def result(self, any_after: bool, t0: float, t_steady: float) -> float | None:
+        if not any_after or self.band <= 0:
+            return None
+        if not self.outside:
+            return 0.0
+        if self.pending or self.t_settle > t_steady:
+            return None
+        return self.t_settle - t0
+
+
+def compute_metrics(
+    series: Mapping[str, Array], spec: MetricSpec, *, block_samples: int = BLOCK_SAMPLES
+) -> dict[str, Any]:
     """Metrics of one run from its measured signals (see the module docstring for definitions).
 
-    ``series`` needs ``t, r, theta, i1_cmd, i2_cmd, i1_meas, i2_meas, motor1_counts, motor2_counts``.
+    ``series`` needs ``t, r, theta, i1_cmd, i2_cmd, i1_meas, i2_meas, motor1_counts, motor2_counts``
+    (numpy arrays or ``np.memmap``s of any length). They are read ``block_samples`` at a time with
+    the state of every metric carried from block to block (see "Memory" in the module docstring),
+    so the memory used is bounded by the block size, not the run's length.
     """
-    t = np.asarray(series["t"], dtype=float)
-    r = np.asarray(series["r"], dtype=float)
-    theta = np.asarray(series["theta"], dtype=float)
-    if len(t) == 0:
+    if block_samples < 1:
+        raise ValueError("block_samples must be at least 1")
+    t_all = _col(series, "t")
+    n = len(t_all)
+    if n == 0:
         raise ValueError("no samples to compute metrics from")
-    e = theta - r
-    dt = _dt(t)
-    t0 = spec.step_time_s + float(t[0]) if spec.reference_type == "step" else float(t[0])
-    t_end = float(t[-1])
+    cols = {
+        name: _col(series, name)
+        for name in ("r", "theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "motor1_counts", "motor2_counts")
+    }
+    t_first, t_end = float(t_all[0]), float(t_all[-1])
+    t0 = spec.step_time_s + t_first if spec.reference_type == "step" else t_first
     t_steady = t0 + 0.5 * (t_end - t0)
-    after = t >= t0
-    steady = t >= t_steady
-    ea, dta, ta = e[after], dt[after], t[after]
+    last_dt = _median_step(t_all, block_samples) if n >= 2 else 0.0
 
     size = spec.size_rad
-    if spec.reference_type == "step" and size > 0:
-        direction = math.copysign(1.0, spec.reference_final_rad - spec.reference_initial_rad)
-        excursion = direction * (theta[after] - spec.reference_final_rad)
-        overshoot: float | None = max(0.0, float(excursion.max())) / size * 100.0 if len(excursion) else 0.0
-    else:
-        overshoot = None
+    is_step = spec.reference_type == "step" and size > 0
+    direction = math.copysign(1.0, spec.reference_final_rad - spec.reference_initial_rad)
+    q_l = 2.0 * math.pi / spec.load_cpr
+    q_m = 2.0 * math.pi / spec.motor_cpr / spec.ratio
+    contact_threshold = spec.half_gap_rad - (q_l + q_m)
+    limit = spec.current_limit_a - 0.5 * spec.current_lsb_a
+    rad_per_motor_count = 2.0 * math.pi / spec.motor_cpr
 
-    es = e[steady]
-    count_rad = 2.0 * math.pi / spec.load_cpr
-    amp, freq, detected = _limit_cycle(t[steady], es, count_rad)
+    settle = [_Settle(0.02 * size), _Settle(0.05 * size)]
+    n_after = 0
+    excursion_max = -math.inf
+    iae, ise, itae = _Sum(), _Sum(), _Sum()
+    n_steady = 0
+    steady_sq, steady_sum = _Sum(), _Sum()
+    steady_abs_max, steady_min, steady_max = -math.inf, math.inf, -math.inf
+    t_steady_first = t_steady_last = math.nan
+    gap_time, sat_time, copper, mech = _Sum(), _Sum(), _Sum(), _Sum()
+    run, from_start, losses = 0, False, 0
+    i_sq = [_Sum(), _Sum()]
+    i_peak = [-math.inf, -math.inf]
+    theta_prev = math.nan
+    acc = 0.0
 
-    free = _free_in_gap(series, spec)
-    i_meas = [np.asarray(series["i1_meas"], dtype=float), np.asarray(series["i2_meas"], dtype=float)]
-    i_cmd = [np.asarray(series["i1_cmd"], dtype=float), np.asarray(series["i2_cmd"], dtype=float)]
-    at_limit = np.zeros(len(t), dtype=bool)
-    for ic in i_cmd:
-        at_limit |= np.abs(ic) >= spec.current_limit_a - 0.5 * spec.current_lsb_a
+    for s, e in _blocks(n, block_samples):
+        t = _f(t_all, s, e)
+        theta = _f(cols["theta"], s, e)
+        err = theta - _f(cols["r"], s, e)
+        if e < n:
+            dt = np.diff(_f(t_all, s, e + 1))
+        else:
+            dt = np.append(np.diff(t), last_dt) if n >= 2 else np.zeros_like(t)
 
-    # Velocity as the controller estimates it: filtered finite difference of the encoder angle.
-    raw_w = np.diff(theta, prepend=theta[0]) / np.where(dt > 0, dt, 1.0)
-    omega = _lowpass(np.ascontiguousarray(raw_w, dtype=np.float64), spec.velocity_beta)
-    aw = np.abs(omega)
-    p_mech = spec.preload_nm * (1.0 + spec.grab_coeff * aw) * aw + spec.viscous_b * omega**2
+        after = t >= t0
+        ea, dta, ta = err[after], dt[after], t[after]
+        n_after += len(ta)
+        for st in settle:
+            st.add(ta, ea)
+        if is_step and len(ta):
+            excursion_max = _nanmax(
+                excursion_max, float((direction * (theta[after] - spec.reference_final_rad)).max())
+            )
+        aea = np.abs(ea)
+        iae.add(aea * dta)
+        ise.add(ea**2 * dta)
+        itae.add((ta - t0) * aea * dta)
+
+        steady = t >= t_steady
+        es = err[steady]
+        if len(es):
+            ts = t[steady]
+            if n_steady == 0:
+                t_steady_first = float(ts[0])
+            t_steady_last = float(ts[-1])
+            n_steady += len(es)
+            steady_sq.add(es**2)
+            steady_sum.add(es)
+            steady_abs_max = _nanmax(steady_abs_max, float(np.max(np.abs(es))))
+            steady_min = _nanmin(steady_min, float(es.min()))
+            steady_max = _nanmax(steady_max, float(es.max()))
+
+        in_contact = np.zeros(len(t), dtype=bool)
+        for j, engaged in enumerate(spec.engaged):
+            if engaged:
+                motor = _f(cols[f"motor{j + 1}_counts"], s, e) * rad_per_motor_count
+                in_contact |= np.abs(motor / spec.ratio - theta) >= contact_threshold
+        free = ~in_contact
+        gap_time.add(dt[free])
+        run, from_start, losses = _runs(free, run, from_start, losses, s == 0, 2)
+
+        i_meas = [_f(cols["i1_meas"], s, e), _f(cols["i2_meas"], s, e)]
+        for j, i in enumerate(i_meas):
+            i_sq[j].add(i**2)
+            i_peak[j] = _nanmax(i_peak[j], float(np.max(np.abs(i))))
+        at_limit = (np.abs(_f(cols["i1_cmd"], s, e)) >= limit) | (np.abs(_f(cols["i2_cmd"], s, e)) >= limit)
+        sat_time.add(dt[at_limit])
+        copper.add(spec.resistance_ohm * (i_meas[0] ** 2 + i_meas[1] ** 2) * dt)
+
+        # Velocity as the controller estimates it: filtered finite difference of the encoder angle.
+        raw_w = np.diff(theta, prepend=theta[0] if s == 0 else theta_prev) / np.where(dt > 0, dt, 1.0)
+        theta_prev = float(theta[-1])
+        omega, acc = _lowpass(np.ascontiguousarray(raw_w, dtype=np.float64), spec.velocity_beta, acc)
+        aw = np.abs(omega)
+        mech.add((spec.preload_nm * (1.0 + spec.grab_coeff * aw) * aw + spec.viscous_b * omega**2) * dt)
+
+    if run >= 2 and not from_start:
+        losses += 1  # a run still open at the end counts (the series is padded with "in contact")
+
+    overshoot: float | None = None
+    if is_step:
+        overshoot = max(0.0, excursion_max) / size * 100.0 if n_after else 0.0
+
+    amp, freq, detected = _limit_cycle(
+        t_all, cols, n, n_steady, t_steady, steady_min, steady_max, steady_sum.value,
+        t_steady_last - t_steady_first, 2.0 * math.pi / spec.load_cpr, block_samples,
+    )  # fmt: skip
 
     return {
-        "settling_time_2pct_s": _opt(_settling(t, e, 0.02 * size, t0, t_steady)),
-        "settling_time_5pct_s": _opt(_settling(t, e, 0.05 * size, t0, t_steady)),
+        "settling_time_2pct_s": _opt(settle[0].result(n_after > 0, t0, t_steady)),
+        "settling_time_5pct_s": _opt(settle[1].result(n_after > 0, t0, t_steady)),
         "overshoot_pct": _opt(overshoot),
-        "iae": float(np.sum(np.abs(ea) * dta)),
-        "ise": float(np.sum(ea**2 * dta)),
-        "itae": float(np.sum((ta - t0) * np.abs(ea) * dta)),
-        "rms_error_steady_rad": float(np.sqrt(np.mean(es**2))) if len(es) else None,
-        "max_abs_error_steady_rad": float(np.max(np.abs(es))) if len(es) else None,
+        "iae": iae.value,
+        "ise": ise.value,
+        "itae": itae.value,
+        "rms_error_steady_rad": float(np.sqrt(steady_sq.value / n_steady)) if n_steady else None,
+        "max_abs_error_steady_rad": steady_abs_max if n_steady else None,
         "limit_cycle_amplitude_rad": amp,
         "limit_cycle_frequency_hz": _opt(freq),
         "limit_cycle_detected": detected,
-        "gap_open_time_s": float(np.sum(dt[free])),
-        "contact_losses": _count_entries(free),
-        "rms_current_a": [float(np.sqrt(np.mean(i**2))) for i in i_meas],
-        "peak_current_a": [float(np.max(np.abs(i))) for i in i_meas],
-        "current_saturation_time_s": float(np.sum(dt[at_limit])),
-        "copper_loss_j": float(np.sum(spec.resistance_ohm * (i_meas[0] ** 2 + i_meas[1] ** 2) * dt)),
-        "mechanical_loss_j": float(np.sum(p_mech * dt)),
-        "duration_s": float(t_end - t[0] + dt[-1]),
-        "cycles": len(t),
+        "gap_open_time_s": gap_time.value,
+        "contact_losses": losses,
+        "rms_current_a": [float(np.sqrt(q.value / n)) for q in i_sq],
+        "peak_current_a": i_peak,
+        "current_saturation_time_s": sat_time.value,
+        "copper_loss_j": copper.value,
+        "mechanical_loss_j": mech.value,
+        "duration_s": float(t_end - t_first + last_dt),
+        "cycles": n,
     }
+
+
+def _limit_cycle(
+    t_all: npt.NDArray[Any],
+    cols: Mapping[str, npt.NDArray[Any]],
+    n: int,
+    n_steady: int,
+    t_steady: float,
+    e_min: float,
+    e_max: float,
+    e_sum: float,
+    span: float,
+    count_rad: float,
+    block: int,
+) -> tuple[float, float | None, bool]:
+    """Limit cycle of the steady window from its first pass (min, max, sum), then a crossing pass.
+
+    The hysteresis band ±amplitude/2 needs the whole window's extremes, hence the two passes.
+    """
+    if n_steady < 3:
+        return 0.0, None, False
+    amp = 0.5 * float(e_max - e_min)
+    if amp <= count_rad:
+        return amp, None, False
+    mean = e_sum / n_steady
+    h = 0.5 * amp
+    state, crossings = 0, 0
+    for s, e in _blocks(n, block):
+        t = _f(t_all, s, e)
+        err = _f(cols["theta"], s, e) - _f(cols["r"], s, e)
+        state, crossings = _crossings(np.ascontiguousarray(err[t >= t_steady]), mean, h, state, crossings)
+    if crossings < 2:
+        return amp, None, False
+    return amp, (crossings / 2.0) / span if span > 0 else None, True
