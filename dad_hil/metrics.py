@@ -36,7 +36,7 @@ sums, extremes and counts; the settling search (the last sample outside the band
 gap run; the velocity filter; the previous angle and the next block's first timestamp for the
 finite differences. The limit cycle needs the steady window's extremes before it can count
 crossings, so it reads the window twice. The last sample's duration is the median step, found
-exactly by radix selection (see :func:`_median_step`). Elementwise arithmetic is the unblocked
+exactly by radix selection (:mod:`dad_hil.orderstats`). Elementwise arithmetic is the unblocked
 one operation for operation; sums are numpy's pairwise sums within a block, added up across
 blocks with compensation, so the result does not depend on the block size beyond ~1e-15
 relative, and for a run of one block it is the unblocked computation exactly.
@@ -55,6 +55,7 @@ import numpy.typing as npt
 from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.reference import step_size
+from dad_hil.orderstats import select
 
 __all__ = ["BLOCK_SAMPLES", "MEASURED_SIGNALS", "METRIC_KEYS", "MetricSpec", "compute_metrics"]
 
@@ -157,11 +158,6 @@ class MetricSpec:
 
 BLOCK_SAMPLES: Final = 1 << 18
 """Samples processed at a time by :func:`compute_metrics` (its memory is this, not the run's length)."""
-
-_KEY_DIGIT_BITS: Final = 16
-_KEY_DIGITS: Final = 4
-"""Radix selection of the median step: 4 digits of 16 bits cover a 64-bit float key."""
-_SIGN_BIT: Final = np.uint64(1 << 63)
 
 
 @njit(cache=True)
@@ -270,55 +266,26 @@ def _f(x: npt.NDArray[Any], s: int, e: int) -> Array:
     return np.asarray(x[s:e], dtype=np.float64)
 
 
-def _float_keys(x: Array) -> npt.NDArray[np.uint64]:
-    """Unsigned keys ordered as the floats are (the usual sign-flip trick; NaNs excluded by the caller)."""
-    u = x.view(np.uint64)
-    return np.where((u & _SIGN_BIT) != 0, ~u, u | _SIGN_BIT)
-
-
-def _key_float(key: int) -> float:
-    k = np.uint64(key)
-    u = k & ~_SIGN_BIT if (k & _SIGN_BIT) != 0 else ~k
-    return float(np.array([u], dtype=np.uint64).view(np.float64)[0])
-
-
 def _median_step(t: npt.NDArray[Any], block: int) -> float:
     """``np.median(np.diff(t))`` exactly, in bounded memory.
 
-    In one block it *is* that call. Beyond, the order statistics it averages are found by radix
-    selection on order-preserving integer keys of the steps: four passes over the steps, each
-    counting one 16-bit digit of the keys that match the digits already fixed (65 536 counters),
-    which pins the k-th smallest step exactly whatever the timestamps -- no histogram of assumed
-    values, no sort, nothing the size of the run.
+    In one block it *is* that call. Beyond, the middle order statistics of the steps are found by
+    radix selection (:func:`dad_hil.orderstats.select`), recomputing the steps block by block on
+    each of its passes -- no sort, nothing the size of the run -- and averaged as np.median does.
     """
     n = len(t)
     if n <= block:
         return float(np.median(np.diff(np.asarray(t, dtype=np.float64))))
     m = n - 1  # number of steps
-    ranks = [m // 2] if m % 2 else [m // 2 - 1, m // 2]
-    prefixes = [0] * len(ranks)
-    remaining = list(ranks)
-    width = 1 << _KEY_DIGIT_BITS
-    for digit in range(_KEY_DIGITS):
-        shift = _KEY_DIGIT_BITS * (_KEY_DIGITS - 1 - digit)
-        counts = [np.zeros(width, np.int64) for _ in ranks]
+
+    def steps() -> Iterator[Array]:
         for s, e in _blocks(m, block):
-            d = np.diff(_f(t, s, e + 1))
-            if np.isnan(d).any():
-                return math.nan  # np.median of anything with a NaN
-            keys = _float_keys(d)
-            digits = ((keys >> np.uint64(shift)) & np.uint64(width - 1)).astype(np.intp)
-            high = keys >> np.uint64(shift + _KEY_DIGIT_BITS) if shift + _KEY_DIGIT_BITS < 64 else None
-            for i in range(len(ranks)):
-                sel = digits if high is None else digits[high == np.uint64(prefixes[i])]
-                counts[i] += np.bincount(sel, minlength=width)
-        for i in range(len(ranks)):
-            cum = np.cumsum(counts[i])
-            dgt = int(np.searchsorted(cum, remaining[i], side="right"))
-            remaining[i] -= int(cum[dgt - 1]) if dgt > 0 else 0
-            prefixes[i] = (prefixes[i] << _KEY_DIGIT_BITS) | dgt
-    values = [_key_float(p) for p in prefixes]
-    return float(np.median(np.array(values)))
+            yield np.diff(_f(t, s, e + 1))
+
+    if any(np.isnan(d).any() for d in steps()):
+        return math.nan  # np.median of anything with a NaN
+    ranks = [m // 2] if m % 2 else [m // 2 - 1, m // 2]
+    return float(np.median(np.array(select(steps, ranks))))
 
 
 def _opt(v: float | None) -> float | None:

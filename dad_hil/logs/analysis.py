@@ -21,11 +21,17 @@ non-zero. A log that does not match the CAN database (every frame of one of our 
 wrong length, or no SYNC at all) raises :class:`~dad_hil.errors.LogError`: there is nothing
 meaningful to report.
 
-Memory: frames are never all in memory -- one chunk at a time (:data:`ANALYSIS_CHUNK_FRAMES`,
-~40 bytes a frame plus the decode's temporaries). What grows with the log is per *cycle*: the
-rebuilt rows (~92 bytes a cycle), the float series the metrics need and ``compute_metrics``'s own
-temporaries -- about 300 bytes a cycle at the peak, i.e. ~60 bytes per frame of a 1 kHz control
-log (measured by ``benchmarks/bench_analyze.py``), plus the bus-load bins and a few counters.
+Memory: bounded, whatever the length of the log (a log larger than RAM works). Frames are never
+all in memory -- one chunk at a time (:data:`ANALYSIS_CHUNK_FRAMES`, ~40 bytes a frame plus the
+decode's temporaries). What is per *cycle* -- the rebuilt rows (~92 bytes a cycle) and the float
+series -- goes to ``np.memmap`` files of a private temporary directory
+(:class:`~dad_hil.logs.spill.SpillDir`, under ``$DAD_HIL_SPILL_DIR`` or the system's temporary
+directory), whose pages the kernel can write back and evict; the files are unlinked as soon as
+they are mapped and the directory is removed when the analysis ends, also on an error.
+``compute_metrics``, the cycle timing (exact percentiles by radix selection,
+:mod:`dad_hil.orderstats`) and the drive-state counts read them block by block. Figures of a log
+longer than :data:`PLOT_MAX_POINTS` cycles show every k-th cycle (plotting only: the metrics and
+the series files use every cycle). Measured by ``benchmarks/bench_analyze.py --rss``.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ import os
 import re
 import struct
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, TextIO
@@ -54,6 +60,7 @@ from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
 from dad_hil.logs.decode import (
     BOTH_DRIVES,
+    SERIES_BLOCK,
     CycleBuilder,
     CycleRows,
     DecodedChunk,
@@ -66,7 +73,9 @@ from dad_hil.logs.frames import (
     frames_from_messages,
     iter_chunks,
 )
+from dad_hil.logs.spill import SpillDir
 from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.orderstats import percentile
 from dad_hil.protocol import Command, DriveState, FaultCode, MessageKind, Protocol
 
 __all__ = [
@@ -90,6 +99,9 @@ _MAX_BUS_LOAD_BINS: Final = 1 << 20
 _MAX_PAYLOAD: Final = 64
 _TIME_TABLE_SHAPE: Final = (2, 2, 2, _MAX_PAYLOAD + 1)
 """Frame-time lookup: (extended, CAN FD, bit-rate switch, data bytes)."""
+PLOT_MAX_POINTS: Final = 1 << 20
+"""Samples per series drawn at most: a longer log's figures show every k-th cycle (the series
+files and the metrics keep them all)."""
 _MAX_EVENTS: Final = 200
 """Drive state transitions / commands listed per drive in a report (the rest are only counted)."""
 _TEXT_SAMPLE_BYTES: Final = 1 << 20
@@ -367,6 +379,37 @@ class _BusLoad:
         return out
 
 
+def _row_blocks(n: int) -> Iterator[tuple[int, int]]:
+    """[start, end) of the blocks of ``n`` rows worked on at a time."""
+    for s in range(0, n, SERIES_BLOCK):
+        yield s, min(n, s + SERIES_BLOCK)
+
+
+def _pct_blocks(blocks: Callable[[], Iterable[NDArray[np.float64]]]) -> dict[str, float | None]:
+    """:func:`_pct` of data given block by block: exact, in bounded memory (radix selection)."""
+    parts = []
+    for i, b in enumerate(blocks()):
+        if i:
+            break
+        parts.append(b)
+    else:
+        return _pct(parts[0] if parts else np.zeros(0))  # one block: the plain computation
+
+    def finite() -> Iterator[NDArray[np.float64]]:
+        for b in blocks():
+            yield b[np.isfinite(b)]
+
+    count, top = 0, -math.inf
+    for b in finite():
+        if len(b):
+            count += len(b)
+            top = max(top, float(b.max()))
+    if count == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = percentile(finite, count, (50, 99))
+    return {"p50": p50, "p99": p99, "max": top}
+
+
 def _pct(values: NDArray[np.float64]) -> dict[str, float | None]:
     """p50 / p99 / max (None when empty), as the real-time loop reports its timing."""
     v = values[np.isfinite(values)] if len(values) else values
@@ -460,8 +503,11 @@ class _Events:
         for j, d in enumerate(self.drives):
             states = {}
             if j < rows.state.shape[1] and len(rows):
-                values, counts = np.unique(rows.state[:, j], return_counts=True)
-                states = {_state_name(int(v)): int(c) for v, c in zip(values, counts, strict=True)}
+                # counts per int8 value, block by block (np.unique would sort the whole column)
+                counts = np.zeros(256, np.int64)
+                for s, e in _row_blocks(len(rows)):
+                    counts += np.bincount(rows.state[s:e, j].astype(np.int64) + 128, minlength=256)
+                states = {_state_name(int(v) - 128): int(counts[v]) for v in np.flatnonzero(counts)}
             out[d.name] = {
                 "node_id": d.node,
                 "feedback_states": states,
@@ -532,16 +578,18 @@ def reconstruct(
     *,
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
+    spill: SpillDir | None = None,
 ) -> Reconstruction:
     """Stream a log through decode and cycle reconstruction (the shared first half of analyze and replay).
 
     A damaged file stops the read; the damage is returned in ``error`` with what came before it.
     Raises :class:`LogError` when the log does not match the CAN database or has no SYNC.
+    With ``spill`` the rebuilt rows are memmaps in that directory (bounded memory).
     """
     p = os.fspath(path)
     proto = Protocol.from_config(cfg)
     decoder = VectorDecoder(proto)
-    builder = CycleBuilder(decoder, cfg.control.period_s)
+    builder = CycleBuilder(decoder, cfg.control.period_s, spill)
     bus = _BusLoad(cfg.bus.bitrate, cfg.bus.data_bitrate)
     events = _Events(decoder, cfg)
     estimate = estimate_frames(p) if progress is not None else 1
@@ -611,26 +659,25 @@ def analyze_log(
     Without ``full_series`` the result holds only the series the metrics need (less memory).
     """
     p = os.fspath(path)
-    rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress)
-    rows, builder, decoder = rec.rows, rec.builder, rec.decoder
-    alloc = allocation or cfg.control.allocation
-    if len(rows) == 0:
-        why = f" before the damage ({rec.error})" if rec.error is not None else ""
-        raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT){why}")
-    proto = decoder.proto
-    series = builder.series(
-        rows,
-        2.0 * math.pi / float(cfg.rig.sensors.load_encoder_cpr),
-        make_reference_params(cfg.control.reference),
-        full=full_series,
-    )
-    if full_series:
-        # Commanded torques at the load, back from the setpoints (clamped and quantised, unlike
-        # the law's internal τ): i = τ/(N·K_t·η), so τ = i·N·K_t·η.
-        torque_per_a = cfg.rig.gear.ratio * cfg.rig.motor.torque_constant_nm_per_a * cfg.rig.gear.efficiency
-        series["tau1_cmd"] = series["i1_cmd"] * torque_per_a
-        series["tau2_cmd"] = series["i2_cmd"] * torque_per_a
-        series["tau_d"] = series["tau1_cmd"] + series["tau2_cmd"]
+    # Every per-cycle array lives in this directory's memmaps (unlinked once mapped, so they
+    # outlive it): bounded memory however long the log, and nothing left behind on an error.
+    with SpillDir() as spill:
+        rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress, spill=spill)
+        rows, builder, decoder = rec.rows, rec.builder, rec.decoder
+        alloc = allocation or cfg.control.allocation
+        if len(rows) == 0:
+            why = f" before the damage ({rec.error})" if rec.error is not None else ""
+            raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT){why}")
+        proto = decoder.proto
+        series = builder.series(
+            rows,
+            2.0 * math.pi / float(cfg.rig.sensors.load_encoder_cpr),
+            make_reference_params(cfg.control.reference),
+            full=full_series,
+            spill=spill,
+        )
+        if full_series:
+            _add_torques(series, cfg, spill)
     report: dict[str, Any] = dict(
         compute_metrics(series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a))
     )
@@ -639,6 +686,22 @@ def analyze_log(
     report["error"] = str(rec.error) if rec.error is not None else None
     bus = rec.bus.series()
     return LogAnalysis(p, report, series, rows, bus, rec.error)
+
+
+def _add_torques(series: dict[str, NDArray[np.float64]], cfg: Config, spill: SpillDir) -> None:
+    """Commanded torques at the load, back from the setpoints (clamped and quantised, unlike the
+    law's internal τ): i = τ/(N·K_t·η), so τ = i·N·K_t·η -- block by block into memmaps."""
+    torque_per_a = cfg.rig.gear.ratio * cfg.rig.motor.torque_constant_nm_per_a * cfg.rig.gear.efficiency
+    n = len(series["t"])
+    for name in ("tau1_cmd", "tau2_cmd", "tau_d"):
+        series[name] = spill.array(name, (n,))
+    for s in range(0, n, SERIES_BLOCK):
+        e = min(n, s + SERIES_BLOCK)
+        tau1 = series["i1_cmd"][s:e] * torque_per_a
+        tau2 = series["i2_cmd"][s:e] * torque_per_a
+        series["tau1_cmd"][s:e] = tau1
+        series["tau2_cmd"][s:e] = tau2
+        series["tau_d"][s:e] = tau1 + tau2
 
 
 def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]:
@@ -658,22 +721,40 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
     if counters["duplicate_syncs"]:
         warnings.append(f"{counters['duplicate_syncs']} SYNC frames repeat the previous counter (ignored)")
 
-    # Cycle timing from the SYNC timestamps.
+    # Cycle timing from the SYNC timestamps, block by block (the rows may be longer than RAM).
     ts, k = rows.sync_time, rows.k
-    dt = np.diff(ts)
-    dk = np.diff(k)
-    single = dk == 1
-    sched = ts - ts[0] - (k - k[0]) * period
+    n = len(rows)
+
+    def steps() -> Iterator[tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]]:
+        for s, e in _row_blocks(n - 1):
+            dt, dk = np.diff(ts[s : e + 1]), np.diff(k[s : e + 1])
+            yield dt, dk, dk == 1
+
+    def periods() -> Iterator[NDArray[np.float64]]:
+        return (dt[single] for dt, _, single in steps())
+
+    def jitter() -> Iterator[NDArray[np.float64]]:
+        return (np.abs(dt[single] - period) for dt, _, single in steps())
+
+    def schedule() -> Iterator[NDArray[np.float64]]:
+        for s, e in _row_blocks(n):
+            yield ts[s:e] - ts[0] - (k[s:e] - k[0]) * period
+
+    def latency() -> Iterator[NDArray[np.float64]]:
+        return (np.asarray(rows.feedback_latency[s:e]) for s, e in _row_blocks(n))
+
+    gaps = sum(int(np.count_nonzero(dk > 1)) for _, dk, _ in steps())
+    period_mins = [float(p.min()) for p in periods() if len(p)]
     span_cycles = int(k[-1] - k[0]) if len(k) else 0
     wall = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
     rtf = span_cycles * period / wall if wall > 0 else None
     timing = {
         "nominal_period_s": period,
-        "period_s": {**_pct(dt[single]), "min": float(dt[single].min()) if single.any() else None},
-        "jitter_s": _pct(np.abs(dt[single] - period)),
-        "schedule_offset_s": _pct(sched),
-        "gaps": int(np.count_nonzero(dk > 1)),
-        "feedback_latency_s": _pct(rows.feedback_latency),
+        "period_s": {**_pct_blocks(periods), "min": min(period_mins) if period_mins else None},
+        "jitter_s": _pct_blocks(jitter),
+        "schedule_offset_s": _pct_blocks(schedule),
+        "gaps": gaps,
+        "feedback_latency_s": _pct_blocks(latency),
         "real_time_factor": rtf,
     }
     if rtf is not None and rtf > 2.0:
@@ -687,7 +768,9 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
         "last_k": int(k[-1]),
         "skipped_cycles": counters["skipped_cycles"],
         "duplicate_syncs": counters["duplicate_syncs"],
-        "law_steps": int(np.count_nonzero(rows.fb_mask == BOTH_DRIVES)),
+        "law_steps": sum(
+            int(np.count_nonzero(rows.fb_mask[s:e] == BOTH_DRIVES)) for s, e in _row_blocks(len(rows))
+        ),
         "missed_feedback": dict(zip(names, counters["missed_feedback"], strict=False)),
         "stale_feedback": counters["stale_feedback"],
         "duplicate_feedback": counters["duplicate_feedback"],
@@ -738,8 +821,10 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     ax1.set_title(title)
     s = analysis.series
     if len(s["t"]) > 1:
-        interval = np.diff(analysis.rows.sync_time) * 1e3
-        ax2.plot(s["t"][1:], interval, "C2", lw=0.6)
+        step = _plot_step(len(s["t"]))  # every step-th interval only (plotting; never the metrics)
+        sync = analysis.rows.sync_time
+        interval = (np.asarray(sync[1::step]) - np.asarray(sync[:-1:step])) * 1e3
+        ax2.plot(np.asarray(s["t"][1::step]), interval, "C2", lw=0.6)
     ax2.axhline(analysis.report["timing"]["nominal_period_s"] * 1e3, color="k", ls="--", lw=0.8)
     ax2.set_ylabel("SYNC interval [ms]")
     ax2.set_xlabel("time [s]")
@@ -748,6 +833,17 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _plot_step(n: int) -> int:
+    """Stride that keeps at most :data:`PLOT_MAX_POINTS` of ``n`` samples in a figure."""
+    return max(1, -(-n // PLOT_MAX_POINTS))
+
+
+def _for_plot(series: dict[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
+    """The series decimated for the figures of a huge log (every k-th sample); metrics never are."""
+    step = _plot_step(len(series["t"]))
+    return series if step == 1 else {k: np.asarray(v[::step]) for k, v in series.items()}
 
 
 @dataclass(frozen=True)
@@ -789,7 +885,7 @@ def analyze_one(
         written.append(str(write_metrics(a.report, outputs.out_dir / f"{prefix}.metrics.json")))
     if outputs.plot_dir is not None:
         title = f"dad-hil analyze: {Path(path).name} ({a.report['allocation']})"
-        written += [str(x) for x in write_figures(a.series, outputs.plot_dir / prefix, title)]
+        written += [str(x) for x in write_figures(_for_plot(a.series), outputs.plot_dir / prefix, title)]
         written.append(str(plot_bus(a, outputs.plot_dir / f"{prefix}.bus.png", title)))
     if written:
         a.report["written"] = written

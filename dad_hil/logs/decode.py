@@ -58,6 +58,7 @@ from dad_hil._jit import njit
 from dad_hil.control.reference import reference
 from dad_hil.errors import LogError
 from dad_hil.logs.frames import FrameChunk
+from dad_hil.logs.spill import ColumnFile, SpillDir
 from dad_hil.protocol import SYNC_NODE, Command, MessageKind, Protocol
 
 __all__ = [
@@ -737,6 +738,16 @@ def _references(q: NDArray[np.float64], law_k: NDArray[np.int64], period: float)
     return r
 
 
+SERIES_BLOCK: Final = 1 << 18
+"""Cycles turned into series at a time when the series go to disk."""
+_METRIC_SERIES: Final = (
+    "t", "r", "theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "motor1_counts", "motor2_counts",
+)  # fmt: skip
+_FULL_SERIES: Final = (
+    "error", "load_counts", "feedback_ok", "state1", "state2", "sync_time_s", "feedback_latency_s",
+)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class CycleRows:
     """The rebuilt control cycles, one row per recorded cycle (compact columns: ~92 bytes a cycle)."""
@@ -806,9 +817,14 @@ def _columns(out_i: NDArray[np.int64], out_f: NDArray[np.float64]) -> dict[str, 
 
 
 class CycleBuilder:
-    """Feeds decoded chunks through the reconstruction kernel; :meth:`finish` gives all cycles."""
+    """Feeds decoded chunks through the reconstruction kernel; :meth:`finish` gives all cycles.
 
-    def __init__(self, decoder: VectorDecoder, period_s: float) -> None:
+    With a ``spill`` directory the rows go to its files as they are rebuilt and :meth:`finish`
+    returns them as read-only memmaps: the memory used no longer grows with the log (~92 bytes
+    a cycle otherwise).
+    """
+
+    def __init__(self, decoder: VectorDecoder, period_s: float, spill: SpillDir | None = None) -> None:
         proto = decoder.proto
         if len(proto.node_ids) != 2:
             raise LogError(f"log reconstruction needs exactly 2 drives, the config has {len(proto.node_ids)}")
@@ -849,6 +865,17 @@ class CycleBuilder:
         self._fst = np.full(N_FSTATE, np.nan)
         self._parts: list[dict[str, NDArray[Any]]] = []
         self._rows: CycleRows | None = None
+        self._spill = spill
+        self._files: dict[str, ColumnFile] = {}
+
+    def _keep(self, cols: dict[str, NDArray[Any]]) -> None:
+        if self._spill is None:
+            self._parts.append(cols)
+            return
+        for name, block in cols.items():
+            if name not in self._files:
+                self._files[name] = self._spill.column(name, block.dtype, block.shape[1:])
+            self._files[name].append(block)
 
     def feed(self, dc: DecodedChunk) -> None:
         """Run one decoded chunk through the kernel."""
@@ -874,7 +901,7 @@ class CycleBuilder:
             self._ist, self._fst, out_i, out_f,
         )  # fmt: skip
         if m:
-            self._parts.append(_columns(out_i[:m], out_f[:m]))
+            self._keep(_columns(out_i[:m], out_f[:m]))
 
     def finish(self) -> CycleRows:
         """Close the last cycle and return every recorded cycle (call once, at the end of the log)."""
@@ -882,9 +909,13 @@ class CycleBuilder:
         out_f = np.empty((1, N_COLS_F), np.float64)
         m = _finish_kernel(self._ist, self._fst, out_i, out_f, self.load_bits, self.motor_bits)
         if m:
-            self._parts.append(_columns(out_i[:m], out_f[:m]))
+            self._keep(_columns(out_i[:m], out_f[:m]))
         if self._rows is None:
-            self._rows = CycleRows.concat(self._parts)
+            if self._files:
+                self._rows = CycleRows(**{name: f.array() for name, f in self._files.items()})
+                self._files.clear()
+            else:
+                self._rows = CycleRows.concat(self._parts)
         return self._rows
 
     @property
@@ -909,34 +940,59 @@ class CycleBuilder:
         }
 
     def series(
-        self, rows: CycleRows, rad_per_count: float, q: NDArray[np.float64], *, full: bool = True
+        self,
+        rows: CycleRows,
+        rad_per_count: float,
+        q: NDArray[np.float64],
+        *,
+        full: bool = True,
+        spill: SpillDir | None = None,
+        block: int = SERIES_BLOCK,
     ) -> dict[str, NDArray[np.float64]]:
         """Named float series, value for value what the real-time loop records.
 
         ``rad_per_count`` is radians per load count (2π / counts per rev, computed as the law
         does); ``q`` the packed reference parameters of the config. Without ``full`` only the
         series the metrics need (t, r, theta, currents, motor counts), to save memory on long logs.
+        With ``spill`` every series is a memmap in that directory, filled ``block`` rows at a
+        time (the same elementwise arithmetic, so the same values).
         """
+        n = len(rows)
+        names = list(_METRIC_SERIES) + (list(_FULL_SERIES) if full else [])
+        if spill is None:
+            return self._series_block(rows, 0, n, rad_per_count, q, full)
+        out = {name: spill.array(name, (n,)) for name in names}
+        for s in range(0, n, block):
+            e = min(n, s + block)
+            for name, values in self._series_block(rows, s, e, rad_per_count, q, full).items():
+                out[name][s:e] = values
+        return out
+
+    def _series_block(
+        self, rows: CycleRows, s: int, e: int, rad_per_count: float, q: NDArray[np.float64], full: bool
+    ) -> dict[str, NDArray[np.float64]]:
+        """The series of rows [s, e)."""
         sp, fb = self.setpoint_signal, self.measured_signal
-        ran = rows.law_k >= 0
-        theta = np.where(ran, rows.theta_counts.astype(np.float64) * rad_per_count, 0.0)
+        law_k = np.asarray(rows.law_k[s:e])
+        ran = law_k >= 0
+        theta = np.where(ran, rows.theta_counts[s:e].astype(np.float64) * rad_per_count, 0.0)
         out = {
-            "t": rows.k.astype(np.float64) * self.period,
-            "r": _references(q, rows.law_k, self.period),
+            "t": rows.k[s:e].astype(np.float64) * self.period,
+            "r": _references(q, law_k, self.period),
             "theta": theta,
-            "i1_cmd": sp.physical(rows.setpoint_raw[:, 0]),
-            "i2_cmd": sp.physical(rows.setpoint_raw[:, 1]),
-            "i1_meas": fb.physical(rows.measured_raw[:, 0]),
-            "i2_meas": fb.physical(rows.measured_raw[:, 1]),
-            "motor1_counts": rows.motor[:, 0].astype(np.float64),
-            "motor2_counts": rows.motor[:, 1].astype(np.float64),
+            "i1_cmd": sp.physical(rows.setpoint_raw[s:e, 0]),
+            "i2_cmd": sp.physical(rows.setpoint_raw[s:e, 1]),
+            "i1_meas": fb.physical(rows.measured_raw[s:e, 0]),
+            "i2_meas": fb.physical(rows.measured_raw[s:e, 1]),
+            "motor1_counts": rows.motor[s:e, 0].astype(np.float64),
+            "motor2_counts": rows.motor[s:e, 1].astype(np.float64),
         }
         if full:
             out["error"] = out["theta"] - out["r"]
-            out["load_counts"] = rows.load0.astype(np.float64)
-            out["feedback_ok"] = (rows.fb_mask == BOTH_DRIVES).astype(np.float64)
-            out["state1"] = rows.state[:, 0].astype(np.float64)
-            out["state2"] = rows.state[:, 1].astype(np.float64)
-            out["sync_time_s"] = rows.sync_time
-            out["feedback_latency_s"] = rows.feedback_latency
+            out["load_counts"] = rows.load0[s:e].astype(np.float64)
+            out["feedback_ok"] = (rows.fb_mask[s:e] == BOTH_DRIVES).astype(np.float64)
+            out["state1"] = rows.state[s:e, 0].astype(np.float64)
+            out["state2"] = rows.state[s:e, 1].astype(np.float64)
+            out["sync_time_s"] = np.asarray(rows.sync_time[s:e])
+            out["feedback_latency_s"] = np.asarray(rows.feedback_latency[s:e])
         return out

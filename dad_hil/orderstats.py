@@ -1,0 +1,92 @@
+"""Exact order statistics (median, percentiles) of data too long to hold in memory.
+
+The metrics' median step and a log's timing percentiles are order statistics of arrays as long
+as the run (86 M values for a 24 h log at 1 kHz). A sort needs them all in memory; a histogram
+is only exact for values it assumes. Here the k-th smallest value is found by **radix
+selection** on order-preserving 64-bit integer keys of the floats: four passes over the data,
+each counting one 16-bit digit of the keys that match the digits already fixed (65 536
+counters). That pins the k-th value exactly, whatever the values, in bounded memory; the data
+are given as a function returning a fresh iterator of blocks, so they can be recomputed block by
+block (from a memmap) on each pass. :func:`percentile` then combines the two neighbouring order
+statistics with numpy's own ``linear`` formula, so the result is ``np.percentile``'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Sequence
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["percentile", "select"]
+
+Array = npt.NDArray[np.float64]
+Blocks = Callable[[], Iterable[Array]]
+"""A function returning the data, block by block, in the same order each time it is called."""
+
+_DIGIT_BITS: Final = 16
+_DIGITS: Final = 4
+_WIDTH: Final = 1 << _DIGIT_BITS
+_SIGN_BIT: Final = np.uint64(1 << 63)
+
+
+def _keys(x: Array) -> npt.NDArray[np.uint64]:
+    """Unsigned keys ordered as the (non-NaN) floats are: flip all bits of negatives, the sign of others."""
+    u = np.ascontiguousarray(x, dtype=np.float64).view(np.uint64)
+    return np.where((u & _SIGN_BIT) != 0, ~u, u | _SIGN_BIT)
+
+
+def _value(key: int) -> float:
+    k = np.uint64(key)
+    u = k & ~_SIGN_BIT if (k & _SIGN_BIT) != 0 else ~k
+    return float(np.array([u], dtype=np.uint64).view(np.float64)[0])
+
+
+def select(blocks: Blocks, ranks: Sequence[int]) -> list[float]:
+    """The values of 0-based ``ranks`` in the sorted data (NaN-free; every rank < the count)."""
+    prefixes = [0] * len(ranks)
+    remaining = list(ranks)
+    for digit in range(_DIGITS):
+        shift = _DIGIT_BITS * (_DIGITS - 1 - digit)
+        counts = [np.zeros(_WIDTH, np.int64) for _ in ranks]
+        for block in blocks():
+            keys = _keys(block)
+            digits = ((keys >> np.uint64(shift)) & np.uint64(_WIDTH - 1)).astype(np.intp)
+            if digit == 0:
+                got = np.bincount(digits, minlength=_WIDTH)
+                for c in counts:
+                    c += got
+                continue
+            high = keys >> np.uint64(shift + _DIGIT_BITS)
+            for i, prefix in enumerate(prefixes):
+                counts[i] += np.bincount(digits[high == np.uint64(prefix)], minlength=_WIDTH)
+        for i in range(len(ranks)):
+            cum = np.cumsum(counts[i])
+            d = int(np.searchsorted(cum, remaining[i], side="right"))
+            remaining[i] -= int(cum[d - 1]) if d > 0 else 0
+            prefixes[i] = (prefixes[i] << _DIGIT_BITS) | d
+    return [_value(p) for p in prefixes]
+
+
+def percentile(blocks: Blocks, n: int, qs: Sequence[float]) -> list[float]:
+    """``np.percentile(data, q)`` (method ``linear``) for each q of ``qs`` over ``n`` NaN-free values."""
+    if n <= 0:
+        raise ValueError("percentile of no values")
+    plan = []
+    for q in qs:
+        virtual = (n - 1) * (np.float64(q) / 100.0)
+        lo = int(np.floor(virtual))
+        if virtual >= n - 1:
+            lo = hi = n - 1
+        else:
+            hi = lo + 1
+        plan.append((lo, hi, float(virtual - lo)))
+    ranks = sorted({r for lo, hi, _ in plan for r in (lo, hi)})
+    value = dict(zip(ranks, select(blocks, ranks), strict=True))
+    out = []
+    for lo, hi, gamma in plan:
+        a, b = np.float64(value[lo]), np.float64(value[hi])
+        diff = b - a  # numpy's _lerp: from the nearer end
+        out.append(float(b - diff * (1.0 - gamma) if gamma >= 0.5 else a + diff * gamma))
+    return out
