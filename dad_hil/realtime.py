@@ -16,8 +16,10 @@ Safety: anything that can hurt the rig ends in :meth:`Controller.shutdown` -- ze
 then DISABLE to every drive -- at the end, on Ctrl-C/SIGTERM and on any error. Missing or stale
 feedback for ``realtime.stale_feedback_cycles`` cycles, a drive reporting FAULT or leaving
 ENABLED, or a bus that keeps refusing frames stops the run (:class:`SafetyStop`) with a line
-naming the drive and the reason. Error frames are counted and never decoded as data; foreign
-and malformed frames are counted and ignored.
+naming the drive and the reason; an interface that goes down (ENETDOWN from a send or a
+receive, see :data:`LINK_GONE_ERRNOS`) stops it at once with a line naming the bus. Error
+frames are counted and never decoded as data; foreign and malformed frames are counted and
+ignored.
 
 The law never sees the plant: only the frames on the bus.
 """
@@ -25,6 +27,7 @@ The law never sees the plant: only the frames on the bus.
 from __future__ import annotations
 
 import contextlib
+import errno
 import gc
 import math
 import os
@@ -98,6 +101,13 @@ SERVICE_IDLE_S = 50e-6
 
 SEND_RETRIES = 3
 """Attempts per frame within one cycle before a send counts as failed (ENOBUFS is transient)."""
+
+LINK_GONE_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
+"""Send errors of an interface that is down or gone (``ip link set vcan0 down``, an adapter
+unplugged): not transient, so the run stops at once. Retrying would only count failures while
+each lockstep cycle waits for feedback that cannot come, and the loop would end many cycles later
+blaming the drives for missing feedback. SocketCAN reports the downing of a link once, to the next
+``send`` or ``recv`` of each socket, whichever comes first: both must stop the run."""
 
 
 def percentiles(values: npt.NDArray[np.float64]) -> dict[str, float | None]:
@@ -211,9 +221,12 @@ class Controller:
             t0 = self.clock()
             try:
                 self.bus.send(msg, timeout=0.0005 if deadline is not None else 0.05)
-            except can.CanOperationError:
+            except can.CanOperationError as exc:
                 self._send_time += self.clock() - t0
                 self.stats.tx_retries += 1
+                if exc.error_code in LINK_GONE_ERRNOS:
+                    self.stats.tx_failures += 1
+                    raise DadHilError(f"{self.bus_name}: {exc}") from exc
                 if attempt + 1 == SEND_RETRIES or (deadline is not None and self.clock() >= deadline):
                     self.stats.tx_failures += 1
                     return False
@@ -326,11 +339,13 @@ class Controller:
         """Zero both setpoints, then disable every drive; never raises."""
         was = self._enabled
         self._enabled = False
-        with contextlib.suppress(Exception):
-            for n in self.nodes:
-                self._send(self.proto.setpoint(n, 0.0, 0))
-            for n in self.nodes:
-                self._send(self.proto.command(n, Command.DISABLE))
+        # Frame by frame: one refused frame (e.g. an ENETDOWN still pending from a link that has
+        # come back up) must not keep the others from going out.
+        for msg in [self.proto.setpoint(n, 0.0, 0) for n in self.nodes] + [
+            self.proto.command(n, Command.DISABLE) for n in self.nodes
+        ]:
+            with contextlib.suppress(Exception):
+                self._send(msg)
         if was:
             # Drain briefly so the recording contains the drives' answers.
             end = self.clock() + 0.05
