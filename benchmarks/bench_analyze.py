@@ -17,12 +17,18 @@ Measured, each in a fresh child process (its own peak RSS, VmHWM):
 * **end to end, python-can + cantools**: ``can.LogReader`` + ``Database.decode_message`` per frame +
   the same cycle rules in Python + ``compute_metrics``, on the 1 M-frame prefix file (its per-frame
   cost is flat, so a prefix gives its rate; it is said so in the table);
-* optionally (``--parallel``) both full files at once with ``--jobs 2``.
+* optionally (``--parallel``) both full files at once with ``--jobs 2``;
+* ``--rss N1,N2,...``: only ``analyze_one`` on ``.blf`` logs of each size, to show that the memory
+  does not grow with the log: peak RSS (VmHWM, which also counts the page-cache pages of the
+  memmapped series while they are mapped -- evictable, the kernel drops them under pressure) and
+  the peak of the process's own anonymous memory (RssAnon, sampled every 5 ms), i.e. what the
+  analysis really holds. ``--code DIR`` runs the measured child on another checkout (before/after).
 
 Usage::
 
     python benchmarks/bench_analyze.py                     # 10 M frames, .log and .blf
     python benchmarks/bench_analyze.py --frames 2000000    # quicker
+    python benchmarks/bench_analyze.py --rss 10000000,50000000   # memory against log length
 
 CPU seconds are given next to wall seconds: on a shared machine the CPU time is the per-core cost.
 A measurement, not a test: nothing here asserts a time.
@@ -314,7 +320,9 @@ def child(mode: str, path: str, extra: str) -> None:
     for sample in (Path(extra).with_suffix(".log"), Path(extra).with_suffix(".blf")):
         analyze_one(str(sample), cfg)  # load the numba kernels from their cache (or compile them)
     chunks = list(iter_chunks(path)) if mode in ("decode", "decode+cycles") else []
+    anon = _AnonSampler()
     before = fmt.reset_peak_rss()
+    anon.start()
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall, cpu = time.perf_counter(), time.process_time()
     frames = 0
@@ -343,6 +351,7 @@ def child(mode: str, path: str, extra: str) -> None:
         frames = sum(r["log"]["frames"] for r in result)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
     peak = fmt.peak_rss()
+    anon_before, anon_peak = anon.stop()
     if mode == "parallel":  # the work ran in worker processes: their CPU time, the largest one's peak
         done = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu += (done.ru_utime + done.ru_stime) - (kids.ru_utime + kids.ru_stime)
@@ -353,13 +362,57 @@ def child(mode: str, path: str, extra: str) -> None:
 
         metrics = {k: result[k] for k in METRIC_KEYS}
     print(json.dumps({"frames": frames, "wall": wall, "cpu": cpu, "before": before, "peak": peak,
-                      "metrics": metrics}))  # fmt: skip
+                      "anon_before": anon_before, "anon_peak": anon_peak, "metrics": metrics}))  # fmt: skip
+
+
+class _AnonSampler:
+    """Peak of this process's anonymous resident memory (RssAnon), sampled from a thread.
+
+    VmHWM counts file-backed pages too (a memmap's page cache while it is mapped); RssAnon is what
+    the process itself holds, but Linux keeps no high-water mark of it, hence the sampling.
+    """
+
+    def __init__(self, every_s: float = 0.005) -> None:
+        import threading
+
+        self.every_s = every_s
+        self.first = self.peak = _rss_anon()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.peak = max(self.peak, _rss_anon())
+
+    def start(self) -> None:
+        self.first = self.peak = _rss_anon()
+        self._thread.start()
+
+    def stop(self) -> tuple[int, int]:
+        self._stop.set()
+        self._thread.join()
+        return self.first, max(self.peak, _rss_anon())
+
+
+def _rss_anon() -> int:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("RssAnon:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+CODE = REPO
+"""The checkout whose dad_hil the measured child imports (``--code``)."""
 
 
 def measure(mode: str, path: Path | str, extra: Path) -> dict[str, Any]:
     args = [sys.executable, __file__, "--child", mode, str(path), str(extra)]
     env = dict(
-        os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+        os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(CODE), os.environ.get("PYTHONPATH")]))
     )
     done = subprocess.run(args, capture_output=True, text=True, env=env)
     if done.returncode:
@@ -388,10 +441,20 @@ def main() -> None:
     ap.add_argument("--parallel", action="store_true", help="also analyse both files at once with --jobs 2")
     ap.add_argument("--keep", metavar="DIR", help="write the files here and keep them")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--rss", metavar="N1,N2", help="only peak memory of analyze_one on .blf logs of these sizes"
+    )
+    ap.add_argument("--code", metavar="DIR", help="checkout the measured child imports dad_hil from")
     ap.add_argument("--child", nargs=3, metavar=("MODE", "PATH", "EXTRA"), help=argparse.SUPPRESS)
+    global CODE
     args = ap.parse_args()
     if args.child:
         child(*args.child)
+        return
+    if args.code:
+        CODE = Path(args.code).resolve()
+    if args.rss:
+        rss_table([int(x) for x in args.rss.split(",")], args.seed, args.keep)
         return
 
     from dad_hil.config import load_config
@@ -458,6 +521,42 @@ def main() -> None:
         )
     finally:
         if not args.keep:
+            shutil.rmtree(workdir, ignore_errors=True)
+
+
+def rss_table(sizes: list[int], seed: int, keep: str | None) -> None:
+    """Peak memory of ``analyze_one`` against the log's length (each in a fresh process)."""
+    from dad_hil.config import load_config
+    from dad_hil.logs.decode import VectorDecoder
+    from dad_hil.protocol import Protocol
+
+    cfg = load_config()
+    decoder = VectorDecoder(Protocol.from_config(cfg))
+    period = cfg.control.period_s
+    workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="dad-hil-bench-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    mib = 2**20
+    try:
+        verify_sample(decoder, period, workdir, seed)
+        warm = workdir / "sample.log"
+        print(f"code: {CODE}")
+        print(
+            f"{'frames':>12}{'cycles':>12}{'wall s':>8}{'VmHWM MiB':>11}{'added':>7}{'RssAnon peak':>14}{'added':>7}"
+        )
+        for n in sizes:
+            log, blf = workdir / f"rss{n}.log", workdir / f"rss{n}.blf"
+            if not blf.exists():
+                generate(decoder, period, n, log, blf, seed)
+                log.unlink()  # only the .blf is measured
+            r = measure("ours", blf, warm)
+            cycles = r["metrics"]["cycles"] if r["metrics"] else 0
+            print(f"{r['frames']:>12,}{cycles:>12,}{r['wall']:>8.1f}{r['peak'] / mib:>11.0f}"
+                  f"{(r['peak'] - r['before']) / mib:>7.0f}{r['anon_peak'] / mib:>14.0f}"
+                  f"{(r['anon_peak'] - r['anon_before']) / mib:>7.0f}")  # fmt: skip
+            if not keep:
+                blf.unlink()
+    finally:
+        if not keep:
             shutil.rmtree(workdir, ignore_errors=True)
 
 

@@ -19,6 +19,8 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
+from dad_hil._jit import njit
+
 __all__ = ["percentile", "select"]
 
 Array = npt.NDArray[np.float64]
@@ -31,42 +33,58 @@ _WIDTH: Final = 1 << _DIGIT_BITS
 _SIGN_BIT: Final = np.uint64(1 << 63)
 
 
-def _keys(x: Array) -> npt.NDArray[np.uint64]:
-    """Unsigned keys ordered as the (non-NaN) floats are: flip all bits of negatives, the sign of others."""
-    u = np.ascontiguousarray(x, dtype=np.float64).view(np.uint64)
-    return np.where((u & _SIGN_BIT) != 0, ~u, u | _SIGN_BIT)
-
-
 def _value(key: int) -> float:
     k = np.uint64(key)
     u = k & ~_SIGN_BIT if (k & _SIGN_BIT) != 0 else ~k
     return float(np.array([u], dtype=np.uint64).view(np.float64)[0])
 
 
+@njit(cache=True)
+def _count_digits(
+    bits: npt.NDArray[np.uint64],
+    shift: int,
+    first: bool,
+    prefixes: npt.NDArray[np.uint64],
+    counts: npt.NDArray[np.int64],
+) -> None:
+    """Add to ``counts[i]`` the digit at ``shift`` of each key whose higher digits are ``prefixes[i]``.
+
+    ``bits`` are the floats' bit patterns; the order-preserving key is made on the fly (one fused
+    loop instead of numpy temporaries). ``first``: the top digit, no prefix to match.
+    """
+    sign = np.uint64(1) << np.uint64(63)
+    mask = np.uint64(_WIDTH - 1)
+    lo = np.uint64(shift)
+    hi = np.uint64(shift + _DIGIT_BITS)
+    for v in bits:
+        key = ~v if (v & sign) != np.uint64(0) else v | sign
+        d = (key >> lo) & mask
+        if first:
+            for i in range(len(prefixes)):
+                counts[i, d] += 1
+        else:
+            high = key >> hi
+            for i in range(len(prefixes)):
+                if high == prefixes[i]:
+                    counts[i, d] += 1
+
+
 def select(blocks: Blocks, ranks: Sequence[int]) -> list[float]:
     """The values of 0-based ``ranks`` in the sorted data (NaN-free; every rank < the count)."""
-    prefixes = [0] * len(ranks)
+    prefixes = np.zeros(len(ranks), np.uint64)
     remaining = list(ranks)
     for digit in range(_DIGITS):
         shift = _DIGIT_BITS * (_DIGITS - 1 - digit)
-        counts = [np.zeros(_WIDTH, np.int64) for _ in ranks]
+        counts = np.zeros((len(ranks), _WIDTH), np.int64)
         for block in blocks():
-            keys = _keys(block)
-            digits = ((keys >> np.uint64(shift)) & np.uint64(_WIDTH - 1)).astype(np.intp)
-            if digit == 0:
-                got = np.bincount(digits, minlength=_WIDTH)
-                for c in counts:
-                    c += got
-                continue
-            high = keys >> np.uint64(shift + _DIGIT_BITS)
-            for i, prefix in enumerate(prefixes):
-                counts[i] += np.bincount(digits[high == np.uint64(prefix)], minlength=_WIDTH)
+            bits = np.ascontiguousarray(block, dtype=np.float64).view(np.uint64)
+            _count_digits(bits, shift, digit == 0, prefixes, counts)
         for i in range(len(ranks)):
             cum = np.cumsum(counts[i])
             d = int(np.searchsorted(cum, remaining[i], side="right"))
             remaining[i] -= int(cum[d - 1]) if d > 0 else 0
-            prefixes[i] = (prefixes[i] << _DIGIT_BITS) | d
-    return [_value(p) for p in prefixes]
+            prefixes[i] = (int(prefixes[i]) << _DIGIT_BITS) | d
+    return [_value(int(p)) for p in prefixes]
 
 
 def percentile(blocks: Blocks, n: int, qs: Sequence[float]) -> list[float]:

@@ -18,6 +18,7 @@ import pytest
 
 from dad_hil.config import Config
 from dad_hil.metrics import METRIC_KEYS, MetricSpec, _median_step, compute_metrics
+from dad_hil.orderstats import percentile
 from dad_hil.protocol import CURRENT_LSB_A
 from dad_hil.simulate import simulate
 
@@ -150,3 +151,18 @@ def test_one_sample_and_bad_block_size(cfg_with) -> None:  # type: ignore[no-unt
     assert m["cycles"] == 1 and m["duration_s"] == 0.0
     with pytest.raises(ValueError):
         compute_metrics(series, spec, block_samples=0)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 1001])
+@pytest.mark.parametrize("kind", ["normal", "ties", "steps"])
+def test_block_percentiles_are_exactly_numpys(n: int, kind: str) -> None:
+    rng = np.random.default_rng(n)
+    if kind == "normal":
+        x = rng.normal(size=n)
+    elif kind == "ties":
+        x = np.round(rng.normal(size=n), 1)
+    else:
+        x = np.diff(np.arange(n + 1) * 1e-3 + 1e4)  # k·period steps: equal but for the last bits
+    qs = [50, 99, 0, 100, 37.3]
+    got = percentile(lambda: (x[s : s + 7] for s in range(0, n, 7)), n, qs)
+    assert got == [float(np.percentile(x, q)) for q in qs]
