@@ -490,12 +490,18 @@ class Controller:
                 # passed instead of firing them back to back with no time for the drives.
                 self.stats.overruns += 1
                 skipped = int(lateness // period)
+                if skipped % 256 == 0:
+                    # Never skip a whole number of SYNC-counter wraps: then Δcounter = 1 in a
+                    # log always means "the next cycle" (log analysis relies on it).
+                    skipped += 1
                 self.stats.skipped_cycles += skipped
                 k += skipped
                 if k >= n_cycles:
                     break
                 deadline = start + k * period
-                lateness = t_sync - deadline
+                while clock() < deadline:  # only after the one-slot bump above
+                    time.sleep(0)
+                lateness = max(0.0, t_sync - deadline)
             t_nominal = k * period
             if not self._send(proto.sync(k & 0xFF), deadline + period):
                 tx_fail_run += 1

@@ -643,11 +643,13 @@ def _cycle_kernel(
             t = ts[row]
             if ist[I_STARTED] != 0:
                 dk = (counter - ist[I_COUNTER]) & (_SYNC_COUNTER_MOD - 1)
-                # Whole counter wraps only when the timestamps say that many periods passed
-                # (never in lockstep, where cycles run faster than the period).
+                # Whole counter wraps only when the timestamps say that many periods passed.
+                # Δcounter = 1 is always the next cycle: a lockstep run never skips and may
+                # run far slower than the period (a loaded machine, a VM), and the real-time
+                # loop never skips a multiple of 256 slots (realtime.py), so it cannot be 257.
                 elapsed = (t - fst[F_SYNC_TS]) / period
                 wraps = 0
-                if elapsed - dk > 0.5 * _SYNC_COUNTER_MOD:
+                if dk != 1 and elapsed - dk > 0.5 * _SYNC_COUNTER_MOD:
                     wraps = math.floor((elapsed - dk) / _SYNC_COUNTER_MOD + 0.5)
                 if dk == 0 and wraps == 0:
                     ist[I_DUP_SYNC] += 1
