@@ -24,7 +24,7 @@ from dad_hil.realtime import Controller
 from firmware_model.embedded import InlineEmulator
 
 
-class _LinkGoesDown(VirtualBus):  # type: ignore[misc]
+class _LinkGoesDown(VirtualBus):
     """A virtual bus whose sends fail like SocketCAN's on a downed link after ``up_for`` frames."""
 
     def __init__(self, channel: str, up_for: int) -> None:
