@@ -53,7 +53,7 @@ from rig_processes import (
 
 from dad_hil.commands.run import execute
 from dad_hil.config import parse_config
-from dad_hil.metrics import METRIC_KEYS
+from dad_hil.metrics import MEASURED_SIGNALS, METRIC_KEYS
 from dad_hil.protocol import (
     DriveState,
     FaultCode,
@@ -75,22 +75,7 @@ UNDER_WAY_SETPOINTS = 20
 
 # Series columns that lockstep makes deterministic (timing columns are not).
 DETERMINISTIC_SERIES = (
-    "t",
-    "r",
-    "theta",
-    "error",
-    "omega_est",
-    "tau_d",
-    "tau1_cmd",
-    "tau2_cmd",
-    "i1_cmd",
-    "i2_cmd",
-    "i1_meas",
-    "i2_meas",
-    "load_counts",
-    "motor1_counts",
-    "motor2_counts",
-    "clamped",
+    *MEASURED_SIGNALS,
     "feedback_ok",
 )
 
