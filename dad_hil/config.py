@@ -133,6 +133,14 @@ class MotorConfig:
     viscous_friction_nms: float = _nonneg()
     coulomb_friction_nm: float = _nonneg()
     coulomb_smoothing_rad_s: float = field(default=0.1, metadata={"check": _positive})
+    friction_model: Literal["tanh", "karnopp"] = "tanh"
+    """``tanh``: smooth Coulomb friction T_c·tanh(ω/ω_s) (creeps under any torque, no true
+    stiction); ``karnopp``: true stiction -- a rotor slower than ``stick_velocity_rad_s`` stays
+    stuck until its net torque exceeds ``stiction_friction_nm``, then slides at Coulomb."""
+    stiction_friction_nm: float = _nonneg(default=0.0)
+    """Break-away (static) friction T_s for ``karnopp``; 0 means equal to the Coulomb friction."""
+    stick_velocity_rad_s: float = field(default=0.05, metadata={"check": _positive})
+    """Karnopp's stick band |ω| < this (motor side)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -205,13 +213,15 @@ class ControlConfig:
     """The controller: cycle period, law, allocation, reference."""
 
     period_s: float = _pos("control / SYNC period")
-    allocation: Literal["single", "dad-constant"] = field(default="dad-constant")
+    allocation: Literal["single", "dad-constant", "dad-fading"] = field(default="dad-constant")
     preload_nm: float = _nonneg(default=0.0)
     gains: GainsConfig = field(default_factory=lambda: GainsConfig(k1=25.0, k2=10.0))
     velocity_filter_hz: float = _pos()
     reference: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(type="step"))
     duration_s: float = _pos()
     friction_feedforward: bool = True
+    estimator: Literal["fused", "load-encoder"] = "fused"
+    """How θ and ω are estimated from the encoders (see :mod:`dad_hil.control.law`)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -442,11 +452,11 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
             "control.velocity_filter_hz",
             f"must be below the control Nyquist frequency {nyquist:g} Hz, got {cfg.control.velocity_filter_hz:g}",
         )
-    if cfg.control.allocation == "dad-constant" and cfg.control.preload_nm <= 0:
+    if cfg.control.allocation != "single" and cfg.control.preload_nm <= 0:
         raise _fail(
             source,
             "control.preload_nm",
-            "must be > 0 for allocation dad-constant (it is what keeps the mesh closed)",
+            f"must be > 0 for allocation {cfg.control.allocation} (it is what keeps the mesh closed)",
         )
     ref = cfg.control.reference
     if ref.type == "sine" and ref.frequency_hz <= 0:

@@ -203,7 +203,7 @@ class Controller:
         self._q = make_reference_params(cfg.control.reference)
         self._out = np.zeros(law.N_OUT)
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
-        control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, np.zeros(law.N_OUT))
+        control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
         self._load_unwrap = {n: self.proto.load_unwrapper() for n in self.nodes}
         self._motor_unwrap = {n: self.proto.motor_unwrapper() for n in self.nodes}
         self._last_status: dict[int, StatusFrame] = {}
@@ -551,7 +551,9 @@ class Controller:
                     self._motor_unwrap[n].update(f.motor_counts),
                 )
             if ok:
-                control_step(c, s, q, t_nominal, float(counts[n1][0]), out)
+                control_step(
+                    c, s, q, float(k), float(counts[n1][0]), float(counts[n1][1]), float(counts[n2][1]), out
+                )
                 u[0] = out[law.O_I1]
                 u[1] = out[law.O_I2]
             # else: hold the previous setpoints for this cycle (no new information)

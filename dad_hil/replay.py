@@ -389,6 +389,7 @@ def _rerun(
     k: NDArray[np.int64],
     fb_mask: NDArray[np.int8],
     load_counts: NDArray[np.int64],
+    motor_counts: NDArray[np.int64],
     got: NDArray[np.float64],
 ) -> None:
     """The real-time loop's law calls: only on cycles with feedback from both drives; else hold."""
@@ -397,7 +398,16 @@ def _rerun(
     u1 = 0.0
     for i in range(len(k)):
         if fb_mask[i] == BOTH_DRIVES:
-            control_step(c, s, q, k[i] * period, float(load_counts[i]), out)
+            control_step(
+                c,
+                s,
+                q,
+                float(k[i]),
+                float(load_counts[i]),
+                float(motor_counts[i, 0]),
+                float(motor_counts[i, 1]),
+                out,
+            )
             u0 = out[O_I1]
             u1 = out[O_I2]
         got[i, 0] = u0
@@ -429,7 +439,7 @@ def check_controller(
     q = make_reference_params(cfg.control.reference)
     period = cfg.control.period_s
     got = np.zeros((len(rows), 2))
-    _rerun(c, new_controller_state(), q, period, rows.k, rows.fb_mask, rows.load0, got)
+    _rerun(c, new_controller_state(), q, period, rows.k, rows.fb_mask, rows.load0, rows.motor, got)
     sig = builder.setpoint_signal
     got_raw = np.rint((got - sig.offset) / sig.scale).astype(np.int64)
     present = np.stack([(rows.sp_mask & 1) != 0, (rows.sp_mask & 2) != 0], axis=1)

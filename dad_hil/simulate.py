@@ -101,7 +101,7 @@ def _run(
         # 2. ... apply the setpoints of the previous cycle and the plant moves one period.
         advance(x, p, u[0], u[1], n_sub, diag)
         # 3. The controller answers this cycle's feedback (applied at the next SYNC).
-        control_step(c, s, q, t, float(lc), out)
+        control_step(c, s, q, float(k), float(lc), float(m1), float(m2), out)
         u[0] = out[law.O_I1]
         u[1] = out[law.O_I2]
         rec[0, k] = t
@@ -142,10 +142,10 @@ def simulate(
     fraction done, about once per simulated second.
     """
     alloc = allocation or cfg.control.allocation
-    if alloc not in ("single", "dad-constant"):
-        raise ValueError(f"unknown allocation {alloc!r} (single | dad-constant)")
-    if alloc == "dad-constant" and cfg.control.preload_nm <= 0:
-        raise ValueError("allocation dad-constant needs control.preload_nm > 0")
+    if alloc not in ("single", "dad-constant", "dad-fading"):
+        raise ValueError(f"unknown allocation {alloc!r} (single | dad-constant | dad-fading)")
+    if alloc != "single" and cfg.control.preload_nm <= 0:
+        raise ValueError(f"allocation {alloc} needs control.preload_nm > 0")
     duration = cfg.control.duration_s if duration_s is None else duration_s
     if not (duration > 0 and math.isfinite(duration)):
         raise ValueError(f"duration must be a positive number of seconds, got {duration}")

@@ -45,12 +45,19 @@ def test_reference_derivatives_are_consistent(cfg_with, ref) -> None:  # type: i
         assert (rdp - rdm) / (2 * h) == pytest.approx(rdd, abs=1e-3 + 1e-3 * abs(rdd))
 
 
-def _law_once(cfg: Config, allocation: str, counts: float, t: float = 0.0) -> np.ndarray:
+def motor_counts_at(cfg: Config, load_counts: float) -> float:
+    """The motor-encoder reading of a rigid gear at the load angle of ``load_counts``."""
+    s = cfg.rig.sensors
+    return math.floor(load_counts / s.load_encoder_cpr * s.motor_encoder_cpr * cfg.rig.gear.ratio)
+
+
+def _law_once(cfg: Config, allocation: str, counts: float, k: float = 0.0) -> np.ndarray:
     c = make_controller_params(cfg, CURRENT_LSB_A, allocation=allocation)
     s = new_controller_state()
     out = np.zeros(law.N_OUT)
     q = make_reference_params(cfg.control.reference)
-    control_step(c, s, q, t, counts, out)
+    m = motor_counts_at(cfg, counts)
+    control_step(c, s, q, k, counts, m, m, out)
     return out
 
 
@@ -95,7 +102,8 @@ def test_clamping_is_counted_and_limits_hold(cfg_with) -> None:  # type: ignore[
     s = new_controller_state()
     out = np.zeros(law.N_OUT)
     q = make_reference_params(cfg.control.reference)
-    control_step(c, s, q, 0.0, 1500.0, out)  # a huge error: 2.4 rad
+    m = motor_counts_at(cfg, 1500.0)
+    control_step(c, s, q, 0.0, 1500.0, m, m, out)  # a huge error: 2.4 rad
     assert out[law.O_CLAMPED] == 1.0
     assert abs(out[law.O_I1]) == pytest.approx(cfg.rig.drive.current_limit_a)
     assert s[law.S_CLAMPS] == 1.0

@@ -457,7 +457,16 @@ def drive_with_law(db: Database, cfg: Config, n: int, *, lockstep: bool = True) 
             fb = b.sync(k, now=k * cfg.control.period_s)
             f1, f2 = fb["FEEDBACK_DRIVE1"], fb["FEEDBACK_DRIVE2"]
             assert f1["state"] == f2["state"] == ENABLED
-            control_step(c, s, q, k * cfg.control.period_s, float(f1["load_position"]), out)
+            control_step(
+                c,
+                s,
+                q,
+                float(k),
+                float(f1["load_position"]),
+                float(f1["motor_position"]),
+                float(f2["motor_position"]),
+                out,
+            )
             b.send("SETPOINT_DRIVE1", current_setpoint=float(out[law.O_I1]), cycle=k % 16)
             b.send("SETPOINT_DRIVE2", current_setpoint=float(out[law.O_I2]), cycle=k % 16)
             for key, value in (

@@ -82,8 +82,8 @@ __all__ = [
 ]
 
 G = 9.80665
-ALLOC_SINGLE, ALLOC_DAD_CONSTANT = 0, 1
-_ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT}
+ALLOC_SINGLE, ALLOC_DAD_CONSTANT, ALLOC_DAD_FADING = 0, 1, 2
+_ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT, "dad-fading": ALLOC_DAD_FADING}
 
 # Controller parameter indices.
 (
@@ -140,7 +140,7 @@ def make_controller_params(
     c[C_K2] = ctl.gains.k2
     c[C_KI] = ctl.gains.ki
     c[C_KG] = rig.gear.grab_friction_per_nm
-    c[C_PRELOAD] = ctl.preload_nm if alloc == "dad-constant" else 0.0
+    c[C_PRELOAD] = ctl.preload_nm if alloc != "single" else 0.0
     c[C_N] = n
     c[C_KT] = rig.motor.torque_constant_nm_per_a
     c[C_ETA] = rig.gear.efficiency
@@ -172,16 +172,21 @@ def control_step(
     c: npt.NDArray[np.float64],
     s: npt.NDArray[np.float64],
     q: npt.NDArray[np.float64],
-    t: float,
+    k: float,
     load_counts: float,
+    motor1_counts: float,
+    motor2_counts: float,
     out: npt.NDArray[np.float64],
 ) -> None:
-    """One control cycle: measured load counts at time ``t`` → two current setpoints in ``out``.
+    """One control cycle: the encoders latched at SYNC ``k`` → two current setpoints in ``out``.
 
     ``c`` controller parameters, ``s`` controller state (updated in place), ``q`` reference
-    parameters. ``out`` receives currents, torques, estimates and the clamp flag (O_* indices).
+    parameters. ``k`` is the cycle index (the unwrapped SYNC counter): the sample time is k·T and
+    the interval since the previous call is (k − k_prev)·T. ``out`` receives currents, torques,
+    estimates and the clamp flag (O_* indices).
     """
     period = c[C_T]
+    t = k * period
     theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
     if s[S_INIT] == 0.0:
         s[S_PREV_THETA] = theta
@@ -211,9 +216,14 @@ def control_step(
     if int(c[C_ALLOC]) == ALLOC_SINGLE:
         t1 = tau_d
         t2 = 0.0
-    else:
+    elif int(c[C_ALLOC]) == ALLOC_DAD_CONSTANT:
         t1 = preload + max(tau_d, 0.0)
         t2 = -(preload + max(-tau_d, 0.0))
+    else:
+        # dad-fading: the bias b = max(τ_g − |τ_d|/2, 0) fades as the demand grows.
+        bias = max(preload - 0.5 * abs(tau_d), 0.0)
+        t1 = 0.5 * tau_d + bias
+        t2 = 0.5 * tau_d - bias
 
     scale = 1.0 / (c[C_N] * c[C_KT] * c[C_ETA])
     imax = c[C_IMAX]
