@@ -220,6 +220,8 @@ class ControlConfig:
     reference: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(type="step"))
     duration_s: float = _pos()
     friction_feedforward: bool = True
+    friction_compensation: Literal["velocity", "reference"] = "velocity"
+    """What switches the Coulomb feed-forward: the motors' measured velocity, or the reference's."""
     estimator: Literal["fused", "load-encoder"] = "fused"
     """How θ and ω are estimated from the encoders (see :mod:`dad_hil.control.law`)."""
 

@@ -202,6 +202,7 @@ class Controller:
         self._s = new_controller_state()
         self._q = make_reference_params(cfg.control.reference)
         self._out = np.zeros(law.N_OUT)
+        self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
         control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
         self._load_unwrap = {n: self.proto.load_unwrapper() for n in self.nodes}
@@ -569,7 +570,7 @@ class Controller:
             col = rec[:, k]
             col[_T] = t_nominal
             col[_RR] = out[law.O_R]
-            col[_THETA] = out[law.O_THETA]
+            col[_THETA] = counts[n1][0] * self._rad_per_count  # the load encoder, as a log has it
             col[_ERR] = out[law.O_E]
             col[_OMEGA] = out[law.O_OMEGA]
             col[_TAUD] = out[law.O_TAU_D]

@@ -92,6 +92,7 @@ def _run(
 ) -> None:
     diag = np.zeros(physics.N_DIAG)
     out = np.zeros(law.N_OUT)
+    rad_per_count = 2.0 * math.pi / p[physics.P_CPR_L]
     for k in range(k0, k1):
         t = k * period
         # 1. Drives latch their sensors at SYNC.
@@ -106,7 +107,7 @@ def _run(
         u[1] = out[law.O_I2]
         rec[0, k] = t
         rec[1, k] = out[law.O_R]
-        rec[2, k] = out[law.O_THETA]
+        rec[2, k] = lc * rad_per_count  # the load encoder's angle, as a log gives it back
         rec[3, k] = out[law.O_E]
         rec[4, k] = out[law.O_OMEGA]
         rec[5, k] = out[law.O_TAU_D]

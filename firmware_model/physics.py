@@ -6,7 +6,7 @@ Model (load-side quantities unless said otherwise; motor angles are in motor rad
     state x = [theta_L, omega_L, theta_m1, omega_m1, i_1, theta_m2, omega_m2, i_2]
 
     J_L  dω_L/dt = Σ_j τ_mesh,j + s·m·g·l_c·sin θ_L − b_L ω_L − k_g·τ_grab·ω_L
-    J_m  dω_mj/dt = K_t i_j − b_m ω_mj − T_c tanh(ω_mj/ω_s) − τ_mesh,j/(N·η_eff)
+    J_m  dω_mj/dt = K_t i_j − b_m ω_mj − F_j − τ_mesh,j/(N·η_eff)
 
 - ``s`` is +1 for the inverted (upright, unstable) pendulum with θ = 0 up, −1 for the hanging
   one with θ = 0 down.
@@ -18,6 +18,11 @@ Model (load-side quantities unless said otherwise; motor angles are in motor rad
   back-drives the motor, so the gear always loses power.
 - τ_grab = min(|τ_mesh,1|, |τ_mesh,2|) when the two meshes push in opposite directions (the
   paper's grabbing torque τ_g), else 0; k_g is the paper's grabbing-friction coefficient.
+- Dry friction F_j of each rotor (``rig.motor.friction_model``): ``tanh`` is T_c·tanh(ω/ω_s),
+  smooth, with no true stiction (below ω_s it acts as a stiff viscous damper: the rotor creeps
+  under any torque); ``karnopp`` is Karnopp's model with true stiction: inside the stick band
+  |ω| < Δv the friction holds the rotor at rest against up to T_s (break-away torque), beyond
+  it the rotor slides against T_c. See :func:`_friction`.
 - Each drive's current loop is an exactly discretised first-order lag of bandwidth f_c towards
   the setpoint, clamped to the current limit and to what the supply voltage can drive against
   the back-EMF: (−V − K_e ω)/R ≤ i ≤ (V − K_e ω)/R. The current is held over one substep
@@ -90,8 +95,11 @@ N_STATE = 8
     P_DT,
     P_CPR_L,
     P_CPR_M,
-) = range(25)
-N_PARAM = 25
+    P_KARNOPP,
+    P_TS,
+    P_DV,
+) = range(28)
+N_PARAM = 28
 
 # Per-period diagnostics written by advance() (true plant quantities, for figures and tests;
 # the controller never sees them).
@@ -134,7 +142,29 @@ def make_params(
     p[P_DT] = dt
     p[P_CPR_L] = rig.sensors.load_encoder_cpr
     p[P_CPR_M] = rig.sensors.motor_encoder_cpr
+    p[P_KARNOPP] = 1.0 if mot.friction_model == "karnopp" else 0.0
+    p[P_TS] = mot.stiction_friction_nm if mot.stiction_friction_nm > 0.0 else mot.coulomb_friction_nm
+    p[P_DV] = mot.stick_velocity_rad_s
     return p
+
+
+@njit(cache=True)
+def _friction(w: float, applied: float, p: npt.NDArray[np.float64]) -> float:
+    """Dry friction on one rotor turning at ``w`` under the other torques ``applied`` (motor side).
+
+    ``tanh``: T_c·tanh(ω/ω_s). ``karnopp``: outside the stick band |ω| < Δv, T_c·sgn(ω); inside
+    it the friction takes whatever value up to the stiction T_s holds the rotor, plus what brings
+    its residual velocity to rest within two substeps (so a stuck rotor does not drift at up to
+    Δv); a rotor whose applied torque exceeds T_s breaks away with Coulomb friction against it.
+    """
+    if p[P_KARNOPP] == 0.0:
+        return p[P_TC] * math.tanh(w / p[P_WS])
+    if abs(w) >= p[P_DV]:
+        return p[P_TC] if w > 0.0 else -p[P_TC]
+    hold = applied + p[P_JM] * w / (2.0 * p[P_DT])
+    if abs(hold) <= p[P_TS]:
+        return hold
+    return p[P_TC] if applied > 0.0 else -p[P_TC]
 
 
 @njit(cache=True)
@@ -184,9 +214,11 @@ def _derivs(
     # Reaction on each motor; efficiency losses always oppose the power flow.
     r1 = t1 / n / eta if t1 * wm1 >= 0.0 else t1 / n * eta
     r2 = t2 / n / eta if t2 * wm2 >= 0.0 else t2 / n * eta
-    tc, ws, bm, kt, jm = p[P_TC], p[P_WS], p[P_BM], p[P_KT], p[P_JM]
-    am1 = (kt * i1 - bm * wm1 - tc * math.tanh(wm1 / ws) - r1) / jm
-    am2 = (kt * i2 - bm * wm2 - tc * math.tanh(wm2 / ws) - r2) / jm
+    bm, kt, jm = p[P_BM], p[P_KT], p[P_JM]
+    f1 = kt * i1 - bm * wm1 - r1
+    f2 = kt * i2 - bm * wm2 - r2
+    am1 = (f1 - _friction(wm1, f1, p)) / jm
+    am2 = (f2 - _friction(wm2, f2, p)) / jm
     if p[P_LOCK] != 0.0:
         al = 0.0
         wl_eff = 0.0

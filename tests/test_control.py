@@ -71,6 +71,8 @@ def test_law_cancels_gravity_with_the_right_sign(cfg_with, configuration: str) -
     cfg = cfg_with(
         **{
             "rig.pendulum.configuration": configuration,
+            # The algebra of the law, not the estimator: θ is the load encoder's count as it is.
+            "control.estimator": "load-encoder",
             "control.reference": {"type": "step", "initial_rad": theta, "final_rad": theta},
         }
     )
@@ -151,10 +153,16 @@ def test_dad_settles_at_least_twice_as_fast(comparison) -> None:  # type: ignore
     assert single is None or dad <= single / 2
 
 
-def test_dad_steady_error_at_most_a_fifth(comparison) -> None:  # type: ignore[no-untyped-def]
-    assert (
-        comparison["dad-constant"]["rms_error_steady_rad"] <= comparison["single"]["rms_error_steady_rad"] / 5
-    )
+def test_dad_steady_error_at_most_a_fifth(default_cfg: Config) -> None:
+    # In plant truth: the load encoder cannot resolve D-AD's steady error (it sits on a count edge).
+    rms = {}
+    for a in ("single", "dad-constant"):
+        series = simulate(default_cfg, allocation=a).as_dict()
+        series["theta"] = series["true_theta"]
+        rms[a] = compute_metrics(series, MetricSpec.from_config(default_cfg, a, CURRENT_LSB_A))[
+            "rms_error_steady_rad"
+        ]
+    assert rms["dad-constant"] <= rms["single"] / 5
 
 
 def test_single_drive_hunts_in_a_limit_cycle_of_the_gap_size(comparison, default_cfg: Config) -> None:  # type: ignore[no-untyped-def]

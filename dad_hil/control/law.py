@@ -84,6 +84,8 @@ __all__ = [
 G = 9.80665
 ALLOC_SINGLE, ALLOC_DAD_CONSTANT, ALLOC_DAD_FADING = 0, 1, 2
 _ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT, "dad-fading": ALLOC_DAD_FADING}
+EST_LOAD, EST_FUSED = 0, 1
+_EST = {"load-encoder": EST_LOAD, "fused": EST_FUSED}
 
 # Controller parameter indices.
 (
@@ -101,22 +103,72 @@ _ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT, "dad-fadin
     C_ETA,
     C_IMAX,
     C_T,
-    C_VBETA,
+    C_FC,
     C_CPR_L,
     C_ALLOC,
     C_LSB,
     C_TC,
     C_WS,
-) = range(20)
-N_PARAM = 20
+    C_EST,
+    C_CPR_M,
+    C_ALPHA,
+    C_KMESH,
+    C_EDGE_GAIN,
+    C_TC_FB,
+    C_WS_FB,
+    C_TS_FB,
+    C_UBAND,
+) = range(29)
+N_PARAM = 29
 
 # Controller state indices.
-S_PREV_THETA, S_OMEGA, S_INTEGRAL, S_INIT, S_CLAMPS, S_LAST_CLAMPED = range(6)
-N_STATE = 6
+(
+    S_PREV_THETA,
+    S_OMEGA,
+    S_INTEGRAL,
+    S_INIT,
+    S_CLAMPS,
+    S_LAST_CLAMPED,
+    S_PREV_K,
+    S_PREV_MPOS,
+    S_OFFSET,
+    S_EDGES,
+    S_PREV_LC,
+    S_T1_1,
+    S_T2_1,
+    S_T1_2,
+    S_T2_2,
+    S_PREV_VPOS,
+    S_FUSED,
+    S_OMEGA_M,
+) = range(18)
+N_STATE = 18
 
 # Output indices.
 (O_I1, O_I2, O_TAU_D, O_T1, O_T2, O_THETA, O_OMEGA, O_E, O_CLAMPED, O_R, O_RD, O_RDD) = range(12)
 N_OUT = 12
+
+EDGE_GAIN = 0.05
+"""Weight of each new load-encoder edge in the motor-to-load offset estimate (≈ the last 20 edges)."""
+
+FRICTION_BAND_FACTOR = 1.5
+"""The velocity feed-forward's tanh band, in units of the nameplate Coulomb smoothing ω_s.
+
+Chosen by measurement on the backlash × mass grid (60 s runs, plant truth): at 1× the
+compensation's slope at rest equals the friction's and estimation error makes the net damping
+negative there (a 1.3 mrad limit cycle on the default rig); at 2× the residual damping at rest
+(half the friction's slope) is enough to stick the rotors 2 mrad short of the set-point on a
+light pendulum (0.15 kg, 0.5°: stick-slip, 2 % settling 5.9 s); at 1.5× every cell of the grid
+settles within 2 % of the linear error dynamics' time with a residual hunt of ≤ 0.22 mrad."""
+
+STICTION_ERROR_BAND_RAD = 2e-5
+"""The break-away compensation reaches full strength when the linear demand equals that of this
+error (about one motor-encoder count at the load): below it the rotors may stay stuck, which is
+where the law is content to stop (measured on the default rig with Karnopp friction: 5e-5 rad
+steady RMS at 2e-5, 9e-5 at 1e-4)."""
+
+CONTACT_FRACTION = 0.5
+"""A motor's mesh counts as loaded on the flank of its torque's sign when |τ_j| ≥ this × τ_g."""
 
 
 def make_controller_params(
@@ -146,14 +198,30 @@ def make_controller_params(
     c[C_ETA] = rig.gear.efficiency
     c[C_IMAX] = rig.drive.current_limit_a
     c[C_T] = ctl.period_s
-    c[C_VBETA] = 1.0 - math.exp(-2.0 * math.pi * ctl.velocity_filter_hz * ctl.period_s)
+    c[C_FC] = ctl.velocity_filter_hz
     c[C_CPR_L] = rig.sensors.load_encoder_cpr
+    c[C_CPR_M] = rig.sensors.motor_encoder_cpr
     c[C_ALLOC] = _ALLOC[alloc]
     c[C_LSB] = current_lsb_a
+    c[C_EST] = _EST[ctl.estimator]
+    c[C_ALPHA] = rig.gear.half_gap_rad
+    c[C_KMESH] = rig.gear.stiffness_nm_per_rad
+    c[C_EDGE_GAIN] = EDGE_GAIN
     # Coulomb-friction feed-forward: the engaged rotors' nameplate friction seen at the load,
-    # switched by the *reference* velocity (not the measured one, which would chatter at rest).
-    c[C_TC] = n_engaged * rig.motor.coulomb_friction_nm * n if ctl.friction_feedforward else 0.0
+    # switched by the reference velocity or by the motors' measured velocity.
+    tc = n_engaged * rig.motor.coulomb_friction_nm * n if ctl.friction_feedforward else 0.0
+    by_velocity = ctl.friction_compensation == "velocity"
+    c[C_TC] = 0.0 if by_velocity else tc
     c[C_WS] = rig.motor.coulomb_smoothing_rad_s / n
+    c[C_TC_FB] = tc if by_velocity else 0.0
+    c[C_WS_FB] = FRICTION_BAND_FACTOR * rig.motor.coulomb_smoothing_rad_s / n
+    if rig.motor.friction_model == "karnopp" and by_velocity and ctl.friction_feedforward:
+        # A rig with true stiction: break-away compensation, and the Coulomb term switched over
+        # the nameplate stick band instead of the tanh smoothing.
+        ts = rig.motor.stiction_friction_nm or rig.motor.coulomb_friction_nm
+        c[C_TS_FB] = n_engaged * ts * n
+        c[C_WS_FB] = rig.motor.stick_velocity_rad_s / n
+    c[C_UBAND] = c[C_J] * ctl.gains.k1 * STICTION_ERROR_BAND_RAD
     return c
 
 
@@ -165,6 +233,59 @@ def new_controller_state() -> npt.NDArray[np.float64]:
 @njit(cache=True)
 def _quantize(i: float, lsb: float) -> float:
     return round(i / lsb) * lsb
+
+
+@njit(cache=True)
+def _clamp(i: float, imax: float) -> tuple[float, float]:
+    if i > imax:
+        return imax, 1.0
+    if i < -imax:
+        return -imax, 1.0
+    return i, 0.0
+
+
+@njit(cache=True)
+def _current(tau: float, omega: float, c: npt.NDArray[np.float64]) -> float:
+    """Current that makes motor ``tau`` (signed, at the load) through the gear's efficiency.
+
+    A motor that drives the load (τ·ω ≥ 0, power flows motor → load) loses to the gear and needs
+    i = τ/(N·K_t·η); a back-driven one (τ·ω < 0) is helped by it: i = τ·η/(N·K_t).
+    """
+    nkt = c[C_N] * c[C_KT]
+    if tau * omega >= 0.0:
+        return tau / (nkt * c[C_ETA])
+    return tau * c[C_ETA] / nkt
+
+
+@njit(cache=True)
+def _motor_position(
+    c: npt.NDArray[np.float64], s: npt.NDArray[np.float64], m1: float, m2: float
+) -> tuple[float, float]:
+    """Load angle from the motor encoders while both meshes are loaded, and its weight (0 or 1).
+
+    Each motor j in contact on the flank of its torque's sign σ_j sits at
+    θ_mj/N = θ + σ_j·α + τ_j/k; the mean over the loaded motors, less those terms, is θ up to
+    the offset that :func:`control_step` calibrates on load-encoder edges. The torques are the
+    ones acting at this sample: commanded two cycles ago (one cycle of transport, one of hold).
+    """
+    if c[C_PRELOAD] <= 0.0:
+        return 0.0, 0.0
+    scale = 2.0 * math.pi / (c[C_CPR_M] * c[C_N])
+    threshold = CONTACT_FRACTION * c[C_PRELOAD]
+    alpha, k = c[C_ALPHA], c[C_KMESH]
+    total = 0.0
+    used = 0
+    for j in range(2):
+        tau = s[S_T1_2] if j == 0 else s[S_T2_2]
+        m = m1 if j == 0 else m2
+        if abs(tau) < threshold:
+            continue
+        sigma = 1.0 if tau > 0.0 else -1.0
+        total += (m + 0.5) * scale - sigma * alpha - tau / k
+        used += 1
+    if used == 0:
+        return 0.0, 0.0
+    return total / used, 1.0
 
 
 @njit(cache=True)
@@ -187,36 +308,89 @@ def control_step(
     """
     period = c[C_T]
     t = k * period
-    theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
+    q_load = 2.0 * math.pi / c[C_CPR_L]
+    fused = int(c[C_EST]) == EST_FUSED
+    # fused: the middle of the count (unbiased); load-encoder: its lower edge, as before.
+    theta_enc = (load_counts + 0.5) * q_load if fused else load_counts * q_load
+    single = int(c[C_ALLOC]) == ALLOC_SINGLE
+    vscale = 2.0 * math.pi / (c[C_CPR_M] * c[C_N])
+    vpos = motor1_counts * vscale if single else 0.5 * (motor1_counts + motor2_counts) * vscale
+    mpos, mok = _motor_position(c, s, motor1_counts, motor2_counts) if fused else (0.0, 0.0)
     if s[S_INIT] == 0.0:
-        s[S_PREV_THETA] = theta
+        s[S_PREV_THETA] = theta_enc
+        s[S_PREV_VPOS] = vpos
+        s[S_PREV_MPOS] = mpos
+        s[S_PREV_LC] = load_counts
+        s[S_PREV_K] = k - 1.0
         s[S_OMEGA] = 0.0
         s[S_INIT] = 1.0
-    raw_omega = (theta - s[S_PREV_THETA]) / period
-    s[S_PREV_THETA] = theta
-    omega = s[S_OMEGA] + c[C_VBETA] * (raw_omega - s[S_OMEGA])
-    s[S_OMEGA] = omega
+    dt = (k - s[S_PREV_K]) * period
+    if dt <= 0.0:
+        dt = period
+    s[S_PREV_K] = k
+
+    # Position: motor encoders through the gear while the meshes are loaded, else the load encoder.
+    theta = theta_enc
+    if fused and mok != 0.0:
+        d_lc = load_counts - s[S_PREV_LC]
+        if s[S_FUSED] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
+            # The load just crossed the edge between two counts, about halfway through the last
+            # interval: an exact sample of the load angle to calibrate the motor offset against.
+            edge = max(load_counts, s[S_PREV_LC]) * q_load
+            sample = edge + 0.5 * (mpos - s[S_PREV_MPOS]) - mpos
+            if s[S_EDGES] == 0.0:
+                s[S_OFFSET] = sample
+            else:
+                s[S_OFFSET] += c[C_EDGE_GAIN] * (sample - s[S_OFFSET])
+            s[S_EDGES] += 1.0
+        elif s[S_EDGES] == 0.0:
+            s[S_OFFSET] = theta_enc - mpos  # no edge seen yet: the middle of the count
+        theta = mpos + s[S_OFFSET]
+    s[S_FUSED] = mok
+    s[S_PREV_MPOS] = mpos
+    s[S_PREV_LC] = load_counts
+
+    # Velocities: differences over the true interval, first-order low-pass discretised for it.
+    beta = 1.0 - math.exp(-2.0 * math.pi * c[C_FC] * dt)
+    w_load = s[S_OMEGA] + beta * ((theta_enc - s[S_PREV_THETA]) / dt - s[S_OMEGA])
+    w_motor = s[S_OMEGA_M] + beta * ((vpos - s[S_PREV_VPOS]) / dt - s[S_OMEGA_M])
+    s[S_OMEGA] = w_load
+    s[S_OMEGA_M] = w_motor
+    s[S_PREV_THETA] = theta_enc
+    s[S_PREV_VPOS] = vpos
+    # The law's ω: the motors' (68× finer) while they are rigidly tied to the load, i.e. for D-AD.
+    omega = w_motor if (fused and not single) else w_load
 
     r, rd, rdd = reference(q, t)
     e1 = theta - r
     e2 = omega - rd
     if c[C_KI] != 0.0 and s[S_LAST_CLAMPED] == 0.0:
-        s[S_INTEGRAL] += e1 * period
+        s[S_INTEGRAL] += e1 * dt
     z = s[S_INTEGRAL]
 
     preload = c[C_PRELOAD]
+    u_lin = c[C_J] * (rdd - c[C_K1] * e1 - c[C_K2] * e2 - c[C_KI] * z)
+    stiction = 0.0
+    if c[C_TS_FB] != 0.0:
+        # At rest the rotors are held by up to T_s: break them away in the direction the
+        # linear law asks for, fading out as they start to slide (then the Coulomb term acts).
+        stick = max(0.0, 1.0 - abs(w_motor) / c[C_WS_FB])
+        stiction = c[C_TS_FB] * math.tanh(u_lin / c[C_UBAND]) * stick
     tau_d = (
-        c[C_J] * (rdd - c[C_K1] * e1 - c[C_K2] * e2 - c[C_KI] * z)
+        u_lin
+        + stiction
         - c[C_SGN] * c[C_MGL] * math.sin(theta)
         + c[C_B] * omega
         + c[C_KG] * preload * omega
         + c[C_TC] * math.tanh(rd / c[C_WS])
+        + c[C_TC_FB] * math.tanh(w_motor / c[C_WS_FB])
     )
 
-    if int(c[C_ALLOC]) == ALLOC_SINGLE:
+    alloc = int(c[C_ALLOC])
+    if alloc == ALLOC_SINGLE:
         t1 = tau_d
         t2 = 0.0
-    elif int(c[C_ALLOC]) == ALLOC_DAD_CONSTANT:
+    elif alloc == ALLOC_DAD_CONSTANT:
         t1 = preload + max(tau_d, 0.0)
         t2 = -(preload + max(-tau_d, 0.0))
     else:
@@ -225,25 +399,16 @@ def control_step(
         t1 = 0.5 * tau_d + bias
         t2 = 0.5 * tau_d - bias
 
-    scale = 1.0 / (c[C_N] * c[C_KT] * c[C_ETA])
     imax = c[C_IMAX]
-    i1 = t1 * scale
-    i2 = t2 * scale
-    clamped = 0.0
-    if i1 > imax:
-        i1 = imax
-        clamped = 1.0
-    elif i1 < -imax:
-        i1 = -imax
-        clamped = 1.0
-    if i2 > imax:
-        i2 = imax
-        clamped = 1.0
-    elif i2 < -imax:
-        i2 = -imax
-        clamped = 1.0
+    i1, cl1 = _clamp(_current(t1, omega, c), imax)
+    i2, cl2 = _clamp(_current(t2, omega, c), imax)
+    clamped = max(cl1, cl2)
     s[S_LAST_CLAMPED] = clamped
     s[S_CLAMPS] += clamped
+    s[S_T1_2] = s[S_T1_1]
+    s[S_T2_2] = s[S_T2_1]
+    s[S_T1_1] = t1
+    s[S_T2_1] = t2
     lsb = c[C_LSB]
     out[O_I1] = _quantize(i1, lsb)
     out[O_I2] = _quantize(i2, lsb)
