@@ -121,7 +121,7 @@ _EST = {"load-encoder": EST_LOAD, "fused": EST_FUSED}
 ) = range(29)
 N_PARAM = 29
 
-# Controller state indices.
+# Controller state indices (per-motor entries j = 1, 2 are adjacent: index + j − 1).
 (
     S_PREV_THETA,
     S_OMEGA,
@@ -130,19 +130,26 @@ N_PARAM = 29
     S_CLAMPS,
     S_LAST_CLAMPED,
     S_PREV_K,
-    S_PREV_MPOS,
-    S_OFFSET,
-    S_EDGES,
     S_PREV_LC,
     S_T1_1,
     S_T2_1,
     S_T1_2,
     S_T2_2,
-    S_PREV_VPOS,
-    S_FUSED,
-    S_OMEGA_M,
-) = range(18)
-N_STATE = 18
+    S_RD_F,
+    S_OFF1,
+    S_OFF2,
+    S_EDGES1,
+    S_EDGES2,
+    S_PREV_P1,
+    S_PREV_P2,
+    S_IN1,
+    S_IN2,
+    S_PREV_M1,
+    S_PREV_M2,
+    S_W1,
+    S_W2,
+) = range(25)
+N_STATE = 25
 
 # Output indices.
 (O_I1, O_I2, O_TAU_D, O_T1, O_T2, O_THETA, O_OMEGA, O_E, O_CLAMPED, O_R, O_RD, O_RDD) = range(12)
@@ -160,6 +167,9 @@ negative there (a 1.3 mrad limit cycle on the default rig); at 2× the residual 
 (half the friction's slope) is enough to stick the rotors 2 mrad short of the set-point on a
 light pendulum (0.15 kg, 0.5°: stick-slip, 2 % settling 5.9 s); at 1.5× every cell of the grid
 settles within 2 % of the linear error dynamics' time with a residual hunt of ≤ 0.22 mrad."""
+
+FADE_FLOOR = 0.1
+"""dad-fading's least bias, as a fraction of τ_g (see the module docstring)."""
 
 STICTION_ERROR_BAND_RAD = 2e-5
 """The break-away compensation reaches full strength when the linear demand equals that of this
@@ -248,44 +258,95 @@ def _clamp(i: float, imax: float) -> tuple[float, float]:
 def _current(tau: float, omega: float, c: npt.NDArray[np.float64]) -> float:
     """Current that makes motor ``tau`` (signed, at the load) through the gear's efficiency.
 
-    A motor that drives the load (τ·ω ≥ 0, power flows motor → load) loses to the gear and needs
-    i = τ/(N·K_t·η); a back-driven one (τ·ω < 0) is helped by it: i = τ·η/(N·K_t).
+    A motor that drives the load (τ·ω > 0, power flows motor → load) loses to the gear and needs
+    i = τ/(N·K_t·η); a back-driven one (τ·ω < 0) is helped by it: i = τ·η/(N·K_t). The switch
+    is blended over the friction feed-forward's velocity band, i = τ·η^(−g)/(N·K_t) with
+    g = tanh(sgn(τ)·ω/ω_b), because at rest the direction of power is unknown: a hard switch on
+    a noisy velocity would chatter by τ·(1/η − η).
     """
-    nkt = c[C_N] * c[C_KT]
-    if tau * omega >= 0.0:
-        return tau / (nkt * c[C_ETA])
-    return tau * c[C_ETA] / nkt
+    g = math.tanh(math.copysign(1.0, tau) * omega / c[C_WS_FB])
+    return tau * c[C_ETA] ** (-g) / (c[C_N] * c[C_KT])
 
 
 @njit(cache=True)
-def _motor_position(
-    c: npt.NDArray[np.float64], s: npt.NDArray[np.float64], m1: float, m2: float
-) -> tuple[float, float]:
-    """Load angle from the motor encoders while both meshes are loaded, and its weight (0 or 1).
+def _estimate(
+    c: npt.NDArray[np.float64],
+    s: npt.NDArray[np.float64],
+    load_counts: float,
+    m1: float,
+    m2: float,
+    dt: float,
+    beta: float,
+) -> tuple[float, float, float, float]:
+    """Fused estimate (θ, ω) and the two motors' velocities at the load, from one sample.
 
-    Each motor j in contact on the flank of its torque's sign σ_j sits at
-    θ_mj/N = θ + σ_j·α + τ_j/k; the mean over the loaded motors, less those terms, is θ up to
-    the offset that :func:`control_step` calibrates on load-encoder edges. The torques are the
-    ones acting at this sample: commanded two cycles ago (one cycle of transport, one of hold).
+    Each motor j pushing on the flank of its torque's sign σ_j (|τ_j| ≥ CONTACT_FRACTION·τ_g)
+    sits at θ_mj/N = θ + σ_j·α + τ_j/k, so p_j = θ_mj/N − σ_j·α − τ_j/k is the load angle up to
+    that encoder's own zero b_j. b_j is calibrated on load-encoder edges: when the load count
+    steps by one, the load was on the edge between the two counts about halfway through the last
+    interval. A motor counts as in contact while p_j + b_j agrees with the load encoder to a
+    count (a motor crossing its gap after a flank change is tens of counts away). θ is the mean
+    of the motors in contact, ω the mean of their filtered velocities; with none in contact (the
+    single drive, or both switching) the load encoder's middle of the count and its velocity are
+    used. The torques are those acting at this sample: commanded two cycles ago (one cycle of
+    transport, one of hold).
     """
-    if c[C_PRELOAD] <= 0.0:
-        return 0.0, 0.0
+    q_load = 2.0 * math.pi / c[C_CPR_L]
+    theta_mid = (load_counts + 0.5) * q_load
+    w_load = s[S_OMEGA] + beta * ((theta_mid - s[S_PREV_THETA]) / dt - s[S_OMEGA])
+    s[S_OMEGA] = w_load
     scale = 2.0 * math.pi / (c[C_CPR_M] * c[C_N])
-    threshold = CONTACT_FRACTION * c[C_PRELOAD]
-    alpha, k = c[C_ALPHA], c[C_KMESH]
-    total = 0.0
+    d_lc = load_counts - s[S_PREV_LC]
+    edge = max(load_counts, s[S_PREV_LC]) * q_load
+    total_theta = 0.0
+    total_w = 0.0
     used = 0
+    w = (0.0, 0.0)
     for j in range(2):
-        tau = s[S_T1_2] if j == 0 else s[S_T2_2]
         m = m1 if j == 0 else m2
-        if abs(tau) < threshold:
+        wj = s[S_W1 + j] + beta * ((m - s[S_PREV_M1 + j]) * scale / dt - s[S_W1 + j])
+        s[S_W1 + j] = wj
+        s[S_PREV_M1 + j] = m
+        w = (wj, w[1]) if j == 0 else (w[0], wj)
+        tau = s[S_T1_2 + j]
+        if c[C_PRELOAD] <= 0.0 or abs(tau) < CONTACT_FRACTION * c[C_PRELOAD]:
+            s[S_IN1 + j] = 0.0
             continue
         sigma = 1.0 if tau > 0.0 else -1.0
-        total += (m + 0.5) * scale - sigma * alpha - tau / k
-        used += 1
+        pj = (m + 0.5) * scale - sigma * c[C_ALPHA] - tau / c[C_KMESH]
+        if s[S_EDGES1 + j] == 0.0:
+            s[S_OFF1 + j] = theta_mid - pj  # no edge seen yet: the middle of the count
+        inside = abs(pj + s[S_OFF1 + j] - theta_mid) <= q_load
+        if inside and s[S_IN1 + j] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
+            sample = edge + 0.5 * (pj - s[S_PREV_P1 + j]) - pj
+            if s[S_EDGES1 + j] == 0.0:
+                s[S_OFF1 + j] = sample
+            else:
+                s[S_OFF1 + j] += c[C_EDGE_GAIN] * (sample - s[S_OFF1 + j])
+            s[S_EDGES1 + j] += 1.0
+        s[S_PREV_P1 + j] = pj
+        s[S_IN1 + j] = 1.0 if inside else 0.0
+        if inside:
+            total_theta += pj + s[S_OFF1 + j]
+            total_w += wj
+            used += 1
+    s[S_PREV_THETA] = theta_mid
+    s[S_PREV_LC] = load_counts
     if used == 0:
-        return 0.0, 0.0
-    return total / used, 1.0
+        return theta_mid, w_load, w[0], w[1]
+    return total_theta / used, total_w / used, w[0], w[1]
+
+
+@njit(cache=True)
+def _load_encoder(
+    c: npt.NDArray[np.float64], s: npt.NDArray[np.float64], load_counts: float, dt: float, beta: float
+) -> float:
+    """Today's estimator (``control.estimator: load-encoder``): filtered difference of the count's edge."""
+    theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
+    omega = s[S_OMEGA] + beta * ((theta - s[S_PREV_THETA]) / dt - s[S_OMEGA])
+    s[S_OMEGA] = omega
+    s[S_PREV_THETA] = theta
+    return omega
 
 
 @njit(cache=True)
@@ -308,82 +369,55 @@ def control_step(
     """
     period = c[C_T]
     t = k * period
-    q_load = 2.0 * math.pi / c[C_CPR_L]
     fused = int(c[C_EST]) == EST_FUSED
-    # fused: the middle of the count (unbiased); load-encoder: its lower edge, as before.
-    theta_enc = (load_counts + 0.5) * q_load if fused else load_counts * q_load
-    single = int(c[C_ALLOC]) == ALLOC_SINGLE
-    vscale = 2.0 * math.pi / (c[C_CPR_M] * c[C_N])
-    vpos = motor1_counts * vscale if single else 0.5 * (motor1_counts + motor2_counts) * vscale
-    mpos, mok = _motor_position(c, s, motor1_counts, motor2_counts) if fused else (0.0, 0.0)
+    r, rd, rdd = reference(q, t)
     if s[S_INIT] == 0.0:
-        s[S_PREV_THETA] = theta_enc
-        s[S_PREV_VPOS] = vpos
-        s[S_PREV_MPOS] = mpos
+        q_load = 2.0 * math.pi / c[C_CPR_L]
+        s[S_PREV_THETA] = (load_counts + 0.5) * q_load if fused else load_counts * q_load
         s[S_PREV_LC] = load_counts
+        s[S_PREV_M1] = motor1_counts
+        s[S_PREV_M2] = motor2_counts
         s[S_PREV_K] = k - 1.0
-        s[S_OMEGA] = 0.0
+        s[S_RD_F] = rd
         s[S_INIT] = 1.0
     dt = (k - s[S_PREV_K]) * period
     if dt <= 0.0:
         dt = period
     s[S_PREV_K] = k
-
-    # Position: motor encoders through the gear while the meshes are loaded, else the load encoder.
-    theta = theta_enc
-    if fused and mok != 0.0:
-        d_lc = load_counts - s[S_PREV_LC]
-        if s[S_FUSED] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
-            # The load just crossed the edge between two counts, about halfway through the last
-            # interval: an exact sample of the load angle to calibrate the motor offset against.
-            edge = max(load_counts, s[S_PREV_LC]) * q_load
-            sample = edge + 0.5 * (mpos - s[S_PREV_MPOS]) - mpos
-            if s[S_EDGES] == 0.0:
-                s[S_OFFSET] = sample
-            else:
-                s[S_OFFSET] += c[C_EDGE_GAIN] * (sample - s[S_OFFSET])
-            s[S_EDGES] += 1.0
-        elif s[S_EDGES] == 0.0:
-            s[S_OFFSET] = theta_enc - mpos  # no edge seen yet: the middle of the count
-        theta = mpos + s[S_OFFSET]
-    s[S_FUSED] = mok
-    s[S_PREV_MPOS] = mpos
-    s[S_PREV_LC] = load_counts
-
-    # Velocities: differences over the true interval, first-order low-pass discretised for it.
+    # Differences over the true interval; the low-pass is discretised for it.
     beta = 1.0 - math.exp(-2.0 * math.pi * c[C_FC] * dt)
-    w_load = s[S_OMEGA] + beta * ((theta_enc - s[S_PREV_THETA]) / dt - s[S_OMEGA])
-    w_motor = s[S_OMEGA_M] + beta * ((vpos - s[S_PREV_VPOS]) / dt - s[S_OMEGA_M])
-    s[S_OMEGA] = w_load
-    s[S_OMEGA_M] = w_motor
-    s[S_PREV_THETA] = theta_enc
-    s[S_PREV_VPOS] = vpos
-    # The law's ω: the motors' (68× finer) while they are rigidly tied to the load, i.e. for D-AD.
-    omega = w_motor if (fused and not single) else w_load
+    if fused:
+        theta, omega, w1, w2 = _estimate(c, s, load_counts, motor1_counts, motor2_counts, dt, beta)
+        # The same low-pass on ṙ, so that e2 compares like with like (no filter lag while tracking).
+        s[S_RD_F] += beta * (rd - s[S_RD_F])
+        rd_cmp = s[S_RD_F]
+    else:
+        theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
+        omega = _load_encoder(c, s, load_counts, dt, beta)
+        w1 = w2 = omega
+        rd_cmp = rd
 
-    r, rd, rdd = reference(q, t)
     e1 = theta - r
-    e2 = omega - rd
+    e2 = omega - rd_cmp
     if c[C_KI] != 0.0 and s[S_LAST_CLAMPED] == 0.0:
         s[S_INTEGRAL] += e1 * dt
     z = s[S_INTEGRAL]
 
     preload = c[C_PRELOAD]
     u_lin = c[C_J] * (rdd - c[C_K1] * e1 - c[C_K2] * e2 - c[C_KI] * z)
-    stiction = 0.0
-    if c[C_TS_FB] != 0.0:
-        # At rest the rotors are held by up to T_s: break them away in the direction the
-        # linear law asks for, fading out as they start to slide (then the Coulomb term acts).
-        stick = max(0.0, 1.0 - abs(w_motor) / c[C_WS_FB])
-        stiction = c[C_TS_FB] * math.tanh(u_lin / c[C_UBAND]) * stick
+    single = int(c[C_ALLOC]) == ALLOC_SINGLE
+    # Coulomb feed-forward, each engaged motor on its own velocity (its friction acts on it).
+    friction = c[C_TC] * math.tanh(rd / c[C_WS])
+    for j in range(1 if single else 2):
+        wj = w1 if j == 0 else w2
+        friction += 0.5 * c[C_TC_FB] * (2.0 if single else 1.0) * math.tanh(wj / c[C_WS_FB])
+        if c[C_TS_FB] != 0.0:
+            # At rest a rotor is held by up to T_s: break it away in the direction the linear
+            # law asks for, fading out as it starts to slide (then the Coulomb term acts).
+            stick = max(0.0, 1.0 - abs(wj) / c[C_WS_FB])
+            friction += 0.5 * c[C_TS_FB] * (2.0 if single else 1.0) * math.tanh(u_lin / c[C_UBAND]) * stick
     tau_d = (
-        u_lin
-        + stiction
-        - c[C_SGN] * c[C_MGL] * math.sin(theta)
-        + c[C_B] * omega
-        + c[C_KG] * preload * omega
-        + c[C_TC] * math.tanh(rd / c[C_WS])
-        + c[C_TC_FB] * math.tanh(w_motor / c[C_WS_FB])
+        u_lin - c[C_SGN] * c[C_MGL] * math.sin(theta) + c[C_B] * omega + c[C_KG] * preload * omega + friction
     )
 
     alloc = int(c[C_ALLOC])
@@ -395,13 +429,15 @@ def control_step(
         t2 = -(preload + max(-tau_d, 0.0))
     else:
         # dad-fading: the bias b = max(τ_g − |τ_d|/2, 0) fades as the demand grows.
-        bias = max(preload - 0.5 * abs(tau_d), 0.0)
-        t1 = 0.5 * tau_d + bias
-        t2 = 0.5 * tau_d - bias
+        # dad-fading: the bias fades as the demand grows, down to a floor that keeps both
+        # meshes loaded on their own flanks (see the module docstring for why not to zero).
+        bias = max(preload - 0.5 * abs(tau_d), FADE_FLOOR * preload)
+        t1 = bias + max(tau_d, 0.0)
+        t2 = -(bias + max(-tau_d, 0.0))
 
     imax = c[C_IMAX]
-    i1, cl1 = _clamp(_current(t1, omega, c), imax)
-    i2, cl2 = _clamp(_current(t2, omega, c), imax)
+    i1, cl1 = _clamp(_current(t1, w1, c), imax)
+    i2, cl2 = _clamp(_current(t2, w2, c), imax)
     clamped = max(cl1, cl2)
     s[S_LAST_CLAMPED] = clamped
     s[S_CLAMPS] += clamped
