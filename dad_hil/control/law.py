@@ -1,7 +1,7 @@
 r"""The tracking law, the velocity estimator and the drive / anti-drive torque allocation.
 
-Everything here works from *measured* signals only -- the load encoder's whole counts -- never
-from the plant's true state. It is jitted scalar code called once per control cycle by the
+Everything here works from *measured* signals only -- the encoders' whole counts and the law's
+own past commands -- never from the plant's true state. It is jitted scalar code called once per control cycle by the
 offline simulator, the real-time loop and replay alike, so all three compute the same numbers.
 
 Derivation of the law (paper §3, re-derived with consistent signs)
@@ -20,7 +20,7 @@ u for τ_d/J and drops signs; here it is kept in torque.
 Tracking errors e1 = θ − r, e2 = ω − ṙ, and (optional) z = ∫e1 dt. Choosing::
 
     τ_d = J·(r̈ − k1·e1 − k2·e2 − ki·z) − s·m·g·l·sin θ + b·ω + k_g·τ_g·ω
-          + T_c·tanh(ṙ/ω_s)                                                         (2)
+          + F̂(ω_1, ω_2, u)                                                          (2)
 
 cancels gravity and friction in (1) (feedback linearisation) and leaves the error dynamics::
 
@@ -28,26 +28,75 @@ cancels gravity and friction in (1) (feedback linearisation) and leaves the erro
 
 i.e. characteristic polynomial λ³ + k2·λ² + k1·λ + ki, Hurwitz iff k1, k2, ki > 0 and
 k1·k2 > ki (ki = 0: λ² + k2·λ + k1, ω_n = √k1, ζ = k2/(2√k1)). The defaults k1 = 25, k2 = 10
-give ω_n = 5 rad/s, ζ = 1. The Coulomb term is a feed-forward on the *reference* velocity (an
-extension beyond the paper, ``control.friction_feedforward``): it removes the friction lag
-while tracking and, being zero for a fixed set-point, does nothing during regulation. What (2)
-cannot cancel -- backlash, stiction near rest, encoder quantisation, the one-cycle actuation
+give ω_n = 5 rad/s, ζ = 1; the shipped config places all three poles at −5 ((λ+5)³). F̂ is the
+friction compensation (an extension beyond the paper, ``control.friction_feedforward``; see
+"Friction compensation" below). What (2) cannot cancel -- backlash, stiction near rest, encoder quantisation, the one-cycle actuation
 delay -- is exactly what the comparison studies; the integral term removes the steady offset
 that friction would otherwise leave at a set-point.
 
-θ is the load encoder angle; ω is a first-order low-pass (cut-off ``velocity_filter_hz``) of
-the finite difference of θ over one period, as a drive estimates speed from an encoder.
+Estimation (``control.estimator``)
+---------------------------------
+``fused`` (default): the drives send three encoders each cycle; the motor encoders (4096 counts
+× N = 66 → 23 µrad at the load) are 68× finer than the load encoder (1.57 mrad).
+
+- *Position*: a motor pushing on the flank of its torque's sign σ_j sits at
+  θ_mj/N = θ + σ_j·α + τ_j/k (mesh deflection under its torque), so p_j = θ_mj/N − σ_j·α − τ_j/k
+  is the load angle up to that encoder's zero b_j. b_j is calibrated on load-encoder *edges*:
+  when the count steps by one, the load was on the edge between the counts about halfway
+  through the last interval -- an exact sample, unlike the count itself (±½ count). θ is the
+  mean of the motors in contact (|τ_j| ≥ ½τ_g and p_j + b_j within a count of the load
+  encoder, which leaves out a motor crossing its gap). With none (the single drive), θ is the
+  middle of the load count (unbiased; the old estimator's floor is biased by −½ count).
+- *Velocity*: each motor's filtered difference over the true interval; ω is the mean over the
+  motors in contact, else the load encoder's (the single drive: a motor in its gap does not
+  move with the load). ṙ goes through the same low-pass so e2 has no filter lag when tracking.
+
+``load-encoder`` (the previous estimator, kept for comparison): θ = floor count × q, ω the
+low-pass (``velocity_filter_hz``) of its finite difference.
+
+Measured on the default rig (60 s, plant truth): D-AD's 2 % settling 20.3 s → 1.60 s (the
+linear error dynamics' own: 1.58 s), steady RMS 0.76 → 0.04 mrad.
+
+Sample interval: the law is called with the cycle index k (the unwrapped SYNC counter); it
+differences, filters (β = 1 − e^(−2π f_c Δt)) and integrates over Δt = (k − k_prev)·T, so a
+skipped slot or a cycle without feedback is a longer interval, not a spike. The counter, not
+timestamps: the real-time schedule is an absolute grid (SYNC k leaves at start + k·T plus a
+lateness of ~µs), and the counter keeps lockstep runs and ``replay --controller`` exact.
+
+Friction compensation
+---------------------
+``control.friction_compensation: velocity`` (default): each engaged motor's nameplate Coulomb
+friction is fed forward on *its own* measured velocity, T_c·N·tanh(ω_j/ω_b), ω_b =
+:data:`FRICTION_BAND_FACTOR` × the nameplate smoothing (why 1.5×: see there). ``reference``
+switches it by ṙ instead (zero during regulation: the previous law). For a rig configured with
+Karnopp friction (true stiction) the band is the stick band, and a break-away term
+T_s·N·tanh(u/u_b)·max(0, 1 − |ω_j|/ω_b) pushes a stuck rotor in the direction the linear law
+u = J·(r̈ − k1·e1 − k2·e2 − ki·z) asks for, fading as it starts to slide (a drive engineer's
+stiction compensation; without it D-AD sticks and slips in a 5 mrad limit cycle).
 The integrator stops while a current setpoint is clamped (conditional integration, no wind-up).
 
 Allocation (τ_k signed, at the load; drive 2 pushes in the negative direction)::
 
     single:        τ_1 = τ_d,                   τ_2 = 0      (motor 2 not engaged)
     dad-constant:  τ_1 = τ_g + max(τ_d, 0),     τ_2 = −(τ_g + max(−τ_d, 0))
+    dad-fading:    b = max(τ_g − |τ_d|/2, f·τ_g)
+                   τ_1 = b + max(τ_d, 0),       τ_2 = −(b + max(−τ_d, 0))
 
-so τ_1 + τ_2 = τ_d and min(|τ_1|, |τ_2|) = τ_g always: both meshes stay loaded on opposite
-flanks and the backlash never opens. Current setpoints i_k = τ_k / (N·K_t·η), clamped to the
-current limit (each clamp is counted), then quantised to the protocol's current LSB so that
-what the simulator applies is exactly what a frame can carry.
+so τ_1 + τ_2 = τ_d, τ_1 > 0 > τ_2 always: both meshes stay loaded on opposite flanks and the
+backlash never opens (min(|τ_1|, |τ_2|) = b ≥ f·τ_g > 0). dad-fading lowers the opposing
+torque as the demand grows, down to the floor f = :data:`FADE_FLOOR`: at |τ_d| ≥ 2τ_g the
+anti-drive motor pushes back with only 10 % of τ_g and the copper loss of the preload is
+mostly gone (tracking scenario: −42 % copper at 1.07× the RMS error of dad-constant).
+A variant that lets the bias reach zero and the two motors share the demand in the same
+direction was built and measured: each change of flank sends a motor across its gap, and the
+impact at the far flank bounced the load free (2.5 s of 30 s with no mesh in contact, 1.8× the
+tracking error). The floor keeps each motor on its own flank, so nothing ever crosses a gap.
+
+Efficiency: a motor that drives the load loses to the gear, i = τ/(N·K_t·η); a back-driven one
+is helped, i = τ·η/(N·K_t) (the plant's model); the switch is blended over ω_b because at rest
+the direction of power is unknown. Currents are clamped to the limit (each clamp counted), then
+quantised to the protocol's current LSB so that what the simulator applies is exactly what a
+frame can carry.
 """
 
 from __future__ import annotations
