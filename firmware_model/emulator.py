@@ -22,6 +22,26 @@ equals the offline simulator" hold point by point). On SYNC with counter ``c``:
    times out (every control period), holding the currents applied at the last SYNC -- or 0
    from the moment a drive is disabled or faults.
 
+Skipped slots (lockstep). A controller that stalls skips slots: the SYNC counter jumps from
+``c_prev`` to ``c``. The lockstep plant follows the counter, not the frame count: before the latch
+at ``c`` it advances the Δ − 1 periods the controller skipped (Δ = (c − c_prev) mod 256; the loop
+never skips a whole number of counter wraps, so Δ = 0 can only be a repeated SYNC, taken as 1),
+holding the currents applied at ``c_prev`` -- as a real drive keeps applying its last setpoint
+while no SYNC comes -- with the watchdog checked at every skipped slot, and the lockstep clock
+moves by Δ periods, so the watchdog and the heartbeats see the stall's duration. With no skips
+this is exactly one period per SYNC (lockstep over the bus still equals ``dad-hil simulate``).
+The first SYNC of a session counts as one period, as always.
+
+Plant truth (:meth:`Emulator.record_truth`, off by default). For ``dad-hil run`` against the
+embedded emulator, the emulator records the true plant at every SYNC latch, keyed by the
+session's unwrapped SYNC counter (= the controller's cycle index): ``true_theta``,
+``true_omega``, ``true_mesh_tau1``, ``true_mesh_tau2`` are the state *at* the latch (the same
+sample instant as that cycle's encoder counts), ``true_gap_open_fraction``,
+``true_saturated_fraction`` and ``true_peak_mesh_tau`` cover the interval from that latch to
+the next SYNC (one period, or Δ periods after a stall), like :mod:`dad_hil.simulate`'s series.
+The arrays are preallocated and grow by doubling, so the per-SYNC cost is a few stores; the
+recording goes to the run's output after the run (:meth:`Emulator.truth`), never onto the bus.
+
 Sessions: the physics is held at the configured initial condition until the first SYNC of a
 session; a new session starts when a drive is ENABLEd while all drives are DISABLED, and it
 resets the plant to the initial condition. So each ``dad-hil run`` against a long-running
@@ -85,8 +105,10 @@ __all__ = [
     "MAX_CATCHUP_S",
     "MAX_RX_AGE_S",
     "SEND_ATTEMPTS",
+    "TRUTH_SIGNALS",
     "Emulator",
     "EmulatorStats",
+    "TruthRecorder",
     "arrival_time",
 ]
 
@@ -108,6 +130,20 @@ MAX_CONSECUTIVE_RECV_ERRORS: Final = 10
 MAX_RX_AGE_S: Final = 0.25
 """A receive timestamp is trusted as the frame's arrival time only if it is at most this old;
 otherwise (another epoch, e.g. boot-relative hardware stamps) the frame is taken as arriving now."""
+
+TRUTH_SIGNALS: Final = (
+    "true_theta",
+    "true_omega",
+    "true_mesh_tau1",
+    "true_mesh_tau2",
+    "true_gap_open_fraction",
+    "true_saturated_fraction",
+    "true_peak_mesh_tau",
+)
+"""Plant truth recorded per SYNC (the names of :data:`dad_hil.simulate.SIGNALS`' ``true_*`` rows)."""
+_TH, _OM, _MT1, _MT2, _GAP, _SAT, _PEAK = range(len(TRUTH_SIGNALS))
+TRUTH_INITIAL_CAPACITY: Final = 1 << 16
+"""SYNCs the truth arrays hold before their first doubling (~65 s at 1 kHz)."""
 
 _ADDRESSED_TO_DRIVE: Final = frozenset({MessageKind.COMMAND, MessageKind.SETPOINT})
 """Frame kinds a drive receives; a malformed one of these counts in that drive's rx_errors."""
@@ -151,11 +187,80 @@ class EmulatorStats:
     drives: tuple[DriveStats, ...] = ()
 
 
+class TruthRecorder:
+    """Per-SYNC plant truth of one session, in preallocated arrays that grow by doubling.
+
+    :meth:`latch` opens the row of a SYNC with the state at its latch; :meth:`add` accumulates
+    every physics ``advance`` after it (gap-open and saturated substeps, peak mesh torque) until
+    the next latch (or :meth:`close`) turns them into that row's fractions over the interval.
+    """
+
+    def __init__(self, capacity: int = TRUTH_INITIAL_CAPACITY) -> None:
+        self._k = np.zeros(capacity, dtype=np.int64)
+        self._v = np.full((len(TRUTH_SIGNALS), capacity), np.nan)
+        self._n = 0
+        self._gap = 0.0
+        self._sat = 0.0
+        self._peak = 0.0
+        self._sub = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def reset(self) -> None:
+        """Forget every row (a new session)."""
+        self._n = 0
+        self._v[:] = np.nan
+        self._gap = self._sat = self._peak = 0.0
+        self._sub = 0
+
+    def add(self, diag: np.ndarray, n_sub: int) -> None:
+        """Account for one ``advance`` of ``n_sub`` substeps whose diagnostics are ``diag``."""
+        if n_sub <= 0:
+            return
+        self._gap += diag[physics.D_GAP_OPEN_SUBSTEPS]
+        self._sat += diag[physics.D_SAT_SUBSTEPS]
+        if diag[physics.D_PEAK_MESH] > self._peak:
+            self._peak = diag[physics.D_PEAK_MESH]
+        self._sub += n_sub
+
+    def close(self) -> None:
+        """Turn what :meth:`add` accumulated into the latest row's interval figures."""
+        if self._n and self._sub:
+            i = self._n - 1
+            self._v[_GAP, i] = self._gap / self._sub
+            self._v[_SAT, i] = self._sat / self._sub
+            self._v[_PEAK, i] = self._peak
+        self._gap = self._sat = self._peak = 0.0
+        self._sub = 0
+
+    def latch(self, k: int, x: np.ndarray, diag: np.ndarray) -> None:
+        """SYNC ``k`` latches the plant in state ``x`` (``diag``: the mesh torques at ``x``)."""
+        self.close()
+        n = self._n
+        if n == len(self._k):
+            self._k = np.concatenate([self._k, np.zeros(n, dtype=np.int64)])
+            self._v = np.concatenate([self._v, np.full((len(TRUTH_SIGNALS), n), np.nan)], axis=1)
+        self._k[n] = k
+        col = self._v[:, n]
+        col[_TH] = x[physics.X_TL]
+        col[_OM] = x[physics.X_WL]
+        col[_MT1] = diag[physics.D_TAU1]
+        col[_MT2] = diag[physics.D_TAU2]
+        self._n = n + 1
+
+    def arrays(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """(SYNC index per row, signal name → values), copies of the rows recorded so far."""
+        n = self._n
+        return self._k[:n].copy(), {name: self._v[i, :n].copy() for i, name in enumerate(TRUTH_SIGNALS)}
+
+
 class Emulator:
     """Two emulated drives and the rig physics on ``bus`` (see the module docstring).
 
-    ``lockstep=True`` advances the physics one period per SYNC (deterministic, as fast as the
-    controller goes); ``False`` follows the wall clock. ``protocol`` defaults to
+    ``lockstep=True`` advances the physics one period per step of the SYNC counter (one per
+    SYNC unless the controller skipped slots; deterministic, as fast as the controller goes);
+    ``False`` follows the wall clock. ``protocol`` defaults to
     ``Protocol.from_config(cfg)``. Not thread-safe: one thread calls :meth:`handle` /
     :meth:`poll` (normally :meth:`run`); :attr:`stats` may be read from any thread.
     """
@@ -194,8 +299,12 @@ class Emulator:
         self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation != "single"))
         self._x = initial_state(cfg.rig)
         self._diag = np.zeros(physics.N_DIAG)
-        self._ticks = 0  # SYNCs received: the lockstep clock
+        self._ticks = 0  # periods of SYNC time (Δcounter per SYNC): the lockstep clock
         self._last_counter: int | None = None  # SYNC counter of this session's latest SYNC
+        self._session_k = 0  # this session's latest SYNC counter, unwrapped (the cycle index)
+        sync = self.protocol.database.get_message_by_frame_id(self.protocol.frame_id(MessageKind.SYNC))
+        self._sync_modulus = 1 << sync.get_signal_by_name("counter").length
+        self._truth: TruthRecorder | None = None
         self._running = False  # physics started in this session (first SYNC seen)
         self._phys_t0 = 0.0  # real time: wall time of the session's first SYNC
         self._phys_done = 0  # real time: substeps integrated (or skipped) since then
@@ -226,6 +335,23 @@ class Emulator:
     def physics_running(self) -> bool:
         """True once the current session's first SYNC has started the physics."""
         return self._running
+
+    def record_truth(self) -> None:
+        """Record the plant truth at every SYNC from now on (see the module docstring)."""
+        if self._truth is None:
+            self._truth = TruthRecorder()
+
+    def truth(self) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+        """The recorded truth of the current session: (cycle index per SYNC, ``true_*`` arrays).
+
+        None unless :meth:`record_truth` was called. The last row's interval figures cover the
+        plant's motion since its SYNC up to now. For diagnostics and run outputs only: nothing
+        here ever goes onto the bus.
+        """
+        if self._truth is None:
+            return None
+        self._truth.close()
+        return self._truth.arrays()
 
     def firmware_time(self, now: float) -> float:
         """The drives' clock at wall time ``now``: ``now`` in real time, SYNC count x period in lockstep."""
@@ -356,13 +482,29 @@ class Emulator:
 
     def _on_sync(self, frame: SyncFrame, now: float) -> None:
         self._stats.syncs += 1
-        self._ticks += 1
-        t = self.firmware_time(now)
-        if not self._running:
+        if not self._running or self._last_counter is None:
             # First SYNC of the session: the plant leaves its initial condition from here.
             self._running = True
             self._phys_t0 = now
             self._phys_done = 0
+            steps = 1
+            self._session_k = frame.counter
+        else:
+            # Periods since the previous SYNC, from the counter (a stalled controller skips slots).
+            steps = (frame.counter - self._last_counter) % self._sync_modulus or 1
+            self._session_k += steps
+        if self.lockstep and steps > 1:
+            # The skipped slots: no SYNC, so the drives keep applying the currents of the last
+            # one (the watchdog still runs, once per slot); the plant moves on under them.
+            for _ in range(steps - 1):
+                self._ticks += 1
+                t_skip = self.firmware_time(now)
+                for d in self.drives:
+                    d.check_watchdog(t_skip)
+                d1, d2 = self.drives
+                self._advance(d1.applied_current_a, d2.applied_current_a, self._n_sub)
+        self._ticks += 1
+        t = self.firmware_time(now)
         # An expired watchdog is seen before the sample, so FEEDBACK reports the true state.
         for d in self.drives:
             d.check_watchdog(t)
@@ -370,6 +512,8 @@ class Emulator:
         x = self._x
         load, motor1, motor2 = sample_counts(x, self._params)
         measured = (float(x[physics.X_I1]), float(x[physics.X_I2]))
+        if self._truth is not None:
+            self._truth.latch(self._session_k, x, self._diag)
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
         for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
@@ -380,8 +524,14 @@ class Emulator:
         self._last_counter = frame.counter
         # 4. Lockstep: one control period under those currents (real time: the wall clock moves it).
         if self.lockstep:
-            advance(x, self._params, i1, i2, self._n_sub, self._diag)
-            self._stats.physics_substeps += self._n_sub
+            self._advance(i1, i2, self._n_sub)
+
+    def _advance(self, i1: float, i2: float, n: int) -> None:
+        """``n`` physics substeps under the applied currents (and the truth's bookkeeping)."""
+        advance(self._x, self._params, i1, i2, n, self._diag)
+        self._stats.physics_substeps += n
+        if self._truth is not None:
+            self._truth.add(self._diag, n)
 
     def _on_setpoint(self, frame: SetpointFrame, now: float) -> None:
         self._stats.setpoints += 1
@@ -411,6 +561,9 @@ class Emulator:
         self._diag[:] = 0.0
         self._running = False
         self._last_counter = None
+        self._session_k = 0
+        if self._truth is not None:
+            self._truth.reset()
         self._stats.sessions += 1
 
     # --- physics and transmission ------------------------------------------------------------
@@ -430,9 +583,8 @@ class Emulator:
             self._phys_done += skipped
             n = limit
         d1, d2 = self.drives
-        advance(self._x, self._params, d1.applied_current_a, d2.applied_current_a, n, self._diag)
+        self._advance(d1.applied_current_a, d2.applied_current_a, n)
         self._phys_done += n
-        self._stats.physics_substeps += n
 
     def _send_due_status(self, t: float) -> None:
         for d in self.drives:
