@@ -12,6 +12,16 @@ One cycle, every ``control.period_s`` on an absolute schedule (deadline_k = star
 In **lockstep** mode (with a lockstep emulator) there are no deadlines: each cycle waits for the
 feedback, so a run over the bus is deterministic and equals ``dad-hil simulate`` point by point.
 
+Timing. When the process is not scheduled in time (a slot starts more than one period late) the
+loop skips the slots that have passed rather than firing them back to back; the SYNC counter then
+jumps, and the law takes the interval from it ((k − k_prev)·T). Each cycle records the time its
+SYNC actually left (``sync_s``, loop clock, seconds since the schedule's start) and its lateness
+against the absolute grid start + k·T of the slot it used (measured at the send, after any skip).
+:meth:`Controller.run` reports scheduled vs executed cycles, skipped slots, the longest interval
+between consecutive SYNCs actually sent, and whether the timing broke the control
+(:func:`timing_limits`, :func:`timing_verdict`). :class:`StallPattern` injects deliberate stalls
+(tests and the timing benchmark only).
+
 Safety: anything that can hurt the rig ends in :meth:`Controller.shutdown` -- zero setpoints,
 then DISABLE to every drive -- at the end, on Ctrl-C/SIGTERM and on any error. Missing or stale
 feedback for ``realtime.stale_feedback_cycles`` cycles, a drive reporting FAULT or leaving
@@ -59,7 +69,18 @@ from dad_hil.protocol import (
     StatusFrame,
 )
 
-__all__ = ["Controller", "LoopStats", "RunResult", "percentiles"]
+__all__ = [
+    "MAX_SKIPPED_FRACTION",
+    "PHASE_LAG_LIMIT_RAD",
+    "Controller",
+    "LoopStats",
+    "RunResult",
+    "StallPattern",
+    "TimingLimits",
+    "percentiles",
+    "timing_limits",
+    "timing_verdict",
+]
 
 # Recorded per cycle, in this order (a superset of the simulator's measured signals).
 RT_SIGNALS = (
@@ -69,6 +90,7 @@ RT_SIGNALS = (
     "feedback_ok",
     "feedback_latency_s",
     "send_s",
+    "sync_s",
 )
 _R = {name: i for i, name in enumerate(RT_SIGNALS)}
 # Plain-int column indices for the per-cycle writes (a dict lookup per value costs µs per cycle).
@@ -94,6 +116,7 @@ _R = {name: i for i, name in enumerate(RT_SIGNALS)}
     _FBOK,
     _FBLAT,
     _SEND,
+    _SYNC,
 ) = range(len(RT_SIGNALS))
 
 SERVICE_IDLE_S = 50e-6
@@ -108,6 +131,115 @@ unplugged): not transient, so the run stops at once. Retrying would only count f
 each lockstep cycle waits for feedback that cannot come, and the loop would end many cycles later
 blaming the drives for missing feedback. SocketCAN reports the downing of a link once, to the next
 ``send`` or ``recv`` of each socket, whichever comes first: both must stop the run."""
+
+
+POLE_RTOL = 1e-4
+"""Relative tolerance of the interval limit: numpy.roots finds a root of multiplicity m only to
+~ε^(1/m) (the default (λ + 5)³ comes out as 5.00001), so a hold of exactly 0.1/p must not count."""
+PHASE_LAG_LIMIT_RAD = 0.1
+"""Phase lag a hold may add at the error dynamics' fastest pole before timing counts as broken."""
+MAX_SKIPPED_FRACTION = 0.05
+"""Share of the scheduled slots that may be skipped before timing counts as broken."""
+
+
+@dataclass(frozen=True)
+class TimingLimits:
+    """When a run's timing broke the control (see :func:`timing_limits`)."""
+
+    pole_rad_s: float
+    """Magnitude of the error dynamics' fastest pole p (rad/s)."""
+    max_interval_s: float
+    """Longest acceptable hold between two SYNCs: PHASE_LAG_LIMIT_RAD / p."""
+    max_skipped_fraction: float = MAX_SKIPPED_FRACTION
+
+
+def timing_limits(k1: float, k2: float, ki: float) -> TimingLimits:
+    """The timing a run must keep for the law to be the law it was designed as.
+
+    The law places the tracking error's dynamics at the roots of λ³ + k2·λ² + k1·λ + ki
+    (λ² + k2·λ + k1 with ki = 0); let p be the magnitude of the fastest root (numpy.roots of the
+    configured gains: (λ + 5)³ → p = 5 rad/s). While no SYNC comes, the drives hold the last
+    setpoint: a hold of Δ seconds is a delay, which adds a phase lag of p·Δ rad at that pole --
+    the fastest mode is the first to lose its damping. Timing broke the control when the longest
+    hold between two SYNCs exceeds 0.1/p seconds (0.1 rad ≈ 5.7° of lag; 20 ms for the defaults)
+    or more than 5 % of the scheduled slots were skipped (then it is no longer a 1/T-rate
+    controller, even if each single gap is short). The lead developer's definition; the numbers
+    are :data:`PHASE_LAG_LIMIT_RAD` and :data:`MAX_SKIPPED_FRACTION`.
+    """
+    coeffs = [1.0, k2, k1, ki] if ki != 0.0 else [1.0, k2, k1]
+    pole = float(np.max(np.abs(np.roots(coeffs))))
+    return TimingLimits(pole_rad_s=pole, max_interval_s=PHASE_LAG_LIMIT_RAD / pole)
+
+
+def timing_verdict(
+    limits: TimingLimits, longest_hold_s: float | None, skipped: int, scheduled: int
+) -> str | None:
+    """The one-line warning when the timing broke the control (``limits``), else None."""
+    why: list[str] = []
+    if longest_hold_s is not None and longest_hold_s > limits.max_interval_s * (1.0 + POLE_RTOL):
+        why.append(
+            f"longest SYNC interval {longest_hold_s * 1e3:.1f} ms > {limits.max_interval_s * 1e3:.1f} ms"
+            f" ({longest_hold_s * limits.pole_rad_s:.2f} rad of lag at the {limits.pole_rad_s:.3g} rad/s pole)"
+        )
+    frac = skipped / scheduled if scheduled else 0.0
+    if frac > limits.max_skipped_fraction:
+        why.append(
+            f"{skipped} of {scheduled} slots skipped ({frac * 100:.1f} % > {limits.max_skipped_fraction * 100:g} %)"
+        )
+    if not why:
+        return None
+    return "timing broke the control: " + "; ".join(why) + " -- the metrics are not those of the designed law"
+
+
+class StallPattern:
+    """Deliberate controller stalls, for tests and the timing benchmark (not a config key).
+
+    Slot k stalls with ``probability`` for a time uniform in (0, ``max_stall_s``], drawn from a
+    hash of (``seed``, k): the same slots stall whatever ran before, in lockstep and in real
+    time. A stall happens just before the slot's SYNC. In real time the loop really sleeps that
+    long, so the ordinary overrun logic skips the slots that passed; in lockstep (no clock) it
+    skips round(stall / T) slots, so the SYNC counter jumps just the same. Skipped slots do not
+    stall; with stalls up to 20 ms (10 slots skipped on average) ``probability`` 0.011 skips
+    about 10 % of the slots.
+    """
+
+    def __init__(self, probability: float, max_stall_s: float, seed: int = 0) -> None:
+        if not (0.0 <= probability <= 1.0):
+            raise ValueError(f"stall probability must be in [0, 1], got {probability}")
+        if not (math.isfinite(max_stall_s) and max_stall_s >= 0.0):
+            raise ValueError(f"max stall must be a finite number of seconds >= 0, got {max_stall_s}")
+        self.probability = float(probability)
+        self.max_stall_s = float(max_stall_s)
+        self.seed = int(seed)
+
+    def __repr__(self) -> str:
+        return f"StallPattern({self.probability:g}, {self.max_stall_s:g}, seed={self.seed})"
+
+    @staticmethod
+    def _unit(seed: int, k: int, stream: int) -> float:
+        """A uniform number in [0, 1) from (seed, k, stream): splitmix64 (a few integer ops)."""
+        m = 0xFFFFFFFFFFFFFFFF
+        z = (seed * 0x9E3779B97F4A7C15 + k * 0xBF58476D1CE4E5B9 + stream * 0x94D049BB133111EB + 1) & m
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+        z ^= z >> 31
+        return (z >> 11) * (1.0 / (1 << 53))
+
+    def stall_s(self, k: int) -> float:
+        """How long the controller stalls before the SYNC of slot ``k`` (0.0: not at all)."""
+        if self.probability <= 0.0 or self.max_stall_s <= 0.0:
+            return 0.0
+        if self._unit(self.seed, k, 0) >= self.probability:
+            return 0.0
+        return self.max_stall_s * (1.0 - self._unit(self.seed, k, 1))
+
+    @staticmethod
+    def lockstep_slots(stall_s: float, period_s: float) -> int:
+        """Slots a lockstep loop skips for a stall: round(stall / T), never a multiple of 256 > 0."""
+        n = round(stall_s / period_s)
+        if n and n % 256 == 0:
+            n += 1  # Δcounter = 0 would read as a repeated SYNC, not a jump
+        return n
 
 
 def percentiles(values: npt.NDArray[np.float64]) -> dict[str, float | None]:
@@ -126,8 +258,12 @@ class LoopStats:
     """Counters of one run (all JSON-able through :meth:`as_dict`)."""
 
     cycles: int = 0
+    scheduled_cycles: int = 0
+    """Slots of the schedule the run covered: executed + skipped."""
     overruns: int = 0
     skipped_cycles: int = 0
+    injected_stalls: int = 0
+    """Stalls of a :class:`StallPattern` (tests and benchmarks only)."""
     missed_feedback: dict[str, int] = field(default_factory=dict)
     stale_feedback: int = 0
     error_frames: int = 0
@@ -162,8 +298,9 @@ class RunResult:
 class Controller:
     """The controller side of a run, over one python-can bus.
 
-    ``clock``/``sleep`` are injectable so tests can drive it; the law and the protocol are the
-    same objects the offline simulator and the emulator use.
+    ``clock`` is injectable so tests can drive it; the law and the protocol are the same objects
+    the offline simulator and the emulator use. ``stalls`` injects deliberate stalls before
+    SYNCs (:class:`StallPattern`; tests and the timing benchmark).
     """
 
     def __init__(
@@ -181,8 +318,10 @@ class Controller:
         clear_faults: bool = False,
         share_gil: bool = False,
         service: Callable[[], None] | None = None,
+        stalls: StallPattern | None = None,
     ) -> None:
         self.cfg = cfg
+        self.stalls = stalls
         self.bus = bus
         self.lockstep = lockstep
         self.proto = protocol or Protocol.from_config(cfg)
@@ -427,8 +566,10 @@ class Controller:
                 )
         rec = rec[:, ~np.isnan(rec[0])]  # drop skipped slots (overruns) and the unrun tail
         self.stats.cycles = rec.shape[1]
+        self.stats.scheduled_cycles = self.stats.cycles + self.stats.skipped_cycles
         series = {name: rec[i] for i, name in enumerate(RT_SIGNALS)}
-        timing = {
+        schedule = self._schedule_report(series)
+        timing: dict[str, Any] = {
             "lateness_s": percentiles(series["lateness_s"]),
             "compute_s": percentiles(series["compute_s"]),
             "compute_excluding_send_s": percentiles(series["compute_s"] - series["send_s"]),
@@ -437,7 +578,10 @@ class Controller:
             ),
             "period_s": self.period,
             "lockstep": self.lockstep,
+            "schedule": schedule,
         }
+        if schedule["warning"] is not None:
+            self.stats.warnings.append(schedule["warning"])
         load = {
             "worst_case_load": self.load.worst_load,
             "nominal_load": self.load.nominal_load,
@@ -445,6 +589,42 @@ class Controller:
             "describe": self.load.describe(),
         }
         return RunResult(series, self.stats, timing, load, reason, error)
+
+    def _schedule_report(self, series: dict[str, npt.NDArray[np.float64]]) -> dict[str, Any]:
+        """Scheduled vs executed cycles, skips, the longest SYNC interval, the timing verdict.
+
+        The longest interval is between consecutive SYNCs actually sent, on the loop's clock
+        (``sync_s``), however many slots apart. What the control felt is that interval in real
+        time; in lockstep the plant does not follow the wall clock but the counter, so there the
+        hold is the largest counter step times the period.
+        """
+        period = self.period
+        st = self.stats
+        sent = series["sync_s"][~np.isnan(series["sync_s"])]
+        intervals = np.diff(sent)
+        interval_max = float(intervals.max()) if len(intervals) else None
+        steps = np.diff(np.rint(series["t"] / period))
+        gap_max = int(steps.max()) if len(steps) else None
+        hold = (gap_max * period if gap_max is not None else None) if self.lockstep else interval_max
+        g = self.cfg.control.gains
+        limits = timing_limits(g.k1, g.k2, g.ki)
+        warning = timing_verdict(limits, hold, st.skipped_cycles, st.scheduled_cycles)
+        return {
+            "scheduled_cycles": st.scheduled_cycles,
+            "executed_cycles": st.cycles,
+            "skipped_slots": st.skipped_cycles,
+            "skipped_fraction": st.skipped_cycles / st.scheduled_cycles if st.scheduled_cycles else 0.0,
+            "sync_interval_max_s": interval_max,
+            "sync_step_max_cycles": gap_max,
+            "longest_hold_s": hold,
+            "limits": {
+                "pole_rad_s": limits.pole_rad_s,
+                "max_interval_s": limits.max_interval_s,
+                "max_skipped_fraction": limits.max_skipped_fraction,
+            },
+            "broke_control": warning is not None,
+            "warning": warning,
+        }
 
     def _cycles(self, rec: npt.NDArray[np.float64], n_cycles: int, should_stop: Callable[[], bool]) -> int:
         proto, period, clock = self.proto, self.period, self.clock
@@ -464,6 +644,7 @@ class Controller:
         c, s, q, out = self._c, self._s, self._q, self._out
         status_next = 0.0
         share_gil = self.share_gil
+        stalls = self.stalls
         start = clock() + 0.001
         k = -1
         while k + 1 < n_cycles:
@@ -484,27 +665,45 @@ class Controller:
                         time.sleep(deadline - now - spin)
                     while clock() < deadline:
                         pass
-            t_sync = clock()
-            lateness = t_sync - deadline if not self.lockstep else 0.0
-            if lateness > period:
+            if stalls is not None:
+                pause = stalls.stall_s(k)
+                if pause > 0.0:
+                    self.stats.injected_stalls += 1
+                    if self.lockstep:
+                        # No clock to fall behind: skip the slots the stall would have cost.
+                        jump = min(stalls.lockstep_slots(pause, period), n_cycles - k)
+                        self.stats.skipped_cycles += jump
+                        k += jump
+                        if k >= n_cycles:
+                            break
+                        deadline = start + k * period
+                    else:
+                        time.sleep(pause)  # a real stall: the overrun logic below handles it
+            woke = clock()
+            if not self.lockstep and woke - deadline > period:
                 # Overrun (the process was not scheduled in time): skip the slots that have
                 # passed instead of firing them back to back with no time for the drives.
                 self.stats.overruns += 1
-                skipped = int(lateness // period)
+                skipped = int((woke - deadline) // period)
                 if skipped % 256 == 0:
                     # Never skip a whole number of SYNC-counter wraps: then Δcounter = 1 in a
                     # log always means "the next cycle" (log analysis relies on it).
                     skipped += 1
-                self.stats.skipped_cycles += skipped
+                # Slots k .. k+skipped-1 passed; only those inside the run count as skipped.
+                self.stats.skipped_cycles += min(skipped, n_cycles - k)
                 k += skipped
                 if k >= n_cycles:
                     break
                 deadline = start + k * period
                 while clock() < deadline:  # only after the one-slot bump above
                     time.sleep(0)
-                lateness = max(0.0, t_sync - deadline)
+            # Lateness against the absolute grid (start + k·T of the slot used), taken when the
+            # SYNC actually goes out -- after any skip and its wait, so it is never re-based.
+            t_sync = clock()
+            lateness = t_sync - deadline if not self.lockstep else 0.0
             t_nominal = k * period
-            if not self._send(proto.sync(k & 0xFF), deadline + period):
+            sync_sent = self._send(proto.sync(k & 0xFF), deadline + period)
+            if not sync_sent:
                 tx_fail_run += 1
             cyc = k & 0xF
             fb.clear()
@@ -594,6 +793,7 @@ class Controller:
             col[_FBOK] = 1.0 if ok else 0.0
             col[_FBLAT] = latency
             col[_SEND] = self._send_time
+            col[_SYNC] = t_sync - start if sync_sent else math.nan
             if self._status_stream is not None and t_sync >= status_next:
                 status_next = t_sync + 0.2
                 self._status_line(rec, k)
