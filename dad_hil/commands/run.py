@@ -5,6 +5,10 @@ this process on a python-can virtual bus -- no hardware, no kernel modules. ``--
 drives whatever answers on SocketCAN vcan0 (``dad-hil emulate --bus vcan0`` in another shell),
 and a config naming ``can0`` or any python-can interface drives physical amplifiers with no
 code change.
+
+Against the embedded emulator the run also records the plant truth (``true_*`` series, from the
+emulator at each SYNC latch, merged into the run's series by cycle index after the run; the law
+never sees them). A separate emulator or real drives have no truth to give.
 """
 
 from __future__ import annotations
@@ -17,6 +21,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.busload import schedule_load_from_config
 from dad_hil.commands import _shared
@@ -25,7 +32,7 @@ from dad_hil.errors import DadHilError
 from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
 from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
 from dad_hil.protocol import Protocol
-from dad_hil.realtime import Controller, RunResult
+from dad_hil.realtime import Controller, RunResult, StallPattern
 from dad_hil.recording import Recorder
 
 EXIT_SIGNAL = 130
@@ -74,7 +81,31 @@ def add_subparser(sub: Any) -> None:
     p.add_argument(
         "--json", action="store_true", help="print only JSON (metrics + loop statistics) on stdout"
     )
+    p.add_argument(
+        "--inject-stalls",
+        type=_stall_pattern,
+        metavar="P,MAX_S[,SEED]",
+        help="TEST/BENCHMARK AID, not for rig work: before each slot's SYNC stall with probability P"
+        " for up to MAX_S seconds (seeded; real time: really sleeps; lockstep: skips round(stall/T)"
+        " slots). 0.011,0.02 skips ~10 %% of the slots",
+    )
     p.set_defaults(func=main)
+
+
+def _stall_pattern(text: str) -> StallPattern:
+    """argparse type of ``--inject-stalls``: ``P,MAX_S`` or ``P,MAX_S,SEED``."""
+    parts = text.split(",")
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        seed = int(parts[2]) if len(parts) == 3 else 0
+        pattern = StallPattern(float(parts[0]), float(parts[1]), seed)
+    except ValueError as exc:
+        why = f": {exc}" if str(exc) else ""
+        raise argparse.ArgumentTypeError(f"expected P,MAX_S[,SEED], got {text!r}{why}") from None
+    if pattern.max_stall_s > 1.0:
+        raise argparse.ArgumentTypeError(f"MAX_S is at most 1 s, got {pattern.max_stall_s:g}")
+    return pattern
 
 
 def execute(
@@ -89,8 +120,14 @@ def execute(
     clear_faults: bool = False,
     status: bool = False,
     emulator_thread: bool = False,
+    stalls: StallPattern | None = None,
 ) -> tuple[RunResult, dict[str, Any]]:
-    """Run the controller (embedded emulator when configured) and return (result, report)."""
+    """Run the controller (embedded emulator when configured) and return (result, report).
+
+    ``stalls`` injects deliberate controller stalls (tests and benchmarks). With the embedded
+    emulator, the plant truth it recorded is merged into ``result.series`` (``true_*``, by cycle
+    index) after the run, and ``report["truth"]`` says whether there is any.
+    """
     load = schedule_load_from_config(cfg)
     load.check(cfg.bus.max_load)
     spec = resolve_bus(cfg, bus_arg, interface_arg)
@@ -101,6 +138,7 @@ def execute(
     proto = Protocol.from_config(cfg)
     embedded = spec.interface == EMBEDDED_INTERFACE
     emulator_stats: dict[str, Any] | None = None
+    truth: tuple[npt.NDArray[np.int64], dict[str, npt.NDArray[np.float64]]] | None = None
     with contextlib.ExitStack() as stack:
         service = None
         emu: Any = None
@@ -115,6 +153,8 @@ def execute(
             else:
                 emu = stack.enter_context(InlineEmulator(cfg, channel, lockstep=lockstep))
                 service = emu.service
+            # Before the first SYNC. The recording stays in the emulator until the run is over.
+            emu.emulator.record_truth()
             bus = open_bus("virtual", channel, spec.bitrate, spec.fd, {"receive_own_messages": False})
             name = "embedded emulator"
         else:
@@ -134,12 +174,18 @@ def execute(
             clear_faults=clear_faults,
             share_gil=embedded,
             service=service,
+            stalls=stalls,
         )
         result = ctl.run(seconds, should_stop=lambda: bool(got))
         if got:
             result.stop_reason = f"stopped by {signal.Signals(got[0]).name}"
         if emu is not None:
             emulator_stats = _as_plain(emu.stats)
+    if emu is not None:
+        # After the with-block: the emulator (and its thread, if any) has stopped.
+        truth = emu.emulator.truth()
+    if truth is not None:
+        merge_truth(result.series, cfg.control.period_s, *truth)
     report: dict[str, Any] = {}
     if result.stats.cycles:
         report.update(compute_metrics(result.series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a)))
@@ -153,16 +199,52 @@ def execute(
         "compute_excluding_send_s": result.timing["compute_excluding_send_s"],
         "feedback_latency_s": result.timing["feedback_latency_s"],
         "lockstep": lockstep,
+        "timing": result.timing["schedule"],
         "bus": name,
         "bus_load_worst_case": result.bus_load["worst_case_load"],
         "bus_load_nominal": result.bus_load["nominal_load"],
         "bus_bitrate": result.bus_load["bitrate"],
     }
+    if stalls is not None:
+        report["loop"]["injected_stall_pattern"] = {
+            "probability": stalls.probability,
+            "max_stall_s": stalls.max_stall_s,
+            "seed": stalls.seed,
+        }
+    report["truth"] = (
+        {"available": True, "source": "embedded emulator (true_* series, recorded at each SYNC latch)"}
+        if truth is not None
+        else {"available": False, "source": "not available (external bus)"}
+    )
     if log:
         report["loop"]["log"] = log
     if emulator_stats is not None:
         report["emulator"] = emulator_stats
     return result, report
+
+
+def merge_truth(
+    series: dict[str, npt.NDArray[np.float64]],
+    period_s: float,
+    ticks: npt.NDArray[np.int64],
+    truth: dict[str, npt.NDArray[np.float64]],
+) -> None:
+    """Add the emulator's ``true_*`` rows to the run's ``series`` by cycle index (in place).
+
+    The run's cycle k is t / T (exact: t is recorded as k·T); ``ticks`` is the emulator's
+    unwrapped SYNC counter per recorded row. A cycle with no truth row gets NaN.
+    """
+    k = np.rint(series["t"] / period_s).astype(np.int64)
+    order = np.argsort(ticks, kind="stable")
+    sorted_ticks = ticks[order]
+    pos = np.clip(np.searchsorted(sorted_ticks, k), 0, max(0, len(sorted_ticks) - 1))
+    found = (sorted_ticks[pos] == k) if len(sorted_ticks) else np.zeros(len(k), dtype=bool)
+    rows = order[pos]
+    for name, values in truth.items():
+        merged = np.full(len(k), np.nan)
+        if len(values):
+            merged[found] = values[rows[found]]
+        series[name] = merged
 
 
 def _as_plain(obj: Any) -> Any:
@@ -190,6 +272,7 @@ def main(args: argparse.Namespace) -> int:
         clear_faults=args.clear_faults,
         status=not args.json,
         emulator_thread=args.emulator_thread,
+        stalls=args.inject_stalls,
     )
     if out is not None and result.stats.cycles:
         prefix = out / "run"
@@ -203,6 +286,9 @@ def main(args: argparse.Namespace) -> int:
         _shared.print_json(report)
     else:
         _print_human(report)
+    warning = report["loop"]["timing"]["warning"]
+    if warning is not None:
+        print(f"dad-hil: warning: {warning}", file=sys.stderr)
     if result.error is not None:
         print(f"dad-hil: error: {result.error}", file=sys.stderr)
         return 1
@@ -237,6 +323,19 @@ def _print_human(report: dict[str, Any]) -> None:
         f"      bus {loop['bus']}: worst-case load {loop['bus_load_worst_case'] * 100:.1f} %"
         f" of {loop['bus_bitrate'] / 1e3:g} kbit/s"
     )
+    tim = loop["timing"]
+    step = tim["sync_step_max_cycles"]
+    print(
+        f"timing: {tim['executed_cycles']} of {tim['scheduled_cycles']} scheduled cycles executed,"
+        f" {tim['skipped_slots']} slots skipped ({tim['skipped_fraction'] * 100:.2f} %),"
+        f" longest SYNC interval {ms(tim['sync_interval_max_s'])}"
+        f" (largest counter step {'—' if step is None else step})"
+        + (f", hold {ms(tim['longest_hold_s'])} of plant time" if loop["lockstep"] else "")
+        + f"; limit {ms(tim['limits']['max_interval_s'])}"
+        f" / {tim['limits']['max_skipped_fraction'] * 100:g} % skipped"
+    )
+    truth = report.get("truth", {})
+    print(f"truth: {truth.get('source', 'not available')}")
 
 
-__all__ = ["DadHilError", "add_subparser", "execute", "main"]
+__all__ = ["DadHilError", "add_subparser", "execute", "main", "merge_truth"]
