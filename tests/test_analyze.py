@@ -419,6 +419,10 @@ def test_reconstruction_follows_the_loop_unwraps_and_handles_skips_wraps_misses_
     np.testing.assert_array_equal(a.series["t"], rows.k * period)
     assert a.report["timing"]["gaps"] == 2
     assert a.report["timing"]["period_s"]["p50"] == pytest.approx(period, abs=2e-6)  # µs timestamps
+    # The period is between consecutive counters only; the longest interval includes the gaps.
+    assert a.report["timing"]["period_s"]["max"] == pytest.approx(period, abs=2e-6)
+    assert a.report["timing"]["sync_interval_max_s"] == pytest.approx(281 * period, abs=2e-6)
+    assert a.report["timing"]["sync_interval_max_counter_steps"] == 281
 
 
 def test_shutdown_setpoints_are_not_taken_for_an_unanswered_cycle_with_cycle_0(

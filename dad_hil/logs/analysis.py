@@ -4,7 +4,8 @@
 the vectorized decoder and the cycle reconstruction of :mod:`dad_hil.logs.decode`, and returns
 the same metrics (:func:`dad_hil.metrics.compute_metrics`, same JSON keys) that ``simulate`` and
 ``run`` report, plus what only a log shows: frame counts per message, foreign / malformed / error
-frames, cycle timing from the SYNC timestamps (period p50/p99/max, jitter, gaps), feedback
+frames, cycle timing from the SYNC timestamps (period p50/p99/max between consecutive counters,
+jitter, gaps, and the longest interval between SYNC frames with the gaps included), feedback
 latency, bus load over time, drive states, faults and commands. :func:`analyze_logs` does
 several logs in parallel processes.
 
@@ -745,12 +746,24 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
 
     gaps = sum(int(np.count_nonzero(dk > 1)) for _, dk, _ in steps())
     period_mins = [float(p.min()) for p in periods() if len(p)]
+    # The longest interval between consecutive SYNC frames in the log, however many counter
+    # steps apart: what the drives held their setpoints for (period_s leaves skips out).
+    interval_max: float | None = None
+    interval_steps: int | None = None
+    for dt, dk, _ in steps():
+        if len(dt):
+            i = int(np.argmax(dt))
+            if interval_max is None or dt[i] > interval_max:
+                interval_max, interval_steps = float(dt[i]), int(dk[i])
     span_cycles = int(k[-1] - k[0]) if len(k) else 0
     wall = float(ts[-1] - ts[0]) if len(ts) > 1 else 0.0
     rtf = span_cycles * period / wall if wall > 0 else None
     timing = {
         "nominal_period_s": period,
+        # between SYNCs of consecutive counters only (a gap's interval is not a period)
         "period_s": {**_pct_blocks(periods), "min": min(period_mins) if period_mins else None},
+        "sync_interval_max_s": interval_max,
+        "sync_interval_max_counter_steps": interval_steps,
         "jitter_s": _pct_blocks(jitter),
         "schedule_offset_s": _pct_blocks(schedule),
         "gaps": gaps,
@@ -994,9 +1007,11 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
         f" stale {cyc['stale_feedback']}",
         f"  frames: foreign {log['foreign_frames']}, malformed {log['malformed_frames']},"
         f" error frames {log['error_frames']}",
-        f"  SYNC period p50/p99/max {ms(per['p50'])} / {ms(per['p99'])} / {ms(per['max'])},"
+        f"  SYNC period (consecutive counters) p50/p99/max {ms(per['p50'])} / {ms(per['p99'])} / {ms(per['max'])},"
         f" jitter p99 {ms(tim['jitter_s']['p99'])}, gaps {tim['gaps']},"
         f" feedback latency p99 {ms(tim['feedback_latency_s']['p99'])}",
+        f"  longest SYNC interval (gaps included) {ms(tim['sync_interval_max_s'])}"
+        f" ({tim['sync_interval_max_counter_steps'] or '—'} counter steps)",
         f"  bus load (nominal) mean {pc(bus['nominal']['mean'])}, max {pc(bus['nominal']['max'])}"
         f" per {bus['bin_s']:g} s; schedule {pc(bus['schedule_nominal'])}",
     ]
