@@ -178,7 +178,7 @@ def timing_verdict(
     why: list[str] = []
     if longest_hold_s is not None and longest_hold_s > limits.max_interval_s * (1.0 + POLE_RTOL):
         why.append(
-            f"longest SYNC interval {longest_hold_s * 1e3:.1f} ms > {limits.max_interval_s * 1e3:.1f} ms"
+            f"longest interval between SYNCs {longest_hold_s * 1e3:.1f} ms > {limits.max_interval_s * 1e3:.1f} ms"
             f" ({longest_hold_s * limits.pole_rad_s:.2f} rad of lag at the {limits.pole_rad_s:.3g} rad/s pole)"
         )
     frac = skipped / scheduled if scheduled else 0.0

@@ -726,3 +726,101 @@ def test_emulate_json_stats(capsys: pytest.CaptureFixture[str]) -> None:
     assert [d["state"] for d in data["drives"]] == ["DISABLED", "DISABLED"]
     assert data["status_frames"] >= 2, "boot-up STATUS of both drives"
     assert "virtual" in captured.err
+
+
+# --- lockstep follows the SYNC counter (a controller that skipped slots) ----------------------
+
+
+def _hold_then_sync(db: Database, counters: list[int], setpoints_until: int) -> tuple[dict[str, Any], Any]:
+    """Enable, then SYNC at each counter; setpoints (1.0 / -0.4 A) answer the SYNCs up to
+    ``setpoints_until``. Returns the last SYNC's FEEDBACK and the emulator's stats."""
+    b = Bench(db)
+    try:
+        b.enable_both()
+        fb: dict[str, Any] = {}
+        for c in counters:
+            fb = b.sync(c)
+            if c <= setpoints_until:
+                b.send("SETPOINT_DRIVE1", current_setpoint=1.0, cycle=c % 16)
+                b.send("SETPOINT_DRIVE2", current_setpoint=-0.4, cycle=c % 16)
+                b.replies()
+        return fb, (b.emulator.stats, b.emulator.firmware_time(0.0), b.emulator.plant_state)
+    finally:
+        b.close()
+
+
+def test_skipped_slots_advance_the_lockstep_plant_under_the_held_setpoints(db: Database) -> None:
+    # SYNC 0, 1, then the controller stalls and the counter jumps to 7 -- against a controller
+    # that sent every SYNC but no new setpoint: the drives held the same currents either way.
+    # (While no SYNC comes a drive keeps the current it applied at the last one; a setpoint
+    # received since waits for the next SYNC, as ever. Same setpoints at 0 and 1: same currents.)
+    jumped, (st_j, t_j, x_j) = _hold_then_sync(db, [0, 1, 7, 8], setpoints_until=1)
+    steady, (st_s, t_s, x_s) = _hold_then_sync(db, list(range(9)), setpoints_until=1)
+    assert jumped == steady
+    np.testing.assert_array_equal(x_j, x_s)
+    assert t_j == t_s == pytest.approx(9 * PERIOD), "the lockstep clock moves by the counter's steps"
+    assert st_j.physics_substeps == st_s.physics_substeps == 9 * CFG.substeps_per_period
+    assert (st_j.syncs, st_s.syncs) == (4, 9)
+    # Across a counter wrap: 250 → 3 is 9 slots.
+    wrapped, (st_w, _, _) = _hold_then_sync(db, [250, 251, 3], setpoints_until=251)
+    assert st_w.physics_substeps == (1 + 1 + 8) * CFG.substeps_per_period
+    assert wrapped["FEEDBACK_DRIVE1"]["cycle"] == 3
+
+
+def test_a_stall_longer_than_the_watchdog_trips_it_during_the_skip(db: Database) -> None:
+    periods = round(CFG.firmware.watchdog_s / PERIOD)
+    jump = periods + 20
+    jumped, (st_j, _, x_j) = _hold_then_sync(db, [0, 1, jump], setpoints_until=1)
+    steady, (_, _, x_s) = _hold_then_sync(db, list(range(jump + 1)), setpoints_until=1)
+    assert jumped["FEEDBACK_DRIVE1"]["state"] == FAULT
+    assert jumped == steady
+    np.testing.assert_array_equal(x_j, x_s)
+    assert [d.fault for d in st_j.drives] == ["WATCHDOG", "WATCHDOG"]
+
+
+def test_truth_is_recorded_at_each_latch_keyed_by_the_unwrapped_counter(db: Database) -> None:
+    b = Bench(db)
+    try:
+        b.emulator.record_truth()
+        assert b.emulator.truth() is not None
+        b.enable_both()
+        states, loads = [], []
+        for c in (254, 255, 0, 5, 6):  # wraps, and a jump of 5
+            states.append(b.emulator.plant_state)
+            loads.append(b.sync(c)["FEEDBACK_DRIVE1"]["load_position"])
+            b.send("SETPOINT_DRIVE1", current_setpoint=2.0, cycle=c % 16)
+            b.send("SETPOINT_DRIVE2", current_setpoint=-1.0, cycle=c % 16)
+        truth = b.emulator.truth()
+    finally:
+        b.close()
+    assert truth is not None
+    ticks, rows = truth
+    assert ticks.tolist() == [254, 255, 256, 261, 262]
+    assert set(rows) == set(emulator_module.TRUTH_SIGNALS)
+    # At the latch: the state the SYNC found (after a jump, after the skipped slots' motion),
+    # the very sample the load encoder reported.
+    no_jump = [0, 1, 2, 4]
+    np.testing.assert_array_equal(rows["true_theta"][no_jump], [states[i][0] for i in no_jump])
+    np.testing.assert_array_equal(rows["true_omega"][no_jump], [states[i][1] for i in no_jump])
+    assert rows["true_theta"][3] != states[3][0]
+    cpr = CFG.rig.sensors.load_encoder_cpr
+    assert np.floor(rows["true_theta"] * cpr / (2 * np.pi)).tolist() == loads
+    for name in ("true_gap_open_fraction", "true_saturated_fraction"):
+        assert ((rows[name] >= 0.0) & (rows[name] <= 1.0)).all(), name
+    # No current in the first two periods (setpoints apply at the next SYNC), then the meshes load.
+    assert (rows["true_peak_mesh_tau"][:2] == 0.0).all() and (rows["true_peak_mesh_tau"][2:] > 0.0).all()
+
+
+def test_truth_is_off_unless_asked_and_a_new_session_starts_it_afresh(bench: Bench) -> None:
+    assert bench.emulator.truth() is None
+    bench.emulator.record_truth()
+    bench.enable_both()
+    for k in range(3):
+        bench.sync(k)
+    bench.send("DRIVE_COMMAND_DRIVE1", command=DISABLE)
+    bench.send("DRIVE_COMMAND_DRIVE2", command=DISABLE)
+    bench.enable_both()
+    bench.sync(0)
+    truth = bench.emulator.truth()
+    assert truth is not None
+    assert truth[0].tolist() == [0]

@@ -228,6 +228,17 @@ def test_realtime_smoke_run_and_its_log_reads_back(default_cfg: Config, tmp_path
     # every 1 ms slot either ran or was skipped as an overrun (a busy machine may skip some)
     assert cycles + report["loop"]["skipped_cycles"] == 5000
     assert cycles > 2500
+    tim = report["loop"]["timing"]
+    assert (tim["scheduled_cycles"], tim["executed_cycles"]) == (5000, cycles)
+    assert tim["skipped_slots"] == report["loop"]["skipped_cycles"]
+    assert (tim["warning"] is not None) == tim["broke_control"]  # either may be, on a busy machine
+    # The plant truth came from the emulator, at the latch that gave each cycle's load counts.
+    assert report["truth"]["available"] is True
+    cpr = default_cfg.rig.sensors.load_encoder_cpr
+    fresh = result.series["feedback_ok"] == 1.0  # a missed feedback holds the previous counts
+    np.testing.assert_array_equal(
+        np.floor(result.series["true_theta"][fresh] * cpr / (2 * np.pi)), result.series["load_counts"][fresh]
+    )
     proto = Protocol.from_config(default_cfg)
     db = proto.database
     kinds: dict[str, int] = {}

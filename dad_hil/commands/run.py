@@ -235,15 +235,16 @@ def merge_truth(
     unwrapped SYNC counter per recorded row. A cycle with no truth row gets NaN.
     """
     k = np.rint(series["t"] / period_s).astype(np.int64)
-    order = np.argsort(ticks, kind="stable")
-    sorted_ticks = ticks[order]
-    pos = np.clip(np.searchsorted(sorted_ticks, k), 0, max(0, len(sorted_ticks) - 1))
-    found = (sorted_ticks[pos] == k) if len(sorted_ticks) else np.zeros(len(k), dtype=bool)
-    rows = order[pos]
+    rows = np.zeros(len(k), dtype=np.int64)
+    found = np.zeros(len(k), dtype=bool)
+    if len(ticks):
+        order = np.argsort(ticks, kind="stable")
+        pos = np.minimum(np.searchsorted(ticks[order], k), len(ticks) - 1)
+        rows = order[pos]
+        found = ticks[rows] == k
     for name, values in truth.items():
         merged = np.full(len(k), np.nan)
-        if len(values):
-            merged[found] = values[rows[found]]
+        merged[found] = values[rows[found]]
         series[name] = merged
 
 
