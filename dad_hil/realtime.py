@@ -351,6 +351,7 @@ class Controller:
         self._enabled = False
         self._fault_code_pending: int | None = None
         self._send_time = 0.0  # time spent inside bus.send, accumulated per cycle
+        self._woke_late_max = 0.0  # real time: latest wake-up after a slot's deadline (pre-skip)
 
     # --- frames ---------------------------------------------------------------------------
 
@@ -616,6 +617,8 @@ class Controller:
             "skipped_fraction": st.skipped_cycles / st.scheduled_cycles if st.scheduled_cycles else 0.0,
             "sync_interval_max_s": interval_max,
             "sync_step_max_cycles": gap_max,
+            # How late the loop woke for a slot, before skipping: the stall that caused a skip.
+            "wake_lateness_max_s": None if self.lockstep else self._woke_late_max,
             "longest_hold_s": hold,
             "limits": {
                 "pole_rad_s": limits.pole_rad_s,
@@ -680,6 +683,8 @@ class Controller:
                     else:
                         time.sleep(pause)  # a real stall: the overrun logic below handles it
             woke = clock()
+            if not self.lockstep and woke - deadline > self._woke_late_max:
+                self._woke_late_max = woke - deadline
             if not self.lockstep and woke - deadline > period:
                 # Overrun (the process was not scheduled in time): skip the slots that have
                 # passed instead of firing them back to back with no time for the drives.

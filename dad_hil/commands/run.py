@@ -331,7 +331,11 @@ def _print_human(report: dict[str, Any]) -> None:
         f" {tim['skipped_slots']} slots skipped ({tim['skipped_fraction'] * 100:.2f} %),"
         f" longest SYNC interval {ms(tim['sync_interval_max_s'])}"
         f" (largest counter step {'—' if step is None else step})"
-        + (f", hold {ms(tim['longest_hold_s'])} of plant time" if loop["lockstep"] else "")
+        + (
+            f", hold {ms(tim['longest_hold_s'])} of plant time"
+            if loop["lockstep"]
+            else f", latest wake-up {ms(tim['wake_lateness_max_s'])} after a deadline"
+        )
         + f"; limit {ms(tim['limits']['max_interval_s'])}"
         f" / {tim['limits']['max_skipped_fraction'] * 100:g} % skipped"
     )
