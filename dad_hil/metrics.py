@@ -30,6 +30,28 @@ and measured currents. Definitions (all angles at the load, radians):
 - **mechanical_loss_j** (paper §3): ∫[τ_g(1 + k_g|ω|)|ω| + b·ω²] dt with ω the filtered encoder
   velocity, τ_g the configured preload (0 for a single drive) and b the load-side viscous friction.
 
+Plant truth (:func:`truth_metrics`, simulation only -- the law never sees any of it): the same
+keys, computed from the plant's true state recorded at each sampling instant (``true_*`` series):
+
+- **error** e = θ_true − r; settling, overshoot, IAE/ISE/ITAE, steady RMS and max as above.
+- **limit cycle** as above, but with a physical detection threshold instead of one load-encoder
+  count: :data:`TRUTH_LIMIT_CYCLE_THRESHOLD_RAD` = 0.1 mrad at the load -- about four counts of
+  the finest sensor on the rig (a 4096-count motor encoder through N = 66 resolves 23 µrad at the
+  load), so an oscillation above it is one the rig could in principle observe, and far above the
+  integration error (~1e-9 rad). It is 1/16 of a load-encoder count, so truth sees the cycles the
+  load encoder hides.
+- **gap open / contact**: a cycle counts as *free* when the load was free in the gap (no engaged
+  mesh in contact) during any physics substep of its period (``true_gap_open_fraction`` > 0);
+  ``gap_open_time_s`` = Σ fraction·Δt (the time actually free), ``contact_losses`` counts entries
+  into free runs after the start (a run of one cycle counts: there is no quantisation to filter
+  out). The start itself, meshes centred in their gaps, is not a loss.
+- **currents / copper loss** from the true currents at the latch (``true_i1``, ``true_i2``) when
+  recorded, else from the measured ones (measured to 1 mA, so the difference is small).
+- **mechanical_loss_j** with ω the true load velocity ``true_omega``.
+
+:func:`linear_settling_time` gives the settling time of the ideal linear error dynamics that
+the gains place (what a perfect feedback linearisation would achieve), as a yardstick.
+
 Memory: :func:`compute_metrics` reads its series :data:`BLOCK_SAMPLES` at a time (they may be
 ``np.memmap``s bigger than RAM) and carries every metric's state from block to block: running
 sums, extremes and counts; the settling search (the last sample outside the band); the open
@@ -53,11 +75,23 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil._jit import njit
-from dad_hil.config import Config
+from dad_hil.allocations import Allocation
+from dad_hil.config import Config, GainsConfig
 from dad_hil.control.reference import step_size
 from dad_hil.orderstats import select
 
-__all__ = ["BLOCK_SAMPLES", "MEASURED_SIGNALS", "METRIC_KEYS", "MetricSpec", "compute_metrics"]
+__all__ = [
+    "BLOCK_SAMPLES",
+    "MEASURED_SIGNALS",
+    "METRIC_KEYS",
+    "TRUTH_LIMIT_CYCLE_THRESHOLD_RAD",
+    "TRUTH_SIGNALS",
+    "MetricSpec",
+    "compute_metrics",
+    "linear_settling_time",
+    "truth_extras",
+    "truth_metrics",
+]
 
 # What the controller sees and sends each cycle, recorded under these names by the offline
 # simulator, the real-time loop and log analysis alike (each may add signals of its own).
@@ -103,6 +137,13 @@ METRIC_KEYS = (
     "cycles",
 )
 
+# Plant-truth series :func:`truth_metrics` needs besides the measured ones (``true_i1``/``true_i2``
+# are used when present).
+TRUTH_SIGNALS = ("true_theta", "true_omega", "true_gap_open_fraction")
+
+TRUTH_LIMIT_CYCLE_THRESHOLD_RAD: Final = 1e-4
+"""Amplitude above which a truth error oscillation can count as a limit cycle (see the module docstring)."""
+
 Array = npt.NDArray[np.float64]
 
 
@@ -131,7 +172,7 @@ class MetricSpec:
     @classmethod
     def from_config(cls, cfg: Config, allocation: str | None, current_lsb_a: float) -> MetricSpec:
         """Build from a config and the allocation that ran."""
-        alloc = allocation or cfg.control.allocation
+        dad = Allocation(allocation or cfg.control.allocation).is_dad
         ref = cfg.control.reference
         n = cfg.rig.gear.ratio
         return cls(
@@ -144,11 +185,11 @@ class MetricSpec:
             ratio=n,
             load_cpr=cfg.rig.sensors.load_encoder_cpr,
             motor_cpr=cfg.rig.sensors.motor_encoder_cpr,
-            engaged=(True, alloc != "single"),
+            engaged=(True, dad),
             resistance_ohm=cfg.rig.motor.resistance_ohm,
             current_limit_a=cfg.rig.drive.current_limit_a,
             current_lsb_a=current_lsb_a,
-            preload_nm=cfg.control.preload_nm if alloc != "single" else 0.0,
+            preload_nm=cfg.control.preload_nm if dad else 0.0,
             grab_coeff=cfg.rig.gear.grab_friction_per_nm,
             viscous_b=cfg.rig.pendulum.viscous_friction_nms,
             velocity_beta=1.0
@@ -288,6 +329,20 @@ def _median_step(t: npt.NDArray[Any], block: int) -> float:
     return float(np.median(np.array(select(steps, ranks))))
 
 
+def _block_dt(t_all: npt.NDArray[Any], t: Array, s: int, e: int, last_dt: float) -> Array:
+    """Each sample's duration in block [s, e): the step to the next sample; the last one lasts ``last_dt``."""
+    n = len(t_all)
+    if e < n:
+        return np.diff(_f(t_all, s, e + 1))
+    return np.append(np.diff(t), last_dt) if n >= 2 else np.zeros_like(t)
+
+
+def _mech_power(omega: Array, spec: MetricSpec) -> Array:
+    """Paper §3 loss power τ_g(1 + k_g|ω|)|ω| + b·ω² at load velocity ω."""
+    aw = np.abs(omega)
+    return spec.preload_nm * (1.0 + spec.grab_coeff * aw) * aw + spec.viscous_b * omega**2
+
+
 def _opt(v: float | None) -> float | None:
     return None if v is None else float(v)
 
@@ -329,7 +384,11 @@ class _Settle:
 
 
 def compute_metrics(
-    series: Mapping[str, Array], spec: MetricSpec, *, block_samples: int = BLOCK_SAMPLES
+    series: Mapping[str, Array],
+    spec: MetricSpec,
+    *,
+    block_samples: int = BLOCK_SAMPLES,
+    limit_cycle_threshold_rad: float | None = None,
 ) -> dict[str, Any]:
     """Metrics of one run from its measured signals (see the module docstring for definitions).
 
@@ -337,6 +396,8 @@ def compute_metrics(
     (numpy arrays or ``np.memmap``s of any length). They are read ``block_samples`` at a time with
     the state of every metric carried from block to block (see "Memory" in the module docstring),
     so the memory used is bounded by the block size, not the run's length.
+    ``limit_cycle_threshold_rad`` is the amplitude a limit cycle must exceed (default: one
+    load-encoder count).
     """
     if block_samples < 1:
         raise ValueError("block_samples must be at least 1")
@@ -381,10 +442,7 @@ def compute_metrics(
         t = _f(t_all, s, e)
         theta = _f(cols["theta"], s, e)
         err = theta - _f(cols["r"], s, e)
-        if e < n:
-            dt = np.diff(_f(t_all, s, e + 1))
-        else:
-            dt = np.append(np.diff(t), last_dt) if n >= 2 else np.zeros_like(t)
+        dt = _block_dt(t_all, t, s, e, last_dt)
 
         after = t >= t0
         ea, dta, ta = err[after], dt[after], t[after]
@@ -435,8 +493,7 @@ def compute_metrics(
         raw_w = np.diff(theta, prepend=theta[0] if s == 0 else theta_prev) / np.where(dt > 0, dt, 1.0)
         theta_prev = float(theta[-1])
         omega, acc = _lowpass(np.ascontiguousarray(raw_w, dtype=np.float64), spec.velocity_beta, acc)
-        aw = np.abs(omega)
-        mech.add((spec.preload_nm * (1.0 + spec.grab_coeff * aw) * aw + spec.viscous_b * omega**2) * dt)
+        mech.add(_mech_power(omega, spec) * dt)
 
     if run >= 2 and not from_start:
         losses += 1  # a run still open at the end counts (the series is padded with "in contact")
@@ -447,7 +504,9 @@ def compute_metrics(
 
     amp, freq, detected = _limit_cycle(
         t_all, cols, n, n_steady, t_steady, steady_min, steady_max, steady_sum.value,
-        t_steady_last - t_steady_first, 2.0 * math.pi / spec.load_cpr, block_samples,
+        t_steady_last - t_steady_first,
+        2.0 * math.pi / spec.load_cpr if limit_cycle_threshold_rad is None else limit_cycle_threshold_rad,
+        block_samples,
     )  # fmt: skip
 
     return {
@@ -506,3 +565,124 @@ def _limit_cycle(
     if crossings < 2:
         return amp, None, False
     return amp, (crossings / 2.0) / span if span > 0 else None, True
+
+
+def truth_metrics(
+    series: Mapping[str, Array],
+    spec: MetricSpec,
+    *,
+    block_samples: int = BLOCK_SAMPLES,
+    limit_cycle_threshold_rad: float = TRUTH_LIMIT_CYCLE_THRESHOLD_RAD,
+) -> dict[str, Any]:
+    """The keys of :func:`compute_metrics`, computed in plant truth (definitions: module docstring).
+
+    ``series`` needs what :func:`compute_metrics` needs plus :data:`TRUTH_SIGNALS` (and uses
+    ``true_i1``/``true_i2`` when present). Error-based metrics are ``compute_metrics`` on the same
+    series with θ replaced by the true angle; gap, contact and mechanical loss come from the
+    true gap-open fraction and the true velocity.
+    """
+    missing = [name for name in TRUTH_SIGNALS if name not in series]
+    if missing:
+        raise ValueError(f"truth metrics need the plant-truth series {', '.join(missing)}")
+    view: dict[str, Any] = dict(series)
+    view["theta"] = series["true_theta"]
+    if "true_i1" in series and "true_i2" in series:
+        view["i1_meas"], view["i2_meas"] = series["true_i1"], series["true_i2"]
+    m = compute_metrics(
+        view, spec, block_samples=block_samples, limit_cycle_threshold_rad=limit_cycle_threshold_rad
+    )
+
+    t_all = _col(series, "t")
+    frac_all = _col(series, "true_gap_open_fraction")
+    omega_all = _col(series, "true_omega")
+    n = len(t_all)
+    last_dt = _median_step(t_all, block_samples) if n >= 2 else 0.0
+    gap_time, mech = _Sum(), _Sum()
+    run, from_start, losses = 0, False, 0
+    for s, e in _blocks(n, block_samples):
+        t = _f(t_all, s, e)
+        dt = _block_dt(t_all, t, s, e, last_dt)
+        frac = _f(frac_all, s, e)
+        gap_time.add(frac * dt)
+        run, from_start, losses = _runs(frac > 0.0, run, from_start, losses, s == 0, 1)
+        mech.add(_mech_power(_f(omega_all, s, e), spec) * dt)
+    if run >= 1 and not from_start:
+        losses += 1  # a free run still open at the end counts, as in compute_metrics
+    m["gap_open_time_s"] = gap_time.value
+    m["contact_losses"] = losses
+    m["mechanical_loss_j"] = mech.value
+    return m
+
+
+def truth_extras(series: Mapping[str, Array]) -> dict[str, float]:
+    """Plant-truth figures with no measured counterpart: peak mesh torque, time a drive was current-limited.
+
+    ``drive_current_limited_time_s`` counts the substeps in which a drive's current loop was held
+    at its current limit or by the supply against the back-EMF (unlike ``current_saturation_time_s``,
+    which is about the setpoints).
+    """
+    t = _col(series, "t")
+    period = float(np.median(np.diff(np.asarray(t, dtype=np.float64)))) if len(t) >= 2 else 0.0
+    return {
+        "peak_mesh_torque_nm": float(np.max(_col(series, "true_peak_mesh_tau"))),
+        "drive_current_limited_time_s": float(np.sum(_col(series, "true_saturated_fraction")) * period),
+    }
+
+
+def linear_settling_time(
+    gains: GainsConfig, band: float, size: float = 1.0, *, dt: float | None = None
+) -> float:
+    """Settling time of the ideal linear error dynamics the gains place, for band ``band`` (0.02 = 2 %).
+
+    The law's error dynamics are ë + k2·ė + k1·e + ki·z = 0, ż = e (with ki = 0: no z), i.e.
+    e''' + k2·e'' + k1·e' + ki·e = 0. From the step's initial condition -- e(0) = ``size``
+    (initial − final), ė(0) = 0, integral state z(0) = 0, hence ë(0) = −k1·e(0) -- the error is
+    computed exactly on a grid (matrix exponential of the state matrix, steps of ``dt``, default
+    1/100 of the fastest pole's time constant) and the settling time is the last instant |e|
+    leaves the band ``band·|size|``, found between grid points with Brent's method (MATLAB
+    ``stepinfo`` convention). A linear system's settling time does not depend on ``size``.
+    Raises ``ValueError`` if the gains are not Hurwitz or the band is not in (0, 1).
+    """
+    from scipy.linalg import expm
+    from scipy.optimize import brentq
+
+    if not 0.0 < band < 1.0:
+        raise ValueError(f"settling band must be a fraction in (0, 1), got {band}")
+    if size == 0:
+        return 0.0
+    k1, k2, ki = gains.k1, gains.k2, gains.ki
+    if ki > 0:
+        a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-ki, -k1, -k2]])  # state (z, e, ė)
+        x0, row = np.array([0.0, size, 0.0]), 1
+    else:
+        a = np.array([[0.0, 1.0], [-k1, -k2]])  # state (e, ė)
+        x0, row = np.array([size, 0.0]), 0
+    poles = np.linalg.eigvals(a)
+    if np.max(poles.real) >= 0.0:
+        raise ValueError(f"gains k1={k1:g}, k2={k2:g}, ki={ki:g} do not give stable error dynamics")
+    sigma = -float(np.max(poles.real))
+    step = dt if dt is not None else 1e-2 / float(np.max(np.abs(poles)))
+    threshold = band * abs(size)
+    phi = expm(a * step)
+    horizon = 20.0 / sigma
+    while True:
+        n = math.ceil(horizon / step) + 1
+        xs = np.empty((n, len(x0)))
+        x = x0.copy()
+        for k in range(n):
+            xs[k] = x
+            x = phi @ x
+        e = xs[:, row]
+        # Settled for good when the last half of the horizon stays two decades inside the band.
+        if np.max(np.abs(e[n // 2 :])) < 0.01 * threshold:
+            break
+        horizon *= 2.0
+    outside = np.flatnonzero(np.abs(e) > threshold)
+    if len(outside) == 0:
+        return 0.0
+    last = int(outside[-1])
+
+    def excess(t: float) -> float:
+        return abs(float((expm(a * t) @ x0)[row])) - threshold
+
+    return float(brentq(excess, last * step, (last + 1) * step, xtol=1e-12))

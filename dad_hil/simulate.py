@@ -9,7 +9,9 @@ cycle the real bus runs (DESIGN §3), so a lockstep run over CAN reproduces it:
                             controller computes u_k from y_k (one cycle of actuation delay)
 
 The quantisation is the wire's: positions in whole encoder counts, measured currents and
-current setpoints in the protocol's current LSB. The controller sees only y_k.
+current setpoints in the protocol's current LSB. The controller sees only y_k. The plant truth
+(``true_*``) is recorded beside it at the same latch instant t_k, so ``true_theta[k]`` is the
+angle the load encoder of cycle k floored.
 
 It imports both sides (physics from :mod:`firmware_model`, the law from :mod:`dad_hil.control`)
 because it *is* the harness that connects them; the law itself never imports the emulator.
@@ -27,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil._jit import njit
+from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.config import Config
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
@@ -34,16 +37,21 @@ from dad_hil.control.reference import make_reference_params
 from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import CURRENT_LSB_A
 from firmware_model import physics
-from firmware_model.physics import advance, initial_state, make_params, sample_counts
+from firmware_model.physics import advance, initial_state, make_params, mesh_torque, sample_counts
 
 __all__ = ["SIGNALS", "SimResult", "simulate"]
 
 # Recorded signals, one row each, in this order. Measured = what the controller saw / sent;
-# "true_" = plant truth, available only in simulation (figures and checks, never the law).
+# "true_" = plant truth, available only in simulation (figures, truth metrics and checks, never
+# the law). Instantaneous truth (angle, velocity, currents, mesh torques) is the plant state at the
+# sampling instant t_k, where the drives latch the encoders; the period quantities (gap-open and
+# current-limited fractions, peak mesh torque) cover the period (t_k, t_k+1] that follows it.
 SIGNALS = (
     *MEASURED_SIGNALS,
     "true_theta",
     "true_omega",
+    "true_i1",
+    "true_i2",
     "true_mesh_tau1",
     "true_mesh_tau2",
     "true_gap_open_fraction",
@@ -51,6 +59,29 @@ SIGNALS = (
     "true_peak_mesh_tau",
 )
 _IDX = {name: i for i, name in enumerate(SIGNALS)}
+# Row indices for the jitted recorder (numba freezes module-level ints as constants).
+_T, _R, _THETA, _ERROR, _OMEGA_EST, _TAU_D, _TAU1, _TAU2 = (
+    _IDX[n] for n in ("t", "r", "theta", "error", "omega_est", "tau_d", "tau1_cmd", "tau2_cmd")
+)
+_I1_CMD, _I2_CMD, _I1_MEAS, _I2_MEAS, _LOAD, _MOTOR1, _MOTOR2, _CLAMPED = (
+    _IDX[n]
+    for n in (
+        "i1_cmd",
+        "i2_cmd",
+        "i1_meas",
+        "i2_meas",
+        "load_counts",
+        "motor1_counts",
+        "motor2_counts",
+        "clamped",
+    )
+)
+_TRUE_THETA, _TRUE_OMEGA, _TRUE_I1, _TRUE_I2, _TRUE_MESH1, _TRUE_MESH2 = (
+    _IDX[n] for n in ("true_theta", "true_omega", "true_i1", "true_i2", "true_mesh_tau1", "true_mesh_tau2")
+)
+_TRUE_GAP, _TRUE_SAT, _TRUE_PEAK = (
+    _IDX[n] for n in ("true_gap_open_fraction", "true_saturated_fraction", "true_peak_mesh_tau")
+)
 
 
 @dataclass
@@ -93,41 +124,64 @@ def _run(
     diag = np.zeros(physics.N_DIAG)
     out = np.zeros(law.N_OUT)
     rad_per_count = 2.0 * math.pi / p[physics.P_CPR_L]
+    n = p[physics.P_N]
+    alpha, stiff, damp = p[physics.P_ALPHA], p[physics.P_K], p[physics.P_C]
     for k in range(k0, k1):
         t = k * period
-        # 1. Drives latch their sensors at SYNC.
+        # 1. Drives latch their sensors at SYNC; the truth is recorded at the same instant.
         lc, m1, m2 = sample_counts(x, p)
-        i1m = round(x[4] / lsb) * lsb
-        i2m = round(x[7] / lsb) * lsb
+        i1m = round(x[physics.X_I1] / lsb) * lsb
+        i2m = round(x[physics.X_I2] / lsb) * lsb
+        rec[_TRUE_THETA, k] = x[physics.X_TL]
+        rec[_TRUE_OMEGA, k] = x[physics.X_WL]
+        rec[_TRUE_I1, k] = x[physics.X_I1]
+        rec[_TRUE_I2, k] = x[physics.X_I2]
+        tau_mesh1 = 0.0
+        tau_mesh2 = 0.0
+        if p[physics.P_ENG1] != 0.0:
+            tau_mesh1 = mesh_torque(
+                x[physics.X_TM1] / n - x[physics.X_TL],
+                x[physics.X_WM1] / n - x[physics.X_WL],
+                alpha,
+                stiff,
+                damp,
+            )
+        if p[physics.P_ENG2] != 0.0:
+            tau_mesh2 = mesh_torque(
+                x[physics.X_TM2] / n - x[physics.X_TL],
+                x[physics.X_WM2] / n - x[physics.X_WL],
+                alpha,
+                stiff,
+                damp,
+            )
+        rec[_TRUE_MESH1, k] = tau_mesh1
+        rec[_TRUE_MESH2, k] = tau_mesh2
         # 2. ... apply the setpoints of the previous cycle and the plant moves one period.
         advance(x, p, u[0], u[1], n_sub, diag)
         # 3. The controller answers this cycle's feedback (applied at the next SYNC).
         control_step(c, s, q, float(k), float(lc), float(m1), float(m2), out)
         u[0] = out[law.O_I1]
         u[1] = out[law.O_I2]
-        rec[0, k] = t
-        rec[1, k] = out[law.O_R]
-        rec[2, k] = lc * rad_per_count  # the load encoder's angle, as a log gives it back
-        rec[3, k] = out[law.O_E]
-        rec[4, k] = out[law.O_OMEGA]
-        rec[5, k] = out[law.O_TAU_D]
-        rec[6, k] = out[law.O_T1]
-        rec[7, k] = out[law.O_T2]
-        rec[8, k] = out[law.O_I1]
-        rec[9, k] = out[law.O_I2]
-        rec[10, k] = i1m
-        rec[11, k] = i2m
-        rec[12, k] = lc
-        rec[13, k] = m1
-        rec[14, k] = m2
-        rec[15, k] = out[law.O_CLAMPED]
-        rec[16, k] = x[0]
-        rec[17, k] = x[1]
-        rec[18, k] = diag[physics.D_TAU1]
-        rec[19, k] = diag[physics.D_TAU2]
-        rec[20, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
-        rec[21, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
-        rec[22, k] = diag[physics.D_PEAK_MESH]
+        rec[_T, k] = t
+        rec[_R, k] = out[law.O_R]
+        rec[_THETA, k] = lc * rad_per_count  # the load encoder's angle, as a log gives it back
+        rec[_ERROR, k] = out[law.O_E]
+        rec[_OMEGA_EST, k] = out[law.O_OMEGA]
+        rec[_TAU_D, k] = out[law.O_TAU_D]
+        rec[_TAU1, k] = out[law.O_T1]
+        rec[_TAU2, k] = out[law.O_T2]
+        rec[_I1_CMD, k] = out[law.O_I1]
+        rec[_I2_CMD, k] = out[law.O_I2]
+        rec[_I1_MEAS, k] = i1m
+        rec[_I2_MEAS, k] = i2m
+        rec[_LOAD, k] = lc
+        rec[_MOTOR1, k] = m1
+        rec[_MOTOR2, k] = m2
+        rec[_CLAMPED, k] = out[law.O_CLAMPED]
+        # Period quantities of (t_k, t_k+1], attributed to cycle k.
+        rec[_TRUE_GAP, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
+        rec[_TRUE_SAT, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
+        rec[_TRUE_PEAK, k] = diag[physics.D_PEAK_MESH]
 
 
 def simulate(
@@ -142,17 +196,19 @@ def simulate(
     single-drive rig is the same physics with one motor). ``progress`` is called with the
     fraction done, about once per simulated second.
     """
-    alloc = allocation or cfg.control.allocation
-    if alloc not in ("single", "dad-constant", "dad-fading"):
-        raise ValueError(f"unknown allocation {alloc!r} (single | dad-constant | dad-fading)")
-    if alloc != "single" and cfg.control.preload_nm <= 0:
+    name = allocation or cfg.control.allocation
+    try:
+        alloc = Allocation(name)
+    except ValueError:
+        raise ValueError(f"unknown allocation {name!r} ({' | '.join(ALLOCATIONS)})") from None
+    if alloc.is_dad and cfg.control.preload_nm <= 0:
         raise ValueError(f"allocation {alloc} needs control.preload_nm > 0")
     duration = cfg.control.duration_s if duration_s is None else duration_s
     if not (duration > 0 and math.isfinite(duration)):
         raise ValueError(f"duration must be a positive number of seconds, got {duration}")
     period = cfg.control.period_s
     n_cycles = max(1, round(duration / period))
-    engaged = (True, alloc != "single")
+    engaged = (True, alloc.is_dad)
     p = make_params(cfg.rig, engaged=engaged)
     x = initial_state(cfg.rig)
     c = make_controller_params(cfg, CURRENT_LSB_A, allocation=alloc)
