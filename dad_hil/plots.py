@@ -1,11 +1,13 @@
 """PNG figures in the style of the paper: position/error (Fig. 4 left), drive torques (Fig. 3),
-single vs D-AD error (Fig. 4 right). Used by simulate, compare, run and analyze alike.
+single vs D-AD error (Fig. 4 right), and the sweep figures. Used by simulate, compare, sweep, run
+and analyze alike.
 
 matplotlib is imported lazily with the non-interactive Agg backend, so nothing needs a display.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -13,7 +15,16 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["plot_error_comparison", "plot_position", "plot_torques"]
+from dad_hil.allocations import Allocation
+
+__all__ = [
+    "allocation_style",
+    "plot_error_comparison",
+    "plot_position",
+    "plot_sweep_lines",
+    "plot_sweep_ratios",
+    "plot_torques",
+]
 
 Series = Mapping[str, npt.NDArray[np.float64]]
 
@@ -27,18 +38,41 @@ def _plt() -> Any:
     return plt
 
 
+def _label(name: str) -> str:
+    """Legend text of an allocation name (other labels pass through)."""
+    try:
+        return Allocation(name).label
+    except ValueError:
+        return name
+
+
+def _steady_start(t: npt.NDArray[np.float64]) -> float:
+    """Start of the metrics' steady window (second half of the run), for zoomed panels."""
+    return float(t[0] + 0.5 * (t[-1] - t[0])) if len(t) else 0.0
+
+
 def plot_position(series: Series, path: Path, title: str) -> Path:
-    """Load angle with its reference (top) and the tracking error (bottom)."""
+    """Load angle with its reference (top) and the tracking error (bottom).
+
+    With plant truth in the series (simulation), the true angle and the true error are drawn
+    beside the encoder's.
+    """
     plt = _plt()
     t = series["t"]
+    truth = "true_theta" in series
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
     ax1.plot(t, series["r"], "k--", lw=1.0, label="reference r")
     ax1.plot(t, series["theta"], "C0", lw=1.0, label="load angle θ (encoder)")
+    if truth:
+        ax1.plot(t, series["true_theta"], "C2", lw=0.8, ls=":", label="load angle θ (plant truth)")
     ax1.set_ylabel("angle [rad]")
     ax1.legend(loc="best")
     ax1.grid(True, alpha=0.3)
     ax1.set_title(title)
-    ax2.plot(t, series["theta"] - series["r"], "C3", lw=0.8)
+    ax2.plot(t, series["theta"] - series["r"], "C3", lw=0.8, label="encoder")
+    if truth:
+        ax2.plot(t, series["true_theta"] - series["r"], "C2", lw=0.8, alpha=0.9, label="plant truth")
+        ax2.legend(loc="best")
     ax2.set_ylabel("error θ − r [rad]")
     ax2.set_xlabel("time [s]")
     ax2.grid(True, alpha=0.3)
@@ -48,38 +82,191 @@ def plot_position(series: Series, path: Path, title: str) -> Path:
     return path
 
 
+def _torque_lines(
+    ax: Any, t: npt.NDArray[np.float64], series: Series, two_drives: bool, legend: bool
+) -> None:
+    # The net torque is drawn first, thin and faint, beneath the two drives (zorder), so at
+    # steady state -- where τ₁ ≈ −τ₂ and τ_d ≈ 0 -- all three stay visible; τ₂ is dashed on top
+    # of τ₁ so that where they coincide (fading preload, shared direction) both still show.
+    ax.plot(t, series["tau_d"], color="k", lw=0.7, alpha=0.55, zorder=1, label="net τ_d = τ₁ + τ₂")
+    ax.plot(t, series["tau1_cmd"], color="C0", lw=1.6, zorder=2, label="drive 1 τ₁")
+    if two_drives:
+        ax.plot(
+            t,
+            series["tau2_cmd"],
+            color="C1",
+            lw=1.0,
+            ls=(0, (4, 2)),
+            zorder=3,
+            label="drive 2 τ₂ (anti-drive)",
+        )
+    ax.axhline(0.0, color="0.6", lw=0.5, zorder=0)
+    ax.set_ylabel("torque at the load [N·m]")
+    ax.grid(True, alpha=0.3)
+    if legend:
+        ax.legend(loc="upper right", fontsize=8, ncol=3)
+
+
 def plot_torques(series: Series, path: Path, title: str) -> Path:
-    """Net driving torque τ_d with the two drives' commanded torques at the load (paper Fig. 3)."""
+    """Net driving torque τ_d with the two drives' commanded torques at the load (paper Fig. 3).
+
+    Top: the whole run. Bottom: the last two seconds (or the last 10 % of a shorter run) at
+    their own scale, where the steady-state torques of D-AD sit near ±τ_g.
+    """
     plt = _plt()
     t = series["t"]
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, series["tau1_cmd"], "C0", lw=0.8, label="drive 1 τ₁")
-    ax.plot(t, series["tau2_cmd"], "C1", lw=0.8, label="drive 2 τ₂ (anti-drive)")
-    ax.plot(t, series["tau_d"], "k", lw=1.0, label="net τ_d = τ₁ + τ₂")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("torque at the load [N·m]")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best")
+    two = bool(np.any(series["tau2_cmd"] != 0.0))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), gridspec_kw={"height_ratios": [3, 2]})
+    _torque_lines(ax1, t, series, two, legend=True)
+    ax1.set_title(title)
+    span = min(2.0, 0.1 * float(t[-1] - t[0])) if len(t) > 1 else 0.0
+    zoom = t >= t[-1] - span if len(t) else np.zeros(0, dtype=bool)
+    zs = {k: series[k][zoom] for k in ("tau_d", "tau1_cmd", "tau2_cmd")}
+    _torque_lines(ax2, t[zoom], zs, two, legend=False)
+    ax2.set_title(f"last {span:.3g} s", fontsize=9)
+    ax2.set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
+_COLORS = {Allocation.SINGLE: "C0", Allocation.DAD_CONSTANT: "C3", Allocation.DAD_FADING: "C2"}
+_STYLES = {Allocation.SINGLE: "-", Allocation.DAD_CONSTANT: "-", Allocation.DAD_FADING: "--"}
+
+
+def allocation_style(name: str) -> dict[str, Any]:
+    """Colour and line style of an allocation, the same in every figure."""
+    try:
+        a = Allocation(name)
+    except ValueError:
+        return {}
+    return {"color": _COLORS[a], "ls": _STYLES[a]}
+
+
 def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title: str) -> Path:
-    """Tracking error of several runs on one axis (paper Fig. 4 right: single vs D-AD)."""
+    """Tracking error of several runs (paper Fig. 4 right), in plant truth when the series have it.
+
+    Top: the whole run. Bottom: the steady window (second half) at its own scale.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 4))
-    colors = {"single": "C0", "dad-constant": "C3"}
+    truth = all("true_theta" in s for _, s in runs)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6))
     for label, s in runs:
-        ax.plot(s["t"], s["theta"] - s["r"], color=colors.get(label), lw=0.9, label=label)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("error θ − r [rad]")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best")
+        e = (s["true_theta"] if truth else s["theta"]) - s["r"]
+        style = allocation_style(label)
+        ax1.plot(s["t"], e, lw=0.9, label=_label(label), **style)
+        steady = s["t"] >= _steady_start(s["t"])
+        ax2.plot(s["t"][steady], e[steady], lw=0.9, **style)
+    what = "plant truth" if truth else "encoder"
+    ax1.set_ylabel(f"error θ − r, {what} [rad]")
+    ax1.set_title(title)
+    ax1.legend(loc="best")
+    ax2.set_ylabel(f"error, {what} [rad]")
+    ax2.set_title("steady window (second half of the run)", fontsize=9)
+    ax2.set_xlabel("time [s]")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _nan(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def plot_sweep_lines(result: Mapping[str, Any], metrics: Sequence[str], path: Path) -> Path:
+    """A one-key ``sweep``: each metric against the value, per allocation; plant truth solid with
+    dots, measured dotted with crosses (same colour). Never-settled points are missing."""
+    plt = _plt()
+    key = result["keys"][0]
+    rows = result["rows"]
+    try:
+        xs = [float(r["point"][key]) for r in rows]
+    except (TypeError, ValueError):
+        xs = list(range(len(rows)))
+    fig, axes = plt.subplots(len(metrics), 1, sharex=True, figsize=(7.5, 2.0 * len(metrics)), squeeze=False)
+    axes = axes[:, 0]
+    for ax, metric in zip(axes, metrics, strict=True):
+        for a in result["allocations"]:
+            style = allocation_style(a)
+            color = style.get("color")
+            label = Allocation(a).label
+            truth = [_nan(r[a]["truth"][metric]) for r in rows]
+            meas = [_nan(r[a][metric]) for r in rows]
+            ax.plot(xs, truth, marker="o", color=color, ls=style.get("ls", "-"), label=f"{label}, truth")
+            ax.plot(xs, meas, marker="x", color=color, ls=":", alpha=0.6, label=f"{label}, measured")
+        ax.set_ylabel(metric, fontsize=8)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(loc="best", fontsize=7, ncol=2)
+    axes[0].set_title("sweep (missing points: never settled)", fontsize=9)
+    axes[-1].set_xlabel(key)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _ratio_cell(dad: Any, single: Any) -> tuple[float, str]:
+    """Colour value and text of one D-AD / single cell; "never settled" counts as infinitely late."""
+    if dad is not None and single is None:
+        return 0.0, "single\nnever"
+    if dad is None and single is not None:
+        return 2.0, "D-AD\nnever"
+    if dad is None:
+        return math.nan, "both\nnever"
+    if not single:
+        return math.nan, "—"
+    r = float(dad) / float(single)
+    return r, f"{r:.2f}"
+
+
+def plot_sweep_ratios(result: Mapping[str, Any], path: Path) -> Path:
+    """A two-key ``sweep``: per D-AD allocation, grids of the plant-truth ratios D-AD / single of
+    5 % and 2 % settling and steady RMS (< 1: D-AD better; where one of them never settled the
+    cell says so, coloured as D-AD winning or losing)."""
+    plt = _plt()
+    k1, k2 = result["keys"]
+    rows = result["rows"]
+    v1 = list(dict.fromkeys(r["point"][k1] for r in rows))
+    v2 = list(dict.fromkeys(r["point"][k2] for r in rows))
+    dads = [a for a in result["allocations"] if Allocation(a).is_dad]
+    metrics = (
+        ("settling_time_5pct_s", "5 % settling"),
+        ("settling_time_2pct_s", "2 % settling"),
+        ("rms_error_steady_rad", "steady RMS error"),
+    )
+    fig, axes = plt.subplots(
+        len(dads),
+        len(metrics),
+        figsize=(3.4 * len(metrics) + 1.2, 3.0 * len(dads) + 0.4),
+        squeeze=False,
+        layout="constrained",
+    )
+    im = None
+    for i, a in enumerate(dads):
+        for j, (metric, what) in enumerate(metrics):
+            ax = axes[i][j]
+            values = [[math.nan] * len(v2) for _ in v1]
+            texts = [[""] * len(v2) for _ in v1]
+            for r in rows:
+                y, x = v1.index(r["point"][k1]), v2.index(r["point"][k2])
+                values[y][x], texts[y][x] = _ratio_cell(
+                    r[a]["truth"][metric], r[Allocation.SINGLE.value]["truth"][metric]
+                )
+            im = ax.imshow(values, cmap="RdYlGn_r", vmin=0.0, vmax=2.0, origin="lower", aspect="auto")
+            for y, row_texts in enumerate(texts):
+                for x, text in enumerate(row_texts):
+                    ax.text(x, y, text, ha="center", va="center", fontsize=7)
+            ax.set_xticks(range(len(v2)), [str(v) for v in v2])
+            ax.set_yticks(range(len(v1)), [str(v) for v in v1])
+            ax.set_xlabel(k2, fontsize=8)
+            ax.set_ylabel(k1, fontsize=8)
+            ax.set_title(f"{what}: {Allocation(a).label} / single", fontsize=8)
+    if im is not None:
+        fig.colorbar(im, ax=axes, shrink=0.8, label="plant truth, D-AD / single (< 1: D-AD better)")
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

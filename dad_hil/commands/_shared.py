@@ -72,6 +72,42 @@ def print_metrics_table(columns: Mapping[str, Mapping[str, Any]], keys: tuple[st
         print(f"{k:<{width}}" + "".join(f"{fmt_value(columns[n].get(k)):>22}" for n in names))
 
 
+def print_measured_truth_table(
+    columns: Mapping[str, Mapping[str, Any]], keys: tuple[str, ...], extra_truth_keys: tuple[str, ...] = ()
+) -> None:
+    """Metrics of several runs side by side, each run as a "measured" and a "truth" sub-column.
+
+    ``columns`` maps a run's label to its metrics (measured at the top level, plant truth in a
+    ``truth`` section; a run without one shows "—" as truth). List values (one per drive) get a
+    row per element. ``extra_truth_keys`` are truth-only rows appended at the end.
+    """
+    cell = 11
+    span = 2 * cell + 1
+    rows: list[tuple[str, list[str]]] = []
+    for k in (*keys, *extra_truth_keys):
+        first = next(iter(columns.values()))
+        sample = first.get("truth", {}).get(k) if k in extra_truth_keys else first.get(k)
+        n_items = len(sample) if isinstance(sample, list) else 0
+        for idx in range(n_items) if n_items else [None]:
+            name = k if idx is None else f"{k}[{idx + 1}]"
+            cells = []
+            for m in columns.values():
+                truth = m.get("truth", {})
+                pair = (None if k in extra_truth_keys else m.get(k), truth.get(k))
+                for v in pair:
+                    if idx is not None and isinstance(v, list):
+                        v = v[idx]
+                    cells.append(fmt_value(v))
+            rows.append((name, cells))
+    width = max(len(name) for name, _ in rows) + 2
+    labels = [n if len(n) <= span else n[: span - 1] + "…" for n in columns]
+    print(" " * width + "".join(f" {n:^{span}}" for n in labels))
+    print(" " * width + "".join(f" {'measured':>{cell}} {'truth':>{cell}}" for _ in labels))
+    for name, cells in rows:
+        pairs = [cells[i : i + 2] for i in range(0, len(cells), 2)]
+        print(f"{name:<{width}}" + "".join(f" {a:>{cell}} {b:>{cell}}" for a, b in pairs))
+
+
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[list[int]]:
     """SIGINT/SIGTERM are recorded (not raised) so a loop can stop cleanly at a safe point.

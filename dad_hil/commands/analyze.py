@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dad_hil.allocations import ALLOCATIONS
 from dad_hil.commands import _shared
 from dad_hil.logs.analysis import analyze_logs, metric_columns, stderr_progress, summary_lines
 from dad_hil.metrics import METRIC_KEYS
@@ -50,7 +51,7 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
     p.add_argument(
-        "--allocation", choices=("single", "dad-constant"), help="allocation of the run (default: config)"
+        "--allocation", choices=[a.value for a in ALLOCATIONS], help="allocation of the run (default: config)"
     )
     p.add_argument(
         "--json",

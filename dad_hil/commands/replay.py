@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dad_hil.allocations import ALLOCATIONS
 from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.commands import _shared
 from dad_hil.errors import DadHilError
@@ -70,7 +71,9 @@ def add_subparser(sub: Any) -> None:
         "--controller", action="store_true", help="no bus: re-run the control law on the recorded feedback"
     )
     p.add_argument(
-        "--allocation", choices=("single", "dad-constant"), help="with --controller: allocation of the run"
+        "--allocation",
+        choices=[a.value for a in ALLOCATIONS],
+        help="with --controller: allocation of the run",
     )
     p.add_argument("--json", action="store_true", help="print only JSON on stdout")
     p.set_defaults(func=main)

@@ -17,6 +17,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from dad_hil.allocations import ALLOCATIONS
 from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.busload import schedule_load_from_config
 from dad_hil.commands import _shared
@@ -60,7 +61,7 @@ def add_subparser(sub: Any) -> None:
         help="no deadlines: wait for each cycle's feedback (lockstep emulator)",
     )
     p.add_argument(
-        "--allocation", choices=("single", "dad-constant"), help="torque allocation (default: config)"
+        "--allocation", choices=[a.value for a in ALLOCATIONS], help="torque allocation (default: config)"
     )
     p.add_argument(
         "--clear-faults", action="store_true", help="send FAULT_CLEAR to the drives before enabling"

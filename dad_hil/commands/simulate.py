@@ -9,14 +9,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared
 from dad_hil.config import Config
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics, truth_extras, truth_metrics
 from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
 from dad_hil.protocol import CURRENT_LSB_A
 from dad_hil.simulate import progress_bar, simulate
-
-ALLOCATIONS = ("single", "dad-constant")
 
 
 def add_subparser(sub: Any) -> None:
@@ -30,7 +29,11 @@ def add_subparser(sub: Any) -> None:
         description=__doc__,
     )
     add_run_args(p)
-    p.add_argument("--allocation", choices=ALLOCATIONS, help="torque allocation (default: the config's)")
+    p.add_argument(
+        "--allocation",
+        choices=[a.value for a in ALLOCATIONS],
+        help="torque allocation (default: the config's)",
+    )
     p.set_defaults(func=main)
 
 
@@ -46,28 +49,35 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print only JSON (the metrics) on stdout")
 
 
-def plant_truth(series: dict[str, npt.NDArray[np.float64]], period: float) -> dict[str, Any]:
-    """Simulation-only figures from the true plant state (to check the encoder-based estimates)."""
+def demand_stats(series: dict[str, npt.NDArray[np.float64]], preload_nm: float) -> dict[str, float]:
+    """Net torque demand τ_d of the law: peak and 99th percentile of |τ_d| over the run (the peak
+    includes the kicks of encoder-count flips), and the fraction of cycles with |τ_d| > 2·τ_g."""
+    tau = np.abs(series["tau_d"])
     return {
-        "gap_open_time_s": float(np.sum(series["true_gap_open_fraction"]) * period),
-        "peak_mesh_torque_nm": float(np.max(series["true_peak_mesh_tau"])),
-        "drive_current_limited_time_s": float(np.sum(series["true_saturated_fraction"]) * period),
-        "max_abs_error_steady_rad": float(
-            np.max(np.abs((series["true_theta"] - series["r"])[len(series["t"]) // 2 :]))
-        ),
+        "peak_abs_tau_d_nm": float(np.max(tau)),
+        "p99_abs_tau_d_nm": float(np.percentile(tau, 99)),
+        "demand_over_twice_preload_fraction": float(np.mean(tau > 2.0 * preload_nm)),
     }
 
 
 def run_one(
     cfg: Config, allocation: str, duration: float | None, label: str
 ) -> tuple[dict[str, npt.NDArray[np.float64]], dict[str, Any]]:
-    """Simulate one allocation; return (series, metrics incl. a ``plant_truth`` section)."""
-    result = simulate(cfg, allocation=allocation, duration_s=duration, progress=progress_bar(label))
+    """Simulate one allocation; return (series, metrics).
+
+    The metrics are the measured ones at the top level (from what the controller saw, as ``run``
+    and ``analyze`` report them), with a ``truth`` section holding the same keys in plant truth
+    plus the truth-only figures of :func:`dad_hil.metrics.truth_extras`.
+    """
+    alloc = Allocation(allocation)
+    result = simulate(cfg, allocation=alloc, duration_s=duration, progress=progress_bar(label))
     series = result.as_dict()
-    metrics = compute_metrics(series, MetricSpec.from_config(cfg, allocation, CURRENT_LSB_A))
-    metrics["allocation"] = allocation
+    spec = MetricSpec.from_config(cfg, alloc, CURRENT_LSB_A)
+    metrics = compute_metrics(series, spec)
+    metrics["allocation"] = alloc.value
     metrics["current_setpoint_clamped_cycles"] = result.extra["clamp_cycles"]
-    metrics["plant_truth"] = plant_truth(series, cfg.control.period_s)
+    metrics.update(demand_stats(series, cfg.control.preload_nm))
+    metrics["truth"] = {**truth_metrics(series, spec), **truth_extras(series)}
     return series, metrics
 
 
@@ -78,29 +88,36 @@ def write_outputs(
     base = out / prefix
     paths = [write_series(series, base, args.series), write_metrics(metrics, out / f"{prefix}.metrics.json")]
     if not args.no_plots:
-        paths += write_figures(series, base, f"{metrics['allocation']} ({series_title(metrics)})")
+        label = Allocation(metrics["allocation"]).label
+        paths += write_figures(series, base, f"{label} ({series_title(metrics)})")
     return paths
 
 
 def main(args: argparse.Namespace) -> int:
     """Run ``simulate``."""
     cfg = _shared.load(args)
-    allocation = args.allocation or cfg.control.allocation
-    if allocation == "dad-constant" and cfg.control.preload_nm <= 0:
-        raise ValueError(f"{cfg.source}: control.preload_nm: must be > 0 for allocation dad-constant")
+    allocation = Allocation(args.allocation or cfg.control.allocation)
+    if allocation.is_dad and cfg.control.preload_nm <= 0:
+        raise ValueError(f"{cfg.source}: control.preload_nm: must be > 0 for allocation {allocation}")
     out = ensure_out_dir(Path(args.out) if args.out else _shared.default_out("simulate"))
     series, metrics = run_one(cfg, allocation, args.duration, f"simulate {allocation}")
     paths = write_outputs(out, allocation, series, metrics, args)
     if args.json:
         _shared.print_json(metrics)
     else:
-        _shared.print_metrics_table({allocation: metrics}, METRIC_KEYS)
+        _shared.print_measured_truth_table({allocation.label: metrics}, METRIC_KEYS)
         print(f"wrote {', '.join(str(p) for p in paths)}")
     return 0
 
 
 def series_title(metrics: dict[str, Any]) -> str:
-    """Short figure subtitle from the metrics."""
-    ts = metrics.get("settling_time_2pct_s")
+    """Short figure subtitle from the metrics (in plant truth when there is a ``truth`` section)."""
+    m = metrics.get("truth", metrics)
+    where = "truth: " if "truth" in metrics else ""
+    rms = m.get("rms_error_steady_rad")
+    rms_text = f"steady RMS error {rms * 1e3:.2f} mrad" if rms is not None else "no steady window"
+    if m.get("overshoot_pct") is None:  # not a step: settling says little
+        return f"{where}{rms_text}"
+    ts = m.get("settling_time_2pct_s")
     settle = f"2 % settling {ts:.2f} s" if ts is not None else "never settles (2 %)"
-    return f"{settle}, steady RMS error {metrics['rms_error_steady_rad']:.2e} rad"
+    return f"{where}{settle}, {rms_text}"
