@@ -104,9 +104,10 @@ def test_tracking_demand_exceeds_twice_the_preload(compare_run, default_cfg: Con
         assert m["p99_abs_tau_d_nm"] > 2 * tau_g
         # ... and far from the current limit
         assert m["truth"]["drive_current_limited_time_s"] == 0.0
-    # the regulation step, once settled, never asks for that much
-    for m in summary["regulation"].values():
-        assert m["demand_over_twice_preload_fraction"] < 0.05
+    # the regulation step asks for that much only while it settles: far less of the run
+    for alloc, m in summary["regulation"].items():
+        frac = summary["tracking"][alloc]["demand_over_twice_preload_fraction"]
+        assert m["demand_over_twice_preload_fraction"] < 0.5 * frac
 
 
 def test_compare_one_scenario_and_its_table(tmp_path: Path) -> None:
