@@ -82,15 +82,15 @@ def plot_position(series: Series, path: Path, title: str) -> Path:
     return path
 
 
-def _torque_lines(
-    ax: Any, t: npt.NDArray[np.float64], series: Series, two_drives: bool, legend: bool
-) -> None:
+def _torque_lines(ax: Any, t: npt.NDArray[np.float64], series: Series, two_drives: bool) -> None:
     # The net torque is drawn first, thin and faint, beneath the two drives (zorder), so at
     # steady state -- where τ₁ ≈ −τ₂ and τ_d ≈ 0 -- all three stay visible; τ₂ is dashed on top
     # of τ₁ so that where they coincide (fading preload, shared direction) both still show.
-    ax.plot(t, series["tau_d"], color="k", lw=0.7, alpha=0.55, zorder=1, label="net τ_d = τ₁ + τ₂")
-    ax.plot(t, series["tau1_cmd"], color="C0", lw=1.6, zorder=2, label="drive 1 τ₁")
-    if two_drives:
+    if not two_drives:  # one drive: its torque is the net torque, one line says both
+        ax.plot(t, series["tau1_cmd"], color="C0", lw=1.0, label="drive 1 τ₁ = net τ_d (single drive)")
+    else:
+        ax.plot(t, series["tau_d"], color="k", lw=0.8, alpha=0.7, zorder=1, label="net τ_d = τ₁ + τ₂")
+        ax.plot(t, series["tau1_cmd"], color="C0", lw=1.6, zorder=2, label="drive 1 τ₁")
         ax.plot(
             t,
             series["tau2_cmd"],
@@ -100,11 +100,8 @@ def _torque_lines(
             zorder=3,
             label="drive 2 τ₂ (anti-drive)",
         )
-    ax.axhline(0.0, color="0.6", lw=0.5, zorder=0)
     ax.set_ylabel("torque at the load [N·m]")
     ax.grid(True, alpha=0.3)
-    if legend:
-        ax.legend(loc="upper right", fontsize=8, ncol=3)
 
 
 def plot_torques(series: Series, path: Path, title: str) -> Path:
@@ -116,16 +113,19 @@ def plot_torques(series: Series, path: Path, title: str) -> Path:
     plt = _plt()
     t = series["t"]
     two = bool(np.any(series["tau2_cmd"] != 0.0))
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), gridspec_kw={"height_ratios": [3, 2]})
-    _torque_lines(ax1, t, series, two, legend=True)
+    fig, (ax1, ax2) = plt.subplots(
+        2, 1, figsize=(8, 6.4), gridspec_kw={"height_ratios": [3, 2]}, layout="constrained"
+    )
+    _torque_lines(ax1, t, series, two)
     ax1.set_title(title)
     span = min(2.0, 0.1 * float(t[-1] - t[0])) if len(t) > 1 else 0.0
     zoom = t >= t[-1] - span if len(t) else np.zeros(0, dtype=bool)
     zs = {k: series[k][zoom] for k in ("tau_d", "tau1_cmd", "tau2_cmd")}
-    _torque_lines(ax2, t[zoom], zs, two, legend=False)
+    _torque_lines(ax2, t[zoom], zs, two)
     ax2.set_title(f"last {span:.3g} s", fontsize=9)
     ax2.set_xlabel("time [s]")
-    fig.tight_layout()
+    # One legend below both panels, where it hides no line.
+    fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -151,7 +151,7 @@ def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title:
     """
     plt = _plt()
     truth = all("true_theta" in s for _, s in runs)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6.4), layout="constrained")
     for label, s in runs:
         e = (s["true_theta"] if truth else s["theta"]) - s["r"]
         style = allocation_style(label)
@@ -161,13 +161,12 @@ def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title:
     what = "plant truth" if truth else "encoder"
     ax1.set_ylabel(f"error θ − r, {what} [rad]")
     ax1.set_title(title)
-    ax1.legend(loc="best")
     ax2.set_ylabel(f"error, {what} [rad]")
     ax2.set_title("steady window (second half of the run)", fontsize=9)
     ax2.set_xlabel("time [s]")
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
+    fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=len(runs), fontsize=9)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

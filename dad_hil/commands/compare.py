@@ -113,7 +113,7 @@ def main(args: argparse.Namespace) -> int:
                 plot_error_comparison(
                     runs,
                     out / f"compare.{name}.error.png",
-                    f"{name}: tracking error of the three allocations",
+                    f"{name} scenario: error of the three allocations",
                 )
             )
     summary["ratios"] = {name: ratios(name, summary[name]) for name in names}
