@@ -186,7 +186,14 @@ def plot_sweep_lines(result: Mapping[str, Any], metrics: Sequence[str], path: Pa
         xs = [float(r["point"][key]) for r in rows]
     except (TypeError, ValueError):
         xs = list(range(len(rows)))
-    fig, axes = plt.subplots(len(metrics), 1, sharex=True, figsize=(7.5, 2.0 * len(metrics)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(metrics),
+        1,
+        sharex=True,
+        figsize=(7.5, 2.0 * len(metrics) + 0.8),
+        squeeze=False,
+        layout="constrained",
+    )
     axes = axes[:, 0]
     for ax, metric in zip(axes, metrics, strict=True):
         for a in result["allocations"]:
@@ -199,10 +206,9 @@ def plot_sweep_lines(result: Mapping[str, Any], metrics: Sequence[str], path: Pa
             ax.plot(xs, meas, marker="x", color=color, ls=":", alpha=0.6, label=f"{label}, measured")
         ax.set_ylabel(metric, fontsize=8)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(loc="best", fontsize=7, ncol=2)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=7)
     axes[0].set_title("sweep (missing points: never settled)", fontsize=9)
     axes[-1].set_xlabel(key)
-    fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -219,7 +225,7 @@ def _ratio_cell(dad: Any, single: Any) -> tuple[float, str]:
     if not single:
         return math.nan, "—"
     r = float(dad) / float(single)
-    return r, f"{r:.2f}"
+    return r, f"{r:.2f}" if r >= 0.1 else f"{r:.2g}"
 
 
 def plot_sweep_ratios(result: Mapping[str, Any], path: Path) -> Path:

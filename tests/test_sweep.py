@@ -106,7 +106,7 @@ def test_sweep_markdown_table_has_a_row_per_grid_point() -> None:
     assert len(lines) == 2 + 4
     header = lines[0]
     for label in ("single drive", "D-AD (constant preload)", "D-AD (fading preload)"):
-        assert f"{label}: settling 5 % / 2 % [s]" in header
+        assert f"{label}: truth settling 5 % / 2 % [s]" in header
     assert all(line.startswith("| ") and line.endswith(" |") for line in (lines[0], *lines[2:]))
     assert set(lines[1]) == set("|-:")
     assert lines[2].startswith("| 0.5 | 0.1 |")

@@ -187,7 +187,7 @@ def markdown_table(result: dict[str, Any]) -> str:
     allocs = [Allocation(a) for a in result["allocations"]]
     header = [f"`{k}`" for k in keys]
     for a in allocs:
-        header += [f"{a.label}: settling 5 % / 2 % [s]", f"{a.label}: steady RMS [mrad]"]
+        header += [f"{a.label}: truth settling 5 % / 2 % [s]", f"{a.label}: truth steady RMS [mrad]"]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
     for row in result["rows"]:
         cells = [str(row["point"][k]) for k in keys]
