@@ -44,8 +44,8 @@ Estimation (``control.estimator``)
   is the load angle up to that encoder's zero b_j. b_j is calibrated on load-encoder *edges*:
   when the count steps by one, the load was on the edge between the counts about halfway
   through the last interval -- an exact sample, unlike the count itself (±½ count). θ is the
-  mean of the motors in contact (|τ_j| ≥ ½τ_g and p_j + b_j within a count of the load
-  encoder, which leaves out a motor crossing its gap). With none (the single drive), θ is the
+  mean of the motors in contact (|τ_j| ≥ ½τ_g; every allocation here keeps each motor on its
+  own flank, see below). With none (the single drive), θ is the
   middle of the load count (unbiased; the old estimator's floor is biased by −½ count).
 - *Velocity*: each motor's filtered difference over the true interval; ω is the mean over the
   motors in contact, else the load encoder's (the single drive: a motor in its gap does not
@@ -333,8 +333,7 @@ def _estimate(
     sits at θ_mj/N = θ + σ_j·α + τ_j/k, so p_j = θ_mj/N − σ_j·α − τ_j/k is the load angle up to
     that encoder's own zero b_j. b_j is calibrated on load-encoder edges: when the load count
     steps by one, the load was on the edge between the two counts about halfway through the last
-    interval. A motor counts as in contact while p_j + b_j agrees with the load encoder to a
-    count (a motor crossing its gap after a flank change is tens of counts away). θ is the mean
+    interval. θ is the mean
     of the motors in contact, ω the mean of their filtered velocities; with none in contact (the
     single drive, or both switching) the load encoder's middle of the count and its velocity are
     used. The torques are those acting at this sample: commanded two cycles ago (one cycle of
@@ -365,8 +364,7 @@ def _estimate(
         pj = (m + 0.5) * scale - sigma * c[C_ALPHA] - tau / c[C_KMESH]
         if s[S_EDGES1 + j] == 0.0:
             s[S_OFF1 + j] = theta_mid - pj  # no edge seen yet: the middle of the count
-        inside = abs(pj + s[S_OFF1 + j] - theta_mid) <= q_load
-        if inside and s[S_IN1 + j] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
+        if s[S_IN1 + j] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
             sample = edge + 0.5 * (pj - s[S_PREV_P1 + j]) - pj
             if s[S_EDGES1 + j] == 0.0:
                 s[S_OFF1 + j] = sample
@@ -374,11 +372,10 @@ def _estimate(
                 s[S_OFF1 + j] += c[C_EDGE_GAIN] * (sample - s[S_OFF1 + j])
             s[S_EDGES1 + j] += 1.0
         s[S_PREV_P1 + j] = pj
-        s[S_IN1 + j] = 1.0 if inside else 0.0
-        if inside:
-            total_theta += pj + s[S_OFF1 + j]
-            total_w += wj
-            used += 1
+        s[S_IN1 + j] = 1.0
+        total_theta += pj + s[S_OFF1 + j]
+        total_w += wj
+        used += 1
     s[S_PREV_THETA] = theta_mid
     s[S_PREV_LC] = load_counts
     if used == 0:
