@@ -75,28 +75,39 @@ u = J·(r̈ − k1·e1 − k2·e2 − ki·z) asks for, fading as it starts to sl
 stiction compensation; without it D-AD sticks and slips in a 5 mrad limit cycle).
 The integrator stops while a current setpoint is clamped (conditional integration, no wind-up).
 
+Actuation delay: the torque computed from the sample of SYNC k acts from SYNC k+1 on, so the
+law evaluates the reference at t + Δ and predicts the state there with the last commanded
+acceleration a: θ + ω·Δ + a·Δ²/2, ω + a·Δ, Δ = :data:`DELAY_CYCLES`·T (what this is worth is
+measured there: 4× less tracking error).
+
 Allocation (τ_k signed, at the load; drive 2 pushes in the negative direction)::
 
     single:        τ_1 = τ_d,                   τ_2 = 0      (motor 2 not engaged)
     dad-constant:  τ_1 = τ_g + max(τ_d, 0),     τ_2 = −(τ_g + max(−τ_d, 0))
-    dad-fading:    b = max(τ_g − |τ_d|/2, f·τ_g)
+    dad-fading:    b = max(τ_g − |τ_d|/2, h + f·τ_g)
                    τ_1 = b + max(τ_d, 0),       τ_2 = −(b + max(−τ_d, 0))
 
-so τ_1 + τ_2 = τ_d, τ_1 > 0 > τ_2 always: both meshes stay loaded on opposite flanks and the
-backlash never opens (min(|τ_1|, |τ_2|) = b ≥ f·τ_g > 0). dad-fading lowers the opposing
-torque as the demand grows, down to the floor f = :data:`FADE_FLOOR`: at |τ_d| ≥ 2τ_g the
-anti-drive motor pushes back with only 10 % of τ_g and the copper loss of the preload is
-mostly gone (tracking scenario: −42 % copper at 1.07× the RMS error of dad-constant).
-A variant that lets the bias reach zero and the two motors share the demand in the same
-direction was built and measured: each change of flank sends a motor across its gap, and the
+so τ_1 + τ_2 = τ_d and τ_1 > 0 > τ_2 always: both motors push on opposite flanks. dad-fading
+lowers the opposing bias b as the demand grows, from τ_g at rest down to what keeps the
+*holding* motor (the one pushing against the demand) on its flank: its mesh carries
+τ_j − F_j − J_r·a (its own rotor's friction F_j and inertia J_r = J_m·N² take the rest), which
+keeps its sign while b ≥ h = max(0, ∓(F_j + J_r·a)) (− for motor 2, + for motor 1), plus a
+margin f·τ_g (f = :data:`FADE_FLOOR`). With a nameplate that matches the rig both meshes stay
+loaded at every instant, so the backlash never opens and no motor ever crosses its gap; at
+|τ_d| ≥ 2τ_g the anti-drive pushes back with little more than its rotor needs and most of the
+preload's copper loss is gone (tracking scenario, truth: 42 % less copper at half the error of
+dad-constant). A variant whose bias reached zero so that both motors share the demand in the same
+direction was built and measured: each change of flank sends a motor across its gap, and its
 impact at the far flank bounced the load free (2.5 s of 30 s with no mesh in contact, 1.8× the
-tracking error). The floor keeps each motor on its own flank, so nothing ever crosses a gap.
+tracking error); a gap-traverse controller for the switching motor would be needed for that.
 
-Efficiency: a motor that drives the load loses to the gear, i = τ/(N·K_t·η); a back-driven one
-is helped, i = τ·η/(N·K_t) (the plant's model); the switch is blended over ω_b because at rest
-the direction of power is unknown. Currents are clamped to the limit (each clamp counted), then
-quantised to the protocol's current LSB so that what the simulator applies is exactly what a
-frame can carry.
+Efficiency: a motor's mesh part (τ_j − F_j − J_r·a) goes through the gear, the rest is spent
+before it. A motor that drives the load loses to the gear, i ∝ mesh/η; a back-driven one is
+helped, i ∝ mesh·η (the plant's model); the switch is blended over ω_b because at rest the
+direction of power is unknown, and anticipated by the reference's acceleration over the filter
+lag and Δ (the loss flips at every reversal). Currents are clamped to the limit (each clamp
+counted), then quantised to the protocol's current LSB so that what the simulator applies is
+exactly what a frame can carry.
 """
 
 from __future__ import annotations
@@ -167,8 +178,10 @@ _EST = {"load-encoder": EST_LOAD, "fused": EST_FUSED}
     C_WS_FB,
     C_TS_FB,
     C_UBAND,
-) = range(29)
-N_PARAM = 29
+    C_JR,
+    C_DELAY,
+) = range(31)
+N_PARAM = 31
 
 # Controller state indices (per-motor entries j = 1, 2 are adjacent: index + j − 1).
 (
@@ -197,8 +210,9 @@ N_PARAM = 29
     S_PREV_M2,
     S_W1,
     S_W2,
-) = range(25)
-N_STATE = 25
+    S_ACC,
+) = range(26)
+N_STATE = 26
 
 # Output indices.
 (O_I1, O_I2, O_TAU_D, O_T1, O_T2, O_THETA, O_OMEGA, O_E, O_CLAMPED, O_R, O_RD, O_RDD) = range(12)
@@ -217,6 +231,12 @@ negative there (a 1.3 mrad limit cycle on the default rig); at 2× the residual 
 light pendulum (0.15 kg, 0.5°: stick-slip, 2 % settling 5.9 s); at 1.5× every cell of the grid
 settles within 2 % of the linear error dynamics' time with a residual hunt of ≤ 0.22 mrad."""
 
+DELAY_CYCLES = 1.0
+"""The law predicts the state this many periods ahead: the torque computed from the sample of
+SYNC k acts from SYNC k+1 on. Chosen by measurement (tracking scenario, dad-constant, truth
+RMS): 0 → 0.85 mrad, 0.75 → 0.34, 1 → 0.39, 1.25 → 0.55, 1.5 → 0.75, 2 → 1.25 mrad; dad-fading
+is best at 1 (0.20 mrad). Regulation is unchanged within 2 ms of settling time."""
+
 FADE_FLOOR = 0.1
 """dad-fading's least bias, as a fraction of τ_g (see the module docstring)."""
 
@@ -226,7 +246,7 @@ error (about one motor-encoder count at the load): below it the rotors may stay 
 where the law is content to stop (measured on the default rig with Karnopp friction: 5e-5 rad
 steady RMS at 2e-5, 9e-5 at 1e-4)."""
 
-CONTACT_FRACTION = 0.5
+CONTACT_FRACTION = 0.02
 """A motor's mesh counts as loaded on the flank of its torque's sign when |τ_j| ≥ this × τ_g."""
 
 
@@ -281,6 +301,8 @@ def make_controller_params(
         c[C_TS_FB] = n_engaged * ts * n
         c[C_WS_FB] = rig.motor.stick_velocity_rad_s / n
     c[C_UBAND] = c[C_J] * ctl.gains.k1 * STICTION_ERROR_BAND_RAD
+    c[C_JR] = rig.motor.rotor_inertia_kgm2 * n * n
+    c[C_DELAY] = DELAY_CYCLES * ctl.period_s
     return c
 
 
@@ -304,17 +326,19 @@ def _clamp(i: float, imax: float) -> tuple[float, float]:
 
 
 @njit(cache=True)
-def _current(tau: float, omega: float, c: npt.NDArray[np.float64]) -> float:
-    """Current that makes motor ``tau`` (signed, at the load) through the gear's efficiency.
+def _current(tau: float, mesh: float, omega: float, c: npt.NDArray[np.float64]) -> float:
+    """Current that makes motor torque ``tau`` (signed, at the load) of which ``mesh`` crosses the gear.
 
-    A motor that drives the load (τ·ω > 0, power flows motor → load) loses to the gear and needs
-    i = τ/(N·K_t·η); a back-driven one (τ·ω < 0) is helped by it: i = τ·η/(N·K_t). The switch
-    is blended over the friction feed-forward's velocity band, i = τ·η^(−g)/(N·K_t) with
-    g = tanh(sgn(τ)·ω/ω_b), because at rest the direction of power is unknown: a hard switch on
-    a noisy velocity would chatter by τ·(1/η − η).
+    What the rotor's own friction and inertia take (τ − mesh) is spent before the gear; the mesh
+    part goes through its efficiency in the direction of the power: a motor that drives the load
+    (mesh·ω > 0) loses to the gear and needs mesh/η, a back-driven one (mesh·ω < 0) is helped by
+    it and needs mesh·η (the plant's model). The switch is blended over the friction
+    feed-forward's velocity band, mesh·η^(−g) with g = tanh(sgn(mesh)·ω/ω_b), because at rest
+    the direction of power is unknown: a hard switch on a noisy velocity would chatter by
+    mesh·(1/η − η).
     """
-    g = math.tanh(math.copysign(1.0, tau) * omega / c[C_WS_FB])
-    return tau * c[C_ETA] ** (-g) / (c[C_N] * c[C_KT])
+    g = math.tanh(math.copysign(1.0, mesh) * omega / c[C_WS_FB])
+    return (tau - mesh + mesh * c[C_ETA] ** (-g)) / (c[C_N] * c[C_KT])
 
 
 @njit(cache=True)
@@ -416,7 +440,8 @@ def control_step(
     period = c[C_T]
     t = k * period
     fused = int(c[C_EST]) == EST_FUSED
-    r, rd, rdd = reference(q, t)
+    delay = c[C_DELAY]
+    r, rd, rdd = reference(q, t + delay)
     if s[S_INIT] == 0.0:
         q_load = 2.0 * math.pi / c[C_CPR_L]
         s[S_PREV_THETA] = (load_counts + 0.5) * q_load if fused else load_counts * q_load
@@ -443,6 +468,11 @@ def control_step(
         w1 = w2 = omega
         rd_cmp = rd
 
+    # The torque computed now acts from the next SYNC on (one cycle of transport, then held):
+    # predict the state to the middle of that hold with the last commanded acceleration.
+    acc = s[S_ACC]
+    theta = theta + omega * delay + 0.5 * acc * delay * delay
+    omega = omega + acc * delay
     e1 = theta - r
     e2 = omega - rd_cmp
     if c[C_KI] != 0.0 and s[S_LAST_CLAMPED] == 0.0:
@@ -451,17 +481,20 @@ def control_step(
 
     preload = c[C_PRELOAD]
     u_lin = c[C_J] * (rdd - c[C_K1] * e1 - c[C_K2] * e2 - c[C_KI] * z)
+    s[S_ACC] = u_lin / c[C_J]
     single = int(c[C_ALLOC]) == ALLOC_SINGLE
     # Coulomb feed-forward, each engaged motor on its own velocity (its friction acts on it).
-    friction = c[C_TC] * math.tanh(rd / c[C_WS])
-    for j in range(1 if single else 2):
-        wj = w1 if j == 0 else w2
-        friction += 0.5 * c[C_TC_FB] * (2.0 if single else 1.0) * math.tanh(wj / c[C_WS_FB])
-        if c[C_TS_FB] != 0.0:
-            # At rest a rotor is held by up to T_s: break it away in the direction the linear
-            # law asks for, fading out as it starts to slide (then the Coulomb term acts).
-            stick = max(0.0, 1.0 - abs(wj) / c[C_WS_FB])
-            friction += 0.5 * c[C_TS_FB] * (2.0 if single else 1.0) * math.tanh(u_lin / c[C_UBAND]) * stick
+    share = 1.0 if single else 0.5
+    f1 = share * c[C_TC_FB] * math.tanh(w1 / c[C_WS_FB])
+    f2 = 0.0 if single else share * c[C_TC_FB] * math.tanh(w2 / c[C_WS_FB])
+    if c[C_TS_FB] != 0.0:
+        # At rest a rotor is held by up to T_s: break it away in the direction the linear law
+        # asks for, fading out as it starts to slide (then the Coulomb term acts).
+        push = share * c[C_TS_FB] * math.tanh(u_lin / c[C_UBAND])
+        f1 += push * max(0.0, 1.0 - abs(w1) / c[C_WS_FB])
+        if not single:
+            f2 += push * max(0.0, 1.0 - abs(w2) / c[C_WS_FB])
+    friction = c[C_TC] * math.tanh(rd / c[C_WS]) + f1 + f2
     tau_d = (
         u_lin - c[C_SGN] * c[C_MGL] * math.sin(theta) + c[C_B] * omega + c[C_KG] * preload * omega + friction
     )
@@ -474,23 +507,35 @@ def control_step(
         t1 = preload + max(tau_d, 0.0)
         t2 = -(preload + max(-tau_d, 0.0))
     else:
-        # dad-fading: the bias b = max(τ_g − |τ_d|/2, 0) fades as the demand grows.
-        # dad-fading: the bias fades as the demand grows, down to a floor that keeps both
-        # meshes loaded on their own flanks (see the module docstring for why not to zero).
-        bias = max(preload - 0.5 * abs(tau_d), FADE_FLOOR * preload)
+        # dad-fading: the holding motor's bias fades as the demand grows, down to what keeps
+        # its own rotor on its flank while the load accelerates (module docstring).
+        # The holding motor is motor 2 for τ_d ≥ 0 (on its negative flank), else motor 1.
+        jr_acc = c[C_JR] * u_lin / c[C_J]
+        hold = max(0.0, -(f2 + jr_acc)) if tau_d >= 0.0 else max(0.0, f1 + jr_acc)
+        bias = max(preload - 0.5 * abs(tau_d), hold + FADE_FLOOR * preload)
         t1 = bias + max(tau_d, 0.0)
         t2 = -(bias + max(-tau_d, 0.0))
 
+    # What each mesh is expected to carry: the motor's torque less what its own rotor's friction
+    # and inertia take (the efficiency applies to it alone; the estimator's deflection term).
+    jr_a = c[C_JR] * u_lin / c[C_J]
+    mesh1 = t1 - f1 - jr_a
+    mesh2 = 0.0 if single else t2 - f2 - jr_a
     imax = c[C_IMAX]
-    i1, cl1 = _clamp(_current(t1, w1, c), imax)
-    i2, cl2 = _clamp(_current(t2, w2, c), imax)
+    # The direction of power when this torque acts: the filtered velocities lag by 1/(2π·f_c)
+    # and the torque acts one transport delay later, so a reversal of the reference (where the
+    # gear's loss flips) is anticipated by its acceleration. Not by the commanded one: at rest
+    # that is noise, and the direction of power is better left undecided (the blend).
+    ahead = (delay + 1.0 / (2.0 * math.pi * c[C_FC])) * rdd
+    i1, cl1 = _clamp(_current(t1, mesh1, w1 + ahead, c), imax)
+    i2, cl2 = _clamp(_current(t2, mesh2, w2 + ahead, c), imax)
     clamped = max(cl1, cl2)
     s[S_LAST_CLAMPED] = clamped
     s[S_CLAMPS] += clamped
     s[S_T1_2] = s[S_T1_1]
     s[S_T2_2] = s[S_T2_1]
-    s[S_T1_1] = t1
-    s[S_T2_1] = t2
+    s[S_T1_1] = mesh1
+    s[S_T2_1] = mesh2
     lsb = c[C_LSB]
     out[O_I1] = _quantize(i1, lsb)
     out[O_I2] = _quantize(i2, lsb)
