@@ -156,3 +156,21 @@ def test_parse_allocations_accepts_lists_and_refuses_unknown_names() -> None:
     with pytest.raises(ValueError, match="'triple'"):
         parse_allocations(["single,triple"])
     assert [a.value for a in ALLOCATIONS] == ["single", "dad-constant", "dad-fading"]
+
+
+def test_lockstep_run_reports_the_truth_metrics_of_simulate(default_cfg: Config) -> None:
+    # A lockstep run against the embedded emulator equals the offline simulation point by point,
+    # so its truth section must too. The emulator records no true currents, so the run's current
+    # metrics come from the measured ones (1 mA resolution): equal to the LSB's effect only.
+    from dad_hil.commands.run import execute
+    from dad_hil.commands.simulate import run_one
+
+    _, report = execute(default_cfg, duration=3.0, lockstep=True)
+    _, sim = run_one(default_cfg, Allocation(default_cfg.control.allocation), 3.0, "test")
+    currents = {"rms_current_a", "peak_current_a", "copper_loss_j"}
+    assert report["truth"]["available"] is True
+    for key in METRIC_KEYS:
+        if key in currents:
+            np.testing.assert_allclose(report["truth"][key], sim["truth"][key], rtol=1e-2)
+        else:
+            assert report["truth"][key] == sim["truth"][key], key

@@ -8,7 +8,9 @@ code change.
 
 Against the embedded emulator the run also records the plant truth (``true_*`` series, from the
 emulator at each SYNC latch, merged into the run's series by cycle index after the run; the law
-never sees them). A separate emulator or real drives have no truth to give.
+never sees them), and the report's ``truth`` section carries the metrics in plant truth (the
+same keys as the measured ones, :func:`dad_hil.metrics.truth_metrics`) beside them. A separate
+emulator or real drives have no truth to give.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from dad_hil.busload import schedule_load_from_config
 from dad_hil.commands import _shared
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics, truth_extras, truth_metrics
 from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
 from dad_hil.protocol import Protocol
 from dad_hil.realtime import Controller, RunResult, StallPattern
@@ -188,8 +190,9 @@ def execute(
     if truth is not None:
         merge_truth(result.series, cfg.control.period_s, *truth)
     report: dict[str, Any] = {}
+    metric_spec = MetricSpec.from_config(cfg, alloc, proto.current_lsb_a)
     if result.stats.cycles:
-        report.update(compute_metrics(result.series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a)))
+        report.update(compute_metrics(result.series, metric_spec))
     report["allocation"] = alloc
     report["loop"] = {
         "stop_reason": result.stop_reason,
@@ -217,11 +220,22 @@ def execute(
         if truth is not None
         else {"available": False, "source": "not available (external bus)"}
     )
+    if truth is not None and result.stats.cycles:
+        report["truth"].update(_truth_section(result.series, metric_spec))
     if log:
         report["loop"]["log"] = log
     if emulator_stats is not None:
         report["emulator"] = emulator_stats
     return result, report
+
+
+def _truth_section(series: dict[str, npt.NDArray[np.float64]], spec: MetricSpec) -> dict[str, Any]:
+    """Truth metrics of a run, or how many cycles lack a truth row (then no metrics: they would
+    silently be of a different run length than the measured ones)."""
+    missing = int(np.count_nonzero(np.isnan(series["true_theta"])))
+    if missing:
+        return {"missing_cycles": missing}
+    return {**truth_metrics(series, spec), **truth_extras(series)}
 
 
 def merge_truth(
@@ -301,7 +315,9 @@ def main(args: argparse.Namespace) -> int:
 
 def _print_human(report: dict[str, Any]) -> None:
     loop = report["loop"]
-    if "iae" in report:
+    if "iae" in report and "iae" in report.get("truth", {}):
+        _shared.print_measured_truth_table({report["allocation"]: report}, METRIC_KEYS)
+    elif "iae" in report:
         _shared.print_metrics_table({report["allocation"]: report}, METRIC_KEYS)
     late, comp, fbl = loop["lateness_s"], loop["compute_s"], loop["feedback_latency_s"]
 
