@@ -3,7 +3,7 @@
 Run:  python benchmarks/bench_sim.py [--seconds 60]
 
 1. **Closed loop** (what ``dad-hil simulate`` does): 60 s of rig time, 1 kHz control, 10 kHz
-   physics, both allocations; prints wall time and the real-time factor.
+   physics, every allocation; prints wall time and the real-time factor.
 2. **Integrator vs scipy at comparable accuracy**: the same plant (two motors, two backlash
    meshes, pendulum, current loops) driven open loop by a fixed D-AD-like current profile on
    the *hanging* pendulum (stable, so trajectories are comparable over the whole minute; the
@@ -26,6 +26,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.config import load_config
 from dad_hil.simulate import simulate
 from firmware_model import physics
@@ -35,15 +36,15 @@ from firmware_model.physics import _current_target, _derivs, advance, initial_st
 def closed_loop(seconds: float) -> None:
     cfg = load_config()
     simulate(cfg, duration_s=1.0)  # compile / load the numba cache outside the timing
-    simulate(cfg, allocation="single", duration_s=1.0)
-    for alloc in ("single", "dad-constant"):
+    simulate(cfg, allocation=Allocation.SINGLE, duration_s=1.0)
+    for alloc in ALLOCATIONS:
         best = math.inf
         for _ in range(3):
             t0 = time.perf_counter()
             simulate(cfg, allocation=alloc, duration_s=seconds)
             best = min(best, time.perf_counter() - t0)
         print(
-            f"closed loop {alloc:13s}: {seconds:g} s rig time in {best:.3f} s wall "
+            f"closed loop {alloc.value:13s}: {seconds:g} s rig time in {best:.3f} s wall "
             f"= {seconds / best:7.0f}x real time (best of 3; 1 kHz control, {cfg.substeps_per_period} substeps/cycle)"
         )
 
