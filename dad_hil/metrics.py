@@ -84,6 +84,7 @@ __all__ = [
     "BLOCK_SAMPLES",
     "MEASURED_SIGNALS",
     "METRIC_KEYS",
+    "TRUTH_EXTRA_KEYS",
     "TRUTH_LIMIT_CYCLE_THRESHOLD_RAD",
     "TRUTH_SIGNALS",
     "MetricSpec",
@@ -140,6 +141,14 @@ METRIC_KEYS = (
 # Plant-truth series :func:`truth_metrics` needs besides the measured ones (``true_i1``/``true_i2``
 # are used when present).
 TRUTH_SIGNALS = ("true_theta", "true_omega", "true_gap_open_fraction")
+
+TRUTH_EXTRA_KEYS = (
+    "peak_mesh_torque_nm",
+    "drive_current_limited_time_s",
+    "gap_open_after_first_contact_s",
+    "last_gap_open_s",
+)
+"""Keys of :func:`truth_extras` (plant-truth figures with no measured counterpart)."""
 
 TRUTH_LIMIT_CYCLE_THRESHOLD_RAD: Final = 1e-4
 """Amplitude above which a truth error oscillation can count as a limit cycle (see the module docstring)."""
@@ -614,18 +623,30 @@ def truth_metrics(
     return m
 
 
-def truth_extras(series: Mapping[str, Array]) -> dict[str, float]:
-    """Plant-truth figures with no measured counterpart: peak mesh torque, time a drive was current-limited.
+def truth_extras(series: Mapping[str, Array]) -> dict[str, float | None]:
+    """Plant-truth figures with no measured counterpart.
 
-    ``drive_current_limited_time_s`` counts the substeps in which a drive's current loop was held
-    at its current limit or by the supply against the back-EMF (unlike ``current_saturation_time_s``,
-    which is about the setpoints).
+    - ``peak_mesh_torque_nm``: the largest |mesh torque| of any substep.
+    - ``drive_current_limited_time_s``: substeps in which a drive's current loop was held at its
+      current limit or by the supply against the back-EMF (unlike ``current_saturation_time_s``,
+      which is about the setpoints).
+    - ``gap_open_after_first_contact_s``: time free in the gap after the start-up, i.e. after the
+      first cycle in which some mesh was in contact for the whole period (the run starts with
+      the meshes centred in their gaps, free by construction); 0 means the mesh never reopened.
+    - ``last_gap_open_s``: the start of the last cycle in which the load was free (``null``:
+      never free).
     """
-    t = _col(series, "t")
-    period = float(np.median(np.diff(np.asarray(t, dtype=np.float64)))) if len(t) >= 2 else 0.0
+    t = np.asarray(series["t"], dtype=np.float64)
+    period = float(np.median(np.diff(t))) if len(t) >= 2 else 0.0
+    frac = np.asarray(series["true_gap_open_fraction"], dtype=np.float64)
+    free = frac > 0.0
+    first_contact = int(np.argmax(~free)) if (~free).any() else len(free)
+    free_at = np.flatnonzero(free)
     return {
         "peak_mesh_torque_nm": float(np.max(_col(series, "true_peak_mesh_tau"))),
         "drive_current_limited_time_s": float(np.sum(_col(series, "true_saturated_fraction")) * period),
+        "gap_open_after_first_contact_s": float(np.sum(frac[first_contact:]) * period),
+        "last_gap_open_s": float(t[free_at[-1]]) if len(free_at) else None,
     }
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params, reference
-from dad_hil.metrics import METRIC_KEYS
+from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.scenarios import (
     TRACKING_AMPLITUDE_RAD,
     TRACKING_FREQUENCY_HZ,
@@ -65,7 +65,7 @@ def test_compare_json_has_both_scenarios_all_allocations_measured_and_truth(comp
             assert m["allocation"] == alloc
             assert set(METRIC_KEYS) <= set(m)  # measured at the top level, as before
             assert set(METRIC_KEYS) <= set(m["truth"])
-            assert {"peak_mesh_torque_nm", "drive_current_limited_time_s"} <= set(m["truth"])
+            assert set(TRUTH_EXTRA_KEYS) <= set(m["truth"])
             assert "plant_truth" not in m
             assert json.loads((out / f"{scenario}-{alloc}.metrics.json").read_text()) == m
         assert (out / f"compare.{scenario}.error.png").stat().st_size > 0

@@ -12,10 +12,12 @@ from dad_hil.allocations import ALLOCATIONS, Allocation, parse_allocations
 from dad_hil.config import Config, GainsConfig
 from dad_hil.metrics import (
     METRIC_KEYS,
+    TRUTH_EXTRA_KEYS,
     TRUTH_LIMIT_CYCLE_THRESHOLD_RAD,
     MetricSpec,
     compute_metrics,
     linear_settling_time,
+    truth_extras,
     truth_metrics,
 )
 from dad_hil.protocol import CURRENT_LSB_A
@@ -174,3 +176,18 @@ def test_lockstep_run_reports_the_truth_metrics_of_simulate(default_cfg: Config)
             np.testing.assert_allclose(report["truth"][key], sim["truth"][key], rtol=1e-2)
         else:
             assert report["truth"][key] == sim["truth"][key], key
+
+
+def test_truth_extras_separate_the_start_up_from_later_gap_openings(default_cfg: Config) -> None:
+    t = np.arange(8) * 1e-3
+    base = {"t": t, "true_peak_mesh_tau": np.zeros(8), "true_saturated_fraction": np.zeros(8)}
+    # free at the start (meshes centred), then in contact, then free again for 1.5 cycles
+    frac = np.array([1.0, 0.4, 0.0, 0.0, 0.5, 1.0, 0.0, 0.0])
+    extras = truth_extras({**base, "true_gap_open_fraction": frac})
+    assert tuple(extras) == TRUTH_EXTRA_KEYS
+    np.testing.assert_allclose(extras["gap_open_after_first_contact_s"], 1.5e-3)
+    assert extras["last_gap_open_s"] == t[5]
+    closed = truth_extras({**base, "true_gap_open_fraction": np.array([1.0, 0.2, 0, 0, 0, 0, 0, 0])})
+    assert closed["gap_open_after_first_contact_s"] == 0.0 and closed["last_gap_open_s"] == t[1]
+    never = truth_extras({**base, "true_gap_open_fraction": np.zeros(8)})
+    assert never["last_gap_open_s"] is None

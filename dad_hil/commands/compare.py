@@ -21,7 +21,7 @@ from typing import Any
 from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared
 from dad_hil.commands.simulate import add_run_args, run_one, write_outputs
-from dad_hil.metrics import METRIC_KEYS
+from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.output import ensure_out_dir, write_metrics
 from dad_hil.plots import plot_error_comparison
 from dad_hil.scenarios import SCENARIOS
@@ -29,7 +29,6 @@ from dad_hil.scenarios import SCENARIOS
 __all__ = ["add_subparser", "main", "ratios"]
 
 _VIEWS = ("measured", "truth")
-_TRUTH_EXTRAS = ("peak_mesh_torque_nm", "drive_current_limited_time_s")
 _SETTLE_KEYS = ("settling_time_2pct_s", "settling_time_5pct_s", "rms_error_steady_rad")
 
 
@@ -125,7 +124,7 @@ def main(args: argparse.Namespace) -> int:
         results = summary[name]
         print(f"== {name} ==")
         _shared.print_measured_truth_table(
-            {Allocation(a).label: m for a, m in results.items()}, METRIC_KEYS, _TRUTH_EXTRAS
+            {Allocation(a).label: m for a, m in results.items()}, METRIC_KEYS, TRUTH_EXTRA_KEYS
         )
         for a, m in results.items():
             print(

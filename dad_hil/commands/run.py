@@ -32,7 +32,14 @@ from dad_hil.busload import schedule_load_from_config
 from dad_hil.commands import _shared
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics, truth_extras, truth_metrics
+from dad_hil.metrics import (
+    METRIC_KEYS,
+    TRUTH_EXTRA_KEYS,
+    MetricSpec,
+    compute_metrics,
+    truth_extras,
+    truth_metrics,
+)
 from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
 from dad_hil.protocol import Protocol
 from dad_hil.realtime import Controller, RunResult, StallPattern
@@ -316,7 +323,7 @@ def main(args: argparse.Namespace) -> int:
 def _print_human(report: dict[str, Any]) -> None:
     loop = report["loop"]
     if "iae" in report and "iae" in report.get("truth", {}):
-        _shared.print_measured_truth_table({report["allocation"]: report}, METRIC_KEYS)
+        _shared.print_measured_truth_table({report["allocation"]: report}, METRIC_KEYS, TRUTH_EXTRA_KEYS)
     elif "iae" in report:
         _shared.print_metrics_table({report["allocation"]: report}, METRIC_KEYS)
     late, comp, fbl = loop["lateness_s"], loop["compute_s"], loop["feedback_latency_s"]

@@ -12,7 +12,14 @@ import numpy.typing as npt
 from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared
 from dad_hil.config import Config
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics, truth_extras, truth_metrics
+from dad_hil.metrics import (
+    METRIC_KEYS,
+    TRUTH_EXTRA_KEYS,
+    MetricSpec,
+    compute_metrics,
+    truth_extras,
+    truth_metrics,
+)
 from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
 from dad_hil.protocol import CURRENT_LSB_A
 from dad_hil.simulate import progress_bar, simulate
@@ -105,7 +112,7 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         _shared.print_json(metrics)
     else:
-        _shared.print_measured_truth_table({allocation.label: metrics}, METRIC_KEYS)
+        _shared.print_measured_truth_table({allocation.label: metrics}, METRIC_KEYS, TRUTH_EXTRA_KEYS)
         print(f"wrote {', '.join(str(p) for p in paths)}")
     return 0
 
