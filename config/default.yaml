@@ -26,6 +26,10 @@ rig:
     viscous_friction_nms: 1.0e-6
     coulomb_friction_nm: 0.3e-3
     coulomb_smoothing_rad_s: 0.1   # tanh(ω/ω_s) smoothing of Coulomb friction, motor side (≈1 rpm)
+    friction_model: tanh           # tanh (smooth, no true stiction: creeps under any torque) |
+                                   # karnopp (true stiction: stuck below stiction_friction_nm)
+    stiction_friction_nm: 0.0      # karnopp break-away torque T_s (motor side); 0 = the Coulomb value
+    stick_velocity_rad_s: 0.05     # karnopp stick band |ω| < this (motor side)
   drive:
     supply_voltage_v: 24.0
     current_limit_a: 3.0
@@ -37,14 +41,17 @@ rig:
 
 control:
   period_s: 0.001                  # 1 kHz SYNC / control cycle
-  allocation: dad-constant         # single | dad-constant
-  preload_nm: 0.1                  # τ_g at the load, used by dad-constant
+  allocation: dad-constant         # single | dad-constant | dad-fading (bias fades with demand)
+  preload_nm: 0.1                  # τ_g at the load, used by dad-constant and dad-fading
   gains:                           # error dynamics λ³ + k2 λ² + k1 λ + ki = (λ + 5)³
     k1: 75.0                       # [1/s²]  (with ki = 0, k1 = 25, k2 = 10 gives ω_n = 5, ζ = 1)
     k2: 15.0                       # [1/s]
     ki: 125.0                      # [1/s³]  integral of the error; 0 disables it
-  velocity_filter_hz: 50.0         # low-pass on the finite-difference load velocity
-  friction_feedforward: true       # motors' nameplate Coulomb friction, switched by the reference velocity
+  velocity_filter_hz: 50.0         # low-pass on the finite-difference velocities
+  estimator: fused                 # fused (motor encoders through the gear, zeros calibrated on load-encoder
+                                   # edges) | load-encoder (the load encoder alone, the previous estimator)
+  friction_feedforward: true       # feed the motors' nameplate Coulomb friction (and stiction) forward
+  friction_compensation: velocity  # velocity (each motor's measured velocity) | reference (ṙ; zero at rest)
   reference:
     type: step                     # step | sine | chirp
     initial_rad: 0.1
