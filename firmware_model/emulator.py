@@ -35,8 +35,8 @@ The first SYNC of a session counts as one period, as always.
 Plant truth (:meth:`Emulator.record_truth`, off by default). For ``dad-hil run`` against the
 embedded emulator, the emulator records the true plant at every SYNC latch, keyed by the
 session's unwrapped SYNC counter (= the controller's cycle index): ``true_theta``,
-``true_omega``, ``true_mesh_tau1``, ``true_mesh_tau2`` are the state *at* the latch (the same
-sample instant as that cycle's encoder counts), ``true_gap_open_fraction``,
+``true_omega``, ``true_i1``, ``true_i2``, ``true_mesh_tau1``, ``true_mesh_tau2`` are the state
+*at* the latch (the same sample instant as that cycle's encoder counts), ``true_gap_open_fraction``,
 ``true_saturated_fraction`` and ``true_peak_mesh_tau`` cover the interval from that latch to
 the next SYNC (one period, or Δ periods after a stall), like :mod:`dad_hil.simulate`'s series.
 The arrays are preallocated and grow by doubling, so the per-SYNC cost is a few stores; the
@@ -97,7 +97,7 @@ from dad_hil.protocol import (
 )
 from firmware_model import physics
 from firmware_model.drive import DriveFirmware, DriveStats
-from firmware_model.physics import advance, initial_state, make_params, sample_counts
+from firmware_model.physics import advance, initial_state, make_params, mesh_torque, sample_counts
 
 __all__ = [
     "LOCKSTEP_POLL_S",
@@ -134,6 +134,8 @@ otherwise (another epoch, e.g. boot-relative hardware stamps) the frame is taken
 TRUTH_SIGNALS: Final = (
     "true_theta",
     "true_omega",
+    "true_i1",
+    "true_i2",
     "true_mesh_tau1",
     "true_mesh_tau2",
     "true_gap_open_fraction",
@@ -141,7 +143,7 @@ TRUTH_SIGNALS: Final = (
     "true_peak_mesh_tau",
 )
 """Plant truth recorded per SYNC (the names of :data:`dad_hil.simulate.SIGNALS`' ``true_*`` rows)."""
-_TH, _OM, _MT1, _MT2, _GAP, _SAT, _PEAK = range(len(TRUTH_SIGNALS))
+_TH, _OM, _I1, _I2, _MT1, _MT2, _GAP, _SAT, _PEAK = range(len(TRUTH_SIGNALS))
 TRUTH_INITIAL_CAPACITY: Final = 1 << 16
 """SYNCs the truth arrays hold before their first doubling (~65 s at 1 kHz)."""
 
@@ -234,8 +236,8 @@ class TruthRecorder:
         self._gap = self._sat = self._peak = 0.0
         self._sub = 0
 
-    def latch(self, k: int, x: np.ndarray, diag: np.ndarray) -> None:
-        """SYNC ``k`` latches the plant in state ``x`` (``diag``: the mesh torques at ``x``)."""
+    def latch(self, k: int, x: np.ndarray, p: np.ndarray) -> None:
+        """SYNC ``k`` latches the plant in state ``x`` (physics parameters ``p``)."""
         self.close()
         n = self._n
         if n == len(self._k):
@@ -245,8 +247,22 @@ class TruthRecorder:
         col = self._v[:, n]
         col[_TH] = x[physics.X_TL]
         col[_OM] = x[physics.X_WL]
-        col[_MT1] = diag[physics.D_TAU1]
-        col[_MT2] = diag[physics.D_TAU2]
+        col[_I1] = x[physics.X_I1]
+        col[_I2] = x[physics.X_I2]
+        # The mesh torques of this state, as dad_hil.simulate records them (a disengaged mesh: 0).
+        ratio, alpha = p[physics.P_N], p[physics.P_ALPHA]
+        stiff, damp = p[physics.P_K], p[physics.P_C]
+        for row, engaged, tm, wm in (
+            (_MT1, physics.P_ENG1, physics.X_TM1, physics.X_WM1),
+            (_MT2, physics.P_ENG2, physics.X_TM2, physics.X_WM2),
+        ):
+            col[row] = (
+                mesh_torque(
+                    x[tm] / ratio - x[physics.X_TL], x[wm] / ratio - x[physics.X_WL], alpha, stiff, damp
+                )
+                if p[engaged] != 0.0
+                else 0.0
+            )
         self._n = n + 1
 
     def arrays(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -513,7 +529,7 @@ class Emulator:
         load, motor1, motor2 = sample_counts(x, self._params)
         measured = (float(x[physics.X_I1]), float(x[physics.X_I2]))
         if self._truth is not None:
-            self._truth.latch(self._session_k, x, self._diag)
+            self._truth.latch(self._session_k, x, self._params)
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
         for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
