@@ -18,9 +18,10 @@ import pytest
 from dad_hil.commands.run import execute
 from dad_hil.config import Config
 from dad_hil.errors import SafetyStop
+from dad_hil.metrics import MetricSpec, truth_metrics
 from dad_hil.protocol import Protocol
 from dad_hil.realtime import Controller
-from dad_hil.simulate import simulate
+from dad_hil.simulate import SIGNALS, simulate
 
 # --- the central integration test -----------------------------------------------------------
 
@@ -44,6 +45,15 @@ def test_lockstep_over_the_bus_equals_the_offline_simulator(default_cfg: Config,
     np.testing.assert_allclose(result.series["r"], offline["r"], atol=1e-12)
     assert report["loop"]["missed_feedback"] == {"drive1": 0, "drive2": 0}
     assert report["loop"]["error_frames"] == 0
+    # The plant truth the emulator recorded is the simulator's, sample for sample (same instants:
+    # the state at each latch; the period figures over the period after it), and so are its metrics.
+    for name in (n for n in SIGNALS if n.startswith("true_")):
+        np.testing.assert_allclose(result.series[name], offline[name], rtol=0, atol=1e-12, err_msg=name)
+    spec = MetricSpec.from_config(default_cfg, allocation, lsb)
+    want = truth_metrics(offline.as_dict(), spec)
+    assert report["truth"]["available"] is True and "missing_cycles" not in report["truth"]
+    for key in ("rms_error_steady_rad", "settling_time_5pct_s", "gap_open_time_s", "iae"):
+        assert report["truth"][key] == pytest.approx(want[key], rel=1e-9, abs=1e-12), key
 
 
 # --- a scripted fake drive pair (encoded with cantools, independent of our encoder) ----------
