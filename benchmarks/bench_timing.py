@@ -15,8 +15,8 @@ For each: steady RMS error in plant truth (the emulator's true angle at each SYN
 law never sees it) and as measured (load encoder), 5 % settling in truth, the ratio of the truth
 RMS to the lockstep reference's (goal ≤ 1.1 for both real-time runs), executed / scheduled
 cycles, skipped slots, the longest interval between SYNCs actually sent, and whether the run's
-timing warning fired (:func:`dad_hil.realtime.timing_verdict`). Truth metrics are the run's
-metrics with the load angle replaced by the true one. Measurements, not tests: nothing asserts.
+timing warning fired (:func:`dad_hil.realtime.timing_verdict`). Truth metrics are the run's own
+``truth`` section (:func:`dad_hil.metrics.truth_metrics`). Measurements, not tests: nothing asserts.
 """
 
 from __future__ import annotations
@@ -26,29 +26,18 @@ import json
 import time
 from typing import Any
 
-import numpy as np
-
 from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
-from dad_hil.metrics import MetricSpec, compute_metrics
-from dad_hil.protocol import Protocol
 from dad_hil.realtime import StallPattern
-
-
-def truth_metrics(series: dict[str, np.ndarray], cfg: Config) -> dict[str, Any]:
-    """The run's metrics computed on the emulator's true load angle."""
-    s = dict(series)
-    s["theta"] = series["true_theta"]
-    return compute_metrics(s, MetricSpec.from_config(cfg, None, Protocol.from_config(cfg).current_lsb_a))
 
 
 def one(
     cfg: Config, label: str, lockstep: bool, seconds: float, stalls: StallPattern | None
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
-    result, report = execute(cfg, lockstep=lockstep, duration=seconds, stalls=stalls)
+    _, report = execute(cfg, lockstep=lockstep, duration=seconds, stalls=stalls)
     wall = time.perf_counter() - t0
-    truth = truth_metrics(result.series, cfg)
+    truth = report["truth"]  # the run's metrics in plant truth (dad_hil.metrics.truth_metrics)
     tim, loop = report["loop"]["timing"], report["loop"]
     return {
         "label": label,
@@ -59,7 +48,7 @@ def one(
         "truth_settling_5pct_s": truth["settling_time_5pct_s"],
         "truth_settling_2pct_s": truth["settling_time_2pct_s"],
         "measured_rms_rad": report.get("rms_error_steady_rad"),
-        "truth_missing": int(np.isnan(result.series["true_theta"]).sum()),
+        "truth_missing": truth["cycles_without_truth"],
         "executed": tim["executed_cycles"],
         "scheduled": tim["scheduled_cycles"],
         "skipped": tim["skipped_slots"],

@@ -12,16 +12,12 @@ import json
 import math
 import subprocess
 import sys
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 import pytest
 
 from dad_hil.commands.run import execute, merge_truth
 from dad_hil.config import Config
-from dad_hil.metrics import MetricSpec, compute_metrics
-from dad_hil.protocol import Protocol
 from dad_hil.realtime import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
 from firmware_model.emulator import TRUTH_SIGNALS
 
@@ -167,14 +163,6 @@ def test_merge_truth_by_cycle_index() -> None:
 # --- must show: skipped slots keep the control quality (in truth) ----------------------------
 
 
-def _truth_metrics(series: Mapping[str, np.ndarray], cfg: Config) -> dict[str, Any]:
-    """The run's metrics with the load angle replaced by the emulator's true angle."""
-    truth = dict(series)
-    truth["theta"] = series["true_theta"]
-    spec = MetricSpec.from_config(cfg, None, Protocol.from_config(cfg).current_lsb_a)
-    return compute_metrics(truth, spec)
-
-
 SKIP_RUN_S = 20.0
 SKIPS = StallPattern(0.011, 0.02, seed=1)  # ~10 % of the slots skipped, stalls up to 20 ms
 
@@ -196,7 +184,7 @@ def test_lockstep_run_that_skips_slots_keeps_the_control_quality_in_truth(defaul
     Both fail this test.
     """
     period = default_cfg.control.period_s
-    clean, _ = execute(default_cfg, lockstep=True, duration=SKIP_RUN_S)
+    clean, clean_report = execute(default_cfg, lockstep=True, duration=SKIP_RUN_S)
     skipped, report = execute(default_cfg, lockstep=True, duration=SKIP_RUN_S, stalls=SKIPS)
     assert clean.error is None and skipped.error is None, (clean.error, skipped.error)
     tim = report["loop"]["timing"]
@@ -207,7 +195,8 @@ def test_lockstep_run_that_skips_slots_keeps_the_control_quality_in_truth(defaul
     # The law saw the jumps: consecutive cycles up to 21 slots apart, and the run says so.
     assert np.diff(np.rint(skipped.series["t"] / period)).max() == 21
     assert tim["broke_control"] is True
-    want, got = _truth_metrics(clean.series, default_cfg), _truth_metrics(skipped.series, default_cfg)
+    want, got = clean_report["truth"], report["truth"]  # the run's metrics in plant truth
+    assert want["cycles_without_truth"] == got["cycles_without_truth"] == 0
     for key in ("settling_time_5pct_s", "settling_time_2pct_s", "rms_error_steady_rad"):
         assert want[key] is not None and got[key] is not None, (key, want[key], got[key])
     assert got["rms_error_steady_rad"] <= 1.5 * want["rms_error_steady_rad"], (got, want)
