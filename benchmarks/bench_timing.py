@@ -48,7 +48,7 @@ def one(
         "truth_settling_5pct_s": truth["settling_time_5pct_s"],
         "truth_settling_2pct_s": truth["settling_time_2pct_s"],
         "measured_rms_rad": report.get("rms_error_steady_rad"),
-        "truth_missing": truth["cycles_without_truth"],
+        "truth_missing": truth.get("missing_cycles", 0),
         "executed": tim["executed_cycles"],
         "scheduled": tim["scheduled_cycles"],
         "skipped": tim["skipped_slots"],

@@ -196,7 +196,7 @@ def test_lockstep_run_that_skips_slots_keeps_the_control_quality_in_truth(defaul
     assert np.diff(np.rint(skipped.series["t"] / period)).max() == 21
     assert tim["broke_control"] is True
     want, got = clean_report["truth"], report["truth"]  # the run's metrics in plant truth
-    assert want["cycles_without_truth"] == got["cycles_without_truth"] == 0
+    assert "missing_cycles" not in want and "missing_cycles" not in got
     for key in ("settling_time_5pct_s", "settling_time_2pct_s", "rms_error_steady_rad"):
         assert want[key] is not None and got[key] is not None, (key, want[key], got[key])
     assert got["rms_error_steady_rad"] <= 1.5 * want["rms_error_steady_rad"], (got, want)
