@@ -172,13 +172,13 @@ def test_lockstep_run_that_skips_slots_keeps_the_control_quality_in_truth(defaul
     20 ms (seeded; ~10 % of the slots skipped, the counter jumping by up to 21) against the same
     run without skips, in plant truth (the emulator's true angle at each latch).
 
-    Measured (default rig, 20 s, the law with the interval from the SYNC counter as of ab21bd1;
-    seeds 1-5): without skips truth steady RMS 0.326 mrad, 5 % settling 1.306 s, 2 % 1.573 s;
-    with skips (8.9-11.5 % of the slots) RMS ratio 0.89-0.97, 5 % settling 0.989-1.009× and 2 %
-    0.983-1.011× the run without skips. Bounds: RMS ratio ≤ 1.5, each settling time ≤ 1.05×.
+    Measured (default rig, 20 s, the law with the interval from the SYNC counter as of ba71ddf;
+    seeds 1-5): without skips truth steady RMS 0.286 mrad, 5 % settling 1.315 s, 2 % 1.583 s;
+    with skips (8.9-11.5 % of the slots) RMS ratio 1.02-1.18, 5 % settling 0.990-1.011× and 2 %
+    0.994-1.011× the run without skips. Bounds: RMS ratio ≤ 1.5, each settling time ≤ 1.05×.
 
     The same law dividing by one period whatever the interval (dt = T in differencing, filter and
-    integral) settles 11.5-17.2 % later at 5 % and 14-168 % later at 2 % (RMS ratio 0.70-1.29:
+    integral) settles 10.7-17.0 % later at 5 % and 14-39 % later at 2 % (RMS ratio 0.68-1.13:
     the steady RMS does not tell them apart, the settling does); the law of 411eb4c (one period,
     load-encoder velocity) settles 15-24 % later at 5 % than without skips and never at 2 %,
     with or without skips. Both fail this test.
