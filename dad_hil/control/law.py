@@ -96,10 +96,14 @@ margin f·τ_g (f = :data:`FADE_FLOOR`). With a nameplate that matches the rig b
 loaded at every instant, so the backlash never opens and no motor ever crosses its gap; at
 |τ_d| ≥ 2τ_g the anti-drive pushes back with little more than its rotor needs and most of the
 preload's copper loss is gone (tracking scenario, truth: 42 % less copper at half the error of
-dad-constant). A variant whose bias reached zero so that both motors share the demand in the same
-direction was built and measured: each change of flank sends a motor across its gap, and its
-impact at the far flank bounced the load free (2.5 s of 30 s with no mesh in contact, 1.8× the
-tracking error); a gap-traverse controller for the switching motor would be needed for that.
+dad-constant). Two variants in which both motors share the demand in the same direction at large demand were
+built and measured (tracking scenario, truth). Letting the bias reach zero sends a motor across
+its gap at every change of flank, and its impact at the far flank bounced the load free (2.5 s
+of 30 s with no mesh in contact, 1.8× the tracking error). With a velocity loop of its own for
+the crossing motor (the other carrying the whole demand meanwhile, hysteresis on the regime) the
+mesh stayed closed and the copper fell 43–58 % against dad-constant, but the tracking error
+ranged from 0.33 to 1.5 mrad for small changes of the crossing's speed and braking: the landing
+on the new flank decides it, and a robust soft landing is work of its own.
 
 Efficiency: a motor's mesh part (τ_j − F_j − J_r·a) goes through the gear, the rest is spent
 before it. A motor that drives the load loses to the gear, i ∝ mesh/η; a back-driven one is
