@@ -638,14 +638,17 @@ def truth_extras(series: Mapping[str, Array]) -> dict[str, float | None]:
     """
     t = np.asarray(series["t"], dtype=np.float64)
     period = float(np.median(np.diff(t))) if len(t) >= 2 else 0.0
+    # Each row's own interval: after skipped slots a row covers several periods.
+    dt = np.append(np.diff(t), period) if len(t) else t
     frac = np.asarray(series["true_gap_open_fraction"], dtype=np.float64)
     free = frac > 0.0
     first_contact = int(np.argmax(~free)) if (~free).any() else len(free)
     free_at = np.flatnonzero(free)
+    sat = np.asarray(_col(series, "true_saturated_fraction"), dtype=np.float64)
     return {
         "peak_mesh_torque_nm": float(np.max(_col(series, "true_peak_mesh_tau"))),
-        "drive_current_limited_time_s": float(np.sum(_col(series, "true_saturated_fraction")) * period),
-        "gap_open_after_first_contact_s": float(np.sum(frac[first_contact:]) * period),
+        "drive_current_limited_time_s": float(np.sum(sat * dt)),
+        "gap_open_after_first_contact_s": float(np.sum((frac * dt)[first_contact:])),
         "last_gap_open_s": float(t[free_at[-1]]) if len(free_at) else None,
     }
 

@@ -205,6 +205,7 @@ class TruthRecorder:
         self._sat = 0.0
         self._peak = 0.0
         self._sub = 0
+        self._sealed = False
 
     def __len__(self) -> int:
         return self._n
@@ -218,7 +219,7 @@ class TruthRecorder:
 
     def add(self, diag: np.ndarray, n_sub: int) -> None:
         """Account for one ``advance`` of ``n_sub`` substeps whose diagnostics are ``diag``."""
-        if n_sub <= 0:
+        if n_sub <= 0 or self._sealed:
             return
         self._gap += diag[physics.D_GAP_OPEN_SUBSTEPS]
         self._sat += diag[physics.D_SAT_SUBSTEPS]
@@ -236,9 +237,16 @@ class TruthRecorder:
         self._gap = self._sat = self._peak = 0.0
         self._sub = 0
 
+    def seal(self) -> None:
+        """The controller let go (a drive left ENABLED): close the latest row and take nothing
+        more into it, so its interval ends there and not with the rig coasting after the run."""
+        self.close()
+        self._sealed = True
+
     def latch(self, k: int, x: np.ndarray, p: np.ndarray) -> None:
         """SYNC ``k`` latches the plant in state ``x`` (physics parameters ``p``)."""
         self.close()
+        self._sealed = False
         n = self._n
         if n == len(self._k):
             self._k = np.concatenate([self._k, np.zeros(n, dtype=np.int64)])
@@ -565,6 +573,8 @@ class Emulator:
         )
         before = drive.state
         drive.on_command(frame.command, self.firmware_time(now))
+        if before == DriveState.ENABLED and drive.state != DriveState.ENABLED and self._truth is not None:
+            self._truth.seal()
         if before != DriveState.ENABLED and drive.state == DriveState.ENABLED:
             self._wall_ref[drive.node_id] = now
             if new_session:

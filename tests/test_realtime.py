@@ -244,6 +244,9 @@ def test_realtime_smoke_run_and_its_log_reads_back(default_cfg: Config, tmp_path
     assert (tim["warning"] is not None) == tim["broke_control"]  # either may be, on a busy machine
     # The plant truth came from the emulator, at the latch that gave each cycle's load counts.
     assert report["truth"]["available"] is True
+    # D-AD keeps the load in mesh after start-up; the last cycle's truth ends when the drives are
+    # disabled, not with the rig coasting free after the run.
+    assert report["truth"]["last_gap_open_s"] < 1.0
     cpr = default_cfg.rig.sensors.load_encoder_cpr
     fresh = result.series["feedback_ok"] == 1.0  # a missed feedback holds the previous counts
     np.testing.assert_array_equal(
