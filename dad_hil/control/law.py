@@ -531,8 +531,16 @@ def control_step(
     # gear's loss flips) is anticipated by its acceleration. Not by the commanded one: at rest
     # that is noise, and the direction of power is better left undecided (the blend).
     ahead = (delay + 1.0 / (2.0 * math.pi * c[C_FC])) * rdd
-    i1, cl1 = _clamp(_current(t1, mesh1, w1 + ahead, c), imax)
-    i2, cl2 = _clamp(_current(t2, mesh2, w2 + ahead, c), imax)
+    d1 = w1 + ahead
+    d2 = w2 + ahead
+    if c[C_TS_FB] != 0.0:
+        # With true stiction a rotor at rest moves, if at all, the way the law pushes it: the
+        # gear's loss (the preload's τ_g·(1/η − η)) is then broken away in that direction too.
+        toward = c[C_WS_FB] * math.tanh(u_lin / c[C_UBAND])
+        d1 += toward * max(0.0, 1.0 - abs(w1) / c[C_WS_FB])
+        d2 += toward * max(0.0, 1.0 - abs(w2) / c[C_WS_FB])
+    i1, cl1 = _clamp(_current(t1, mesh1, d1, c), imax)
+    i2, cl2 = _clamp(_current(t2, mesh2, d2, c), imax)
     clamped = max(cl1, cl2)
     s[S_LAST_CLAMPED] = clamped
     s[S_CLAMPS] += clamped
