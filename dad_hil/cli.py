@@ -1,7 +1,12 @@
 """The ``dad-hil`` command line: one subcommand per module in :mod:`dad_hil.commands`.
 
-Errors a user can cause (bad config, bad arguments, a bus that will not open, a broken log)
-print one line, ``dad-hil: error: ...``, and exit non-zero; ``--debug`` adds the traceback.
+Errors a user can cause (bad config, bad arguments, a bus that will not open, a broken log) print one
+line, ``dad-hil: error: ...``, and exit non-zero; ``--debug`` adds the traceback.
+
+Start-up is lazy (as cantools' ``_load_subparser``): only the chosen subcommand's module is
+imported, so ``dad-hil --help`` and ``dad-hil --version`` import neither numba, matplotlib,
+cantools nor python-can: this module imports only the standard library, the table of
+subcommands (:mod:`dad_hil.commands`) and :mod:`dad_hil.errors` at the top.
 """
 
 from __future__ import annotations
@@ -9,13 +14,14 @@ from __future__ import annotations
 import argparse
 import sys
 import traceback
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import NoReturn
 
-import can
-
 from dad_hil import __version__
+from dad_hil.commands import COMMANDS, load_command
 from dad_hil.errors import DadHilError
+
+__all__ = ["EXIT_ERROR", "EXIT_USAGE", "build_parser", "main", "run"]
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -28,27 +34,46 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full parser with every subcommand registered."""
-    from dad_hil.commands import COMMANDS
+def build_parser(load: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """The ``dad-hil`` parser.
 
+    Args:
+        load: the subcommands whose modules are imported and whose real arguments are registered;
+            ``None`` (the default) loads every one. Every other subcommand gets a placeholder that
+            takes no arguments of its own but shows the same line in ``dad-hil --help``.
+    """
     parser = _Parser(prog="dad-hil", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"dad-hil {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-    for module in COMMANDS:
-        module.add_subparser(sub)
+    for command in COMMANDS:
+        if load is None or command.name in load:
+            load_command(command.name).add_subparser(sub)
+        else:
+            # No -h of its own: "dad-hil SUB --help" must reach SUB's real parser (see _parse).
+            sub.add_parser(command.name, help=command.help, add_help=False)
     return parser
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    """Parse ``argv``, importing only the subcommand it names.
+
+    First pass: placeholders only, and unknown arguments tolerated, which is enough for argparse to
+    find the subcommand (or to print the top-level help or version, or to refuse a missing or
+    unknown subcommand, with the same messages as the full parser). Second pass: the full parser of
+    that one subcommand, which does the real parsing and the subcommand's ``--help``.
+    """
+    first, _ = build_parser(load=()).parse_known_args(argv)
+    return build_parser(load=(first.command,)).parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dad-hil`` console script; returns the exit code."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args_list
-    parser = build_parser()
     try:
-        args = parser.parse_args(args_list)
+        args = _parse(args_list)
         rc: int = args.func(args)
         return rc
     except KeyboardInterrupt:
@@ -56,19 +81,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return EXIT_ERROR
-    except (DadHilError, ValueError, OSError, can.CanError) as exc:
-        if debug:
-            traceback.print_exc()
-        print(f"dad-hil: error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_ERROR
     except Exception as exc:
         if debug:
             traceback.print_exc()
-        print(
-            f"dad-hil: internal error: {type(exc).__name__}: {_one_line(exc)} (run with --debug for the traceback)",
-            file=sys.stderr,
-        )
+        if isinstance(exc, _user_error_types()):
+            print(f"dad-hil: error: {_one_line(exc)}", file=sys.stderr)
+        else:
+            print(
+                f"dad-hil: internal error: {type(exc).__name__}: {_one_line(exc)} (run with --debug for the traceback)",
+                file=sys.stderr,
+            )
         return EXIT_ERROR
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    # python-can is imported here, once something failed, not at start-up (~0.4 s).
+    import can
+
+    return (DadHilError, ValueError, OSError, can.CanError)
 
 
 def _one_line(exc: BaseException) -> str:

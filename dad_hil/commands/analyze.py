@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.allocations import ALLOCATIONS
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.logs.analysis import analyze_logs, metric_columns, stderr_progress, summary_lines
 from dad_hil.metrics import METRIC_KEYS
 from dad_hil.output import ensure_out_dir
@@ -39,15 +39,7 @@ def _jobs(text: str) -> int:
 
 def add_subparser(sub: Any) -> None:
     """Register ``analyze``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "analyze",
-        parents=[common_parent()],
-        help="decode CAN logs into series, metrics and figures",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_command_parser(sub, "analyze", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
     p.add_argument(

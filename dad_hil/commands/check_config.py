@@ -6,17 +6,13 @@ import argparse
 import math
 from typing import Any
 
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.config import load_config
 
 
 def add_subparser(sub: Any) -> None:
     """Register ``check-config``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "check-config", parents=[common_parent()], help="validate a config file", description=__doc__
-    )
+    p = add_command_parser(sub, "check-config", __doc__)
     p.add_argument("file", metavar="FILE", help="config YAML to check")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=main)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.allocations import ALLOCATIONS, Allocation
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import add_run_args, run_one, write_outputs
 from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.output import ensure_out_dir, write_metrics
@@ -34,14 +34,7 @@ _SETTLE_KEYS = ("settling_time_2pct_s", "settling_time_5pct_s", "rms_error_stead
 
 def add_subparser(sub: Any) -> None:
     """Register ``compare``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "compare",
-        parents=[common_parent()],
-        help="simulate the three allocations on the same rig (regulation and tracking) and compare them",
-        description=__doc__,
-    )
+    p = add_command_parser(sub, "compare", __doc__)
     add_run_args(p)
     p.add_argument(
         "--scenario",

@@ -22,7 +22,7 @@ from types import FrameType
 from typing import Any
 
 from dad_hil.bus import DEFAULT_CHANNEL_INTERFACE, EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.errors import DadHilError
 from firmware_model.emulator import Emulator, EmulatorStats
 
@@ -31,14 +31,7 @@ _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 def add_subparser(sub: Any) -> None:
     """Register ``emulate``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "emulate",
-        parents=[common_parent()],
-        help="emulate the two drives and the rig on a CAN bus (e.g. vcan0)",
-        description=__doc__,
-    )
+    p = add_command_parser(sub, "emulate", __doc__)
     p.add_argument("--bus", metavar="CHANNEL", help="CAN channel, e.g. vcan0 (default: the config's bus)")
     p.add_argument(
         "--interface",

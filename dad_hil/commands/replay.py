@@ -22,7 +22,7 @@ from typing import Any
 
 from dad_hil.allocations import ALLOCATIONS
 from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.errors import DadHilError
 from dad_hil.logs.analysis import stderr_progress
 from dad_hil.replay import ControllerCheck, IdFilter, ReplayResult, check_controller, replay_log
@@ -35,15 +35,7 @@ EXIT_SIGNAL = 130
 
 def add_subparser(sub: Any) -> None:
     """Register ``replay``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "replay",
-        parents=[common_parent()],
-        help="re-send a CAN log on a bus, or re-run the controller against it",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_command_parser(sub, "replay", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("log", metavar="LOG", help="log file (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
     p.add_argument(

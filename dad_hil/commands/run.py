@@ -29,7 +29,7 @@ import numpy.typing as npt
 from dad_hil.allocations import ALLOCATIONS
 from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.busload import schedule_load_from_config
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError
 from dad_hil.metrics import (
@@ -50,11 +50,7 @@ EXIT_SIGNAL = 130
 
 def add_subparser(sub: Any) -> None:
     """Register ``run``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "run", parents=[common_parent()], help="control the rig over CAN in real time", description=__doc__
-    )
+    p = add_command_parser(sub, "run", __doc__)
     _shared.add_config_arg(p)
     p.add_argument(
         "--bus", metavar="CHANNEL", help="CAN channel, e.g. vcan0 or can0 (SocketCAN unless --interface)"

@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil.allocations import ALLOCATIONS, Allocation
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.config import Config
 from dad_hil.metrics import (
     METRIC_KEYS,
@@ -27,14 +27,7 @@ from dad_hil.simulate import progress_bar, simulate
 
 def add_subparser(sub: Any) -> None:
     """Register ``simulate``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "simulate",
-        parents=[common_parent()],
-        help="run the emulated rig offline and write series, metrics and figures",
-        description=__doc__,
-    )
+    p = add_command_parser(sub, "simulate", __doc__)
     add_run_args(p)
     p.add_argument(
         "--allocation",

@@ -29,7 +29,7 @@ from typing import Any
 import yaml
 
 from dad_hil.allocations import ALLOCATIONS, Allocation, parse_allocations
-from dad_hil.commands import _shared
+from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import run_one
 from dad_hil.config import Config, ConfigError, to_dict
 from dad_hil.output import ensure_out_dir, write_metrics
@@ -51,15 +51,7 @@ _SCALE = {"rms_error_steady_rad": 1e3, "limit_cycle_amplitude_rad": 1e3}
 
 def add_subparser(sub: Any) -> None:
     """Register ``sweep``."""
-    from dad_hil.commands import common_parent
-
-    p = sub.add_parser(
-        "sweep",
-        parents=[common_parent()],
-        help="vary config keys over a grid, simulate the allocations at every point",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = add_command_parser(sub, "sweep", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument(
         "assignments",
         nargs="+",
