@@ -11,6 +11,8 @@ from __future__ import annotations
 import enum
 from collections.abc import Iterable
 
+from dad_hil.errors import UsageError
+
 __all__ = ["ALLOCATIONS", "Allocation", "parse_allocations"]
 
 
@@ -58,7 +60,7 @@ ALLOCATIONS: tuple[Allocation, ...] = tuple(Allocation)
 def parse_allocations(items: Iterable[str]) -> tuple[Allocation, ...]:
     """Names, each possibly comma-separated (``["single,dad-fading"]``) → allocations in canonical order.
 
-    Raises ``ValueError`` naming the first unknown name.
+    Raises :class:`~dad_hil.errors.UsageError` (a ``ValueError``) naming the first unknown name.
     """
     chosen: set[Allocation] = set()
     for item in items:
@@ -69,7 +71,7 @@ def parse_allocations(items: Iterable[str]) -> tuple[Allocation, ...]:
             try:
                 chosen.add(Allocation(name))
             except ValueError:
-                raise ValueError(
+                raise UsageError(
                     f"--allocation: unknown allocation {name!r} (choose from {', '.join(ALLOCATIONS)})"
                 ) from None
     return tuple(a for a in ALLOCATIONS if a in chosen)

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import TYPE_CHECKING, Final
 
+from dad_hil.errors import DadHilError
 from dad_hil.protocol import MessageKind, Protocol
 
 if TYPE_CHECKING:
@@ -90,7 +91,7 @@ _FD_STUFF_COUNT_BITS: Final = 4
 _FD_CRC17_MAX_PAYLOAD: Final = 16
 
 
-class BusLoadError(ValueError):
+class BusLoadError(DadHilError, ValueError):
     """The schedule does not fit the bus; ``str(err)`` gives the numbers and what to change."""
 
 

@@ -1,7 +1,9 @@
 """The ``dad-hil`` command line: one subcommand per module in :mod:`dad_hil.commands`.
 
-Errors a user can cause (bad config, bad arguments, a bus that will not open, a broken log) print one
-line, ``dad-hil: error: ...``, and exit non-zero; ``--debug`` adds the traceback.
+Errors a user can cause (bad config, bad arguments, a bus that will not open, a broken log) are
+subclasses of :class:`~dad_hil.errors.DadHilError`: they print one line, ``dad-hil: error: ...``,
+and exit non-zero; ``--debug`` adds the traceback. Anything else is a bug in dad-hil: one line
+``dad-hil: internal error: <Type>: <message> (...)`` without ``--debug``, the traceback with it.
 
 Start-up is lazy (as cantools' ``_load_subparser``): only the chosen subcommand's module is
 imported, so ``dad-hil --help`` and ``dad-hil --version`` import neither numba, matplotlib,
@@ -81,24 +83,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return EXIT_ERROR
-    except Exception as exc:
+    except DadHilError as exc:
         if debug:
             traceback.print_exc()
-        if isinstance(exc, _user_error_types()):
-            print(f"dad-hil: error: {_one_line(exc)}", file=sys.stderr)
-        else:
-            print(
-                f"dad-hil: internal error: {type(exc).__name__}: {_one_line(exc)} (run with --debug for the traceback)",
-                file=sys.stderr,
-            )
+        print(f"dad-hil: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
-
-
-def _user_error_types() -> tuple[type[BaseException], ...]:
-    # python-can is imported here, once something failed, not at start-up (~0.4 s).
-    import can
-
-    return (DadHilError, ValueError, OSError, can.CanError)
+    except Exception as exc:
+        # Not raised on purpose: a bug. Say so, rather than dressing it up as the user's mistake.
+        if debug:
+            traceback.print_exc()
+            hint = "please report it"
+        else:
+            hint = "run with --debug for the traceback; please report it"
+        print(f"dad-hil: internal error: {type(exc).__name__}: {_one_line(exc)} ({hint})", file=sys.stderr)
+        return EXIT_ERROR
 
 
 def _one_line(exc: BaseException) -> str:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.errors import DadHilError
+from dad_hil.errors import DadHilError, UsageError, writing
 from dad_hil.plots import plot_position, plot_torques
 
 __all__ = ["ensure_out_dir", "json_safe", "write_metrics", "write_series"]
@@ -59,20 +59,24 @@ def write_series(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Pat
     if fmt == "npz":
         path = path_prefix.with_suffix(".npz")
         arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
-        np.savez_compressed(path, **arrays)
+        with writing(path):
+            np.savez_compressed(path, **arrays)
         return path
     if fmt == "csv":
         path = path_prefix.with_suffix(".csv")
         names = list(series)
         table = np.column_stack([np.asarray(series[n], dtype=float) for n in names])
-        np.savetxt(path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+        with writing(path):
+            np.savetxt(path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
         return path
-    raise ValueError(f"unknown series format {fmt!r} (npz | csv)")
+    raise UsageError(f"unknown series format {fmt!r} (npz | csv)")
 
 
 def write_metrics(metrics: Mapping[str, Any], path: Path) -> Path:
     """Write metrics as pretty, strict JSON."""
-    path.write_text(json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    text = json.dumps(json_safe(metrics), indent=2, allow_nan=False) + "\n"
+    with writing(path):
+        path.write_text(text, encoding="utf-8")
     return path
 
 

@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil.allocations import Allocation
+from dad_hil.errors import writing
 
 __all__ = [
     "allocation_style",
@@ -24,6 +25,7 @@ __all__ = [
     "plot_sweep_lines",
     "plot_sweep_ratios",
     "plot_torques",
+    "save_figure",
 ]
 
 Series = Mapping[str, npt.NDArray[np.float64]]
@@ -36,6 +38,15 @@ def _plt() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig: Any, path: Path, dpi: int) -> None:
+    """Write ``fig`` as a PNG and close it; a file that cannot be written is one line (DadHilError)."""
+    try:
+        with writing(path):
+            fig.savefig(path, dpi=dpi)
+    finally:
+        _plt().close(fig)
 
 
 def _label(name: str) -> str:
@@ -77,8 +88,7 @@ def plot_position(series: Series, path: Path, title: str) -> Path:
     ax2.set_xlabel("time [s]")
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 
@@ -126,8 +136,7 @@ def plot_torques(series: Series, path: Path, title: str) -> Path:
     ax2.set_xlabel("time [s]")
     # One legend below both panels, where it hides no line.
     fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 
@@ -167,8 +176,7 @@ def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title:
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)
     fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=len(runs), fontsize=9)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 
@@ -209,8 +217,7 @@ def plot_sweep_lines(result: Mapping[str, Any], metrics: Sequence[str], path: Pa
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=7)
     axes[0].set_title("sweep (missing points: never settled)", fontsize=9)
     axes[-1].set_xlabel(key)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 
@@ -272,6 +279,5 @@ def plot_sweep_ratios(result: Mapping[str, Any], path: Path) -> Path:
             ax.set_title(f"{what}: {Allocation(a).label} / single", fontsize=8)
     if im is not None:
         fig.colorbar(im, ax=axes, shrink=0.8, label="plant truth, D-AD / single (< 1: D-AD better)")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path

@@ -76,6 +76,8 @@ from cantools.database.can import Database, Node
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can.signal import Signal
 
+from dad_hil.errors import DadHilError, UsageError
+
 if TYPE_CHECKING:
     from dad_hil.config import Config
 
@@ -160,7 +162,7 @@ class Command(IntEnum):
 # --- errors ----------------------------------------------------------------------------------
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DadHilError, ValueError):
     """A frame with one of our ids is malformed; ``str(err)`` is a one-line reason."""
 
 
@@ -168,7 +170,7 @@ class ErrorFrameError(ProtocolError):
     """The frame is a CAN error frame (a bus event, never data); count it, do not decode it."""
 
 
-class DbcError(ValueError):
+class DbcError(DadHilError, ValueError):
     """The CAN database does not describe the dad-hil protocol (missing/odd message or signal)."""
 
 
@@ -510,9 +512,9 @@ class Protocol:
         ids = tuple(int(n) for n in node_ids)
         for n in ids:
             if not NODE_ID_MIN <= n <= NODE_ID_MAX:
-                raise ValueError(f"drive node id must be {NODE_ID_MIN}..{NODE_ID_MAX}, got {n}")
+                raise UsageError(f"drive node id must be {NODE_ID_MIN}..{NODE_ID_MAX}, got {n}")
         if len(set(ids)) != len(ids):
-            raise ValueError(f"drive node ids must differ, got {list(ids)}")
+            raise UsageError(f"drive node ids must differ, got {list(ids)}")
         self.node_ids: tuple[int, ...] = ids
 
         # Frame id table; any two (kind, node) pairs sharing an id would make traffic ambiguous.
@@ -524,10 +526,10 @@ class Protocol:
         for kind, node in pairs:
             fid = layouts[kind].base_id + node
             if fid > CAN_STD_ID_MAX:
-                raise ValueError(f"node {node}: {kind.name} id 0x{fid:X} exceeds the 11-bit range")
+                raise UsageError(f"node {node}: {kind.name} id 0x{fid:X} exceeds the 11-bit range")
             if fid in owner:
                 k2, n2 = owner[fid]
-                raise ValueError(
+                raise UsageError(
                     f"node ids {list(ids)}: {kind.name} of node {node} and {k2.name} of node {n2}"
                     f" would share CAN id 0x{fid:03X}; choose other node ids"
                 )
@@ -574,8 +576,18 @@ class Protocol:
 
     @classmethod
     def from_config(cls, cfg: Config, dbc_path: Path | None = None) -> Protocol:
-        """The protocol for a loaded configuration: its drives' node ids and bus format."""
-        return cls([d.node_id for d in cfg.drives], dbc_path, fd=cfg.bus.fd)
+        """The protocol for a loaded configuration: its drives' node ids and bus format.
+
+        Raises :class:`~dad_hil.config.ConfigError` naming the file when the config's node ids do
+        not fit the protocol (e.g. a DRIVE_COMMAND id landing on SYNC's), which the config's own
+        validation, knowing no CAN ids, lets through.
+        """
+        from dad_hil.config import ConfigError  # here: at module level this file needs Config only for types
+
+        try:
+            return cls([d.node_id for d in cfg.drives], dbc_path, fd=cfg.bus.fd)
+        except UsageError as exc:
+            raise ConfigError(f"{cfg.source}: drives: {exc}") from exc
 
     def _with_derived_messages(self, db: Database) -> Database:
         """Add messages for configured node ids the DBC does not ship, so cantools decodes them."""

@@ -56,7 +56,7 @@ from dad_hil.config import Config
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
-from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.errors import DadHilError, SafetyStop, UsageError
 from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import (
     Command,
@@ -205,9 +205,9 @@ class StallPattern:
 
     def __init__(self, probability: float, max_stall_s: float, seed: int = 0) -> None:
         if not (0.0 <= probability <= 1.0):
-            raise ValueError(f"stall probability must be in [0, 1], got {probability}")
+            raise UsageError(f"stall probability must be in [0, 1], got {probability}")
         if not (math.isfinite(max_stall_s) and max_stall_s >= 0.0):
-            raise ValueError(f"max stall must be a finite number of seconds >= 0, got {max_stall_s}")
+            raise UsageError(f"max stall must be a finite number of seconds >= 0, got {max_stall_s}")
         self.probability = float(probability)
         self.max_stall_s = float(max_stall_s)
         self.seed = int(seed)

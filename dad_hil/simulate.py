@@ -30,10 +30,11 @@ import numpy.typing as npt
 
 from dad_hil._jit import njit
 from dad_hil.allocations import ALLOCATIONS, Allocation
-from dad_hil.config import Config
+from dad_hil.config import Config, ConfigError
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
+from dad_hil.errors import UsageError
 from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import CURRENT_LSB_A
 from firmware_model import physics
@@ -200,12 +201,12 @@ def simulate(
     try:
         alloc = Allocation(name)
     except ValueError:
-        raise ValueError(f"unknown allocation {name!r} ({' | '.join(ALLOCATIONS)})") from None
+        raise UsageError(f"unknown allocation {name!r} ({' | '.join(ALLOCATIONS)})") from None
     if alloc.is_dad and cfg.control.preload_nm <= 0:
-        raise ValueError(f"allocation {alloc} needs control.preload_nm > 0")
+        raise ConfigError(f"allocation {alloc} needs control.preload_nm > 0")
     duration = cfg.control.duration_s if duration_s is None else duration_s
     if not (duration > 0 and math.isfinite(duration)):
-        raise ValueError(f"duration must be a positive number of seconds, got {duration}")
+        raise UsageError(f"duration must be a positive number of seconds, got {duration}")
     period = cfg.control.period_s
     n_cycles = max(1, round(duration / period))
     engaged = (True, alloc.is_dad)

@@ -6,7 +6,10 @@ import argparse
 import json
 import subprocess
 import sys
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from dad_hil import cli
@@ -28,7 +31,7 @@ print(json.dumps({"code": code, "heavy": [m for m in %r if m in sys.modules]}), 
 """
 
 
-def _probe(*argv: str) -> tuple[str, dict[str, object]]:
+def _probe(*argv: str) -> tuple[str, dict[str, Any]]:
     """stdout of ``dad-hil ARGV`` run in a subprocess, and its exit code and heavy imports."""
     res = subprocess.run(
         [sys.executable, "-c", _PROBE % (HEAVY,), *argv], capture_output=True, text=True, timeout=120
@@ -53,10 +56,10 @@ def test_help_lists_every_subcommand_with_its_help_line() -> None:
 
 
 def test_subcommand_help_imports_what_it_needs() -> None:
-    # The probe itself can fail: loading `analyze` imports the DBC machinery.
+    # The probe does see heavy imports when there are some: loading `analyze` imports the DBC machinery.
     out, report = _probe("analyze", "--help")
     assert report["code"] == 0 and "--jobs" in out
-    assert "cantools" in report["heavy"]  # type: ignore[operator]
+    assert "cantools" in report["heavy"]
 
 
 def test_placeholders_show_what_the_real_parsers_show() -> None:
@@ -98,3 +101,169 @@ def test_usage_errors_are_one_line_exit_2(
     assert info.value.code == cli.EXIT_USAGE
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and needle in err and "(see --help)" in err
+
+
+# --- errors: DadHilError is the user's, anything else is ours ------------------------------------
+
+
+def test_every_user_error_class_is_a_dadhilerror() -> None:
+    from dad_hil.busload import BusLoadError
+    from dad_hil.config import ConfigError
+    from dad_hil.errors import BusOpenError, DadHilError, LogError, SafetyStop, UsageError
+    from dad_hil.logs.frames import LogFormatError
+    from dad_hil.protocol import DbcError, ErrorFrameError, ProtocolError
+
+    # (class, still a ValueError: callers and tests have always caught these as ValueError)
+    tree = [
+        (UsageError, True),
+        (ConfigError, True),
+        (ProtocolError, True),
+        (ErrorFrameError, True),
+        (DbcError, True),
+        (BusLoadError, True),
+        (LogError, True),
+        (LogFormatError, True),
+        (BusOpenError, False),
+        (SafetyStop, False),
+    ]
+    for cls, value_error in tree:
+        assert issubclass(cls, DadHilError), cls
+        assert issubclass(cls, ValueError) == value_error, cls
+    assert issubclass(LogFormatError, LogError) and issubclass(ErrorFrameError, ProtocolError)
+
+
+def test_a_user_error_is_one_line_exit_1(capsys: pytest.CaptureFixture[str]) -> None:
+    # A bad sweep assignment is caught before any simulation.
+    assert cli.main(["sweep", "no-equals-sign"]) == cli.EXIT_ERROR
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [
+        "dad-hil: error: sweep: expected KEY=V1,V2,... (e.g. rig.gear.backlash_deg=0.5,1,2), got 'no-equals-sign'"
+    ]
+
+
+def test_a_bad_sweep_value_is_a_user_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["sweep", "rig.gear.backlash_deg={"]) == cli.EXIT_ERROR
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "dad-hil: error: sweep: rig.gear.backlash_deg: '{' is not a YAML value"
+    ]
+
+
+def test_a_user_error_with_debug_shows_the_traceback_then_the_line(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli.main(["--debug", "sweep", "no-equals-sign"]) == cli.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):") and "UsageError" in err
+    assert err.strip().splitlines()[-1].startswith("dad-hil: error: sweep: expected KEY=V1")
+
+
+def test_node_ids_that_collide_on_the_wire_are_a_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dad_hil.config import default_config_path
+
+    # Node 112's DRIVE_COMMAND id is 0x010 + 112 = 0x080, SYNC's: the config's own checks let it through.
+    text = default_config_path().read_text(encoding="utf-8").replace("node_id: 2", "node_id: 112")
+    path = tmp_path / "n112.yaml"
+    path.write_text(text, encoding="utf-8")
+    assert cli.main(["run", "--config", str(path), "--duration", "0.1"]) == cli.EXIT_ERROR
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"dad-hil: error: {path}: drives: node ids [1, 112]")
+    assert "share CAN id 0x080" in lines[0]
+
+
+def test_a_config_that_is_not_utf8_is_a_user_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "latin1.yaml"
+    path.write_bytes("rig: {}  # Lüfter\n".encode("latin-1"))
+    assert cli.main(["check-config", str(path)]) == cli.EXIT_ERROR
+    assert capsys.readouterr().err.splitlines() == [
+        f"dad-hil: error: {path}: not UTF-8 text (invalid start byte at byte 12)"
+    ]
+
+
+def test_an_unwritable_output_is_a_user_error(tmp_path: Path) -> None:
+    from dad_hil.errors import DadHilError
+    from dad_hil.output import write_metrics, write_series
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("", encoding="utf-8")
+    with pytest.raises(DadHilError, match="cannot write"):
+        write_metrics({"x": 1.0}, blocker / "m.json")
+    with pytest.raises(DadHilError, match="cannot write"):
+        write_series({"t": np.zeros(3)}, blocker / "s", "csv")
+
+
+def _boom(exc: BaseException) -> object:
+    def raiser(*_args: object, **_kwargs: object) -> object:
+        raise exc
+
+    return raiser
+
+
+def test_any_other_exception_is_an_internal_error_without_traceback(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dad_hil.commands._shared as shared
+
+    # A ValueError is no longer taken for the user's mistake: only DadHilError is.
+    monkeypatch.setattr(shared, "load_config", _boom(ValueError("index out of step")))
+    assert cli.main(["check-config", "whatever.yaml"]) == cli.EXIT_ERROR
+    assert capsys.readouterr().err.splitlines() == [
+        "dad-hil: internal error: ValueError: index out of step"
+        " (run with --debug for the traceback; please report it)"
+    ]
+
+
+def test_an_internal_error_with_debug_shows_the_traceback(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dad_hil.commands._shared as shared
+
+    monkeypatch.setattr(shared, "load_config", _boom(RuntimeError("boom")))
+    assert cli.main(["check-config", "whatever.yaml", "--debug"]) == cli.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last):")
+    assert "raise exc" in err and "RuntimeError: boom" in err
+    assert err.strip().splitlines()[-1] == "dad-hil: internal error: RuntimeError: boom (please report it)"
+
+
+def test_ctrl_c_is_still_interrupted_130(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import dad_hil.commands._shared as shared
+
+    monkeypatch.setattr(shared, "load_config", _boom(KeyboardInterrupt()))
+    assert cli.main(["check-config", "whatever.yaml"]) == 130
+    assert capsys.readouterr().err.splitlines() == ["dad-hil: interrupted"]
+
+
+_PATCHED_ENTRY = """\
+import sys
+import dad_hil.commands._shared as shared
+
+def boom(*args, **kwargs):
+    raise RuntimeError("boom")
+
+shared.load_config = boom  # what check-config reads its file with
+from dad_hil.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("debug", [False, True])
+def test_internal_error_in_a_real_process(debug: bool) -> None:
+    argv = ["check-config", "whatever.yaml", *(["--debug"] if debug else [])]
+    res = subprocess.run(
+        [sys.executable, "-c", _PATCHED_ENTRY, *argv], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode == cli.EXIT_ERROR and res.stdout == ""
+    lines = res.stderr.strip().splitlines()
+    if debug:
+        assert lines[0] == "Traceback (most recent call last):" and "RuntimeError: boom" in lines
+        assert lines[-1] == "dad-hil: internal error: RuntimeError: boom (please report it)"
+    else:
+        assert lines == [
+            "dad-hil: internal error: RuntimeError: boom (run with --debug for the traceback; please report it)"
+        ]

@@ -13,7 +13,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from dad_hil.config import Config, load_config
+from dad_hil.config import Config, ConfigError, default_config_path, load_config
 from dad_hil.output import json_safe
 
 
@@ -37,7 +37,16 @@ def add_config_arg(p: argparse.ArgumentParser) -> None:
 
 def load(args: argparse.Namespace) -> Config:
     """Load the config named by ``--config`` (or the default)."""
-    return load_config(getattr(args, "config", None))
+    return read_config(getattr(args, "config", None))
+
+
+def read_config(path: str | None) -> Config:
+    """:func:`~dad_hil.config.load_config`, with a file that is not UTF-8 a ``ConfigError`` too."""
+    try:
+        return load_config(path)
+    except UnicodeDecodeError as exc:
+        where = path if path is not None else default_config_path()
+        raise ConfigError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
 
 
 def default_out(command: str) -> Path:

@@ -7,7 +7,6 @@ import math
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.config import load_config
 
 
 def add_subparser(sub: Any) -> None:
@@ -46,7 +45,7 @@ def summary(cfg: Any) -> dict[str, Any]:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``check-config``."""
-    cfg = load_config(args.file)
+    cfg = _shared.read_config(args.file)
     info = summary(cfg)
     if args.json:
         _shared.print_json({"ok": True, **info})

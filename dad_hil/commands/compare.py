@@ -21,6 +21,7 @@ from typing import Any
 from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import add_run_args, run_one, write_outputs
+from dad_hil.config import ConfigError
 from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.output import ensure_out_dir, write_metrics
 from dad_hil.plots import plot_error_comparison
@@ -83,7 +84,7 @@ def main(args: argparse.Namespace) -> int:
     """Run ``compare``."""
     cfg = _shared.load(args)
     if cfg.control.preload_nm <= 0:
-        raise ValueError(
+        raise ConfigError(
             f"{cfg.source}: control.preload_nm: must be > 0 to compare with the D-AD allocations"
         )
     names = list(SCENARIOS) if args.scenario == "both" else [args.scenario]

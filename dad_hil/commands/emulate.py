@@ -21,6 +21,8 @@ from collections.abc import Iterator
 from types import FrameType
 from typing import Any
 
+import can
+
 from dad_hil.bus import DEFAULT_CHANNEL_INTERFACE, EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.errors import DadHilError
@@ -68,7 +70,10 @@ def main(args: argparse.Namespace) -> int:
             clock = "lockstep" if args.lockstep else "real time"
             names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
             _note(f"emulating {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
-            emulator.run(stop, args.duration)
+            try:
+                emulator.run(stop, args.duration)
+            except can.CanError as exc:  # receiving kept failing: the bus is gone
+                raise DadHilError(f"{spec.describe()}: {exc}") from exc
         finally:
             bus.shutdown()
     report(emulator.stats, spec, as_json=args.json)

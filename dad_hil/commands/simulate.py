@@ -11,7 +11,7 @@ import numpy.typing as npt
 
 from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.config import Config
+from dad_hil.config import Config, ConfigError
 from dad_hil.metrics import (
     METRIC_KEYS,
     TRUTH_EXTRA_KEYS,
@@ -98,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = _shared.load(args)
     allocation = Allocation(args.allocation or cfg.control.allocation)
     if allocation.is_dad and cfg.control.preload_nm <= 0:
-        raise ValueError(f"{cfg.source}: control.preload_nm: must be > 0 for allocation {allocation}")
+        raise ConfigError(f"{cfg.source}: control.preload_nm: must be > 0 for allocation {allocation}")
     out = ensure_out_dir(Path(args.out) if args.out else _shared.default_out("simulate"))
     series, metrics = run_one(cfg, allocation, args.duration, f"simulate {allocation}")
     paths = write_outputs(out, allocation, series, metrics, args)

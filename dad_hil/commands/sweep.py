@@ -32,6 +32,7 @@ from dad_hil.allocations import ALLOCATIONS, Allocation, parse_allocations
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import run_one
 from dad_hil.config import Config, ConfigError, to_dict
+from dad_hil.errors import UsageError
 from dad_hil.output import ensure_out_dir, write_metrics
 from dad_hil.plots import plot_sweep_lines, plot_sweep_ratios
 
@@ -80,9 +81,16 @@ def parse_assignment(text: str) -> tuple[str, list[Any]]:
     key, sep, rest = text.partition("=")
     key = key.strip()
     if not sep or not key or not rest.strip():
-        raise ValueError(f"sweep: expected KEY=V1,V2,... (e.g. rig.gear.backlash_deg=0.5,1,2), got {text!r}")
-    values = [yaml.safe_load(v) for v in rest.split(",") if v.strip()]
+        raise UsageError(f"sweep: expected KEY=V1,V2,... (e.g. rig.gear.backlash_deg=0.5,1,2), got {text!r}")
+    values = [_scalar(key, v) for v in rest.split(",") if v.strip()]
     return key, values
+
+
+def _scalar(key: str, text: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        raise UsageError(f"sweep: {key}: {text.strip()!r} is not a YAML value") from None
 
 
 def grid(cfg: Config, assignments: Sequence[tuple[str, list[Any]]]) -> list[tuple[dict[str, Any], Config]]:
@@ -92,7 +100,7 @@ def grid(cfg: Config, assignments: Sequence[tuple[str, list[Any]]]) -> list[tupl
     """
     keys = [k for k, _ in assignments]
     if len(set(keys)) != len(keys):
-        raise ValueError(f"sweep: a key is given twice: {', '.join(keys)}")
+        raise UsageError(f"sweep: a key is given twice: {', '.join(keys)}")
     raw = to_dict(cfg)
     for key in keys:
         node: Any = raw
@@ -117,7 +125,7 @@ def main(args: argparse.Namespace) -> int:
     assignments = [parse_assignment(a) for a in args.assignments]
     allocations = parse_allocations(args.allocation) if args.allocation else ALLOCATIONS
     if not allocations:
-        raise ValueError("--allocation: no allocation given")
+        raise UsageError("--allocation: no allocation given")
     points = grid(cfg, assignments)
     keys = [k for k, _ in assignments]
     rows: list[dict[str, Any]] = []

@@ -823,6 +823,8 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from dad_hil.plots import save_figure
+
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5))
     b = analysis.bus_load
     ax1.step(b["t"], b["nominal"] * 100.0, where="post", color="C0", lw=0.9, label="nominal (no stuffing)")
@@ -843,8 +845,7 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     ax2.set_xlabel("time [s]")
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 

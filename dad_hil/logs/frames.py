@@ -47,6 +47,8 @@ from can.io.blf import systemtime_to_timestamp
 from can.io.canutils import CanutilsLogReader
 from numpy.typing import NDArray
 
+from dad_hil.errors import LogError
+
 __all__ = [
     "FrameChunk",
     "LogFormatError",
@@ -83,7 +85,7 @@ _BLF_ERRORS = {
 }
 
 
-class LogFormatError(ValueError):
+class LogFormatError(LogError):
     """A log file is truncated or corrupt.
 
     Attributes:
