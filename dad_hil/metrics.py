@@ -74,10 +74,10 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil._jit import njit
 from dad_hil.allocations import Allocation
 from dad_hil.config import Config, GainsConfig
 from dad_hil.control.reference import step_size
+from dad_hil.jit import njit
 from dad_hil.orderstats import select
 
 __all__ = [

@@ -19,7 +19,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil._jit import njit
+from dad_hil.jit import njit
 
 __all__ = ["percentile", "select"]
 

@@ -29,7 +29,6 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.law import (
     N_OUT,
@@ -41,6 +40,7 @@ from dad_hil.control.law import (
 )
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import DadHilError, LogError
+from dad_hil.jit import njit
 from dad_hil.logs.analysis import estimate_frames, read_chunks, reconstruct
 from dad_hil.logs.decode import BOTH_DRIVES
 from dad_hil.logs.frames import FrameChunk, LogFormatError

@@ -43,8 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil._jit import njit
 from dad_hil.config import RigConfig
+from dad_hil.jit import njit
 
 __all__ = [
     "D_GAP_OPEN_SUBSTEPS",

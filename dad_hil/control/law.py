@@ -121,9 +121,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil._jit import njit
 from dad_hil.config import Config
 from dad_hil.control.reference import reference
+from dad_hil.jit import njit
 
 __all__ = [
     "ALLOC_DAD_CONSTANT",

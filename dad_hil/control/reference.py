@@ -18,8 +18,8 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil._jit import njit
 from dad_hil.config import ReferenceConfig
+from dad_hil.jit import njit
 
 __all__ = ["REF_CHIRP", "REF_SINE", "REF_STEP", "make_reference_params", "reference", "step_size"]
 

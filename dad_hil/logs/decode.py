@@ -54,9 +54,9 @@ import numpy as np
 from cantools.database.can.signal import Signal
 from numpy.typing import NDArray
 
-from dad_hil._jit import njit
 from dad_hil.control.reference import reference
 from dad_hil.errors import LogError
+from dad_hil.jit import njit
 from dad_hil.logs.frames import FrameChunk
 from dad_hil.logs.spill import ColumnFile, SpillDir
 from dad_hil.protocol import SYNC_NODE, Command, MessageKind, Protocol

@@ -41,13 +41,13 @@ from dataclasses import dataclass
 from typing import Any, Literal, cast
 
 import can
-import numba
 import numpy as np
 from can.io.blf import systemtime_to_timestamp
 from can.io.canutils import CanutilsLogReader
 from numpy.typing import NDArray
 
 from dad_hil.errors import LogError
+from dad_hil.jit import njit
 
 __all__ = [
     "FrameChunk",
@@ -488,7 +488,7 @@ _CAN_ERR_FLAG = 0x20000000
 _CAN_ERR_BUSERROR = 0x00000080
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True)
 def _channel_entry(buf, s, cl, ch_bytes, ch_len, n_ch, last_ch):
     """Entry of channel name buf[s:s+cl] in the kernel's table, adding it if new; -1 if it cannot."""
     if cl > ch_bytes.shape[1]:
@@ -512,7 +512,7 @@ def _channel_entry(buf, s, cl, ch_bytes, ch_len, n_ch, last_ch):
     return n_ch, n_ch + 1
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True)
 def _parse_candump(
     buf,
     n,
@@ -1051,19 +1051,19 @@ _CAN_FD_MESSAGE_64 = 101
 _DLC2LEN = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], np.uint8)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True)
 def _u16(b, p):
     return np.int64(b[p]) | (np.int64(b[p + 1]) << 8)
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True)
 def _u32(b, p):
     return (
         np.int64(b[p]) | (np.int64(b[p + 1]) << 8) | (np.int64(b[p + 2]) << 16) | (np.int64(b[p + 3]) << 24)
     )
 
 
-@numba.njit(cache=True, nogil=True)
+@njit(cache=True)
 def _parse_blf(
     buf,
     n,

@@ -35,7 +35,7 @@ from typing import Any
 
 IN_VM = os.environ.get("DAD_HIL_SOCKETCAN_VM") == "1"
 if IN_VM:
-    # Before anything imports dad_hil._jit, which reads it once. See the module docstring.
+    # Before anything imports dad_hil.jit, which reads it once. See the module docstring.
     os.environ.setdefault("DAD_HIL_NO_JIT", "1")
 
 import can  # noqa: E402  (after the environment switch above, on purpose)

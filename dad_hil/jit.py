@@ -1,10 +1,13 @@
 """One place that decides how hot numeric kernels are compiled.
 
-The physics substeps and the control law are written as plain scalar Python and compiled with
-numba's ``njit`` (cached on disk), which is what lets the offline simulator run hundreds of
-times faster than real time and keeps one control cycle in the microsecond range. Setting the
-environment variable ``DAD_HIL_NO_JIT=1`` (or lacking numba) runs the same code as plain
-Python: identical results, only slower -- useful for debugging and coverage.
+The physics substeps, the control law, the log readers and decoders and the metrics kernels are
+written as plain scalar Python and compiled with numba's ``njit`` (cached on disk), which is what
+lets the offline simulator run hundreds of times faster than real time, keeps one control cycle
+in the microsecond range and reads logs at millions of frames a second. Every kernel of
+``dad_hil`` and ``firmware_model`` is decorated with :func:`njit` from here, never with numba's
+own, so one switch covers them all: the environment variable ``DAD_HIL_NO_JIT=1`` (or lacking
+numba) runs the same code as plain Python -- identical results, only slower, useful for debugging
+and coverage -- and then numba is not even imported. The switch is read once, at import.
 """
 
 from __future__ import annotations
@@ -15,9 +18,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+__all__ = ["JIT_ENABLED", "njit"]
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 JIT_ENABLED = os.environ.get("DAD_HIL_NO_JIT", "") in ("", "0")
+"""Whether :func:`njit` compiles (numba available and ``DAD_HIL_NO_JIT`` unset or ``0``)."""
 
 
 def _source_digest() -> str:
@@ -56,7 +62,11 @@ if JIT_ENABLED:
 
 
 def njit(*, cache: bool = True) -> Callable[[F], F]:
-    """Decorator: ``numba.njit(cache=..., nogil=True)`` when available, else identity."""
+    """Decorator: ``numba.njit(cache=..., nogil=True)`` when :data:`JIT_ENABLED`, else identity.
+
+    ``nogil`` always: a running kernel never holds up the other Python threads (the embedded
+    emulator's thread integrates the physics while the control thread runs).
+    """
 
     def wrap(fn: F) -> F:
         if not JIT_ENABLED:
