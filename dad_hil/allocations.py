@@ -13,7 +13,7 @@ from collections.abc import Iterable
 
 from dad_hil.errors import UsageError
 
-__all__ = ["ALLOCATIONS", "Allocation", "parse_allocations"]
+__all__ = ["ALLOCATIONS", "Allocation", "parse_allocations", "resolve_allocation"]
 
 
 class Allocation(enum.StrEnum):
@@ -55,6 +55,19 @@ _SHORT = {
 
 ALLOCATIONS: tuple[Allocation, ...] = tuple(Allocation)
 """Every allocation, in the order tables and figures show them."""
+
+
+def resolve_allocation(override: str | None, configured: str) -> Allocation:
+    """The allocation a run uses: ``override`` when given, else ``configured`` (the config's).
+
+    Either may be an :class:`Allocation` or its name. Raises
+    :class:`~dad_hil.errors.UsageError` (a ``ValueError``) naming an unknown name and the choices.
+    """
+    name = override or configured
+    try:
+        return Allocation(name)
+    except ValueError:
+        raise UsageError(f"unknown allocation {name!r} ({' | '.join(ALLOCATIONS)})") from None
 
 
 def parse_allocations(items: Iterable[str]) -> tuple[Allocation, ...]:

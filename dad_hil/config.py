@@ -17,6 +17,7 @@ velocity filter must sit below Nyquist, ...) live in :func:`_check_cross_fields`
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import types
 from collections.abc import Callable, Mapping
@@ -27,6 +28,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
+from dad_hil.allocations import Allocation
 from dad_hil.errors import DadHilError
 
 __all__ = [
@@ -35,6 +37,9 @@ __all__ = [
     "ConfigError",
     "ControlConfig",
     "DriveNodeConfig",
+    "Estimator",
+    "FrictionCompensation",
+    "FrictionModel",
     "RealtimeConfig",
     "ReferenceConfig",
     "RigConfig",
@@ -75,6 +80,39 @@ def _pos(doc: str = "") -> Any:
 
 def _nonneg(doc: str = "", default: Any = dataclasses.MISSING) -> Any:
     return field(default=default, metadata={"check": _nonnegative, "doc": doc})
+
+
+# --- choices ------------------------------------------------------------------------------
+# A key with a fixed set of values is an enum whose values are the YAML strings: the loader
+# accepts exactly those, the code compares members (a typo is an AttributeError, not a silent
+# False), and a member still equals its string. The allocation is named in dad_hil.allocations.
+
+
+class FrictionModel(enum.StrEnum):
+    """How the emulated motors' friction behaves (``rig.motor.friction_model``)."""
+
+    TANH = "tanh"
+    """Smooth Coulomb friction T_c·tanh(ω/ω_s): creeps under any torque, no true stiction."""
+    KARNOPP = "karnopp"
+    """True stiction: a rotor below ``stick_velocity_rad_s`` stays stuck until break-away."""
+
+
+class FrictionCompensation(enum.StrEnum):
+    """What switches the law's Coulomb feed-forward (``control.friction_compensation``)."""
+
+    VELOCITY = "velocity"
+    """Each motor's measured velocity."""
+    REFERENCE = "reference"
+    """The reference's velocity ṙ (zero at rest)."""
+
+
+class Estimator(enum.StrEnum):
+    """How the law estimates θ and ω from the encoders (``control.estimator``)."""
+
+    FUSED = "fused"
+    """The motor encoders, each zero calibrated on the load encoder's count edges."""
+    LOAD_ENCODER = "load-encoder"
+    """The load encoder alone (the previous estimator)."""
 
 
 # --- schema ---------------------------------------------------------------------------------
@@ -133,7 +171,7 @@ class MotorConfig:
     viscous_friction_nms: float = _nonneg()
     coulomb_friction_nm: float = _nonneg()
     coulomb_smoothing_rad_s: float = field(default=0.1, metadata={"check": _positive})
-    friction_model: Literal["tanh", "karnopp"] = "tanh"
+    friction_model: FrictionModel = FrictionModel.TANH
     """``tanh``: smooth Coulomb friction T_c·tanh(ω/ω_s) (creeps under any torque, no true
     stiction); ``karnopp``: true stiction -- a rotor slower than ``stick_velocity_rad_s`` stays
     stuck until its net torque exceeds ``stiction_friction_nm``, then slides at Coulomb."""
@@ -213,16 +251,16 @@ class ControlConfig:
     """The controller: cycle period, law, allocation, reference."""
 
     period_s: float = _pos("control / SYNC period")
-    allocation: Literal["single", "dad-constant", "dad-fading"] = field(default="dad-constant")
+    allocation: Allocation = Allocation.DAD_CONSTANT
     preload_nm: float = _nonneg(default=0.0)
     gains: GainsConfig = field(default_factory=lambda: GainsConfig(k1=25.0, k2=10.0))
     velocity_filter_hz: float = _pos()
     reference: ReferenceConfig = field(default_factory=lambda: ReferenceConfig(type="step"))
     duration_s: float = _pos()
     friction_feedforward: bool = True
-    friction_compensation: Literal["velocity", "reference"] = "velocity"
+    friction_compensation: FrictionCompensation = FrictionCompensation.VELOCITY
     """What switches the Coulomb feed-forward: the motors' measured velocity, or the reference's."""
-    estimator: Literal["fused", "load-encoder"] = "fused"
+    estimator: Estimator = Estimator.FUSED
     """How θ and ω are estimated from the encoders (see :mod:`dad_hil.control.law`)."""
 
 
@@ -395,6 +433,11 @@ def _coerce(tp: Any, value: Any, source: str, key: str) -> Any:
         if value not in choices:
             raise _fail(source, key, f"must be one of {', '.join(map(str, choices))}; got {value!r}")
         return value
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        values = [m.value for m in tp]
+        if value not in values:
+            raise _fail(source, key, f"must be one of {', '.join(map(str, values))}; got {value!r}")
+        return tp(value)
     if tp is bool:
         if not isinstance(value, bool):
             raise _fail(source, key, f"must be true or false, got {_describe(value)}")
@@ -454,7 +497,7 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
             "control.velocity_filter_hz",
             f"must be below the control Nyquist frequency {nyquist:g} Hz, got {cfg.control.velocity_filter_hz:g}",
         )
-    if cfg.control.allocation != "single" and cfg.control.preload_nm <= 0:
+    if cfg.control.allocation.is_dad and cfg.control.preload_nm <= 0:
         raise _fail(
             source,
             "control.preload_nm",
@@ -490,6 +533,8 @@ def to_dict(obj: Any) -> Any:
             for f in dataclasses.fields(obj)
             if not f.metadata.get("internal")
         }
+    if isinstance(obj, enum.Enum):
+        return obj.value  # the YAML string (safe_dump refuses enum members)
     if isinstance(obj, tuple | list):
         return [to_dict(v) for v in obj]
     if isinstance(obj, Mapping):

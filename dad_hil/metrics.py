@@ -74,7 +74,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config, GainsConfig
 from dad_hil.control.reference import step_size
 from dad_hil.jit import njit
@@ -179,9 +179,11 @@ class MetricSpec:
     velocity_beta: float
 
     @classmethod
-    def from_config(cls, cfg: Config, allocation: str | None, current_lsb_a: float) -> MetricSpec:
+    def from_config(
+        cls, cfg: Config, allocation: Allocation | str | None, current_lsb_a: float
+    ) -> MetricSpec:
         """Build from a config and the allocation that ran."""
-        dad = Allocation(allocation or cfg.control.allocation).is_dad
+        dad = resolve_allocation(allocation, cfg.control.allocation).is_dad
         ref = cfg.control.reference
         n = cfg.rig.gear.ratio
         return cls(

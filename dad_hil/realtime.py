@@ -51,6 +51,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.busload import ScheduleLoad, schedule_load_from_config
 from dad_hil.config import Config
 from dad_hil.control import law
@@ -311,7 +312,7 @@ class Controller:
         lockstep: bool = False,
         protocol: Protocol | None = None,
         recorder: Callable[[can.Message], None] | None = None,
-        allocation: str | None = None,
+        allocation: Allocation | str | None = None,
         clock: Callable[[], float] = time.perf_counter,
         status_stream: TextIO | None = None,
         bus_name: str = "bus",
@@ -326,7 +327,7 @@ class Controller:
         self.lockstep = lockstep
         self.proto = protocol or Protocol.from_config(cfg)
         self.recorder = recorder
-        self.allocation = allocation or cfg.control.allocation
+        self.allocation = resolve_allocation(allocation, cfg.control.allocation)
         self.clock = clock
         self.bus_name = bus_name
         self.clear_faults = clear_faults

@@ -29,6 +29,7 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config
 from dad_hil.control.law import (
     N_OUT,
@@ -418,7 +419,7 @@ def check_controller(
     path: str | os.PathLike[str],
     cfg: Config,
     *,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     tolerance_lsb: int = DEFAULT_TOLERANCE_LSB,
     progress: Callable[[float], None] | None = None,
 ) -> ControllerCheck:
@@ -434,7 +435,7 @@ def check_controller(
         why = f" before the damage ({rec.error})" if rec.error is not None else ""
         raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT) to check{why}")
     proto = rec.decoder.proto
-    alloc = allocation or cfg.control.allocation
+    alloc = resolve_allocation(allocation, cfg.control.allocation)
     c = make_controller_params(cfg, proto.current_lsb_a, allocation=alloc)
     q = make_reference_params(cfg.control.reference)
     period = cfg.control.period_s

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import ALLOCATIONS, Allocation
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config, ConfigError
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
@@ -90,7 +90,7 @@ class SimResult:
     """Named time series of one run, shaped (signal, time), plus the config that produced it."""
 
     config: Config
-    allocation: str
+    allocation: Allocation
     data: npt.NDArray[np.float64]
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -187,7 +187,7 @@ def _run(
 
 def simulate(
     cfg: Config,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     duration_s: float | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> SimResult:
@@ -197,11 +197,7 @@ def simulate(
     single-drive rig is the same physics with one motor). ``progress`` is called with the
     fraction done, about once per simulated second.
     """
-    name = allocation or cfg.control.allocation
-    try:
-        alloc = Allocation(name)
-    except ValueError:
-        raise UsageError(f"unknown allocation {name!r} ({' | '.join(ALLOCATIONS)})") from None
+    alloc = resolve_allocation(allocation, cfg.control.allocation)
     if alloc.is_dad and cfg.control.preload_nm <= 0:
         raise ConfigError(f"allocation {alloc} needs control.preload_nm > 0")
     duration = cfg.control.duration_s if duration_s is None else duration_s

@@ -320,7 +320,7 @@ class Emulator:
         )
         self._cycle_modulus = 1 << fb.get_signal_by_name("cycle").length
         # A single-drive rig is the same physics with motor 2 disengaged (as dad_hil.simulate).
-        self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation != "single"))
+        self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation.is_dad))
         self._x = initial_state(cfg.rig)
         self._diag = np.zeros(physics.N_DIAG)
         self._ticks = 0  # periods of SYNC time (Δcounter per SYNC): the lockstep clock

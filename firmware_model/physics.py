@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.config import RigConfig
+from dad_hil.config import FrictionModel, RigConfig
 from dad_hil.jit import njit
 
 __all__ = [
@@ -142,7 +142,7 @@ def make_params(
     p[P_DT] = dt
     p[P_CPR_L] = rig.sensors.load_encoder_cpr
     p[P_CPR_M] = rig.sensors.motor_encoder_cpr
-    p[P_KARNOPP] = 1.0 if mot.friction_model == "karnopp" else 0.0
+    p[P_KARNOPP] = 1.0 if mot.friction_model == FrictionModel.KARNOPP else 0.0
     p[P_TS] = mot.stiction_friction_nm if mot.stiction_friction_nm > 0.0 else mot.coulomb_friction_nm
     p[P_DV] = mot.stick_velocity_rad_s
     return p

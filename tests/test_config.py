@@ -10,7 +10,18 @@ from typing import Any
 import pytest
 import yaml
 
-from dad_hil.config import ConfigError, default_config_path, load_config
+from dad_hil.allocations import Allocation
+from dad_hil.config import (
+    Config,
+    ConfigError,
+    Estimator,
+    FrictionCompensation,
+    FrictionModel,
+    default_config_path,
+    load_config,
+    parse_config,
+    to_dict,
+)
 
 
 def _raw() -> dict[str, Any]:
@@ -154,3 +165,29 @@ def test_check_config_cli_ok_and_bad(tmp_path: Path) -> None:
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1, res.stderr
     assert "rig.gear.ratio" in lines[0] and "Traceback" not in res.stderr
+
+
+def test_choice_keys_load_as_members_and_dump_as_their_strings(default_cfg: Config) -> None:
+    """A key with fixed choices holds an enum member in the config and its YAML string in to_dict."""
+    assert default_cfg.control.allocation is Allocation.DAD_CONSTANT
+    assert default_cfg.control.estimator is Estimator.FUSED
+    assert default_cfg.control.friction_compensation is FrictionCompensation.VELOCITY
+    assert default_cfg.rig.motor.friction_model is FrictionModel.TANH
+    cfg = default_cfg.with_changes(
+        **{
+            "control.allocation": "single",
+            "control.estimator": "load-encoder",
+            "control.friction_compensation": "reference",
+            "rig.motor.friction_model": "karnopp",
+        }
+    )
+    assert cfg.control.allocation is Allocation.SINGLE
+    assert cfg.control.estimator is Estimator.LOAD_ENCODER
+    assert cfg.control.friction_compensation is FrictionCompensation.REFERENCE
+    assert cfg.rig.motor.friction_model is FrictionModel.KARNOPP
+    raw = to_dict(cfg)
+    assert type(raw["control"]["allocation"]) is str
+    assert type(raw["rig"]["motor"]["friction_model"]) is str
+    text = yaml.safe_dump(raw)  # refuses enum members
+    assert "allocation: single" in text
+    assert parse_config(yaml.safe_load(text)) == cfg

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dad_hil.config import Config
+from dad_hil.allocations import Allocation
+from dad_hil.config import Config, Estimator
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params, reference
@@ -195,3 +196,20 @@ def test_law_never_imports_the_emulator_and_emulator_never_imports_the_law() -> 
     for path in (ROOT / "firmware_model").glob("*.py"):
         bad = {n for n in imports(path) if n.startswith("dad_hil") and n not in allowed}
         assert not bad, f"{path} imports {bad}"
+
+
+def test_every_choice_has_one_integer_code_for_the_jitted_law(default_cfg: Config) -> None:
+    """The law's integer codes come from one table per choice, covering every member once."""
+    assert set(law.ALLOC_CODE) == set(Allocation)
+    assert sorted(law.ALLOC_CODE.values()) == list(range(len(Allocation)))
+    assert set(law.EST_CODE) == set(Estimator)
+    assert sorted(law.EST_CODE.values()) == list(range(len(Estimator)))
+    for a in Allocation:
+        by_name = make_controller_params(default_cfg, CURRENT_LSB_A, allocation=a.value)
+        by_member = make_controller_params(default_cfg, CURRENT_LSB_A, allocation=a)
+        np.testing.assert_array_equal(by_name, by_member)
+        assert by_member[law.C_ALLOC] == law.ALLOC_CODE[a]
+    with pytest.raises(
+        ValueError, match="unknown allocation 'triple' \\(single \\| dad-constant \\| dad-fading\\)"
+    ):
+        make_controller_params(default_cfg, CURRENT_LSB_A, allocation="triple")

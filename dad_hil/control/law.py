@@ -121,13 +121,16 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.config import Config
+from dad_hil.allocations import Allocation, resolve_allocation
+from dad_hil.config import Config, Estimator, FrictionCompensation, FrictionModel
 from dad_hil.control.reference import reference
 from dad_hil.jit import njit
 
 __all__ = [
+    "ALLOC_CODE",
     "ALLOC_DAD_CONSTANT",
     "ALLOC_SINGLE",
+    "EST_CODE",
     "N_OUT",
     "N_STATE",
     "O_CLAMPED",
@@ -146,10 +149,15 @@ __all__ = [
 ]
 
 G = 9.80665
+# The jitted law takes plain numbers: each choice's integer code, from these tables only.
 ALLOC_SINGLE, ALLOC_DAD_CONSTANT, ALLOC_DAD_FADING = 0, 1, 2
-_ALLOC = {"single": ALLOC_SINGLE, "dad-constant": ALLOC_DAD_CONSTANT, "dad-fading": ALLOC_DAD_FADING}
+ALLOC_CODE: dict[Allocation, int] = {
+    Allocation.SINGLE: ALLOC_SINGLE,
+    Allocation.DAD_CONSTANT: ALLOC_DAD_CONSTANT,
+    Allocation.DAD_FADING: ALLOC_DAD_FADING,
+}
 EST_LOAD, EST_FUSED = 0, 1
-_EST = {"load-encoder": EST_LOAD, "fused": EST_FUSED}
+EST_CODE: dict[Estimator, int] = {Estimator.LOAD_ENCODER: EST_LOAD, Estimator.FUSED: EST_FUSED}
 
 # Controller parameter indices.
 (
@@ -255,7 +263,7 @@ CONTACT_FRACTION = 0.02
 
 
 def make_controller_params(
-    cfg: Config, current_lsb_a: float, allocation: str | None = None
+    cfg: Config, current_lsb_a: float, allocation: Allocation | str | None = None
 ) -> npt.NDArray[np.float64]:
     """Pack the controller's nominal model, gains and limits from a config.
 
@@ -263,8 +271,8 @@ def make_controller_params(
     it never reads the emulator's state.
     """
     rig, ctl = cfg.rig, cfg.control
-    alloc = allocation or ctl.allocation
-    n_engaged = 1 if alloc == "single" else 2
+    alloc = resolve_allocation(allocation, ctl.allocation)
+    n_engaged = 2 if alloc.is_dad else 1
     c = np.zeros(N_PARAM)
     n = rig.gear.ratio
     c[C_J] = rig.pendulum.inertia_kgm2 + n_engaged * rig.motor.rotor_inertia_kgm2 * n * n
@@ -275,7 +283,7 @@ def make_controller_params(
     c[C_K2] = ctl.gains.k2
     c[C_KI] = ctl.gains.ki
     c[C_KG] = rig.gear.grab_friction_per_nm
-    c[C_PRELOAD] = ctl.preload_nm if alloc != "single" else 0.0
+    c[C_PRELOAD] = ctl.preload_nm if alloc.is_dad else 0.0
     c[C_N] = n
     c[C_KT] = rig.motor.torque_constant_nm_per_a
     c[C_ETA] = rig.gear.efficiency
@@ -284,21 +292,21 @@ def make_controller_params(
     c[C_FC] = ctl.velocity_filter_hz
     c[C_CPR_L] = rig.sensors.load_encoder_cpr
     c[C_CPR_M] = rig.sensors.motor_encoder_cpr
-    c[C_ALLOC] = _ALLOC[alloc]
+    c[C_ALLOC] = ALLOC_CODE[alloc]
     c[C_LSB] = current_lsb_a
-    c[C_EST] = _EST[ctl.estimator]
+    c[C_EST] = EST_CODE[ctl.estimator]
     c[C_ALPHA] = rig.gear.half_gap_rad
     c[C_KMESH] = rig.gear.stiffness_nm_per_rad
     c[C_EDGE_GAIN] = EDGE_GAIN
     # Coulomb-friction feed-forward: the engaged rotors' nameplate friction seen at the load,
     # switched by the reference velocity or by the motors' measured velocity.
     tc = n_engaged * rig.motor.coulomb_friction_nm * n if ctl.friction_feedforward else 0.0
-    by_velocity = ctl.friction_compensation == "velocity"
+    by_velocity = ctl.friction_compensation == FrictionCompensation.VELOCITY
     c[C_TC] = 0.0 if by_velocity else tc
     c[C_WS] = rig.motor.coulomb_smoothing_rad_s / n
     c[C_TC_FB] = tc if by_velocity else 0.0
     c[C_WS_FB] = FRICTION_BAND_FACTOR * rig.motor.coulomb_smoothing_rad_s / n
-    if rig.motor.friction_model == "karnopp" and by_velocity and ctl.friction_feedforward:
+    if rig.motor.friction_model == FrictionModel.KARNOPP and by_velocity and ctl.friction_feedforward:
         # A rig with true stiction: break-away compensation, and the Coulomb term switched over
         # the nameplate stick band instead of the tanh smoothing.
         ts = rig.motor.stiction_friction_nm or rig.motor.coulomb_friction_nm

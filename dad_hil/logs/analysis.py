@@ -55,6 +55,7 @@ import numpy as np
 from can.io.player import MESSAGE_READERS
 from numpy.typing import NDArray
 
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_from_config
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params
@@ -647,7 +648,7 @@ def analyze_log(
     path: str | os.PathLike[str],
     cfg: Config,
     *,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
     full_series: bool = True,
@@ -665,7 +666,7 @@ def analyze_log(
     with SpillDir() as spill:
         rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress, spill=spill)
         rows, builder, decoder = rec.rows, rec.builder, rec.decoder
-        alloc = allocation or cfg.control.allocation
+        alloc = resolve_allocation(allocation, cfg.control.allocation)
         if len(rows) == 0:
             why = f" before the damage ({rec.error})" if rec.error is not None else ""
             raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT){why}")
@@ -682,7 +683,7 @@ def analyze_log(
     report: dict[str, Any] = dict(
         compute_metrics(series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a))
     )
-    report["allocation"] = alloc
+    report["allocation"] = alloc.value  # the report is plain data (JSON)
     report.update(_log_sections(p, cfg, rec))
     report["error"] = str(rec.error) if rec.error is not None else None
     bus = rec.bus.series()
@@ -873,7 +874,7 @@ class OutputOptions:
 def analyze_one(
     path: str,
     cfg: Config,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     outputs: OutputOptions = OutputOptions(),
     progress: Callable[[float], None] | None = None,
 ) -> dict[str, Any]:
@@ -916,7 +917,7 @@ def _init_worker(shared: Any) -> None:
 
 
 def _worker(
-    index: int, path: str, cfg: Config, allocation: str | None, outputs: OutputOptions
+    index: int, path: str, cfg: Config, allocation: Allocation | str | None, outputs: OutputOptions
 ) -> dict[str, Any]:
     shared = _SHARED_PROGRESS
 
@@ -949,7 +950,7 @@ def analyze_logs(
     cfg: Config,
     *,
     jobs: int = 1,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     plot_dir: Path | None = None,
     out_dir: Path | None = None,
     series_format: str = "npz",
