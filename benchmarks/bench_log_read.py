@@ -29,7 +29,6 @@ import json
 import os
 import resource
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
@@ -41,7 +40,15 @@ from pathlib import Path
 import can
 import numba
 import numpy as np
-from can.io.blf import FILE_HEADER_SIZE, FILE_HEADER_STRUCT, timestamp_to_systemtime
+from can.io.blf import (
+    FILE_HEADER_SIZE,
+    FILE_HEADER_STRUCT,
+    LOG_CONTAINER,
+    LOG_CONTAINER_STRUCT,
+    OBJ_HEADER_BASE_STRUCT,
+    ZLIB_DEFLATE,
+    timestamp_to_systemtime,
+)
 
 SAMPLE_FRAMES = 20_000
 BATCH = 1_000_000
@@ -227,7 +234,10 @@ class BlfFileWriter:
     def _container(self, raw: bytes) -> None:
         packed = zlib.compress(raw, -1)
         size = 32 + len(packed)
-        self.f.write(struct.pack("<4sHHLL", b"LOBJ", 16, 1, size, 10) + struct.pack("<H6xL4x", 2, len(raw)))
+        self.f.write(
+            OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, size, LOG_CONTAINER)
+            + LOG_CONTAINER_STRUCT.pack(ZLIB_DEFLATE, len(raw))
+        )
         self.f.write(packed + bytes(size % 4))
         self.uncompressed += 32 + len(raw)
 

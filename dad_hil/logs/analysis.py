@@ -43,7 +43,6 @@ import math
 import multiprocessing as mp
 import os
 import re
-import struct
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -52,6 +51,7 @@ from typing import Any, Final, TextIO
 
 import can
 import numpy as np
+from can.io.blf import FILE_HEADER_STRUCT
 from can.io.player import MESSAGE_READERS
 from numpy.typing import NDArray
 
@@ -113,8 +113,8 @@ _PROGRESS_CAP: Final = 0.99
 """An estimate can be short; the bar stops here until the read really ends."""
 _PROGRESS_POLL_S: Final = 0.2
 
-# Vector BLF file header (python-can's layout): the object count is its 13th field.
-_BLF_HEADER: Final = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
+# Vector BLF file header (python-can's struct): the object count is its 13th field.
+_BLF_HEADER: Final = FILE_HEADER_STRUCT
 _BLF_OBJECT_COUNT_FIELD: Final = 12
 
 # --- reading ------------------------------------------------------------------------------------

@@ -34,7 +34,6 @@ import bisect
 import io
 import logging
 import os
-import struct
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ from typing import Any, Literal, cast
 
 import can
 import numpy as np
+from can.io import blf as _blf
 from can.io.blf import systemtime_to_timestamp
 from can.io.canutils import CanutilsLogReader
 from numpy.typing import NDArray
@@ -1033,21 +1033,25 @@ def _flush(arrays: _Arrays, table: list[ChannelValue], upto: int | None = None) 
 # ----------------------------------------------------------------------------------------------------------
 # Vector BLF (.blf)
 
-_FILE_HEADER = struct.Struct("<4sLBBBBBBBBQQLL8H8H")  # as can.io.blf.FILE_HEADER_STRUCT
-_OBJ_HEADER_BASE = struct.Struct("<4sHHLL")  # signature, header size, header version, object size, type
-_LOG_CONTAINER = struct.Struct("<H6xL4x")  # compression method, uncompressed size
-_LOG_CONTAINER_TYPE = 10
-_NO_COMPRESSION = 0
-_ZLIB_DEFLATE = 2
+# The container layout and the format's constants are python-can's own (what its BLFReader and
+# BLFWriter use), so the two readers cannot drift apart. The CAN objects inside a container are
+# parsed field by field in the kernel below.
+_FILE_HEADER = _blf.FILE_HEADER_STRUCT
+_OBJ_HEADER_BASE = _blf.OBJ_HEADER_BASE_STRUCT  # signature, header size, header version, object size, type
+_LOG_CONTAINER = _blf.LOG_CONTAINER_STRUCT  # compression method, uncompressed size
+_LOG_CONTAINER_TYPE = _blf.LOG_CONTAINER
+_NO_COMPRESSION = _blf.NO_COMPRESSION
+_ZLIB_DEFLATE = _blf.ZLIB_DEFLATE
 _BLF_PARSE_AT = 4 << 20  # parse the decompressed stream once this much is buffered
 _BLF_READ = 1 << 20  # compressed bytes read at a time
 _BLF_INFLATE_MAX = 4 << 20  # most bytes one decompress() call may produce (bounds zip bombs)
 
-_CAN_MESSAGE = 1
-_CAN_ERROR_EXT = 73
-_CAN_MESSAGE2 = 86
-_CAN_FD_MESSAGE = 100
-_CAN_FD_MESSAGE_64 = 101
+# Object types; the kernel freezes them as compile-time constants.
+_CAN_MESSAGE = _blf.CAN_MESSAGE
+_CAN_ERROR_EXT = _blf.CAN_ERROR_EXT
+_CAN_MESSAGE2 = _blf.CAN_MESSAGE2
+_CAN_FD_MESSAGE = _blf.CAN_FD_MESSAGE
+_CAN_FD_MESSAGE_64 = _blf.CAN_FD_MESSAGE_64
 _DLC2LEN = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], np.uint8)
 
 
