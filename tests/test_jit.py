@@ -1,8 +1,9 @@
 """DAD_HIL_NO_JIT: one switch (:mod:`dad_hil.jit`) decides for every jitted kernel of both packages.
 
-Each check imports every module of ``dad_hil`` and ``firmware_model`` in a fresh interpreter (the
-switch is read once, at import) and lists the module-level kernels: with the switch every one must
-be a plain Python function, without it the same names must be numba dispatchers.
+The switch is read once, at import, so each check runs a fresh interpreter: importing every module
+of ``dad_hil`` and ``firmware_model``, every module-level kernel must be a numba dispatcher without
+the switch and a plain Python function with it; and a log analysed by the plain functions must give
+the compiled ones' report.
 """
 
 from __future__ import annotations
@@ -12,6 +13,12 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
+
+from dad_hil.commands.run import execute
+from dad_hil.config import Config
+from dad_hil.logs.analysis import analyze_log
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -74,3 +81,46 @@ def test_no_jit_leaves_every_kernel_plain_python() -> None:
     assert kernels <= functions, sorted(kernels - functions)
     # Nothing is compiled, so nothing needs numba at all.
     assert not numba_imported
+
+
+def _flatten(report: object, prefix: str = "") -> dict[str, object]:
+    if isinstance(report, dict):
+        flat: dict[str, object] = {}
+        for key, value in report.items():
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        return flat
+    if isinstance(report, list | tuple):
+        return _flatten(dict(enumerate(report)), prefix)
+    return {prefix.rstrip("."): report}
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf"])
+def test_plain_python_kernels_analyze_a_log_as_the_compiled_ones(
+    default_cfg: Config, tmp_path: Path, suffix: str
+) -> None:
+    """The same log analysed with DAD_HIL_NO_JIT=1 (reader, cycle reconstruction, metrics in plain
+    Python) gives the compiled run's report: numpy's integer and boolean types do not widen as
+    numba's do, so a kernel can be right compiled and wrong without the JIT."""
+    path = tmp_path / f"run{suffix}"
+    result, _ = execute(default_cfg, lockstep=True, duration=0.5, log=str(path))
+    assert result.error is None
+    compiled = analyze_log(path, default_cfg).report
+    code = (
+        "import json, sys\n"
+        "from dad_hil.config import load_config\n"
+        "from dad_hil.logs.analysis import analyze_log\n"
+        "print(json.dumps(analyze_log(sys.argv[1], load_config()).report, default=float))\n"
+    )
+    env = {**os.environ, "DAD_HIL_NO_JIT": "1"}
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(path)], cwd=ROOT, env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    plain = _flatten(json.loads(out.stdout.strip().splitlines()[-1]))
+    want = _flatten(json.loads(json.dumps(compiled, default=float)))
+    assert plain.keys() == want.keys()
+    for key, value in want.items():
+        if isinstance(value, float):
+            assert plain[key] == pytest.approx(value, rel=1e-9, nan_ok=True), key
+        else:
+            assert plain[key] == value, key

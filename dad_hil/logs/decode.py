@@ -553,7 +553,8 @@ def _close_cycle(
     every drive: a truncated file may stop between them, and that cycle was never completed.
     """
     final = at_end or ist[I_DISABLE] != 0
-    n_answered = (ist[I_SP_N0] > 0) + (ist[I_SP_N1] > 0)
+    # int(): numba adds booleans as integers, numpy (DAD_HIL_NO_JIT) as a logical or (True + True is True)
+    n_answered = int(ist[I_SP_N0] > 0) + int(ist[I_SP_N1] > 0)
     answered = n_answered == 2 if final else n_answered > 0
     if not answered and final:
         ist[I_DROPPED] += 1

@@ -473,7 +473,9 @@ _LOG_MAX_CHANNELS = 255  # distinct channel names the kernel tracks (more go thr
 _LOG_CHANNEL_LEN = 32  # longest channel name the kernel tracks (Linux allows 15)
 _LOG_FIX_CAP = 65536  # timestamps the kernel leaves to python's float() per call
 
-_HEX = np.full(256, -1, np.int8)
+# int64, not int8: numba widens the digits' arithmetic either way, plain Python (DAD_HIL_NO_JIT)
+# computes in the table's type and would overflow int8 in ``can_id * 16 + v`` or ``hi << 4``.
+_HEX = np.full(256, -1, np.int64)
 for _i, _c in enumerate(b"0123456789abcdef"):
     _HEX[_c] = _i
 for _i, _c in enumerate(b"ABCDEF"):
