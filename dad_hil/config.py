@@ -428,16 +428,12 @@ def _coerce(tp: Any, value: Any, source: str, key: str) -> Any:
     origin = get_origin(tp)
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, source, key)  # type: ignore[arg-type]
-    if origin is Literal:
-        choices = get_args(tp)
+    is_enum = isinstance(tp, type) and issubclass(tp, enum.Enum)
+    if origin is Literal or is_enum:
+        choices = tuple(m.value for m in tp) if is_enum else get_args(tp)
         if value not in choices:
             raise _fail(source, key, f"must be one of {', '.join(map(str, choices))}; got {value!r}")
-        return value
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        values = [m.value for m in tp]
-        if value not in values:
-            raise _fail(source, key, f"must be one of {', '.join(map(str, values))}; got {value!r}")
-        return tp(value)
+        return tp(value) if is_enum else value
     if tp is bool:
         if not isinstance(value, bool):
             raise _fail(source, key, f"must be true or false, got {_describe(value)}")
