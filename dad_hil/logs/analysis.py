@@ -43,7 +43,6 @@ import math
 import multiprocessing as mp
 import os
 import re
-import struct
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -52,9 +51,11 @@ from typing import Any, Final, TextIO
 
 import can
 import numpy as np
+from can.io.blf import FILE_HEADER_STRUCT
 from can.io.player import MESSAGE_READERS
 from numpy.typing import NDArray
 
+from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_from_config
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params
@@ -112,8 +113,8 @@ _PROGRESS_CAP: Final = 0.99
 """An estimate can be short; the bar stops here until the read really ends."""
 _PROGRESS_POLL_S: Final = 0.2
 
-# Vector BLF file header (python-can's layout): the object count is its 13th field.
-_BLF_HEADER: Final = struct.Struct("<4sLBBBBBBBBQQLL8H8H")
+# Vector BLF file header (python-can's struct): the object count is its 13th field.
+_BLF_HEADER: Final = FILE_HEADER_STRUCT
 _BLF_OBJECT_COUNT_FIELD: Final = 12
 
 # --- reading ------------------------------------------------------------------------------------
@@ -647,7 +648,7 @@ def analyze_log(
     path: str | os.PathLike[str],
     cfg: Config,
     *,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
     full_series: bool = True,
@@ -665,7 +666,7 @@ def analyze_log(
     with SpillDir() as spill:
         rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress, spill=spill)
         rows, builder, decoder = rec.rows, rec.builder, rec.decoder
-        alloc = allocation or cfg.control.allocation
+        alloc = resolve_allocation(allocation, cfg.control.allocation)
         if len(rows) == 0:
             why = f" before the damage ({rec.error})" if rec.error is not None else ""
             raise LogError(f"{p}: no complete control cycle (SYNC answered by a SETPOINT){why}")
@@ -682,7 +683,7 @@ def analyze_log(
     report: dict[str, Any] = dict(
         compute_metrics(series, MetricSpec.from_config(cfg, alloc, proto.current_lsb_a))
     )
-    report["allocation"] = alloc
+    report["allocation"] = alloc.value  # the report is plain data (JSON)
     report.update(_log_sections(p, cfg, rec))
     report["error"] = str(rec.error) if rec.error is not None else None
     bus = rec.bus.series()
@@ -873,7 +874,7 @@ class OutputOptions:
 def analyze_one(
     path: str,
     cfg: Config,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     outputs: OutputOptions = OutputOptions(),
     progress: Callable[[float], None] | None = None,
 ) -> dict[str, Any]:
@@ -916,7 +917,7 @@ def _init_worker(shared: Any) -> None:
 
 
 def _worker(
-    index: int, path: str, cfg: Config, allocation: str | None, outputs: OutputOptions
+    index: int, path: str, cfg: Config, allocation: Allocation | str | None, outputs: OutputOptions
 ) -> dict[str, Any]:
     shared = _SHARED_PROGRESS
 
@@ -949,7 +950,7 @@ def analyze_logs(
     cfg: Config,
     *,
     jobs: int = 1,
-    allocation: str | None = None,
+    allocation: Allocation | str | None = None,
     plot_dir: Path | None = None,
     out_dir: Path | None = None,
     series_format: str = "npz",
