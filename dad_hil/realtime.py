@@ -27,9 +27,14 @@ then DISABLE to every drive -- at the end, on Ctrl-C/SIGTERM and on any error. M
 feedback for ``realtime.stale_feedback_cycles`` cycles, a drive reporting FAULT or leaving
 ENABLED, or a bus that keeps refusing frames stops the run (:class:`SafetyStop`) with a line
 naming the drive and the reason; an interface that goes down (ENETDOWN from a send or a
-receive, see :data:`LINK_GONE_ERRNOS`) stops it at once with a line naming the bus. Error
-frames are counted and never decoded as data; foreign and malformed frames are counted and
-ignored.
+receive, see :data:`dad_hil.transport.LINK_GONE_ERRNOS`) stops it at once with a line naming the
+bus. Error frames are counted and never decoded as data; foreign and malformed frames are counted
+and ignored.
+
+Frames go through one :class:`~dad_hil.transport.Link` (sends with bounded retries, receives,
+the wait for each deadline, the recording); with the in-process emulator it is a
+:class:`~dad_hil.transport.ServicedLink`, which gives the emulator its turns while the loop
+waits, so the loop itself has no emulator hooks.
 
 The law never sees the plant: only the frames on the bus.
 """
@@ -37,7 +42,6 @@ The law never sees the plant: only the frames on the bus.
 from __future__ import annotations
 
 import contextlib
-import errno
 import gc
 import math
 import os
@@ -69,6 +73,7 @@ from dad_hil.protocol import (
     ProtocolError,
     StatusFrame,
 )
+from dad_hil.transport import Link, SendPolicy, ServicedLink
 
 __all__ = [
     "MAX_SKIPPED_FRACTION",
@@ -120,18 +125,17 @@ _R = {name: i for i, name in enumerate(RT_SIGNALS)}
     _SYNC,
 ) = range(len(RT_SIGNALS))
 
-SERVICE_IDLE_S = 50e-6
-"""Idle step while waiting on a serviced in-process emulator that has nothing to say yet."""
-
-SEND_RETRIES = 3
-"""Attempts per frame within one cycle before a send counts as failed (ENOBUFS is transient)."""
-
-LINK_GONE_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
-"""Send errors of an interface that is down or gone (``ip link set vcan0 down``, an adapter
-unplugged): not transient, so the run stops at once. Retrying would only count failures while
-each lockstep cycle waits for feedback that cannot come, and the loop would end many cycles later
-blaming the drives for missing feedback. SocketCAN reports the downing of a link once, to the next
-``send`` or ``recv`` of each socket, whichever comes first: both must stop the run."""
+SEND_POLICY = SendPolicy(
+    attempts=3,
+    pause_s=0.0,
+    timeout_s=0.05,
+    deadline_timeout_s=0.0005,
+    refusals=can.CanOperationError,
+    link_gone_raises=True,
+)
+"""The controller's sends: 3 attempts per frame within one cycle, back to back (ENOBUFS is
+transient), a short ``bus.send`` timeout for frames of a cycle (they have a deadline), and a link
+that is gone stops the run at once (:data:`dad_hil.transport.LINK_GONE_ERRNOS`)."""
 
 
 POLE_RTOL = 1e-4
@@ -301,7 +305,11 @@ class Controller:
 
     ``clock`` is injectable so tests can drive it; the law and the protocol are the same objects
     the offline simulator and the emulator use. ``stalls`` injects deliberate stalls before
-    SYNCs (:class:`StallPattern`; tests and the timing benchmark).
+    SYNCs (:class:`StallPattern`; tests and the timing benchmark). ``service`` is the in-process
+    emulator's turn (``InlineEmulator.service``): the bus is then a
+    :class:`~dad_hil.transport.ServicedLink` that calls it while waiting for frames.
+    ``share_gil``: another thread of this process must answer (the embedded emulator), so the
+    loop sleeps to each deadline instead of spinning.
     """
 
     def __init__(
@@ -324,15 +332,27 @@ class Controller:
         self.cfg = cfg
         self.stalls = stalls
         self.bus = bus
+        # With a thread of the process on the other side, sleep to the deadline (spin 0): a
+        # spinning loop would hold the GIL and the CPU the emulator needs to answer.
+        spin = 0.0 if share_gil else cfg.realtime.spin_s
+        link_args: dict[str, Any] = {
+            "name": bus_name,
+            "policy": SEND_POLICY,
+            "recorder": recorder,
+            "stamp": True,
+            "clock": clock,
+            "spin_s": spin,
+        }
+        self.link: Link = (
+            ServicedLink(bus, service, **link_args) if service is not None else Link(bus, **link_args)
+        )
         self.lockstep = lockstep
         self.proto = protocol or Protocol.from_config(cfg)
-        self.recorder = recorder
         self.allocation = resolve_allocation(allocation, cfg.control.allocation)
         self.clock = clock
         self.bus_name = bus_name
         self.clear_faults = clear_faults
         self.share_gil = share_gil
-        self.service = service
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
         self.stats = LoopStats(missed_feedback={d.name: 0 for d in cfg.drives})
@@ -351,54 +371,9 @@ class Controller:
         self._status_stream = status_stream
         self._enabled = False
         self._fault_code_pending: int | None = None
-        self._send_time = 0.0  # time spent inside bus.send, accumulated per cycle
         self._woke_late_max = 0.0  # real time: latest wake-up after a slot's deadline (pre-skip)
 
     # --- frames ---------------------------------------------------------------------------
-
-    def _send(self, msg: can.Message, deadline: float | None = None) -> bool:
-        """Send with bounded retries (ENOBUFS on SocketCAN is transient); True when sent."""
-        msg.timestamp = time.time()
-        for attempt in range(SEND_RETRIES):
-            t0 = self.clock()
-            try:
-                self.bus.send(msg, timeout=0.0005 if deadline is not None else 0.05)
-            except can.CanOperationError as exc:
-                self._send_time += self.clock() - t0
-                self.stats.tx_retries += 1
-                if exc.error_code in LINK_GONE_ERRNOS:
-                    self.stats.tx_failures += 1
-                    raise DadHilError(f"{self.bus_name}: {exc}") from exc
-                if attempt + 1 == SEND_RETRIES or (deadline is not None and self.clock() >= deadline):
-                    self.stats.tx_failures += 1
-                    return False
-                continue
-            self._send_time += self.clock() - t0
-            self.stats.frames_sent += 1
-            if self.recorder is not None:
-                self.recorder(msg)
-            return True
-        return False
-
-    def _recv(self, timeout: float) -> can.Message | None:
-        service = self.service
-        if service is None:
-            msg = self.bus.recv(timeout=max(0.0, timeout))
-        else:
-            # A serviced (inline) peer answers only when it is given the chance: let it handle
-            # what we sent, take what it answered; while nothing comes, idle briefly and retry.
-            end = self.clock() + max(0.0, timeout)
-            while True:
-                service()
-                msg = self.bus.recv(timeout=0.0)
-                if msg is not None or self.clock() >= end:
-                    break
-                time.sleep(SERVICE_IDLE_S)
-        if msg is not None:
-            self.stats.frames_received += 1
-            if self.recorder is not None:
-                self.recorder(msg)
-        return msg
 
     def _classify(self, msg: can.Message) -> Any:
         """Parse a received frame; count and drop what is not usable data."""
@@ -439,9 +414,9 @@ class Controller:
         timeout = self.cfg.realtime.startup_timeout_s
         if clear_faults:
             for n in self.nodes:
-                self._send(self.proto.command(n, Command.FAULT_CLEAR))
+                self.link.send(self.proto.command(n, Command.FAULT_CLEAR))
         for n in self.nodes:
-            if not self._send(self.proto.command(n, Command.ENABLE)):
+            if not self.link.send(self.proto.command(n, Command.ENABLE)):
                 raise DadHilError(f"{self.bus_name}: cannot send ENABLE to {self.names[n]} (node {n})")
         state: dict[int, DriveState | None] = dict.fromkeys(self.nodes)
         end = self.clock() + timeout
@@ -453,8 +428,8 @@ class Controller:
                 # it enables, however slowly the others answer.
                 keepalive = now + 0.4 * self.cfg.firmware.watchdog_s
                 for n in self.nodes:
-                    self._send(self.proto.setpoint(n, 0.0, 0))
-            msg = self._recv(min(end, keepalive) - self.clock())
+                    self.link.send(self.proto.setpoint(n, 0.0, 0))
+            msg = self.link.recv(min(end, keepalive) - self.clock())
             if msg is None:
                 continue
             parsed = self._classify(msg)
@@ -475,7 +450,7 @@ class Controller:
             )
         self._enabled = True
         for n in self.nodes:  # a first zero setpoint also starts each drive's watchdog cleanly
-            self._send(self.proto.setpoint(n, 0.0, 0))
+            self.link.send(self.proto.setpoint(n, 0.0, 0))
 
     def shutdown(self) -> None:
         """Zero both setpoints, then disable every drive; never raises."""
@@ -487,13 +462,13 @@ class Controller:
             self.proto.command(n, Command.DISABLE) for n in self.nodes
         ]:
             with contextlib.suppress(Exception):
-                self._send(msg)
+                self.link.send(msg)
         if was:
             # Drain briefly so the recording contains the drives' answers.
             end = self.clock() + 0.05
             with contextlib.suppress(Exception):
                 while self.clock() < end:
-                    if self._recv(end - self.clock()) is None:
+                    if self.link.recv(end - self.clock()) is None:
                         break
 
     # --- the loop -------------------------------------------------------------------------
@@ -558,6 +533,7 @@ class Controller:
                 gc.enable()
                 gc.unfreeze()
             self.shutdown()
+            self._count_link()
         node = self._fault_code_pending
         if isinstance(error, SafetyStop) and node is not None:
             # The drain in shutdown() usually brings the drive's STATUS with the fault code.
@@ -591,6 +567,18 @@ class Controller:
             "describe": self.load.describe(),
         }
         return RunResult(series, self.stats, timing, load, reason, error)
+
+    def _count_link(self) -> None:
+        """Copy the link's frame counters into :attr:`stats` (the keys runs have always reported).
+
+        ``tx_retries`` counts every refused attempt, the last one of a failed frame too (as it
+        always has), so ``tx_retries >= tx_failures``.
+        """
+        link, st = self.link, self.stats
+        st.frames_sent = link.sent
+        st.frames_received = link.received
+        st.tx_retries = link.refused
+        st.tx_failures = link.failures
 
     def _schedule_report(self, series: dict[str, npt.NDArray[np.float64]]) -> dict[str, Any]:
         """Scheduled vs executed cycles, skips, the longest SYNC interval, the timing verdict.
@@ -637,7 +625,8 @@ class Controller:
         rt = self.cfg.realtime
         deadline_frac = rt.feedback_deadline_fraction
         stale_limit = rt.stale_feedback_cycles
-        spin = rt.spin_s
+        link = self.link
+        send, recv, sleep = link.send, link.recv, link.sleep
         lockstep_wait = max(rt.startup_timeout_s, 1.0)
         missing_run = dict.fromkeys(nodes, 0)
         tx_fail_run = 0
@@ -647,7 +636,6 @@ class Controller:
         counts = {n: (0, 0) for n in nodes}
         c, s, q, out = self._c, self._s, self._q, self._out
         status_next = 0.0
-        share_gil = self.share_gil
         stalls = self.stalls
         start = clock() + 0.001
         k = -1
@@ -657,18 +645,10 @@ class Controller:
                 return k
             deadline = start + k * period
             if not self.lockstep:
-                # Absolute schedule: sleep until just before the deadline, then spin.
-                now = clock()
-                if share_gil:
-                    # An in-process emulator thread needs the GIL and a CPU to answer: no spin,
-                    # sleep to the deadline (costs ~0.1 ms of lateness, not the emulator's cycle).
-                    if deadline > now:
-                        time.sleep(deadline - now)
-                else:
-                    if deadline - now > spin:
-                        time.sleep(deadline - now - spin)
-                    while clock() < deadline:
-                        pass
+                # Absolute schedule: sleep until just before the deadline, then spin (with an
+                # emulator thread in this process the link sleeps to the deadline: no spin, it
+                # costs ~0.1 ms of lateness, not the emulator's cycle).
+                link.wait_until(deadline)
             if stalls is not None:
                 pause = stalls.stall_s(k)
                 if pause > 0.0:
@@ -702,13 +682,13 @@ class Controller:
                     break
                 deadline = start + k * period
                 while clock() < deadline:  # only after the one-slot bump above
-                    time.sleep(0)
+                    sleep(0)
             # Lateness against the absolute grid (start + k·T of the slot used), taken when the
             # SYNC actually goes out -- after any skip and its wait, so it is never re-based.
             t_sync = clock()
             lateness = t_sync - deadline if not self.lockstep else 0.0
             t_nominal = k * period
-            sync_sent = self._send(proto.sync(k & 0xFF), deadline + period)
+            sync_sent = send(proto.sync(k & 0xFF), deadline + period)
             if not sync_sent:
                 tx_fail_run += 1
             cyc = k & 0xF
@@ -720,7 +700,7 @@ class Controller:
             while len(fb) < len(nodes):
                 # Past the deadline this only polls: frames that arrived while this thread was
                 # not scheduled are still taken, nothing is waited for.
-                msg = self._recv(collect_end - clock())
+                msg = recv(collect_end - clock())
                 if msg is None:
                     if clock() >= collect_end:
                         break
@@ -734,7 +714,7 @@ class Controller:
                         fb[parsed.node] = parsed
                         latency = t0 - t_sync
                 compute += clock() - t0
-            self._send_time = 0.0
+            send_before = link.send_s  # this cycle's send_s: the setpoints' time inside bus.send
             t0 = clock()
             ok = True
             for n in nodes:
@@ -763,13 +743,13 @@ class Controller:
                 u[0] = out[law.O_I1]
                 u[1] = out[law.O_I2]
             # else: hold the previous setpoints for this cycle (no new information)
-            sent = self._send(proto.setpoint(n1, u[0], cyc), deadline + period)
-            sent &= self._send(proto.setpoint(n2, u[1], cyc), deadline + period)
+            sent = send(proto.setpoint(n1, u[0], cyc), deadline + period)
+            sent &= send(proto.setpoint(n2, u[1], cyc), deadline + period)
             tx_fail_run = 0 if sent else tx_fail_run + 1
             if tx_fail_run >= stale_limit:
                 raise DadHilError(
                     f"{self.bus_name}: frames refused for {tx_fail_run} cycles in a row"
-                    f" ({self.stats.tx_failures} send failures); is the interface down?"
+                    f" ({link.failures} send failures); is the interface down?"
                 )
             compute += clock() - t0
             col = rec[:, k]
@@ -798,7 +778,7 @@ class Controller:
             col[_COMP] = compute
             col[_FBOK] = 1.0 if ok else 0.0
             col[_FBLAT] = latency
-            col[_SEND] = self._send_time
+            col[_SEND] = link.send_s - send_before
             col[_SYNC] = t_sync - start if sync_sent else math.nan
             if self._status_stream is not None and t_sync >= status_next:
                 status_next = t_sync + 0.2
