@@ -63,7 +63,8 @@ out-of-range setpoint, undefined enum value, remote frame...) is counted -- in t
 ``rx_errors`` when it is a COMMAND or SETPOINT to that drive, and in the emulator totals -- and
 ignored with no state change. Foreign ids and error frames are counted. A ``send`` that raises
 (e.g. ENOBUFS on SocketCAN with a short tx queue) is retried a few times, then counted as a tx
-error. Every command is answered with a STATUS (an acknowledgement, even when refused), besides
+error (:data:`SEND_POLICY`, through :class:`dad_hil.transport.Link`); a link that goes down is
+counted too, never raised: the emulator outlives it and answers again once it is back up. Every command is answered with a STATUS (an acknowledgement, even when refused), besides
 the heartbeat and the STATUS at every state change.
 """
 
@@ -95,6 +96,7 @@ from dad_hil.protocol import (
     StatusFrame,
     SyncFrame,
 )
+from dad_hil.transport import Link, SendPolicy
 from firmware_model import physics
 from firmware_model.drive import DriveFirmware, DriveStats
 from firmware_model.physics import advance, initial_state, make_params, mesh_torque, sample_counts
@@ -105,6 +107,7 @@ __all__ = [
     "MAX_CATCHUP_S",
     "MAX_RX_AGE_S",
     "SEND_ATTEMPTS",
+    "SEND_POLICY",
     "TRUTH_SIGNALS",
     "Emulator",
     "EmulatorStats",
@@ -116,6 +119,16 @@ SEND_ATTEMPTS: Final = 3
 """Tries per frame before it counts as a tx error (a full SocketCAN queue drains in ~0.1 ms)."""
 SEND_RETRY_WAIT_S: Final = 100e-6
 """Pause between send tries: about one 8-byte frame time at 1 Mbit/s."""
+SEND_POLICY: Final = SendPolicy(
+    attempts=SEND_ATTEMPTS,
+    pause_s=SEND_RETRY_WAIT_S,
+    timeout_s=None,
+    deadline_timeout_s=None,
+    refusals=can.CanError,
+    link_gone_raises=False,
+)
+"""The emulator's sends: any ``CanError`` is a refusal, a frame that still fails is counted
+(``tx_errors``, ``last_tx_error``), never raised -- not even for a link that is gone."""
 LOCKSTEP_WALL_WATCHDOG_MIN_S: Final = 0.5
 """Floor of the lockstep wall-clock watchdog (a lockstep controller may be slow, never silent)."""
 LOCKSTEP_POLL_S: Final = 0.05
@@ -297,7 +310,7 @@ class Emulator:
                 f"the rig has two motors; the emulator needs exactly two drives, got {len(cfg.drives)}"
             )
         self.cfg: Config = cfg
-        self.bus: can.BusABC = bus
+        self._link = Link(bus, name="emulator bus", policy=SEND_POLICY)
         self.lockstep: bool = lockstep
         self.protocol: Protocol = protocol if protocol is not None else Protocol.from_config(cfg)
         missing = [d.node_id for d in cfg.drives if d.node_id not in self.protocol.node_ids]
@@ -346,9 +359,26 @@ class Emulator:
     # --- public view -------------------------------------------------------------------------
 
     @property
+    def bus(self) -> can.BusABC:
+        """The bus the emulator talks on (settable: tests put a failing bus in its place)."""
+        return self._link.bus
+
+    @bus.setter
+    def bus(self, bus: can.BusABC) -> None:
+        self._link.bus = bus
+
+    @property
     def stats(self) -> EmulatorStats:
-        """A copy of the counters with a fresh snapshot of each drive."""
-        return dataclasses.replace(self._stats, drives=tuple(d.snapshot() for d in self.drives))
+        """A copy of the counters (the transmit ones from the link) with a snapshot of each drive."""
+        link = self._link
+        return dataclasses.replace(
+            self._stats,
+            tx_frames=link.sent,
+            tx_retries=link.retries,
+            tx_errors=link.failures,
+            last_tx_error=link.last_error,
+            drives=tuple(d.snapshot() for d in self.drives),
+        )
 
     @property
     def plant_state(self) -> np.ndarray:
@@ -470,7 +500,7 @@ class Emulator:
                     break
                 timeout = min(self.poll_interval_s, end - now)
                 try:
-                    msg = self.bus.recv(timeout)
+                    msg = self._link.recv(timeout)
                 except can.CanOperationError as exc:
                     failures += 1
                     self._stats.recv_errors += 1
@@ -541,7 +571,7 @@ class Emulator:
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
         for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
-            if self._send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
+            if self._link.send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
                 self._stats.feedback_frames += 1
         # 3. Apply the setpoints received in the previous cycle.
         i1, i2 = (d.on_sync(t) for d in self.drives)
@@ -616,27 +646,10 @@ class Emulator:
         for d in self.drives:
             if d.status_due(t):
                 msg = self.protocol.status(d.node_id, d.state, d.fault, d.status_rx_errors)
-                if self._send(msg):
+                if self._link.send(msg):
                     self._stats.status_frames += 1
                 # Marked sent even if the bus refused it: the next heartbeat retries, no tight loop.
                 d.mark_status_sent(t)
-
-    def _send(self, msg: can.Message) -> bool:
-        """Send with a few retries; a frame that still fails is counted, never raised."""
-        st = self._stats
-        for attempt in range(SEND_ATTEMPTS):
-            try:
-                self.bus.send(msg)
-            except can.CanError as exc:
-                st.last_tx_error = str(exc)
-                if attempt + 1 < SEND_ATTEMPTS:
-                    st.tx_retries += 1
-                    time.sleep(SEND_RETRY_WAIT_S)
-                continue
-            st.tx_frames += 1
-            return True
-        st.tx_errors += 1
-        return False
 
 
 def arrival_time(msg: can.Message, now: float, epoch_offset: float) -> float:

@@ -192,7 +192,14 @@ def test_law_never_imports_the_emulator_and_emulator_never_imports_the_law() -> 
 
     for path in (ROOT / "dad_hil" / "control").glob("*.py"):
         assert not any(n.startswith("firmware_model") for n in imports(path)), path
-    allowed = {"dad_hil.config", "dad_hil.protocol", "dad_hil.errors", "dad_hil.jit", "dad_hil"}
+    allowed = {
+        "dad_hil.config",
+        "dad_hil.protocol",
+        "dad_hil.errors",
+        "dad_hil.jit",
+        "dad_hil.transport",
+        "dad_hil",
+    }
     for path in (ROOT / "firmware_model").glob("*.py"):
         bad = {n for n in imports(path) if n.startswith("dad_hil") and n not in allowed}
         assert not bad, f"{path} imports {bad}"
