@@ -3,8 +3,10 @@
 :func:`replay_log` re-sends the frames of a log (any python-can format, by suffix) on a python-can
 bus -- to feed the emulator or a real drive with a recorded run. Pacing uses absolute deadlines:
 frame i is due at ``start + (ts_i − ts_0) / speed`` (timestamps made monotonic, since a log may
-hold a few out of order), reached by sleeping until shortly before it and spinning the rest, so
-delays never accumulate the way a chain of sleeps does. The drift -- actual send time minus
+hold a few out of order), reached by sleeping until shortly before it and spinning the rest
+(:meth:`dad_hil.transport.Link.wait_until`), so delays never accumulate the way a chain of sleeps
+does; frames go out through the same :class:`~dad_hil.transport.Link` as the controller's, with
+replay's own retry values (:data:`SEND_POLICY`). The drift -- actual send time minus
 scheduled -- is kept in a 1 µs histogram (bounded memory for any log) and reported as
 p50/p99/max. Error frames are bus events, not data: they are counted and never re-sent.
 
@@ -45,6 +47,7 @@ from dad_hil.jit import njit
 from dad_hil.logs.analysis import estimate_frames, read_chunks, reconstruct
 from dad_hil.logs.decode import BOTH_DRIVES
 from dad_hil.logs.frames import FrameChunk, LogFormatError
+from dad_hil.transport import DEFAULT_SPIN_S, Link, SendPolicy
 
 __all__ = [
     "DEFAULT_TOLERANCE_LSB",
@@ -56,7 +59,7 @@ __all__ = [
     "replay_log",
 ]
 
-SPIN_S: Final = 0.0002
+SPIN_S: Final = DEFAULT_SPIN_S
 """Sleep until this long before a deadline, then spin (DESIGN.md §6)."""
 MAX_SLEEP_S: Final = 0.1
 """Longest single sleep, so that a stop request is seen promptly during long gaps in a log."""
@@ -65,6 +68,16 @@ START_DELAY_S: Final = 0.005
 SEND_RETRIES: Final = 3
 """Attempts per frame before it counts as a send failure (SocketCAN ENOBUFS is transient)."""
 RETRY_PAUSE_S: Final = 0.0005
+SEND_POLICY: Final = SendPolicy(
+    attempts=SEND_RETRIES,
+    pause_s=RETRY_PAUSE_S,
+    timeout_s=None,
+    deadline_timeout_s=None,
+    refusals=can.CanOperationError,
+    link_gone_raises=False,
+)
+"""Replay's sends: a frame refused :data:`SEND_RETRIES` times is counted in ``tx_failures`` and
+the replay goes on (a link that is down is counted the same way, frame by frame)."""
 REPLAY_CHUNK_FRAMES: Final = 4096
 """Frames read at a time: memory stays bounded, and reading the next chunk (a few ms) is the only
 pause in the pacing."""
@@ -238,6 +251,7 @@ def replay_log(
     if not speed > 0 or not math.isfinite(speed):
         raise DadHilError(f"--speed must be a positive number, got {speed}")
     res = ReplayResult(p, paced=paced, speed=speed)
+    link = Link(bus, policy=SEND_POLICY, clock=clock, spin_s=SPIN_S)
     drift = _Drift()
     estimate = estimate_frames(p) if progress is not None else 1
     t_start: float | None = None  # set when the first frame is ready, so opening the log costs no drift
@@ -268,7 +282,7 @@ def replay_log(
                     t_start = clock() + START_DELAY_S
                 due = t_start + offset + (ts - t_first) / speed
                 span = (t_mono - t_first) / speed
-                if not _send_all(bus, _Frames(chunk, rows), due, paced, res, drift, should_stop, clock):
+                if not _send_all(link, _Frames(chunk, rows), due, paced, res, drift, should_stop):
                     res.stopped = True
                     break
                 if progress is not None:
@@ -292,43 +306,29 @@ def replay_log(
 
 
 def _send_all(
-    bus: can.BusABC,
+    link: Link,
     frames: _Frames,
     due: NDArray[np.float64],
     paced: bool,
     res: ReplayResult,
     drift: _Drift,
     should_stop: Callable[[], bool],
-    clock: Callable[[], float],
 ) -> bool:
     """Send one chunk's frames at their deadlines; False when asked to stop."""
+    clock = link.clock
     for i in range(len(frames)):
         if i % PROGRESS_EVERY == 0 and should_stop():
             return False
         msg = frames.message(i)
         target = float(due[i])
-        if paced:
-            while True:
-                left = target - clock()
-                if left <= SPIN_S:
-                    break
-                time.sleep(min(left - SPIN_S, MAX_SLEEP_S))
-                if left > MAX_SLEEP_S and should_stop():
-                    return False
-            while clock() < target:
-                pass
+        # Long gaps in a log are slept in MAX_SLEEP_S pieces, so a stop request is seen promptly.
+        if paced and not link.wait_until(target, max_sleep_s=MAX_SLEEP_S, should_stop=should_stop):
+            return False
         t_send = clock()
-        for attempt in range(SEND_RETRIES):
-            try:
-                bus.send(msg)
-            except can.CanOperationError:
-                if attempt + 1 == SEND_RETRIES:
-                    res.tx_failures += 1
-                else:
-                    time.sleep(RETRY_PAUSE_S)
-                continue
+        if link.send(msg):
             res.frames_sent += 1
-            break
+        else:
+            res.tx_failures += 1
         if paced:
             drift.add(t_send - target)
     return True
