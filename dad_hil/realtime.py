@@ -125,17 +125,11 @@ _R = {name: i for i, name in enumerate(RT_SIGNALS)}
     _SYNC,
 ) = range(len(RT_SIGNALS))
 
-SEND_POLICY = SendPolicy(
-    attempts=3,
-    pause_s=0.0,
-    timeout_s=0.05,
-    deadline_timeout_s=0.0005,
-    refusals=can.CanOperationError,
-    link_gone_raises=True,
-)
+SEND_POLICY = SendPolicy(attempts=3, timeout_s=0.05, deadline_timeout_s=0.0005, link_gone_raises=True)
 """The controller's sends: 3 attempts per frame within one cycle, back to back (ENOBUFS is
-transient), a short ``bus.send`` timeout for frames of a cycle (they have a deadline), and a link
-that is gone stops the run at once (:data:`dad_hil.transport.LINK_GONE_ERRNOS`)."""
+transient; a refusal is a ``CanOperationError``), a short ``bus.send`` timeout for frames of a
+cycle (they have a deadline), and a link that is gone stops the run at once
+(:data:`dad_hil.transport.LINK_GONE_ERRNOS`)."""
 
 
 POLE_RTOL = 1e-4

@@ -68,16 +68,10 @@ START_DELAY_S: Final = 0.005
 SEND_RETRIES: Final = 3
 """Attempts per frame before it counts as a send failure (SocketCAN ENOBUFS is transient)."""
 RETRY_PAUSE_S: Final = 0.0005
-SEND_POLICY: Final = SendPolicy(
-    attempts=SEND_RETRIES,
-    pause_s=RETRY_PAUSE_S,
-    timeout_s=None,
-    deadline_timeout_s=None,
-    refusals=can.CanOperationError,
-    link_gone_raises=False,
-)
-"""Replay's sends: a frame refused :data:`SEND_RETRIES` times is counted in ``tx_failures`` and
-the replay goes on (a link that is down is counted the same way, frame by frame)."""
+SEND_POLICY: Final = SendPolicy(attempts=SEND_RETRIES, pause_s=RETRY_PAUSE_S, link_gone_raises=False)
+"""Replay's sends: a frame refused (``CanOperationError``) :data:`SEND_RETRIES` times is counted in
+``tx_failures`` and the replay goes on (a link that is down is counted the same way, frame by
+frame); python-can's own send timeout."""
 REPLAY_CHUNK_FRAMES: Final = 4096
 """Frames read at a time: memory stays bounded, and reading the next chunk (a few ms) is the only
 pause in the pacing."""

@@ -120,15 +120,11 @@ SEND_ATTEMPTS: Final = 3
 SEND_RETRY_WAIT_S: Final = 100e-6
 """Pause between send tries: about one 8-byte frame time at 1 Mbit/s."""
 SEND_POLICY: Final = SendPolicy(
-    attempts=SEND_ATTEMPTS,
-    pause_s=SEND_RETRY_WAIT_S,
-    timeout_s=None,
-    deadline_timeout_s=None,
-    refusals=can.CanError,
-    link_gone_raises=False,
+    attempts=SEND_ATTEMPTS, pause_s=SEND_RETRY_WAIT_S, refusals=can.CanError, link_gone_raises=False
 )
 """The emulator's sends: any ``CanError`` is a refusal, a frame that still fails is counted
-(``tx_errors``, ``last_tx_error``), never raised -- not even for a link that is gone."""
+(``tx_errors``, ``last_tx_error``), never raised -- not even for a link that is gone; python-can's
+own send timeout."""
 LOCKSTEP_WALL_WATCHDOG_MIN_S: Final = 0.5
 """Floor of the lockstep wall-clock watchdog (a lockstep controller may be slow, never silent)."""
 LOCKSTEP_POLL_S: Final = 0.05
