@@ -61,17 +61,31 @@ if JIT_ENABLED:
         _numba_config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # type: ignore[attr-defined]
 
 
-def njit(*, cache: bool = True) -> Callable[[F], F]:
+def njit(*, cache: bool = True, inline: bool = False, refcount: bool = True) -> Callable[[F], F]:
     """Decorator: ``numba.njit(cache=..., nogil=True)`` when :data:`JIT_ENABLED`, else identity.
 
     ``nogil`` always: a running kernel never holds up the other Python threads (the embedded
     emulator's thread integrates the physics while the control thread runs).
+
+    ``inline=True`` (numba's ``inline="always"``) splices the function into every jitted caller: for
+    the small per-state steps of a parser, called once or more per frame.
+
+    ``refcount=False`` compiles without numba's reference counting (its ``_nrt=False``): for a kernel
+    that only reads and writes arrays it is given and allocates none (numba refuses to compile one
+    that allocates, so this cannot go wrong silently). Why: numba counts a reference each time an
+    array is handed to a step or read from a tuple of arrays, and cannot prune those counts across
+    a parser's branches -- the log parsers split into their states ran 2.5x slower with them.
     """
 
     def wrap(fn: F) -> F:
         if not JIT_ENABLED:
             return fn
-        compiled: Any = _numba.njit(cache=cache, nogil=True)(fn)
+        options: dict[str, Any] = {"cache": cache, "nogil": True}
+        if inline:
+            options["inline"] = "always"
+        if not refcount:
+            options["_nrt"] = False
+        compiled: Any = _numba.njit(**options)(fn)
         return compiled
 
     return wrap
