@@ -12,7 +12,7 @@
      ├── BusOpenError                    a CAN bus could not be opened                   (here)
      ├── SafetyStop                      the real-time loop stopped the rig safely       (here)
      └── LogError (ValueError)           a log file is unusable / does not match the DBC (here)
-          └── LogFormatError             a log file is truncated or corrupt              (dad_hil.logs.frames)
+          └── LogFormatError             a log file is truncated or corrupt              (dad_hil.logs.chunk)
 
 A bus that fails during a run (link down, frames refused) is a plain ``DadHilError`` naming the bus.
 ``ValueError`` is a second base where callers (and the tests) have always caught ``ValueError``,

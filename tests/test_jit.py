@@ -64,8 +64,8 @@ def _probe(no_jit: bool) -> tuple[set[str], set[str], bool]:
 
 # Kernels that must be among the jitted ones (the log readers once bypassed the switch).
 _EXPECTED = {
-    "dad_hil.logs.frames._parse_candump",
-    "dad_hil.logs.frames._parse_blf",
+    "dad_hil.logs.candump._parse_candump",
+    "dad_hil.logs.blf._parse_blf",
     "dad_hil.logs.decode._cycle_kernel",
     "dad_hil.control.law.control_step",
     "firmware_model.physics.advance",

@@ -9,12 +9,12 @@ jitter, gaps, and the longest interval between SYNC frames with the gaps include
 latency, bus load over time, drive states, faults and commands. :func:`analyze_logs` does
 several logs in parallel processes.
 
-Reading: ``.log`` and ``.blf`` use the fast numba readers of :mod:`dad_hil.logs.frames`; the text
-formats ``.asc .trc .csv`` go through python-can's own readers behind a line checker, because
-python-can skips lines it does not understand in ASC and TRC without a word: here a line that
-is not part of the format, or a last line cut short, ends the read with a
-:class:`~dad_hil.logs.frames.LogFormatError` naming the line; every other suffix python-can
-reads (``.mf4 .db``, ``*.gz``, ...) goes through its reader unchanged.
+Reading: :func:`dad_hil.logs.frames.read_chunks`, whose one table picks the reader by suffix --
+the fast numba readers for ``.log`` and ``.blf``, python-can's readers behind a line checker for
+``.asc .trc .csv`` (:mod:`dad_hil.logs.text`: python-can skips lines it does not understand in ASC
+and TRC without a word; here such a line, or a last line cut short, ends the read with a
+:class:`~dad_hil.logs.chunk.LogFormatError` naming the line), and python-can's reader unchanged for
+every other suffix it reads (``.mf4 .db``, ``*.gz``, ...).
 
 Damage: a truncated or corrupt file is analysed up to the damage -- the report holds the metrics
 of the part before it and ``error`` names the position -- so the caller can show both and exit
@@ -38,21 +38,16 @@ the series files use every cycle). Measured by ``benchmarks/bench_analyze.py --r
 from __future__ import annotations
 
 import concurrent.futures as cf
-import logging
 import math
 import multiprocessing as mp
 import os
-import re
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final, TextIO
+from typing import Any, Final
 
-import can
 import numpy as np
-from can.io.blf import FILE_HEADER_STRUCT
-from can.io.player import MESSAGE_READERS
 from numpy.typing import NDArray
 
 from dad_hil.allocations import Allocation, resolve_allocation
@@ -69,11 +64,10 @@ from dad_hil.logs.decode import (
     VectorDecoder,
 )
 from dad_hil.logs.frames import (
-    DEFAULT_CHUNK_FRAMES,
     FrameChunk,
     LogFormatError,
-    frames_from_messages,
-    iter_chunks,
+    estimate_frames,
+    read_chunks,
 )
 from dad_hil.logs.spill import SpillDir
 from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
@@ -106,194 +100,9 @@ PLOT_MAX_POINTS: Final = 1 << 20
 files and the metrics keep them all)."""
 _MAX_EVENTS: Final = 200
 """Drive state transitions / commands listed per drive in a report (the rest are only counted)."""
-_TEXT_SAMPLE_BYTES: Final = 1 << 20
-"""Bytes of a text log read to estimate its number of frames (for the progress bar)."""
-_FALLBACK_BYTES_PER_FRAME: Final = 40
 _PROGRESS_CAP: Final = 0.99
 """An estimate can be short; the bar stops here until the read really ends."""
 _PROGRESS_POLL_S: Final = 0.2
-
-# Vector BLF file header (python-can's struct): the object count is its 13th field.
-_BLF_HEADER: Final = FILE_HEADER_STRUCT
-_BLF_OBJECT_COUNT_FIELD: Final = 12
-
-# --- reading ------------------------------------------------------------------------------------
-
-# ASC lines python-can reads or deliberately skips: header, comments, trigger blocks, and every
-# event line (they start with a timestamp). Anything else is not ASC.
-_ASC_LINE: Final = re.compile(
-    r"(?:$|//|date\s|base\s|(?:no\s+)?internal\s+events\s+logged|begin\s+triggerblock"
-    r"|end\s+triggerblock|\d+(?:\.\d*)?(?:\s|$))",
-    re.IGNORECASE,
-)
-# TRC: header/comment lines start with ';'; data lines with the message number then the time offset.
-_TRC_LINE: Final = re.compile(r"(?:$|;|\d+\)?\s+-?\d+(?:\.\d*)?\s+\S)")
-
-
-def _asc_problem(line: str) -> str | None:
-    return None if _ASC_LINE.match(line.strip()) else "not an ASC line"
-
-
-def _trc_problem(line: str) -> str | None:
-    return None if _TRC_LINE.match(line.strip()) else "not a TRC line"
-
-
-_TEXT_READERS: Final[
-    dict[str, tuple[type[can.io.generic.MessageReader], Callable[[str], str | None] | None]]
-] = {
-    ".asc": (can.ASCReader, _asc_problem),
-    ".trc": (can.TRCReader, _trc_problem),
-    ".csv": (can.CSVReader, None),
-}
-
-
-class _CheckedLines:
-    """A text file's lines for a python-can reader, stopping at the first line that is not the format.
-
-    python-can's readers iterate ``self.file``; this iterator ends early at a bad or cut line and
-    keeps the error, so the reader yields exactly the frames before the damage.
-    """
-
-    def __init__(self, f: TextIO, path: str, check: Callable[[str], str | None] | None) -> None:
-        self._f = f
-        self._path = path
-        self._check = check
-        self.line_no = 0
-        self.error: LogFormatError | None = None
-
-    def __iter__(self) -> _CheckedLines:
-        return self
-
-    def __next__(self) -> str:
-        if self.error is not None:
-            raise StopIteration
-        line = self._f.readline()
-        if not line:
-            raise StopIteration
-        self.line_no += 1
-        if not line.endswith("\n"):
-            if line.strip():
-                self.fail(f"file ends inside the line {_shown(line)} (truncated?)")
-                raise StopIteration
-            return line
-        problem = self._check(line) if self._check is not None else None
-        if problem is not None:
-            self.fail(f"{problem}: {_shown(line)}")
-            raise StopIteration
-        return line
-
-    def fail(self, message: str, line_no: int | None = None) -> None:
-        """Record the first problem (at the current line unless given) and stop at the next line."""
-        if self.error is None:
-            self.error = LogFormatError(
-                self._path, self.line_no if line_no is None else line_no, message, "line"
-            )
-
-    @property
-    def closed(self) -> bool:
-        return self._f.closed
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def _shown(line: str, width: int = 60) -> str:
-    text = line.strip()
-    return repr(text if len(text) <= width else text[:width] + "...")
-
-
-class _WarningCatcher(logging.Handler):
-    """python-can's TRC reader only logs a line it cannot parse; turn that into an error at the line."""
-
-    def __init__(self, lines: _CheckedLines) -> None:
-        super().__init__(logging.WARNING)
-        self.lines = lines
-
-    def emit(self, record: logging.LogRecord) -> None:
-        if "failed to parse" in record.getMessage().lower():
-            self.lines.fail(f"python-can cannot parse the line: {record.getMessage()}")
-
-
-def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk]:
-    reader_cls, check = _TEXT_READERS[suffix]
-    f = open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 (closed by the reader's stop())
-    lines = _CheckedLines(f, path, check)
-    catcher = _WarningCatcher(lines)
-    py_logger = logging.getLogger(reader_cls.__module__)
-    py_logger.addHandler(catcher)
-    batch: list[can.Message] = []
-    try:
-        reader = reader_cls(lines)  # type: ignore[arg-type]
-        it = iter(reader)
-        while True:
-            try:
-                msg = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # python-can raises ValueError, IndexError, ... on a bad line
-                lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {type(exc).__name__}: {exc}")
-                break
-            if lines.error is not None:
-                break  # the warning came from this line: its frame (if any) is not trusted
-            batch.append(msg)
-            if len(batch) == chunk_frames:
-                yield frames_from_messages(batch)
-                batch = []
-    finally:
-        py_logger.removeHandler(catcher)
-        lines.close()
-    if batch:
-        yield frames_from_messages(batch)
-    if lines.error is not None:
-        raise lines.error
-
-
-def read_chunks(
-    path: str | os.PathLike[str], chunk_frames: int = DEFAULT_CHUNK_FRAMES
-) -> Iterator[FrameChunk]:
-    """Stream a log of any python-can format (by suffix) as `FrameChunk` objects.
-
-    Raises:
-        LogFormatError: truncated or corrupt file, after every frame before the damage was yielded.
-        LogError: the file cannot be opened or its suffix is no log format python-can reads.
-    """
-    p = os.fspath(path)
-    if not os.path.isfile(p):
-        raise LogError(f"{p}: no such log file")
-    suffixes = [s.lower() for s in Path(p).suffixes]
-    suffix = suffixes[-1] if suffixes else ""
-    # python-can reads compressed logs as <name>.<format>.gz
-    fmt = suffixes[-2] if suffix == ".gz" and len(suffixes) > 1 else suffix
-    if fmt not in MESSAGE_READERS:
-        known = " ".join(sorted(MESSAGE_READERS))
-        raise LogError(
-            f"{p}: no log format for the suffix {''.join(suffixes[-2:]) or '(none)'!r} (python-can reads {known})"
-        )
-    if suffix in _TEXT_READERS:
-        return _iter_text(p, suffix, chunk_frames)
-    return iter_chunks(p, chunk_frames)
-
-
-def estimate_frames(path: str | os.PathLike[str]) -> int:
-    """A quick estimate of the frames in a log (for a progress bar; never exact, never 0)."""
-    p = os.fspath(path)
-    size = os.path.getsize(p)
-    suffix = os.path.splitext(p)[1].lower()
-    try:
-        with open(p, "rb") as f:
-            head = f.read(_TEXT_SAMPLE_BYTES)
-    except OSError:
-        return 1
-    if suffix == ".blf" and len(head) >= _BLF_HEADER.size and head[:4] == b"LOGG":
-        count = int(_BLF_HEADER.unpack_from(head)[_BLF_OBJECT_COUNT_FIELD])
-        if count > 0:
-            return count
-    if suffix in (".log", ".asc", ".trc", ".csv") and head:
-        lines = head.count(b"\n")
-        if lines:
-            return max(1, round(size * lines / len(head)))
-    return max(1, size // _FALLBACK_BYTES_PER_FRAME)
-
 
 # --- what a log shows besides the cycles ------------------------------------------------------------
 

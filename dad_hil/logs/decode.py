@@ -1,6 +1,7 @@
 """Vectorized decoding of dad-hil frames and the per-cycle reconstruction of a recorded run.
 
-Two stages turn the `FrameChunk` arrays of :mod:`dad_hil.logs.frames` into what the metrics need.
+Two stages turn the `FrameChunk` arrays of :mod:`dad_hil.logs.chunk` (as :mod:`dad_hil.logs.frames`
+reads them) into what the metrics need.
 
 **Decode** (:class:`VectorDecoder`): one numpy pass per chunk. Every row gets a *code* (foreign,
 error frame, malformed, or one of our messages) from a lookup table indexed by arbitration id;
@@ -57,7 +58,7 @@ from numpy.typing import NDArray
 from dad_hil.control.reference import reference
 from dad_hil.errors import LogError
 from dad_hil.jit import njit
-from dad_hil.logs.frames import FrameChunk
+from dad_hil.logs.chunk import FrameChunk
 from dad_hil.logs.spill import ColumnFile, SpillDir
 from dad_hil.protocol import SYNC_NODE, Command, MessageKind, Protocol
 
