@@ -31,7 +31,18 @@ from can.io.blf import (
     timestamp_to_systemtime,
 )
 
-from dad_hil.logs.frames import FrameChunk, LogFormatError, frames_from_messages, iter_chunks
+from dad_hil.errors import LogError
+from dad_hil.logs.blf import iter_blf
+from dad_hil.logs.candump import iter_candump
+from dad_hil.logs.frames import (
+    FrameChunk,
+    LogFormatError,
+    frames_from_messages,
+    iter_chunks,
+    read_chunks,
+    reader_for,
+)
+from dad_hil.logs.text import iter_asc, iter_csv, iter_trc
 
 CHANNELS = ["vcan0", "can1", 0, 2]
 
@@ -431,6 +442,69 @@ def test_log_format_error_is_a_value_error_with_one_line_and_pickles() -> None:
     assert str(error) == "x.log: line 12: bad thing"
     copy = pickle.loads(pickle.dumps(error))
     assert (copy.path, copy.position, copy.unit, copy.message) == ("x.log", 12, "line", "bad thing")
+
+
+# ------------------------------------------------------------------------------------------ reader table
+
+
+@pytest.mark.parametrize(
+    ("name", "checked", "unchecked"),
+    [
+        ("a.log", iter_candump, iter_candump),
+        ("a.LOG", iter_candump, iter_candump),
+        ("a.blf", iter_blf, iter_blf),
+        ("a.Blf", iter_blf, iter_blf),
+        ("a.asc", iter_asc, None),
+        ("a.trc", iter_trc, None),
+        ("a.csv", iter_csv, None),
+        ("a.log.gz", None, None),
+        ("a.mf4", None, None),
+    ],
+)
+def test_one_table_chooses_the_reader_by_suffix(name: str, checked: object, unchecked: object) -> None:
+    """Our readers by suffix (any case); None: python-can's reader (text formats unchecked on request)."""
+    python_can = reader_for("x.mf4")
+    assert python_can not in (iter_candump, iter_blf, iter_asc, iter_trc, iter_csv)
+    assert reader_for(name) is (checked or python_can)
+    assert reader_for(name, checked=False) is (unchecked or python_can)
+    assert reader_for(name, fast=False) is python_can
+
+
+@pytest.mark.parametrize("name", ["x.xyz", "x", "x.xyz.gz"])
+def test_unknown_suffix_is_one_log_error_from_every_entry_point(tmp_path: Path, name: str) -> None:
+    path = tmp_path / name
+    path.write_bytes(b"(1.0) vcan0 123#00\n")
+    messages = []
+    for entry in (reader_for, iter_chunks, read_chunks):
+        with pytest.raises(
+            LogError, match=r"no log format for the suffix .*\(python-can reads .*\.blf"
+        ) as info:
+            entry(path)
+        messages.append(str(info.value))
+    assert len(set(messages)) == 1 and "\n" not in messages[0] and str(path) in messages[0]
+
+
+def test_compressed_log_is_read_by_python_can(tmp_path: Path) -> None:
+    msgs = random_messages(300, seed=15, fd=False, errors=False)
+    path = write_log(tmp_path / "mix.log.gz", msgs)
+    reference, error = python_can_messages(path)
+    assert error is None and len(reference) == len(msgs)
+    assert_same_frames(list(read_chunks(path, 64)), reference)
+    assert_same_frames(list(iter_chunks(path, 64)), reference)
+
+
+def test_read_chunks_checks_text_lines_and_iter_chunks_does_not(tmp_path: Path) -> None:
+    """The same damaged CSV: read_chunks names the line (text checker), iter_chunks counts frames."""
+    path = write_log(tmp_path / "mix.csv", random_messages(100, seed=13, fd=False))
+    lines = path.read_bytes().split(b"\n")
+    lines[51] = b"garbage"
+    path.write_bytes(b"\n".join(lines))
+    with pytest.raises(LogFormatError) as checked:
+        list(read_chunks(path, 7))
+    with pytest.raises(LogFormatError) as unchecked:
+        list(iter_chunks(path, 7))
+    assert (checked.value.unit, checked.value.position) == ("line", 52)
+    assert (unchecked.value.unit, unchecked.value.position) == ("frame", 50)
 
 
 # ------------------------------------------------------------------------------------------- FrameChunk
