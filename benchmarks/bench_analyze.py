@@ -311,7 +311,8 @@ def child(mode: str, path: str, extra: str) -> None:
     """One measurement in this fresh process, printed as JSON."""
     from dad_hil.config import load_config
     from dad_hil.logs.analysis import analyze_logs, analyze_one
-    from dad_hil.logs.decode import CycleBuilder, VectorDecoder
+    from dad_hil.logs.cycles import CycleBuilder
+    from dad_hil.logs.decode import VectorDecoder
     from dad_hil.logs.frames import iter_chunks
     from dad_hil.protocol import Protocol
 

@@ -45,7 +45,7 @@ from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import DadHilError, LogError
 from dad_hil.jit import njit
 from dad_hil.logs.analysis import estimate_frames, read_chunks, reconstruct
-from dad_hil.logs.decode import BOTH_DRIVES
+from dad_hil.logs.cycles import BOTH_DRIVES
 from dad_hil.logs.frames import FrameChunk, LogFormatError
 from dad_hil.transport import DEFAULT_SPIN_S, Link, SendPolicy
 

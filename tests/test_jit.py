@@ -66,7 +66,7 @@ def _probe(no_jit: bool) -> tuple[set[str], set[str], bool]:
 _EXPECTED = {
     "dad_hil.logs.candump._parse_candump",
     "dad_hil.logs.blf._parse_blf",
-    "dad_hil.logs.decode._cycle_kernel",
+    "dad_hil.logs.cycles._cycle_kernel",
     "dad_hil.control.law.control_step",
     "firmware_model.physics.advance",
 }

@@ -1,13 +1,13 @@
 """Offline analysis of recorded CAN logs: frames → named time series → the run's metrics and figures.
 
 :func:`analyze_log` streams one log (any python-can format, by suffix) chunk by chunk through
-the vectorized decoder and the cycle reconstruction of :mod:`dad_hil.logs.decode`, and returns
-the same metrics (:func:`dad_hil.metrics.compute_metrics`, same JSON keys) that ``simulate`` and
-``run`` report, plus what only a log shows: frame counts per message, foreign / malformed / error
-frames, cycle timing from the SYNC timestamps (period p50/p99/max between consecutive counters,
-jitter, gaps, and the longest interval between SYNC frames with the gaps included), feedback
-latency, bus load over time, drive states, faults and commands. :func:`analyze_logs` does
-several logs in parallel processes.
+the vectorized decoder of :mod:`dad_hil.logs.decode` and the cycle reconstruction of
+:mod:`dad_hil.logs.cycles`, and returns the same metrics (:func:`dad_hil.metrics.compute_metrics`,
+same JSON keys) that ``simulate`` and ``run`` report, plus what only a log shows: frame counts per
+message, foreign / malformed / error frames, cycle timing from the SYNC timestamps (period
+p50/p99/max between consecutive counters, jitter, gaps, and the longest interval between SYNC
+frames with the gaps included), feedback latency, bus load over time, drive states, faults and
+commands. :func:`analyze_logs` does several logs in parallel processes.
 
 Reading: :func:`dad_hil.logs.frames.read_chunks`, whose one table picks the reader by suffix --
 the fast numba readers for ``.log`` and ``.blf``, python-can's readers behind a line checker for
@@ -55,14 +55,8 @@ from dad_hil.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_f
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
-from dad_hil.logs.decode import (
-    BOTH_DRIVES,
-    SERIES_BLOCK,
-    CycleBuilder,
-    CycleRows,
-    DecodedChunk,
-    VectorDecoder,
-)
+from dad_hil.logs.cycles import BOTH_DRIVES, SERIES_BLOCK, CycleBuilder, CycleRows
+from dad_hil.logs.decode import DecodedChunk, VectorDecoder
 from dad_hil.logs.frames import (
     FrameChunk,
     LogFormatError,
@@ -515,24 +509,9 @@ def _add_torques(series: dict[str, NDArray[np.float64]], cfg: Config, spill: Spi
         series["tau_d"][s:e] = tau1 + tau2
 
 
-def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]:
-    rows, builder, decoder = rec.rows, rec.builder, rec.decoder
-    counters = builder.counters()
-    names = [d.name for d in cfg.drives]
-    period = cfg.control.period_s
-    warnings: list[str] = []
-    st = decoder.stats
-    for name, per in st.malformed.items():
-        bad = ", ".join(f"{v} {k}" for k, v in per.items() if v)
-        warnings.append(f"{name}: {sum(per.values())} frames rejected ({bad})")
-    if counters["unanswered_cycles_dropped"]:
-        warnings.append(
-            "the last SYNC was not answered by a setpoint (run stopped there); that cycle is not counted"
-        )
-    if counters["duplicate_syncs"]:
-        warnings.append(f"{counters['duplicate_syncs']} SYNC frames repeat the previous counter (ignored)")
-
-    # Cycle timing from the SYNC timestamps, block by block (the rows may be longer than RAM).
+def _timing_section(rows: CycleRows, period: float, warnings: list[str]) -> dict[str, Any]:
+    """The report's cycle timing from the SYNC timestamps, block by block (the rows may be longer than
+    RAM); appends to ``warnings`` when SYNC ran far faster than the period."""
     ts, k = rows.sync_time, rows.k
     n = len(rows)
 
@@ -585,6 +564,28 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
             f"SYNC ran {rtf:.1f}× faster than the period (a lockstep run?):"
             " timing and bus load are not those of a real-time run"
         )
+    return timing
+
+
+def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]:
+    rows, builder, decoder = rec.rows, rec.builder, rec.decoder
+    counters = builder.counters()
+    names = [d.name for d in cfg.drives]
+    period = cfg.control.period_s
+    warnings: list[str] = []
+    st = decoder.stats
+    for name, per in st.malformed.items():
+        bad = ", ".join(f"{v} {k}" for k, v in per.items() if v)
+        warnings.append(f"{name}: {sum(per.values())} frames rejected ({bad})")
+    if counters["unanswered_cycles_dropped"]:
+        warnings.append(
+            "the last SYNC was not answered by a setpoint (run stopped there); that cycle is not counted"
+        )
+    if counters["duplicate_syncs"]:
+        warnings.append(f"{counters['duplicate_syncs']} SYNC frames repeat the previous counter (ignored)")
+
+    timing = _timing_section(rows, period, warnings)
+    ts, k = rows.sync_time, rows.k
     cycles = {
         "recorded": len(rows),
         "first_k": int(k[0]),
