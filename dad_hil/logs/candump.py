@@ -266,29 +266,29 @@ def _fast_stamp(buf, i):
     """
     if buf[i] != 40:  # (
         return np.nan, -1
-    i += 1
-    mant = 0
-    nd = 0
-    while True:
-        d = int(buf[i]) - 48
-        if d < 0 or d > 9:
-            break
-        mant = mant * 10 + d
-        nd += 1
-        i += 1
-    nint = nd
+    mant, nint, i = _digits(buf, i + 1, 0)
+    nd = nint
     if buf[i] == 46:  # .
-        i += 1
-        while True:
-            d = int(buf[i]) - 48
-            if d < 0 or d > 9:
-                break
-            mant = mant * 10 + d
-            nd += 1
-            i += 1
+        mant, nfrac, i = _digits(buf, i + 1, mant)
+        nd += nfrac
     if buf[i] == 41 and buf[i + 1] == 32 and 1 <= nd <= 18 and mant < _TWO53:
         return float(mant) / _POW10[nd - nint], i + 2
     return np.nan, -1
+
+
+@njit(cache=True, inline=True)
+def _digits(buf, i, value):
+    """Decimal digits at ``i`` appended to ``value``: (value, digits read, index after them).
+
+    The scan stops at the first non-digit, at the sentinel newline at the latest.
+    """
+    start = i
+    while True:
+        d = int(buf[i]) - 48
+        if d < 0 or d > 9:
+            return value, i - start, i
+        value = value * 10 + d
+        i += 1
 
 
 @njit(cache=True, inline=True)
@@ -347,16 +347,7 @@ def _fast_frame(buf, i, scratch):
         i += 2
     if (buf[i] | 0x20) == 114:  # R[<dlc>]: remote frame
         flags |= 1 << REMOTE
-        i += 1
-        nd = 0
-        frame_dlc = 0
-        while True:
-            d = int(buf[i]) - 48
-            if d < 0 or d > 9:
-                break
-            frame_dlc = frame_dlc * 10 + d
-            nd += 1
-            i += 1
+        frame_dlc, nd, i = _digits(buf, i + 1, 0)
         return nd <= 3 and frame_dlc <= 255, i, can_id, nid, flags, frame_dlc, 0
     nbytes = 0
     while True:

@@ -420,6 +420,24 @@ def flush(
         yield assemble(arrays, n, tuple(table))
 
 
+def messages_until_failure(reader: Iterable[can.Message], failed: list[Exception]) -> Iterator[can.Message]:
+    """A python-can reader's messages, ending at the first exception it raises (appended to ``failed``).
+
+    python-can's readers raise many types on a damaged file (ValueError, IndexError, struct.error,
+    ...); the caller turns the one kept into a `LogFormatError` with its own position.
+    """
+    it = iter(reader)
+    while True:
+        try:
+            msg = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:
+            failed.append(exc)
+            return
+        yield msg
+
+
 def frames_from_messages(messages: Iterable[can.Message]) -> FrameChunk:
     """Pack python-can messages into one FrameChunk (channel codes in order of first appearance).
 

@@ -50,6 +50,7 @@ from dad_hil.logs.chunk import (
     channel_of,
     code_for,
     frames_from_messages,
+    messages_until_failure,
 )
 from dad_hil.logs.text import iter_asc, iter_csv, iter_trc
 
@@ -221,23 +222,9 @@ def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterato
     arrays = ChunkArrays.for_chunk(chunk_frames)
     total = 0
     failure: LogFormatError | None = None
+    failed: list[Exception] = []
     try:
-        it = iter(reader)
-        while True:
-            try:
-                msg = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # python-can raises many types (ValueError, struct.error, ...)
-                failure = LogFormatError(
-                    path,
-                    total,
-                    f"python-can's {type(reader).__name__} failed after {total} frames: "
-                    f"{type(exc).__name__}: {exc}",
-                    unit="frame",
-                )
-                failure.__cause__ = exc
-                break
+        for msg in messages_until_failure(reader, failed):
             try:
                 arrays.put_message(msg, code_for(index, table, channel_of(msg)))
             except ValueError as exc:
@@ -247,6 +234,14 @@ def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterato
             if arrays.out == chunk_frames:
                 yield assemble(arrays, arrays.out, tuple(table))
                 arrays = ChunkArrays.for_chunk(chunk_frames)
+        for cause in failed:
+            failure = LogFormatError(
+                path,
+                total,
+                f"python-can's {type(reader).__name__} failed after {total} frames: {type(cause).__name__}: {cause}",
+                unit="frame",
+            )
+            failure.__cause__ = cause
     finally:
         reader.stop()
     if arrays.out:

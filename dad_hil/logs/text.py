@@ -17,7 +17,7 @@ from typing import Final, TextIO
 
 import can
 
-from dad_hil.logs.chunk import FrameChunk, LogFormatError, frames_from_messages
+from dad_hil.logs.chunk import FrameChunk, LogFormatError, frames_from_messages, messages_until_failure
 
 __all__ = ["iter_asc", "iter_csv", "iter_trc"]
 
@@ -127,21 +127,16 @@ def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk
     batch: list[can.Message] = []
     try:
         reader = reader_cls(lines)  # type: ignore[arg-type]
-        it = iter(reader)
-        while True:
-            try:
-                msg = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # python-can raises ValueError, IndexError, ... on a bad line
-                lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {type(exc).__name__}: {exc}")
-                break
+        failed: list[Exception] = []
+        for msg in messages_until_failure(reader, failed):
             if lines.error is not None:
                 break  # the warning came from this line: its frame (if any) is not trusted
             batch.append(msg)
             if len(batch) == chunk_frames:
                 yield frames_from_messages(batch)
                 batch = []
+        for cause in failed:
+            lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {type(cause).__name__}: {cause}")
     finally:
         py_logger.removeHandler(catcher)
         lines.close()
