@@ -38,7 +38,14 @@ from dad_hil.jit import njit
 from dad_hil.metrics import MEASURED_SIGNALS
 from dad_hil.protocol import CURRENT_LSB_A
 from firmware_model import physics
-from firmware_model.physics import advance, initial_state, make_params, mesh_torque, sample_counts
+from firmware_model.physics import (
+    TRUTH_SIGNALS,
+    advance,
+    initial_state,
+    make_params,
+    mesh_torques,
+    sample_counts,
+)
 
 __all__ = ["SIGNALS", "SimResult", "simulate"]
 
@@ -47,18 +54,7 @@ __all__ = ["SIGNALS", "SimResult", "simulate"]
 # the law). Instantaneous truth (angle, velocity, currents, mesh torques) is the plant state at the
 # sampling instant t_k, where the drives latch the encoders; the period quantities (gap-open and
 # current-limited fractions, peak mesh torque) cover the period (t_k, t_k+1] that follows it.
-SIGNALS = (
-    *MEASURED_SIGNALS,
-    "true_theta",
-    "true_omega",
-    "true_i1",
-    "true_i2",
-    "true_mesh_tau1",
-    "true_mesh_tau2",
-    "true_gap_open_fraction",
-    "true_saturated_fraction",
-    "true_peak_mesh_tau",
-)
+SIGNALS = (*MEASURED_SIGNALS, *TRUTH_SIGNALS)
 _IDX = {name: i for i, name in enumerate(SIGNALS)}
 # Row indices for the jitted recorder (numba freezes module-level ints as constants).
 _T, _R, _THETA, _ERROR, _OMEGA_EST, _TAU_D, _TAU1, _TAU2 = (
@@ -125,8 +121,6 @@ def _run(
     diag = np.zeros(physics.N_DIAG)
     out = np.zeros(law.N_OUT)
     rad_per_count = 2.0 * math.pi / p[physics.P_CPR_L]
-    n = p[physics.P_N]
-    alpha, stiff, damp = p[physics.P_ALPHA], p[physics.P_K], p[physics.P_C]
     for k in range(k0, k1):
         t = k * period
         # 1. Drives latch their sensors at SYNC; the truth is recorded at the same instant.
@@ -137,24 +131,7 @@ def _run(
         rec[_TRUE_OMEGA, k] = x[physics.X_WL]
         rec[_TRUE_I1, k] = x[physics.X_I1]
         rec[_TRUE_I2, k] = x[physics.X_I2]
-        tau_mesh1 = 0.0
-        tau_mesh2 = 0.0
-        if p[physics.P_ENG1] != 0.0:
-            tau_mesh1 = mesh_torque(
-                x[physics.X_TM1] / n - x[physics.X_TL],
-                x[physics.X_WM1] / n - x[physics.X_WL],
-                alpha,
-                stiff,
-                damp,
-            )
-        if p[physics.P_ENG2] != 0.0:
-            tau_mesh2 = mesh_torque(
-                x[physics.X_TM2] / n - x[physics.X_TL],
-                x[physics.X_WM2] / n - x[physics.X_WL],
-                alpha,
-                stiff,
-                damp,
-            )
+        tau_mesh1, tau_mesh2 = mesh_torques(x, p)
         rec[_TRUE_MESH1, k] = tau_mesh1
         rec[_TRUE_MESH2, k] = tau_mesh2
         # 2. ... apply the setpoints of the previous cycle and the plant moves one period.

@@ -99,7 +99,14 @@ from dad_hil.protocol import (
 from dad_hil.transport import Link, SendPolicy
 from firmware_model import physics
 from firmware_model.drive import DriveFirmware, DriveStats
-from firmware_model.physics import advance, initial_state, make_params, mesh_torque, sample_counts
+from firmware_model.physics import (
+    TRUTH_SIGNALS,
+    advance,
+    initial_state,
+    make_params,
+    mesh_torques,
+    sample_counts,
+)
 
 __all__ = [
     "LOCKSTEP_POLL_S",
@@ -140,18 +147,6 @@ MAX_RX_AGE_S: Final = 0.25
 """A receive timestamp is trusted as the frame's arrival time only if it is at most this old;
 otherwise (another epoch, e.g. boot-relative hardware stamps) the frame is taken as arriving now."""
 
-TRUTH_SIGNALS: Final = (
-    "true_theta",
-    "true_omega",
-    "true_i1",
-    "true_i2",
-    "true_mesh_tau1",
-    "true_mesh_tau2",
-    "true_gap_open_fraction",
-    "true_saturated_fraction",
-    "true_peak_mesh_tau",
-)
-"""Plant truth recorded per SYNC (the names of :data:`dad_hil.simulate.SIGNALS`' ``true_*`` rows)."""
 _TH, _OM, _I1, _I2, _MT1, _MT2, _GAP, _SAT, _PEAK = range(len(TRUTH_SIGNALS))
 TRUTH_INITIAL_CAPACITY: Final = 1 << 16
 """SYNCs the truth arrays hold before their first doubling (~65 s at 1 kHz)."""
@@ -266,20 +261,7 @@ class TruthRecorder:
         col[_OM] = x[physics.X_WL]
         col[_I1] = x[physics.X_I1]
         col[_I2] = x[physics.X_I2]
-        # The mesh torques of this state, as dad_hil.simulate records them (a disengaged mesh: 0).
-        ratio, alpha = p[physics.P_N], p[physics.P_ALPHA]
-        stiff, damp = p[physics.P_K], p[physics.P_C]
-        for row, engaged, tm, wm in (
-            (_MT1, physics.P_ENG1, physics.X_TM1, physics.X_WM1),
-            (_MT2, physics.P_ENG2, physics.X_TM2, physics.X_WM2),
-        ):
-            col[row] = (
-                mesh_torque(
-                    x[tm] / ratio - x[physics.X_TL], x[wm] / ratio - x[physics.X_WL], alpha, stiff, damp
-                )
-                if p[engaged] != 0.0
-                else 0.0
-            )
+        col[_MT1], col[_MT2] = mesh_torques(x, p)
         self._n = n + 1
 
     def arrays(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:

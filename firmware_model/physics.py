@@ -54,11 +54,13 @@ __all__ = [
     "D_TAU2",
     "N_DIAG",
     "N_STATE",
+    "TRUTH_SIGNALS",
     "Rig",
     "advance",
     "energy",
     "make_params",
     "mesh_torque",
+    "mesh_torques",
     "sample_counts",
 ]
 
@@ -100,6 +102,21 @@ N_STATE = 8
     P_DV,
 ) = range(28)
 N_PARAM = 28
+
+TRUTH_SIGNALS = (
+    "true_theta",
+    "true_omega",
+    "true_i1",
+    "true_i2",
+    "true_mesh_tau1",
+    "true_mesh_tau2",
+    "true_gap_open_fraction",
+    "true_saturated_fraction",
+    "true_peak_mesh_tau",
+)
+"""The plant truth recorded per control cycle, by the offline simulator and the emulator alike:
+the state at the sampling instant (angle, velocity, currents, mesh torques), then the period
+quantities that follow it (gap-open and current-limited fractions, peak |mesh torque|)."""
 
 # Per-period diagnostics written by advance() (true plant quantities, for figures and tests;
 # the controller never sees them).
@@ -188,6 +205,19 @@ def mesh_torque(delta: float, ddelta: float, alpha: float, k: float, c: float) -
             td = ts
         return ts + td
     return 0.0
+
+
+@njit(cache=True)
+def mesh_torques(x: npt.NDArray[np.float64], p: npt.NDArray[np.float64]) -> tuple[float, float]:
+    """The two meshes' torques on the load in state ``x`` (a disengaged mesh carries 0)."""
+    n = p[P_N]
+    t1 = 0.0
+    t2 = 0.0
+    if p[P_ENG1] != 0.0:
+        t1 = mesh_torque(x[X_TM1] / n - x[X_TL], x[X_WM1] / n - x[X_WL], p[P_ALPHA], p[P_K], p[P_C])
+    if p[P_ENG2] != 0.0:
+        t2 = mesh_torque(x[X_TM2] / n - x[X_TL], x[X_WM2] / n - x[X_WL], p[P_ALPHA], p[P_K], p[P_C])
+    return t1, t2
 
 
 @njit(cache=True)
