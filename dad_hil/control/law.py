@@ -432,6 +432,89 @@ def _load_encoder(
 
 
 @njit(cache=True)
+def _measure(
+    c: npt.NDArray[np.float64],
+    s: npt.NDArray[np.float64],
+    k: float,
+    load_counts: float,
+    m1: float,
+    m2: float,
+    rd: float,
+) -> tuple[float, float, float, float, float, float]:
+    """(θ, ω, ω_1, ω_2, ṙ as compared with ω, Δt) of the sample of SYNC ``k``.
+
+    Differences are taken over the true interval Δt = (k − k_prev)·T, and the low-pass is
+    discretised for it.
+    """
+    period = c[C_T]
+    fused = int(c[C_EST]) == EST_FUSED
+    if s[S_INIT] == 0.0:
+        q_load = 2.0 * math.pi / c[C_CPR_L]
+        s[S_PREV_THETA] = (load_counts + 0.5) * q_load if fused else load_counts * q_load
+        s[S_PREV_LC] = load_counts
+        s[S_PREV_M1] = m1
+        s[S_PREV_M2] = m2
+        s[S_PREV_K] = k - 1.0
+        s[S_RD_F] = rd
+        s[S_INIT] = 1.0
+    dt = (k - s[S_PREV_K]) * period
+    if dt <= 0.0:
+        dt = period
+    s[S_PREV_K] = k
+    beta = 1.0 - math.exp(-2.0 * math.pi * c[C_FC] * dt)
+    if fused:
+        theta, omega, w1, w2 = _estimate(c, s, load_counts, m1, m2, dt, beta)
+        # The same low-pass on ṙ, so that e2 compares like with like (no filter lag while tracking).
+        s[S_RD_F] += beta * (rd - s[S_RD_F])
+        return theta, omega, w1, w2, s[S_RD_F], dt
+    theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
+    omega = _load_encoder(c, s, load_counts, dt, beta)
+    return theta, omega, omega, omega, rd, dt
+
+
+@njit(cache=True)
+def _friction(
+    c: npt.NDArray[np.float64], w1: float, w2: float, u_lin: float, single: bool
+) -> tuple[float, float, float, float]:
+    """Each engaged motor's friction compensation (f_1, f_2) and how far each is at rest (0..1).
+
+    Coulomb feed-forward, each motor on its own velocity (its friction acts on it); with true
+    stiction a rotor at rest is held by up to T_s, so it is broken away in the direction the linear
+    law asks for, fading out as it starts to slide (then the Coulomb term acts).
+    """
+    share = 1.0 if single else 0.5
+    f1 = share * c[C_TC_FB] * math.tanh(w1 / c[C_WS_FB])
+    f2 = 0.0 if single else share * c[C_TC_FB] * math.tanh(w2 / c[C_WS_FB])
+    rest1 = max(0.0, 1.0 - abs(w1) / c[C_WS_FB])
+    rest2 = max(0.0, 1.0 - abs(w2) / c[C_WS_FB])
+    if c[C_TS_FB] != 0.0:
+        push = share * c[C_TS_FB] * math.tanh(u_lin / c[C_UBAND])
+        f1 += push * rest1
+        if not single:
+            f2 += push * rest2
+    return f1, f2, rest1, rest2
+
+
+@njit(cache=True)
+def _allocate(
+    c: npt.NDArray[np.float64], tau_d: float, f1: float, f2: float, jr_a: float
+) -> tuple[float, float]:
+    """Split the net demand τ_d between the motors (module docstring, "Allocation")."""
+    preload = c[C_PRELOAD]
+    alloc = int(c[C_ALLOC])
+    if alloc == ALLOC_SINGLE:
+        return tau_d, 0.0
+    if alloc == ALLOC_DAD_CONSTANT:
+        return preload + max(tau_d, 0.0), -(preload + max(-tau_d, 0.0))
+    # dad-fading: the holding motor's bias fades as the demand grows, down to what keeps its own
+    # rotor on its flank while the load accelerates. The holding motor is motor 2 for τ_d ≥ 0
+    # (on its negative flank), else motor 1.
+    hold = max(0.0, -(f2 + jr_a)) if tau_d >= 0.0 else max(0.0, f1 + jr_a)
+    bias = max(preload - 0.5 * abs(tau_d), hold + FADE_FLOOR * preload)
+    return bias + max(tau_d, 0.0), -(bias + max(-tau_d, 0.0))
+
+
+@njit(cache=True)
 def control_step(
     c: npt.NDArray[np.float64],
     s: npt.NDArray[np.float64],
@@ -449,39 +532,12 @@ def control_step(
     the interval since the previous call is (k − k_prev)·T. ``out`` receives currents, torques,
     estimates and the clamp flag (O_* indices).
     """
-    period = c[C_T]
-    t = k * period
-    fused = int(c[C_EST]) == EST_FUSED
     delay = c[C_DELAY]
-    r, rd, rdd = reference(q, t + delay)
-    if s[S_INIT] == 0.0:
-        q_load = 2.0 * math.pi / c[C_CPR_L]
-        s[S_PREV_THETA] = (load_counts + 0.5) * q_load if fused else load_counts * q_load
-        s[S_PREV_LC] = load_counts
-        s[S_PREV_M1] = motor1_counts
-        s[S_PREV_M2] = motor2_counts
-        s[S_PREV_K] = k - 1.0
-        s[S_RD_F] = rd
-        s[S_INIT] = 1.0
-    dt = (k - s[S_PREV_K]) * period
-    if dt <= 0.0:
-        dt = period
-    s[S_PREV_K] = k
-    # Differences over the true interval; the low-pass is discretised for it.
-    beta = 1.0 - math.exp(-2.0 * math.pi * c[C_FC] * dt)
-    if fused:
-        theta, omega, w1, w2 = _estimate(c, s, load_counts, motor1_counts, motor2_counts, dt, beta)
-        # The same low-pass on ṙ, so that e2 compares like with like (no filter lag while tracking).
-        s[S_RD_F] += beta * (rd - s[S_RD_F])
-        rd_cmp = s[S_RD_F]
-    else:
-        theta = load_counts * (2.0 * math.pi / c[C_CPR_L])
-        omega = _load_encoder(c, s, load_counts, dt, beta)
-        w1 = w2 = omega
-        rd_cmp = rd
+    r, rd, rdd = reference(q, k * c[C_T] + delay)
+    theta, omega, w1, w2, rd_cmp, dt = _measure(c, s, k, load_counts, motor1_counts, motor2_counts, rd)
 
-    # The torque computed now acts from the next SYNC on (one cycle of transport, then held):
-    # predict the state to the middle of that hold with the last commanded acceleration.
+    # The torque computed now acts from the next SYNC on: predict the state there with the last
+    # commanded acceleration.
     acc = s[S_ACC]
     theta = theta + omega * delay + 0.5 * acc * delay * delay
     omega = omega + acc * delay
@@ -495,58 +551,33 @@ def control_step(
     u_lin = c[C_J] * (rdd - c[C_K1] * e1 - c[C_K2] * e2 - c[C_KI] * z)
     s[S_ACC] = u_lin / c[C_J]
     single = int(c[C_ALLOC]) == ALLOC_SINGLE
-    # Coulomb feed-forward, each engaged motor on its own velocity (its friction acts on it).
-    share = 1.0 if single else 0.5
-    f1 = share * c[C_TC_FB] * math.tanh(w1 / c[C_WS_FB])
-    f2 = 0.0 if single else share * c[C_TC_FB] * math.tanh(w2 / c[C_WS_FB])
-    if c[C_TS_FB] != 0.0:
-        # At rest a rotor is held by up to T_s: break it away in the direction the linear law
-        # asks for, fading out as it starts to slide (then the Coulomb term acts).
-        push = share * c[C_TS_FB] * math.tanh(u_lin / c[C_UBAND])
-        f1 += push * max(0.0, 1.0 - abs(w1) / c[C_WS_FB])
-        if not single:
-            f2 += push * max(0.0, 1.0 - abs(w2) / c[C_WS_FB])
+    f1, f2, rest1, rest2 = _friction(c, w1, w2, u_lin, single)
     friction = c[C_TC] * math.tanh(rd / c[C_WS]) + f1 + f2
     tau_d = (
         u_lin - c[C_SGN] * c[C_MGL] * math.sin(theta) + c[C_B] * omega + c[C_KG] * preload * omega + friction
     )
-
-    alloc = int(c[C_ALLOC])
-    if alloc == ALLOC_SINGLE:
-        t1 = tau_d
-        t2 = 0.0
-    elif alloc == ALLOC_DAD_CONSTANT:
-        t1 = preload + max(tau_d, 0.0)
-        t2 = -(preload + max(-tau_d, 0.0))
-    else:
-        # dad-fading: the holding motor's bias fades as the demand grows, down to what keeps
-        # its own rotor on its flank while the load accelerates (module docstring).
-        # The holding motor is motor 2 for τ_d ≥ 0 (on its negative flank), else motor 1.
-        jr_acc = c[C_JR] * u_lin / c[C_J]
-        hold = max(0.0, -(f2 + jr_acc)) if tau_d >= 0.0 else max(0.0, f1 + jr_acc)
-        bias = max(preload - 0.5 * abs(tau_d), hold + FADE_FLOOR * preload)
-        t1 = bias + max(tau_d, 0.0)
-        t2 = -(bias + max(-tau_d, 0.0))
+    # What each rotor's own inertia takes of the commanded acceleration.
+    jr_a = c[C_JR] * u_lin / c[C_J]
+    t1, t2 = _allocate(c, tau_d, f1, f2, jr_a)
 
     # What each mesh is expected to carry: the motor's torque less what its own rotor's friction
     # and inertia take (the efficiency applies to it alone; the estimator's deflection term).
-    jr_a = c[C_JR] * u_lin / c[C_J]
     mesh1 = t1 - f1 - jr_a
     mesh2 = 0.0 if single else t2 - f2 - jr_a
-    imax = c[C_IMAX]
     # The direction of power when this torque acts: the filtered velocities lag by 1/(2π·f_c)
     # and the torque acts one transport delay later, so a reversal of the reference (where the
     # gear's loss flips) is anticipated by its acceleration. Not by the commanded one: at rest
-    # that is noise, and the direction of power is better left undecided (the blend).
+    # that is noise, and the direction of power is better left undecided (the blend) -- unless
+    # the rig has true stiction: a rotor at rest then moves, if at all, the way the law pushes
+    # it, and the gear's loss (the preload's τ_g·(1/η − η)) is broken away in that direction too.
     ahead = (delay + 1.0 / (2.0 * math.pi * c[C_FC])) * rdd
     d1 = w1 + ahead
     d2 = w2 + ahead
     if c[C_TS_FB] != 0.0:
-        # With true stiction a rotor at rest moves, if at all, the way the law pushes it: the
-        # gear's loss (the preload's τ_g·(1/η − η)) is then broken away in that direction too.
         toward = c[C_WS_FB] * math.tanh(u_lin / c[C_UBAND])
-        d1 += toward * max(0.0, 1.0 - abs(w1) / c[C_WS_FB])
-        d2 += toward * max(0.0, 1.0 - abs(w2) / c[C_WS_FB])
+        d1 += toward * rest1
+        d2 += toward * rest2
+    imax = c[C_IMAX]
     i1, cl1 = _clamp(_current(t1, mesh1, d1, c), imax)
     i2, cl2 = _clamp(_current(t2, mesh2, d2, c), imax)
     clamped = max(cl1, cl2)
