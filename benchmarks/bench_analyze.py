@@ -92,7 +92,7 @@ def synth(
 ) -> dict[str, np.ndarray]:
     """Frames of ``n_cycles`` cycles starting at cycle index ``first_k`` (a pendulum settling into a
     small limit cycle; drive and anti-drive currents; encoder counts that wrap on the wire)."""
-    from dad_hil.protocol import MessageKind
+    from dad_hil.wire.protocol import MessageKind
 
     rng = np.random.default_rng(seed)
     skip = np.where(rng.random(n_cycles) < P_OVERRUN, rng.integers(1, 4, n_cycles), 0)
@@ -216,8 +216,8 @@ def baseline(path: str, cfg: Any) -> tuple[int, dict[str, Any]]:
 
     Returns (frames read, metrics)."""
     from dad_hil.control.reference import make_reference_params, reference
-    from dad_hil.metrics import MetricSpec, compute_metrics
-    from dad_hil.protocol import MessageKind, Protocol
+    from dad_hil.results.metrics import MetricSpec, compute_metrics
+    from dad_hil.wire.protocol import MessageKind, Protocol
 
     proto = Protocol.from_config(cfg)
     db = proto.database
@@ -314,7 +314,7 @@ def child(mode: str, path: str, extra: str) -> None:
     from dad_hil.logs.cycles import CycleBuilder
     from dad_hil.logs.decode import VectorDecoder
     from dad_hil.logs.frames import iter_chunks
-    from dad_hil.protocol import Protocol
+    from dad_hil.wire.protocol import Protocol
 
     fmt = _load_formatters()
     cfg = load_config()
@@ -359,7 +359,7 @@ def child(mode: str, path: str, extra: str) -> None:
         peak = max(peak, done.ru_maxrss * 1024)
     metrics = None
     if isinstance(result, dict):
-        from dad_hil.metrics import METRIC_KEYS
+        from dad_hil.results.metrics import METRIC_KEYS
 
         metrics = {k: result[k] for k in METRIC_KEYS}
     print(json.dumps({"frames": frames, "wall": wall, "cpu": cpu, "before": before, "peak": peak,
@@ -460,7 +460,7 @@ def main() -> None:
 
     from dad_hil.config import load_config
     from dad_hil.logs.decode import VectorDecoder
-    from dad_hil.protocol import Protocol
+    from dad_hil.wire.protocol import Protocol
 
     cfg = load_config()
     decoder = VectorDecoder(Protocol.from_config(cfg))
@@ -529,7 +529,7 @@ def rss_table(sizes: list[int], seed: int, keep: str | None) -> None:
     """Peak memory of ``analyze_one`` against the log's length (each in a fresh process)."""
     from dad_hil.config import load_config
     from dad_hil.logs.decode import VectorDecoder
-    from dad_hil.protocol import Protocol
+    from dad_hil.wire.protocol import Protocol
 
     cfg = load_config()
     decoder = VectorDecoder(Protocol.from_config(cfg))

@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import can
 
-from dad_hil.protocol import DriveState, FaultCode, Protocol
+from dad_hil.wire.protocol import DriveState, FaultCode, Protocol
 
 
 def _us(fn: Callable[[], object], n: int) -> float:

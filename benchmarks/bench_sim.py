@@ -26,9 +26,9 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.config import load_config
-from dad_hil.simulate import simulate
+from dad_hil.control.allocations import ALLOCATIONS, Allocation
+from dad_hil.sim.offline import simulate
 from firmware_model import physics
 from firmware_model.physics import _current_target, _derivs, advance, initial_state, make_params
 

@@ -6,7 +6,7 @@ Four runs of the default rig against the embedded emulator, all in this process:
 
 1. ``lockstep``          -- ``run --lockstep``: no deadlines, the reference (deterministic);
 2. ``real time``         -- 1 kHz on the wall clock, the machine as it is;
-3. ``real time + stalls``-- the same with a :class:`~dad_hil.realtime.StallPattern` (default
+3. ``real time + stalls``-- the same with a :class:`~dad_hil.loop.controller.StallPattern` (default
    0.011, 20 ms: the controller sleeps before ~1 % of its SYNCs for up to 20 ms, ~10 % of the
    slots skipped);
 4. ``lockstep + stalls`` -- the same stall pattern in lockstep (slots skipped, no clock).
@@ -15,8 +15,8 @@ For each: steady RMS error in plant truth (the emulator's true angle at each SYN
 law never sees it) and as measured (load encoder), 5 % settling in truth, the ratio of the truth
 RMS to the lockstep reference's (goal ≤ 1.1 for both real-time runs), executed / scheduled
 cycles, skipped slots, the longest interval between SYNCs actually sent, and whether the run's
-timing warning fired (:func:`dad_hil.realtime.timing_verdict`). Truth metrics are the run's own
-``truth`` section (:func:`dad_hil.metrics.truth_metrics`). Measurements, not tests: nothing asserts.
+timing warning fired (:func:`dad_hil.loop.controller.timing_verdict`). Truth metrics are the run's own
+``truth`` section (:func:`dad_hil.results.metrics.truth_metrics`). Measurements, not tests: nothing asserts.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Any
 
 from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
-from dad_hil.realtime import StallPattern
+from dad_hil.loop.controller import StallPattern
 
 
 def one(
@@ -37,7 +37,7 @@ def one(
     t0 = time.perf_counter()
     _, report = execute(cfg, lockstep=lockstep, duration=seconds, stalls=stalls)
     wall = time.perf_counter() - t0
-    truth = report["truth"]  # the run's metrics in plant truth (dad_hil.metrics.truth_metrics)
+    truth = report["truth"]  # the run's metrics in plant truth (dad_hil.results.metrics.truth_metrics)
     tim, loop = report["loop"]["timing"], report["loop"]
     return {
         "label": label,

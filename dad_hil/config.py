@@ -28,7 +28,7 @@ from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
-from dad_hil.allocations import Allocation
+from dad_hil.control.allocations import Allocation
 from dad_hil.errors import DadHilError
 
 __all__ = [
@@ -85,7 +85,7 @@ def _nonneg(doc: str = "", default: Any = dataclasses.MISSING) -> Any:
 # --- choices ------------------------------------------------------------------------------
 # A key with a fixed set of values is an enum whose values are the YAML strings: the loader
 # accepts exactly those, the code compares members (a typo is an AttributeError, not a silent
-# False), and a member still equals its string. The allocation is named in dad_hil.allocations.
+# False), and a member still equals its string. The allocation is named in dad_hil.control.allocations.
 
 
 class FrictionModel(enum.StrEnum):

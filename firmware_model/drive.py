@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from typing import Final
 
 from dad_hil.config import Config, DriveNodeConfig
-from dad_hil.protocol import Command, DriveState, FaultCode
+from dad_hil.wire.protocol import Command, DriveState, FaultCode
 
 __all__ = ["TIME_EPS_S", "DriveCounters", "DriveFirmware", "DriveStats"]
 

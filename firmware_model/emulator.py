@@ -2,11 +2,11 @@
 
 :class:`Emulator` answers the controller exactly as the two amplifiers, the gearbox with
 backlash and the pendulum would: it parses every received frame with the shared
-:class:`~dad_hil.protocol.Protocol`, runs one :class:`~firmware_model.drive.DriveFirmware` per
+:class:`~dad_hil.wire.protocol.Protocol`, runs one :class:`~firmware_model.drive.DriveFirmware` per
 configured drive (``cfg.drives[0]`` drives motor 1, ``cfg.drives[1]`` motor 2) and advances
 :mod:`firmware_model.physics`. It does not know the controller: it imports no control code.
 
-The cycle (the same as :func:`dad_hil.simulate._run`, which is what lets "lockstep over the bus
+The cycle (the same as :func:`dad_hil.sim.offline._run`, which is what lets "lockstep over the bus
 equals the offline simulator" hold point by point). On SYNC with counter ``c``:
 
 1. the drives latch their sensors from the current physics state: load encoder, own motor
@@ -38,7 +38,7 @@ session's unwrapped SYNC counter (= the controller's cycle index): ``true_theta`
 ``true_omega``, ``true_i1``, ``true_i2``, ``true_mesh_tau1``, ``true_mesh_tau2`` are the state
 *at* the latch (the same sample instant as that cycle's encoder counts), ``true_gap_open_fraction``,
 ``true_saturated_fraction`` and ``true_peak_mesh_tau`` cover the interval from that latch to
-the next SYNC (one period, or Δ periods after a stall), like :mod:`dad_hil.simulate`'s series.
+the next SYNC (one period, or Δ periods after a stall), like :mod:`dad_hil.sim.offline`'s series.
 The arrays are preallocated and grow by doubling, so the per-SYNC cost is a few stores; the
 recording goes to the run's output after the run (:meth:`Emulator.truth`), never onto the bus.
 
@@ -58,12 +58,12 @@ timestamp when plausible, :func:`arrival_time`), not by when this thread got rou
 them, so a reader delayed by the GIL or the hypervisor neither trips the watchdog falsely nor
 latches the sensors late.
 
-Robustness: a malformed frame of our ids (:class:`~dad_hil.protocol.ProtocolError`: wrong DLC,
+Robustness: a malformed frame of our ids (:class:`~dad_hil.wire.protocol.ProtocolError`: wrong DLC,
 out-of-range setpoint, undefined enum value, remote frame...) is counted -- in the drive's
 ``rx_errors`` when it is a COMMAND or SETPOINT to that drive, and in the emulator totals -- and
 ignored with no state change. Foreign ids and error frames are counted. A ``send`` that raises
 (e.g. ENOBUFS on SocketCAN with a short tx queue) is retried a few times, then counted as a tx
-error (:data:`SEND_POLICY`, through :class:`dad_hil.transport.Link`); a link that goes down is
+error (:data:`SEND_POLICY`, through :class:`dad_hil.transport.link.Link`); a link that goes down is
 counted too, never raised: the emulator outlives it and answers again once it is back up. Every command is answered with a STATUS (an acknowledgement, even when refused), besides
 the heartbeat and the STATUS at every state change.
 """
@@ -82,7 +82,8 @@ import can
 import numpy as np
 
 from dad_hil.config import Config
-from dad_hil.protocol import (
+from dad_hil.transport.link import Link, SendPolicy
+from dad_hil.wire.protocol import (
     Command,
     CommandFrame,
     DriveState,
@@ -96,7 +97,6 @@ from dad_hil.protocol import (
     StatusFrame,
     SyncFrame,
 )
-from dad_hil.transport import Link, SendPolicy
 from firmware_model import physics
 from firmware_model.drive import DriveFirmware, DriveStats
 from firmware_model.physics import (
@@ -310,7 +310,7 @@ class Emulator:
             self.protocol.frame_id(MessageKind.FEEDBACK, self.drives[0].node_id)
         )
         self._cycle_modulus = 1 << fb.get_signal_by_name("cycle").length
-        # A single-drive rig is the same physics with motor 2 disengaged (as dad_hil.simulate).
+        # A single-drive rig is the same physics with motor 2 disengaged (as dad_hil.sim.offline).
         self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation.is_dad))
         self._x = initial_state(cfg.rig)
         self._diag = np.zeros(physics.N_DIAG)

@@ -35,8 +35,8 @@ from dad_hil.logs.decode import (
     decode_signals,
 )
 from dad_hil.logs.frames import frames_from_messages
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
-from dad_hil.protocol import (
+from dad_hil.results.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.wire.protocol import (
     Command,
     DriveState,
     FaultCode,

@@ -9,7 +9,7 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.logs.analysis import reconstruct
-from dad_hil.protocol import Command, DriveState, Protocol
+from dad_hil.wire.protocol import Command, DriveState, Protocol
 
 
 def test_stall_between_consecutive_lockstep_cycles_is_not_a_wrap(default_cfg: Config, tmp_path: Path) -> None:

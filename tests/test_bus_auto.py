@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from dad_hil.bus import open_bus, resolve_bus
 from dad_hil.config import Config
 from dad_hil.errors import BusOpenError
+from dad_hil.transport.bus import open_bus, resolve_bus
 
 
 def test_auto_takes_python_can_environment(default_cfg: Config, monkeypatch: pytest.MonkeyPatch) -> None:

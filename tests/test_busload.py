@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from dad_hil.busload import (
+from dad_hil.config import load_config
+from dad_hil.wire.busload import (
     BusLoadError,
     classical_frame_bits,
     fd_frame_bits,
@@ -16,8 +17,7 @@ from dad_hil.busload import (
     schedule_load,
     schedule_load_from_config,
 )
-from dad_hil.config import load_config
-from dad_hil.protocol import MessageKind
+from dad_hil.wire.protocol import MessageKind
 
 
 def test_classical_base_frame_lengths_follow_the_worst_case_formula() -> None:

@@ -107,11 +107,11 @@ def test_usage_errors_are_one_line_exit_2(
 
 
 def test_every_user_error_class_is_a_dadhilerror() -> None:
-    from dad_hil.busload import BusLoadError
     from dad_hil.config import ConfigError
     from dad_hil.errors import BusOpenError, DadHilError, LogError, SafetyStop, UsageError
     from dad_hil.logs.frames import LogFormatError
-    from dad_hil.protocol import DbcError, ErrorFrameError, ProtocolError
+    from dad_hil.wire.busload import BusLoadError
+    from dad_hil.wire.protocol import DbcError, ErrorFrameError, ProtocolError
 
     # (class, still a ValueError: callers and tests have always caught these as ValueError)
     tree = [
@@ -185,7 +185,7 @@ def test_a_config_that_is_not_utf8_is_a_user_error(
 
 def test_an_unwritable_output_is_a_user_error(tmp_path: Path) -> None:
     from dad_hil.errors import DadHilError
-    from dad_hil.output import write_metrics, write_series
+    from dad_hil.results.output import write_metrics, write_series
 
     blocker = tmp_path / "a-file"
     blocker.write_text("", encoding="utf-8")

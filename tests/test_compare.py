@@ -14,8 +14,8 @@ import pytest
 
 from dad_hil.config import Config
 from dad_hil.control.reference import make_reference_params, reference
-from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
-from dad_hil.scenarios import (
+from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
+from dad_hil.sim.scenarios import (
     TRACKING_AMPLITUDE_RAD,
     TRACKING_FREQUENCY_HZ,
     regulation_scenario,

@@ -10,7 +10,6 @@ from typing import Any
 import pytest
 import yaml
 
-from dad_hil.allocations import Allocation
 from dad_hil.config import (
     Config,
     ConfigError,
@@ -22,6 +21,7 @@ from dad_hil.config import (
     parse_config,
     to_dict,
 )
+from dad_hil.control.allocations import Allocation
 
 
 def _raw() -> dict[str, Any]:

@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dad_hil.allocations import Allocation
 from dad_hil.config import Config, Estimator
 from dad_hil.control import law
+from dad_hil.control.allocations import Allocation
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params, reference
-from dad_hil.metrics import MetricSpec, compute_metrics
-from dad_hil.protocol import CURRENT_LSB_A
-from dad_hil.simulate import simulate
+from dad_hil.results.metrics import MetricSpec, compute_metrics
+from dad_hil.sim.offline import simulate
+from dad_hil.wire.protocol import CURRENT_LSB_A
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -194,10 +194,10 @@ def test_law_never_imports_the_emulator_and_emulator_never_imports_the_law() -> 
         assert not any(n.startswith("firmware_model") for n in imports(path)), path
     allowed = {
         "dad_hil.config",
-        "dad_hil.protocol",
+        "dad_hil.wire.protocol",
         "dad_hil.errors",
         "dad_hil.jit",
-        "dad_hil.transport",
+        "dad_hil.transport.link",
         "dad_hil",
     }
     for path in (ROOT / "firmware_model").glob("*.py"):

@@ -3,7 +3,7 @@
 Every figure here is taken from the simulator's ``true_*`` series (the plant's state at each
 sampling instant), never from the encoders: the load encoder's count (1.57 mrad) is coarser than
 the D-AD steady error it would be measuring. The reference settling times are those of the ideal
-linear error dynamics the configured gains place (:func:`dad_hil.metrics.linear_settling_time`),
+linear error dynamics the configured gains place (:func:`dad_hil.results.metrics.linear_settling_time`),
 computed here from the config, so a change of gains moves the bar with them.
 """
 
@@ -19,10 +19,10 @@ from dad_hil.config import Config
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
-from dad_hil.metrics import MetricSpec, linear_settling_time, truth_metrics
-from dad_hil.protocol import CURRENT_LSB_A
-from dad_hil.scenarios import tracking_scenario
-from dad_hil.simulate import simulate
+from dad_hil.results.metrics import MetricSpec, linear_settling_time, truth_metrics
+from dad_hil.sim.offline import simulate
+from dad_hil.sim.scenarios import tracking_scenario
+from dad_hil.wire.protocol import CURRENT_LSB_A
 from firmware_model.physics import Rig
 
 DAD = ("dad-constant", "dad-fading")

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 
 from dad_hil.config import load_config
-from dad_hil.protocol import Command, DriveState, FaultCode
+from dad_hil.wire.protocol import Command, DriveState, FaultCode
 from firmware_model.drive import DriveFirmware
 
 WATCHDOG_S = 0.02

@@ -1,8 +1,8 @@
 """Tests of the emulated rig on a real python-can ``virtual`` bus (firmware_model.emulator and
-.embedded), of ``dad_hil.bus`` and of ``dad-hil emulate``.
+.embedded), of ``dad_hil.transport.bus`` and of ``dad-hil emulate``.
 
 The test side builds and reads frames with cantools on the shipped DBC (loaded independently
-of dad_hil.protocol), never with the emulator's own encoder. The emulator is driven frame by
+of dad_hil.wire.protocol), never with the emulator's own encoder. The emulator is driven frame by
 frame through ``Emulator.handle(msg, now)`` with an explicit clock, so nothing depends on
 timing; only the EmbeddedEmulator tests run a thread, and they wait on frames, not on time.
 """
@@ -22,14 +22,14 @@ import pytest
 from cantools.database.can import Database
 
 from dad_hil import cli
-from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.config import Config, load_config
 from dad_hil.control import law
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import BusOpenError
-from dad_hil.protocol import CURRENT_LSB_A, default_dbc_path
-from dad_hil.simulate import simulate
+from dad_hil.sim.offline import simulate
+from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
+from dad_hil.wire.protocol import CURRENT_LSB_A, default_dbc_path
 from firmware_model import emulator as emulator_module
 from firmware_model.embedded import EmbeddedEmulator
 from firmware_model.emulator import Emulator
@@ -45,7 +45,7 @@ PERIOD = CFG.control.period_s
 
 
 def load_dbc() -> Database:
-    """The shipped DBC, loaded by cantools independently of dad_hil.protocol."""
+    """The shipped DBC, loaded by cantools independently of dad_hil.wire.protocol."""
     loaded = cantools.database.load_file(str(default_dbc_path()))
     assert isinstance(loaded, Database)
     return loaded

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from dad_hil.config import Config
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, _median_step, compute_metrics
-from dad_hil.orderstats import percentile
-from dad_hil.protocol import CURRENT_LSB_A
-from dad_hil.simulate import simulate
+from dad_hil.results.metrics import METRIC_KEYS, MetricSpec, _median_step, compute_metrics
+from dad_hil.results.orderstats import percentile
+from dad_hil.sim.offline import simulate
+from dad_hil.wire.protocol import CURRENT_LSB_A
 
 ONE_BLOCK = 1 << 40
 BLOCKS = (7, 1000)

@@ -19,7 +19,7 @@ import pytest
 from cantools.database.can import Database
 
 from dad_hil.config import load_config
-from dad_hil.protocol import (
+from dad_hil.wire.protocol import (
     CURRENT_LSB_A,
     SETPOINT_MAX_A,
     SETPOINT_MIN_A,

@@ -18,10 +18,10 @@ import pytest
 from dad_hil.commands.run import execute
 from dad_hil.config import Config
 from dad_hil.errors import SafetyStop
-from dad_hil.metrics import MetricSpec, truth_metrics
-from dad_hil.protocol import Protocol
-from dad_hil.realtime import Controller
-from dad_hil.simulate import SIGNALS, simulate
+from dad_hil.loop.controller import Controller
+from dad_hil.results.metrics import MetricSpec, truth_metrics
+from dad_hil.sim.offline import SIGNALS, simulate
+from dad_hil.wire.protocol import Protocol
 
 # --- the central integration test -----------------------------------------------------------
 

@@ -20,7 +20,7 @@ from can.interfaces.virtual import VirtualBus
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.realtime import Controller
+from dad_hil.loop.controller import Controller
 from firmware_model.embedded import InlineEmulator
 
 

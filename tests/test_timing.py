@@ -18,7 +18,7 @@ import pytest
 
 from dad_hil.commands.run import execute, merge_truth
 from dad_hil.config import Config
-from dad_hil.realtime import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
+from dad_hil.loop.controller import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
 from firmware_model.emulator import TRUTH_SIGNALS
 
 # --- the threshold --------------------------------------------------------------------------

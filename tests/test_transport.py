@@ -1,4 +1,4 @@
-"""The transport (:mod:`dad_hil.transport`): bounded-retry sends, the link-gone errnos, counted and
+"""The transport (:mod:`dad_hil.transport.link`): bounded-retry sends, the link-gone errnos, counted and
 recorded receives, the sleep-then-spin wait and the serviced link of the in-process emulator.
 
 Real python-can virtual buses throughout; the failing ones are subclasses of python-can's
@@ -17,7 +17,7 @@ import pytest
 from can.interfaces.virtual import VirtualBus
 
 from dad_hil.errors import DadHilError
-from dad_hil.transport import SERVICE_IDLE_S, Link, SendPolicy, ServicedLink
+from dad_hil.transport.link import SERVICE_IDLE_S, Link, SendPolicy, ServicedLink
 
 
 class _Refusing(VirtualBus):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from dad_hil.allocations import ALLOCATIONS, Allocation, parse_allocations
 from dad_hil.config import Config, GainsConfig
-from dad_hil.metrics import (
+from dad_hil.control.allocations import ALLOCATIONS, Allocation, parse_allocations
+from dad_hil.results.metrics import (
     METRIC_KEYS,
     TRUTH_EXTRA_KEYS,
     TRUTH_LIMIT_CYCLE_THRESHOLD_RAD,
@@ -20,8 +20,8 @@ from dad_hil.metrics import (
     truth_extras,
     truth_metrics,
 )
-from dad_hil.protocol import CURRENT_LSB_A
-from dad_hil.simulate import simulate
+from dad_hil.sim.offline import simulate
+from dad_hil.wire.protocol import CURRENT_LSB_A
 from firmware_model.physics import X_I1, X_I2, X_TL, X_WL, Rig
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.config import Config, ConfigError, default_config_path, load_config
-from dad_hil.output import json_safe
+from dad_hil.results.output import json_safe
 
 
 def positive_float(text: str) -> float:

@@ -18,11 +18,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dad_hil.allocations import ALLOCATIONS
 from dad_hil.commands import _shared, add_command_parser
+from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.logs.analysis import analyze_logs, metric_columns, stderr_progress, summary_lines
-from dad_hil.metrics import METRIC_KEYS
-from dad_hil.output import ensure_out_dir
+from dad_hil.results.metrics import METRIC_KEYS
+from dad_hil.results.output import ensure_out_dir
 
 __all__ = ["add_subparser", "main"]
 

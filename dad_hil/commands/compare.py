@@ -1,6 +1,6 @@
 """``dad-hil compare``: the three allocations on the same rig, regulating and tracking, measured and in truth.
 
-Two scenarios (:mod:`dad_hil.scenarios`): ``regulation`` (the configured step: the inverted
+Two scenarios (:mod:`dad_hil.sim.scenarios`): ``regulation`` (the configured step: the inverted
 pendulum to upright from 0.1 rad on the default rig) and ``tracking`` (a 0.3 rad, 0.5 Hz sine
 whose demand exceeds twice the preload). Each runs ``single``, ``dad-constant`` and
 ``dad-fading`` offline. Every metric is reported twice: as measured by the encoders the
@@ -18,14 +18,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import add_run_args, run_one, write_outputs
 from dad_hil.config import ConfigError
-from dad_hil.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
-from dad_hil.output import ensure_out_dir, write_metrics
-from dad_hil.plots import plot_error_comparison
-from dad_hil.scenarios import SCENARIOS
+from dad_hil.control.allocations import ALLOCATIONS, Allocation
+from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
+from dad_hil.results.output import ensure_out_dir, write_metrics
+from dad_hil.results.plots import plot_error_comparison
+from dad_hil.sim.scenarios import SCENARIOS
 
 __all__ = ["add_subparser", "main", "ratios"]
 

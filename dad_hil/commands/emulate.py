@@ -23,9 +23,15 @@ from typing import Any
 
 import can
 
-from dad_hil.bus import DEFAULT_CHANNEL_INTERFACE, EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.errors import DadHilError
+from dad_hil.transport.bus import (
+    DEFAULT_CHANNEL_INTERFACE,
+    EMBEDDED_INTERFACE,
+    BusSpec,
+    open_bus,
+    resolve_bus,
+)
 from firmware_model.emulator import Emulator, EmulatorStats
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)

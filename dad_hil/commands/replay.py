@@ -20,12 +20,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dad_hil.allocations import ALLOCATIONS
-from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 from dad_hil.commands import _shared, add_command_parser
+from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.logs.analysis import stderr_progress
-from dad_hil.replay import ControllerCheck, IdFilter, ReplayResult, check_controller, replay_log
+from dad_hil.logs.replay import ControllerCheck, IdFilter, ReplayResult, check_controller, replay_log
+from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 
 __all__ = ["add_subparser", "main"]
 

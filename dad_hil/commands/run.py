@@ -9,7 +9,7 @@ code change.
 Against the embedded emulator the run also records the plant truth (``true_*`` series, from the
 emulator at each SYNC latch, merged into the run's series by cycle index after the run; the law
 never sees them), and the report's ``truth`` section carries the metrics in plant truth (the
-same keys as the measured ones, :func:`dad_hil.metrics.truth_metrics`) beside them. A separate
+same keys as the measured ones, :func:`dad_hil.results.metrics.truth_metrics`) beside them. A separate
 emulator or real drives have no truth to give.
 """
 
@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import ALLOCATIONS
-from dad_hil.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
-from dad_hil.busload import schedule_load_from_config
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.config import Config
+from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
-from dad_hil.metrics import (
+from dad_hil.loop.controller import Controller, RunResult, StallPattern
+from dad_hil.loop.recording import Recorder
+from dad_hil.results.metrics import (
     METRIC_KEYS,
     TRUTH_EXTRA_KEYS,
     MetricSpec,
@@ -40,10 +40,10 @@ from dad_hil.metrics import (
     truth_extras,
     truth_metrics,
 )
-from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
-from dad_hil.protocol import Protocol
-from dad_hil.realtime import Controller, RunResult, StallPattern
-from dad_hil.recording import Recorder
+from dad_hil.results.output import ensure_out_dir, write_figures, write_metrics, write_series
+from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
+from dad_hil.wire.busload import schedule_load_from_config
+from dad_hil.wire.protocol import Protocol
 
 EXIT_SIGNAL = 130
 

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import ALLOCATIONS, Allocation
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.config import Config, ConfigError
-from dad_hil.metrics import (
+from dad_hil.control.allocations import ALLOCATIONS, Allocation
+from dad_hil.results.metrics import (
     METRIC_KEYS,
     TRUTH_EXTRA_KEYS,
     MetricSpec,
@@ -20,9 +20,9 @@ from dad_hil.metrics import (
     truth_extras,
     truth_metrics,
 )
-from dad_hil.output import ensure_out_dir, write_figures, write_metrics, write_series
-from dad_hil.protocol import CURRENT_LSB_A
-from dad_hil.simulate import progress_bar, simulate
+from dad_hil.results.output import ensure_out_dir, write_figures, write_metrics, write_series
+from dad_hil.sim.offline import progress_bar, simulate
+from dad_hil.wire.protocol import CURRENT_LSB_A
 
 
 def add_subparser(sub: Any) -> None:
@@ -67,7 +67,7 @@ def run_one(
 
     The metrics are the measured ones at the top level (from what the controller saw, as ``run``
     and ``analyze`` report them), with a ``truth`` section holding the same keys in plant truth
-    plus the truth-only figures of :func:`dad_hil.metrics.truth_extras`.
+    plus the truth-only figures of :func:`dad_hil.results.metrics.truth_extras`.
     """
     alloc = Allocation(allocation)
     result = simulate(cfg, allocation=alloc, duration_s=duration, progress=progress_bar(label))

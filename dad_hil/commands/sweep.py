@@ -28,13 +28,13 @@ from typing import Any
 
 import yaml
 
-from dad_hil.allocations import ALLOCATIONS, Allocation, parse_allocations
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.commands.simulate import run_one
 from dad_hil.config import Config, ConfigError, to_dict
+from dad_hil.control.allocations import ALLOCATIONS, Allocation, parse_allocations
 from dad_hil.errors import UsageError
-from dad_hil.output import ensure_out_dir, write_metrics
-from dad_hil.plots import plot_sweep_lines, plot_sweep_ratios
+from dad_hil.results.output import ensure_out_dir, write_metrics
+from dad_hil.results.plots import plot_sweep_lines, plot_sweep_ratios
 
 __all__ = ["HEADLINE", "add_subparser", "grid", "main", "markdown_table", "parse_assignment"]
 

@@ -121,8 +121,8 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config, Estimator, FrictionCompensation, FrictionModel
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.reference import reference
 from dad_hil.jit import njit
 

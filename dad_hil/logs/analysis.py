@@ -2,7 +2,7 @@
 
 :func:`analyze_log` streams one log (any python-can format, by suffix) chunk by chunk through
 the vectorized decoder of :mod:`dad_hil.logs.decode` and the cycle reconstruction of
-:mod:`dad_hil.logs.cycles`, and returns the same metrics (:func:`dad_hil.metrics.compute_metrics`,
+:mod:`dad_hil.logs.cycles`, and returns the same metrics (:func:`dad_hil.results.metrics.compute_metrics`,
 same JSON keys) that ``simulate`` and ``run`` report, plus what only a log shows: frame counts per
 message, foreign / malformed / error frames, cycle timing from the SYNC timestamps (period
 p50/p99/max between consecutive counters, jitter, gaps, and the longest interval between SYNC
@@ -30,7 +30,7 @@ series -- goes to ``np.memmap`` files of a private temporary directory
 directory), whose pages the kernel can write back and evict; the files are unlinked as soon as
 they are mapped and the directory is removed when the analysis ends, also on an error.
 ``compute_metrics``, the cycle timing (exact percentiles by radix selection,
-:mod:`dad_hil.orderstats`) and the drive-state counts read them block by block. Figures of a log
+:mod:`dad_hil.results.orderstats`) and the drive-state counts read them block by block. Figures of a log
 longer than :data:`PLOT_MAX_POINTS` cycles show every k-th cycle (plotting only: the metrics and
 the series files use every cycle). Measured by ``benchmarks/bench_analyze.py --rss``.
 """
@@ -50,9 +50,8 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from dad_hil.allocations import Allocation, resolve_allocation
-from dad_hil.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_from_config
 from dad_hil.config import Config
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
 from dad_hil.logs.cycles import BOTH_DRIVES, SERIES_BLOCK, CycleBuilder, CycleRows
@@ -64,9 +63,10 @@ from dad_hil.logs.frames import (
     read_chunks,
 )
 from dad_hil.logs.spill import SpillDir
-from dad_hil.metrics import METRIC_KEYS, MetricSpec, compute_metrics
-from dad_hil.orderstats import percentile
-from dad_hil.protocol import Command, DriveState, FaultCode, MessageKind, Protocol
+from dad_hil.results.metrics import METRIC_KEYS, MetricSpec, compute_metrics
+from dad_hil.results.orderstats import percentile
+from dad_hil.wire.busload import CLASSICAL_MAX_PAYLOAD, frame_time_s, schedule_load_from_config
+from dad_hil.wire.protocol import Command, DriveState, FaultCode, MessageKind, Protocol
 
 __all__ = [
     "ANALYSIS_CHUNK_FRAMES",
@@ -346,7 +346,7 @@ class LogAnalysis:
 
     path: str
     report: dict[str, Any]
-    """Metrics (the keys of :data:`dad_hil.metrics.METRIC_KEYS`) plus log, cycles, timing, bus load,
+    """Metrics (the keys of :data:`dad_hil.results.metrics.METRIC_KEYS`) plus log, cycles, timing, bus load,
     drives, warnings and ``error`` (None, or the one-line reason the read stopped early)."""
     series: dict[str, NDArray[np.float64]]
     """Per-cycle named series (t, r, theta, i1_cmd, ..., sync_time_s, feedback_latency_s, tau*)."""
@@ -634,7 +634,7 @@ def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dad_hil.plots import save_figure
+    from dad_hil.results.plots import save_figure
 
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5))
     b = analysis.bus_load
@@ -693,7 +693,7 @@ def analyze_one(
     An unusable log gives ``{"log": {"path": ...}, "error": "...", "fatal": True}`` instead of raising,
     so that one bad file among several does not hide the others' results.
     """
-    from dad_hil.output import write_figures, write_metrics, write_series
+    from dad_hil.results.output import write_figures, write_metrics, write_series
 
     wanted = outputs.plot_dir is not None or outputs.out_dir is not None
     try:
@@ -850,6 +850,6 @@ def metric_columns(reports: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any
 
 def stderr_progress(label: str) -> Callable[[float], None] | None:
     """The terminal progress bar (stderr, only when it is a TTY)."""
-    from dad_hil.simulate import progress_bar
+    from dad_hil.sim.offline import progress_bar
 
     return progress_bar(label, sys.stderr)

@@ -1,7 +1,7 @@
 """Cycle reconstruction: the decoded frames of a recorded run -> one row per control cycle.
 
 **Reconstruct** (:class:`CycleBuilder`): a jitted state machine over the decoded frames in log
-order rebuilds the controller's view of every cycle (DESIGN.md §3, :mod:`dad_hil.realtime`):
+order rebuilds the controller's view of every cycle (DESIGN.md §3, :mod:`dad_hil.loop.controller`):
 
 * SYNC opens cycle k. The run numbers its cycles from 0 and SYNC carries k mod 256, so the
   first SYNC's counter is its k (cycles the run skipped before it included); from there k
@@ -20,7 +20,7 @@ order rebuilds the controller's view of every cycle (DESIGN.md §3, :mod:`dad_hi
   completed (a safety stop, or the damage in a truncated file) and is dropped, as the run
   drops it.
 * on each recorded cycle the positions of the drives that answered are unwrapped with the
-  :class:`~dad_hil.protocol.Unwrapper` rule; when both answered, the law ran: θ and r(t) are
+  :class:`~dad_hil.wire.protocol.Unwrapper` rule; when both answered, the law ran: θ and r(t) are
   those of this cycle, otherwise they, the setpoints and the measured currents hold their last
   values -- exactly what the real-time loop records.
 
@@ -42,7 +42,7 @@ from dad_hil.errors import LogError
 from dad_hil.jit import njit
 from dad_hil.logs.decode import DecodedChunk, VectorDecoder
 from dad_hil.logs.spill import ColumnFile, SpillDir
-from dad_hil.protocol import Command, MessageKind
+from dad_hil.wire.protocol import Command, MessageKind
 
 __all__ = ["BOTH_DRIVES", "SERIES_BLOCK", "CycleBuilder", "CycleRows"]
 

@@ -8,7 +8,7 @@ error frame, malformed, or one of our messages) from a lookup table indexed by a
 rows of each message are grouped with one stable sort by code; each signal is then
 ``(word >> start) & mask`` (sign-extended, scaled) over the message's 64-bit payload words. The
 start bits, lengths, signedness, scales, offsets, ranges and enum tables are read from the CAN
-database through :class:`~dad_hil.protocol.Protocol` (its ``database`` and id table), so the DBC
+database through :class:`~dad_hil.wire.protocol.Protocol` (its ``database`` and id table), so the DBC
 stays the one source of truth; the tests prove the result equal to cantools' ``decode_message``
 and the accept/reject decision equal to :meth:`Protocol.parse` on the same frames. Receiver rules
 (as :meth:`Protocol.parse`): an error frame is never data; a frame of one of our ids that is
@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from dad_hil.errors import LogError
 from dad_hil.logs.chunk import FrameChunk
-from dad_hil.protocol import SYNC_NODE, MessageKind, Protocol
+from dad_hil.wire.protocol import SYNC_NODE, MessageKind, Protocol
 
 __all__ = [
     "CODE_ERROR_FRAME",

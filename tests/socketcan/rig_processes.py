@@ -43,7 +43,7 @@ import yaml  # noqa: E402
 from can.interfaces.socketcan import SocketcanBus  # noqa: E402
 
 from dad_hil.config import Config, load_config, to_dict  # noqa: E402
-from dad_hil.protocol import MessageKind, Protocol  # noqa: E402
+from dad_hil.wire.protocol import MessageKind, Protocol  # noqa: E402
 
 CHANNEL = "vcan0"
 

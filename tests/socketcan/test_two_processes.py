@@ -53,8 +53,8 @@ from rig_processes import (
 
 from dad_hil.commands.run import execute
 from dad_hil.config import parse_config
-from dad_hil.metrics import MEASURED_SIGNALS, METRIC_KEYS
-from dad_hil.protocol import (
+from dad_hil.results.metrics import MEASURED_SIGNALS, METRIC_KEYS
+from dad_hil.wire.protocol import (
     DriveState,
     FaultCode,
     FeedbackFrame,

@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil.errors import DadHilError, UsageError, writing
-from dad_hil.plots import plot_position, plot_torques
+from dad_hil.results.plots import plot_position, plot_torques
 
 __all__ = ["ensure_out_dir", "json_safe", "write_metrics", "write_series"]
 

@@ -351,7 +351,7 @@ def default_dbc_path() -> Path:
             return p
     except ModuleNotFoundError:
         pass
-    return Path(__file__).resolve().parent.parent / "config" / "dad_hil.dbc"
+    return Path(__file__).resolve().parents[2] / "config" / "dad_hil.dbc"
 
 
 def _attr(msg: DbcMessage, name: str, where: str) -> Any:

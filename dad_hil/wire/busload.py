@@ -50,7 +50,7 @@ from functools import cache
 from typing import TYPE_CHECKING, Final
 
 from dad_hil.errors import DadHilError
-from dad_hil.protocol import MessageKind, Protocol
+from dad_hil.wire.protocol import MessageKind, Protocol
 
 if TYPE_CHECKING:
     from dad_hil.config import Config

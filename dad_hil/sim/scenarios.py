@@ -24,7 +24,7 @@ not about a loop at its limit; 0.3 rad stays far from the current limit (3 A·K_
 motor) and within the range where sin θ ≈ θ. ``compare`` prints the run's actual peak |τ_d|, so
 the claim is checked on whatever rig is configured.
 
-The error, settling and steady-window definitions of :mod:`dad_hil.metrics` apply unchanged
+The error, settling and steady-window definitions of :mod:`dad_hil.results.metrics` apply unchanged
 (error = θ − r; the settling band is relative to the amplitude).
 """
 

@@ -4,8 +4,8 @@
 bus -- to feed the emulator or a real drive with a recorded run. Pacing uses absolute deadlines:
 frame i is due at ``start + (ts_i − ts_0) / speed`` (timestamps made monotonic, since a log may
 hold a few out of order), reached by sleeping until shortly before it and spinning the rest
-(:meth:`dad_hil.transport.Link.wait_until`), so delays never accumulate the way a chain of sleeps
-does; frames go out through the same :class:`~dad_hil.transport.Link` as the controller's, with
+(:meth:`dad_hil.transport.link.Link.wait_until`), so delays never accumulate the way a chain of sleeps
+does; frames go out through the same :class:`~dad_hil.transport.link.Link` as the controller's, with
 replay's own retry values (:data:`SEND_POLICY`). The drift -- actual send time minus
 scheduled -- is kept in a 1 µs histogram (bounded memory for any log) and reported as
 p50/p99/max. Error frames are bus events, not data: they are counted and never re-sent.
@@ -31,8 +31,8 @@ import can
 import numpy as np
 from numpy.typing import NDArray
 
-from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.law import (
     N_OUT,
     O_I1,
@@ -47,7 +47,7 @@ from dad_hil.jit import njit
 from dad_hil.logs.analysis import estimate_frames, read_chunks, reconstruct
 from dad_hil.logs.cycles import BOTH_DRIVES
 from dad_hil.logs.frames import FrameChunk, LogFormatError
-from dad_hil.transport import DEFAULT_SPIN_S, Link, SendPolicy
+from dad_hil.transport.link import DEFAULT_SPIN_S, Link, SendPolicy
 
 __all__ = [
     "DEFAULT_TOLERANCE_LSB",

@@ -27,13 +27,13 @@ then DISABLE to every drive -- at the end, on Ctrl-C/SIGTERM and on any error. M
 feedback for ``realtime.stale_feedback_cycles`` cycles, a drive reporting FAULT or leaving
 ENABLED, or a bus that keeps refusing frames stops the run (:class:`SafetyStop`) with a line
 naming the drive and the reason; an interface that goes down (ENETDOWN from a send or a
-receive, see :data:`dad_hil.transport.LINK_GONE_ERRNOS`) stops it at once with a line naming the
+receive, see :data:`dad_hil.transport.link.LINK_GONE_ERRNOS`) stops it at once with a line naming the
 bus. Error frames are counted and never decoded as data; foreign and malformed frames are counted
 and ignored.
 
-Frames go through one :class:`~dad_hil.transport.Link` (sends with bounded retries, receives,
+Frames go through one :class:`~dad_hil.transport.link.Link` (sends with bounded retries, receives,
 the wait for each deadline, the recording); with the in-process emulator it is a
-:class:`~dad_hil.transport.ServicedLink`, which gives the emulator its turns while the loop
+:class:`~dad_hil.transport.link.ServicedLink`, which gives the emulator its turns while the loop
 waits, so the loop itself has no emulator hooks.
 
 The law never sees the plant: only the frames on the bus.
@@ -55,15 +55,16 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation, resolve_allocation
-from dad_hil.busload import ScheduleLoad, schedule_load_from_config
 from dad_hil.config import Config
 from dad_hil.control import law
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import DadHilError, SafetyStop, UsageError
-from dad_hil.metrics import MEASURED_SIGNALS
-from dad_hil.protocol import (
+from dad_hil.results.metrics import MEASURED_SIGNALS
+from dad_hil.transport.link import Link, SendPolicy, ServicedLink
+from dad_hil.wire.busload import ScheduleLoad, schedule_load_from_config
+from dad_hil.wire.protocol import (
     Command,
     DriveState,
     ErrorFrameError,
@@ -73,7 +74,6 @@ from dad_hil.protocol import (
     ProtocolError,
     StatusFrame,
 )
-from dad_hil.transport import Link, SendPolicy, ServicedLink
 
 __all__ = [
     "MAX_SKIPPED_FRACTION",
@@ -129,7 +129,7 @@ SEND_POLICY = SendPolicy(attempts=3, timeout_s=0.05, deadline_timeout_s=0.0005, 
 """The controller's sends: 3 attempts per frame within one cycle, back to back (ENOBUFS is
 transient; a refusal is a ``CanOperationError``), a short ``bus.send`` timeout for frames of a
 cycle (they have a deadline), and a link that is gone stops the run at once
-(:data:`dad_hil.transport.LINK_GONE_ERRNOS`)."""
+(:data:`dad_hil.transport.link.LINK_GONE_ERRNOS`)."""
 
 
 POLE_RTOL = 1e-4
@@ -301,7 +301,7 @@ class Controller:
     the offline simulator and the emulator use. ``stalls`` injects deliberate stalls before
     SYNCs (:class:`StallPattern`; tests and the timing benchmark). ``service`` is the in-process
     emulator's turn (``InlineEmulator.service``): the bus is then a
-    :class:`~dad_hil.transport.ServicedLink` that calls it while waiting for frames.
+    :class:`~dad_hil.transport.link.ServicedLink` that calls it while waiting for frames.
     ``share_gil``: another thread of this process must answer (the embedded emulator), so the
     loop sleeps to each deadline instead of spinning.
     """

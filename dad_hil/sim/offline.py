@@ -28,15 +28,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config, ConfigError
 from dad_hil.control import law
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import UsageError
 from dad_hil.jit import njit
-from dad_hil.metrics import MEASURED_SIGNALS
-from dad_hil.protocol import CURRENT_LSB_A
+from dad_hil.results.metrics import MEASURED_SIGNALS
+from dad_hil.wire.protocol import CURRENT_LSB_A
 from firmware_model import physics
 from firmware_model.physics import (
     TRUTH_SIGNALS,

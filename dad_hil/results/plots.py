@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation
+from dad_hil.control.allocations import Allocation
 from dad_hil.errors import writing
 
 __all__ = [

@@ -58,7 +58,7 @@ sums, extremes and counts; the settling search (the last sample outside the band
 gap run; the velocity filter; the previous angle and the next block's first timestamp for the
 finite differences. The limit cycle needs the steady window's extremes before it can count
 crossings, so it reads the window twice. The last sample's duration is the median step, found
-exactly by radix selection (:mod:`dad_hil.orderstats`). Elementwise arithmetic is the unblocked
+exactly by radix selection (:mod:`dad_hil.results.orderstats`). Elementwise arithmetic is the unblocked
 one operation for operation; sums are numpy's pairwise sums within a block, added up across
 blocks with compensation, so the result does not depend on the block size beyond ~1e-15
 relative, and for a run of one block it is the unblocked computation exactly.
@@ -74,11 +74,11 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.allocations import Allocation, resolve_allocation
 from dad_hil.config import Config, GainsConfig
+from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.reference import step_size
 from dad_hil.jit import njit
-from dad_hil.orderstats import select
+from dad_hil.results.orderstats import select
 
 __all__ = [
     "BLOCK_SAMPLES",
@@ -322,7 +322,7 @@ def _median_step(t: npt.NDArray[Any], block: int) -> float:
     """``np.median(np.diff(t))`` exactly, in bounded memory.
 
     In one block it *is* that call. Beyond, the middle order statistics of the steps are found by
-    radix selection (:func:`dad_hil.orderstats.select`), recomputing the steps block by block on
+    radix selection (:func:`dad_hil.results.orderstats.select`), recomputing the steps block by block on
     each of its passes -- no sort, nothing the size of the run -- and averaged as np.median does.
     """
     n = len(t)
