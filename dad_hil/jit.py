@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["JIT_ENABLED", "njit"]
+__all__ = ["CACHE_DIR", "JIT_ENABLED", "njit"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -43,22 +45,75 @@ def _source_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def _cache_dir() -> str:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "dad-hil", f"numba-{_source_digest()}")
+def _writable(folder: str) -> bool:
+    """Whether ``folder`` exists or can be made, and a file can be created in it.
 
+    A test write, not ``os.access``: a read-only mount, a path below a regular file or a
+    ``ProtectHome=`` unit all fail here, whatever the permission bits say (and for root too).
+    """
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder):
+            pass
+    except OSError:
+        return False
+    return True
+
+
+def _cache_candidates() -> list[str]:
+    """Where the compiled kernels may be cached, first choice first.
+
+    The user's cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``), then the temporary folder
+    (per user, so two users of one machine do not share compiled code). numba itself would also
+    try the package folder, but only without ``NUMBA_CACHE_DIR``, which we always set.
+    """
+    digest = f"numba-{_source_digest()}"
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    user = getattr(os, "getuid", lambda: 0)()
+    return [
+        os.path.join(base, "dad-hil", digest),
+        os.path.join(tempfile.gettempdir(), f"dad-hil-{user}", digest),
+    ]
+
+
+def _choose_cache_dir() -> str | None:
+    """The first writable cache folder, or ``None`` (then kernels compile in every process).
+
+    A ``NUMBA_CACHE_DIR`` the user set is kept as it is when writable. Without any writable
+    folder numba would fail every command with "cannot cache function ...: no locator
+    available" (a read-only home and package folder); compiling without a cache is slower to
+    start but correct, and one warning says why.
+    """
+    chosen = os.environ.get("NUMBA_CACHE_DIR")
+    candidates = [chosen] if chosen else []
+    for folder in [*candidates, *_cache_candidates()]:
+        if _writable(folder):
+            return folder
+    tried = ", ".join([*candidates, *_cache_candidates()])
+    print(
+        f"dad-hil: warning: no writable folder for the compiled-kernel cache (tried {tried}); "
+        "compiling without a cache (set NUMBA_CACHE_DIR to a writable folder to keep it)",
+        file=sys.stderr,
+    )
+    return None
+
+
+CACHE_DIR: str | None = None
+"""The folder numba caches compiled kernels in, or ``None`` when none is writable."""
 
 if JIT_ENABLED:
-    if "NUMBA_CACHE_DIR" not in os.environ:
-        os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
+    CACHE_DIR = _choose_cache_dir()
+    if CACHE_DIR is not None:
+        os.environ["NUMBA_CACHE_DIR"] = CACHE_DIR
     try:
         import numba as _numba
         import numba.core.config as _numba_config
     except ImportError:  # pragma: no cover - numba is a declared dependency
         JIT_ENABLED = False
     else:
-        # numba may have been imported (and read its environment) before us.
-        _numba_config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]  # type: ignore[attr-defined]
+        if CACHE_DIR is not None:
+            # numba may have been imported (and read its environment) before us.
+            _numba_config.CACHE_DIR = CACHE_DIR  # type: ignore[attr-defined]
 
 
 def njit(*, cache: bool = True, inline: bool = False, refcount: bool = True) -> Callable[[F], F]:
@@ -80,7 +135,7 @@ def njit(*, cache: bool = True, inline: bool = False, refcount: bool = True) -> 
     def wrap(fn: F) -> F:
         if not JIT_ENABLED:
             return fn
-        options: dict[str, Any] = {"cache": cache, "nogil": True}
+        options: dict[str, Any] = {"cache": cache and CACHE_DIR is not None, "nogil": True}
         if inline:
             options["inline"] = "always"
         if not refcount:
