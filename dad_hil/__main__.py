@@ -1,5 +1,6 @@
 """``python -m dad_hil`` runs the CLI."""
 
-from dad_hil.cli import run
+from dad_hil.entry import run
 
-run()
+if __name__ == "__main__":
+    run()

@@ -14,6 +14,7 @@ subcommands (:mod:`dad_hil.commands`) and :mod:`dad_hil.errors` at the top.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import traceback
 from collections.abc import Collection, Sequence
@@ -21,9 +22,10 @@ from typing import NoReturn
 
 from dad_hil import __version__
 from dad_hil.commands import COMMANDS, load_command
+from dad_hil.entry import EXIT_INTERRUPTED
 from dad_hil.errors import DadHilError
 
-__all__ = ["EXIT_ERROR", "EXIT_USAGE", "build_parser", "main", "run"]
+__all__ = ["EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_USAGE", "build_parser", "main"]
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -79,8 +81,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         rc: int = args.func(args)
         return rc
     except KeyboardInterrupt:
+        # A second Ctrl-C (or the group-wide SIGINT a terminal or `timeout` sends again) must
+        # not turn the clean-up and this line into a traceback.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         print("dad-hil: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_ERROR
     except DadHilError as exc:
@@ -102,8 +107,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _one_line(exc: BaseException) -> str:
     text = str(exc).strip() or type(exc).__name__
     return " ".join(text.split())
-
-
-def run() -> NoReturn:
-    """Console-script shim."""
-    sys.exit(main())

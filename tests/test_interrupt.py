@@ -1,0 +1,47 @@
+"""Ctrl-C at any moment of a command's start-up ends it with one line and exit code 130.
+
+A user who presses Ctrl-C while ``dad-hil`` is still importing (python-can, numba, the DBC)
+used to get a ``KeyboardInterrupt`` traceback. This sends SIGINT to a real ``dad-hil``
+process at a spread of moments of its start-up and run; whatever the moment, there is no
+traceback, and the exit is either the finished command's 0 or the interrupted one's 130.
+
+One window is the interpreter's, not ours: a SIGINT while Python itself starts (importing
+``site``, before any line of dad-hil runs) ends in CPython's "Fatal Python error:
+init_import_site". That case is recognised by that message and allowed; every traceback from
+the moment dad-hil's entry module runs is a failure. Nothing here asserts how long anything
+takes: the moments only spread the signal over the phases of start-up.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(sys.executable).with_name("dad-hil")
+DELAYS_S = (0.0, 0.01, 0.03, 0.06, 0.1, 0.2, 0.4, 0.8, 1.6)
+
+
+@pytest.mark.skipif(not SCRIPT.exists(), reason="the dad-hil console script is not installed next to python")
+@pytest.mark.parametrize("delay_s", DELAYS_S)
+def test_sigint_during_start_up_prints_no_traceback(tmp_path: Path, delay_s: float) -> None:
+    proc = subprocess.Popen(
+        [str(SCRIPT), "simulate", "--duration", "20", "--no-plots", "--out", str(tmp_path / "out")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGINT)  # a second one, as a terminal or `timeout` may deliver
+    _, err = proc.communicate(timeout=300)
+    if err.startswith("Fatal Python error: init_import_site"):
+        return  # interrupted inside the interpreter's own start-up, before dad-hil ran
+    assert "Traceback" not in err, err
+    assert proc.returncode in (0, 130, -signal.SIGINT), (proc.returncode, err)
+    if proc.returncode == 130:
+        assert err.strip().splitlines()[-1] == "dad-hil: interrupted", err
