@@ -18,12 +18,15 @@ import signal
 import sys
 import traceback
 from collections.abc import Collection, Sequence
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from dad_hil import __version__
 from dad_hil.commands import COMMANDS, load_command
 from dad_hil.entry import EXIT_INTERRUPTED
 from dad_hil.errors import DadHilError
+
+if TYPE_CHECKING:
+    from sys import UnraisableHookArgs
 
 __all__ = ["EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_USAGE", "build_parser", "main"]
 
@@ -76,9 +79,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dad-hil`` console script; returns the exit code."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args_list
+    swallowed: list[object] = []
+    default_hook = sys.unraisablehook
+
+    def unraisable(info: UnraisableHookArgs) -> None:
+        # A Ctrl-C that lands in a destructor (llvmlite's, while numba compiles) is "ignored" by
+        # Python with a traceback on stderr, and the command would run on as if never stopped.
+        if isinstance(info.exc_value, KeyboardInterrupt):
+            swallowed.append(info.exc_value)
+        else:
+            default_hook(info)
+
+    sys.unraisablehook = unraisable
     try:
         args = _parse(args_list)
         rc: int = args.func(args)
+        if swallowed:
+            raise KeyboardInterrupt
         return rc
     except KeyboardInterrupt:
         # A second Ctrl-C (or the group-wide SIGINT a terminal or `timeout` sends again) must
@@ -102,6 +119,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             hint = "run with --debug for the traceback; please report it"
         print(f"dad-hil: internal error: {type(exc).__name__}: {_one_line(exc)} ({hint})", file=sys.stderr)
         return EXIT_ERROR
+    finally:
+        sys.unraisablehook = default_hook
 
 
 def _one_line(exc: BaseException) -> str:
