@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -137,6 +138,17 @@ def test_missing_file_and_non_mapping(tmp_path: Path) -> None:
     path.write_text("- 1\n- 2\n")
     with pytest.raises(ConfigError, match="top level must be a mapping"):
         load_config(path)
+
+
+def test_a_binary_file_or_a_folder_is_a_config_error_naming_it(tmp_path: Path) -> None:
+    binary = tmp_path / "binary.yaml"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(
+        ConfigError, match=rf"^{re.escape(str(binary))}: not UTF-8 text \(invalid start byte at byte 128\)$"
+    ):
+        load_config(binary)
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(tmp_path))}: is a folder, not a config file$"):
+        load_config(tmp_path)
 
 
 def test_default_config_is_valid_and_frozen() -> None:
