@@ -267,3 +267,11 @@ def test_internal_error_in_a_real_process(debug: bool) -> None:
         assert lines == [
             "dad-hil: internal error: RuntimeError: boom (run with --debug for the traceback; please report it)"
         ]
+
+
+def test_analyze_of_a_folder_says_it_is_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["analyze", str(tmp_path)]) == cli.EXIT_ERROR
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"dad-hil: error: {tmp_path}: is a folder; name the log files in it (e.g. {tmp_path}/*.blf)"
+    ]

@@ -178,6 +178,8 @@ def read_chunks(
         LogError: the file cannot be opened or its suffix is no log format python-can reads.
     """
     p = os.fspath(path)
+    if os.path.isdir(p):
+        raise LogError(f"{p}: is a folder; name the log files in it (e.g. {os.path.join(p, '*.blf')})")
     if not os.path.isfile(p):
         raise LogError(f"{p}: no such log file")
     return reader_for(p)(p, chunk_frames)
