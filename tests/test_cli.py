@@ -275,3 +275,27 @@ def test_analyze_of_a_folder_says_it_is_a_folder(tmp_path: Path, capsys: pytest.
     assert err == [
         f"dad-hil: error: {tmp_path}: is a folder; name the log files in it (e.g. {tmp_path}/*.blf)"
     ]
+
+
+def test_a_truncated_mf4_is_one_line_without_a_destructor_traceback(tmp_path: Path) -> None:
+    """asammdf's MDF4.__del__ raised on the half-opened file and Python printed it after our line."""
+    pytest.importorskip("asammdf")
+    import can
+
+    log = tmp_path / "whole.mf4"
+    writer = can.Logger(str(log))  # python-can's own MF4 writer, as `run --log` uses it
+    for k in range(2000):
+        writer.on_message_received(can.Message(timestamp=k * 1e-3, arbitration_id=0x80, data=[k % 256]))
+    writer.stop()
+    truncated = tmp_path / "truncated.mf4"
+    truncated.write_bytes(log.read_bytes()[: log.stat().st_size // 3])
+    out = subprocess.run(
+        [sys.executable, "-m", "dad_hil", "analyze", str(truncated), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == cli.EXIT_ERROR
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"dad-hil: error: {truncated}: "), out.stderr
+    assert "python-can cannot open it" in lines[0]

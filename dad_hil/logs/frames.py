@@ -28,7 +28,9 @@ log format python-can reads is one `LogError`, whichever entry point is used.
 
 from __future__ import annotations
 
+import gc
 import os
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -206,19 +208,38 @@ def estimate_frames(path: str | os.PathLike[str], sample_bytes: int = 1 << 20) -
 # python-can's readers, batched: every format without a reader of ours
 
 
+def _release_quietly(exc: BaseException) -> None:
+    """Free the reader a failed open left half-built, with its destructor's errors silenced.
+
+    asammdf's ``MDF4.__del__`` raises ``AttributeError`` on an object whose ``__init__`` failed
+    (a truncated ``.mf4``), which Python prints as an "Exception ignored" traceback when the
+    object is collected -- after our one-line error. The exception's frames are what keep the
+    object alive, so they are dropped and the object collected here, where that noise is known
+    to be about a file already reported as damaged.
+    """
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _info: None
+    try:
+        for e in (exc, exc.__context__, exc.__cause__):
+            if e is not None:
+                e.__traceback__ = None
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
 def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
     if os.path.getsize(path) == 0:
         return  # python-can's readers disagree on empty files (some raise); an empty log has no frames
     try:
         reader = can.LogReader(path)
-    except ValueError as exc:
-        if "unknown log format" in str(exc):
-            raise  # an unsupported suffix, reported as such by the caller
-        raise LogFormatError(path, 0, f"python-can cannot open it: {exc}", unit="frame") from exc
     except Exception as exc:  # some readers (MF4 via asammdf) parse the whole header on open
-        raise LogFormatError(
-            path, 0, f"python-can cannot open it: {type(exc).__name__}: {exc}", unit="frame"
-        ) from exc
+        if isinstance(exc, ValueError) and "unknown log format" in str(exc):
+            raise  # an unsupported suffix, reported as such by the caller
+        why = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+        message = f"python-can cannot open it: {why}"
+        _release_quietly(exc)
+        raise LogFormatError(path, 0, message, unit="frame") from None
     index: dict[ChannelValue, int] = {}
     table: list[ChannelValue] = []
     arrays = ChunkArrays.for_chunk(chunk_frames)
