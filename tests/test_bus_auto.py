@@ -32,3 +32,21 @@ def test_auto_without_python_can_config_is_one_clear_error(
     monkeypatch.chdir(str(tmp_path))
     with pytest.raises(BusOpenError, match="names no interface"):
         resolve_bus(default_cfg, None, "auto")
+
+
+@pytest.mark.parametrize("interface", ["kvaser", "pcan", "gs_usb", "slcan"])
+def test_a_vendor_interface_without_its_driver_is_one_line_naming_it(
+    interface: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """python-can's kvaser module raised NameError (a canlib function it never loaded) and
+    logged "Kvaser canlib is unavailable." as a bare stderr line; both now make one BusOpenError."""
+    try:
+        bus = open_bus(interface, "0", 1_000_000)
+    except BusOpenError as exc:
+        text = str(exc)
+        assert text.startswith(f"cannot open CAN bus interface {interface} channel 0: ")
+        assert "\n" not in text
+    else:  # a machine with the vendor's library and an adapter: nothing to check
+        bus.shutdown()
+        pytest.skip(f"{interface} opened on this machine")
+    assert capsys.readouterr().err == ""  # python-can's own warnings are folded into the error

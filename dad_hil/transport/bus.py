@@ -14,8 +14,11 @@ process" and is handled by the caller (``dad-hil run``).
 
 from __future__ import annotations
 
+import contextlib
 import errno
-from collections.abc import Mapping
+import logging
+import sys
+from collections.abc import Iterator, Mapping
 from typing import Any, Final, NamedTuple
 
 import can
@@ -134,13 +137,57 @@ def open_bus(
         kwargs["fd"] = True
         if data_bitrate is not None:
             kwargs["data_bitrate"] = data_bitrate
+    with _python_can_notes() as notes:
+        try:
+            return can.Bus(interface=interface, channel=channel, **kwargs)
+        except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
+            # TypeError/ValueError: an option the interface does not take, or a bad value for one.
+            raise BusOpenError(f"cannot open CAN bus {where}: {_reason(exc)}{_noted(notes)}") from exc
+        except Exception as exc:
+            # A vendor interface whose driver library is missing can fail in any way (python-can's
+            # kvaser module raises NameError for the canlib functions it could not load). That is
+            # the machine's set-up, not a bug here: say which interface failed and how.
+            raise BusOpenError(
+                f"cannot open CAN bus {where}: python-can's {interface} interface failed "
+                f"({type(exc).__name__}: {_reason(exc)}){_noted(notes)}; is its driver library installed?"
+            ) from exc
+
+
+class _Notes(logging.Handler):
+    """Collects what python-can logs while an interface loads, instead of letting it reach stderr."""
+
+    def __init__(self) -> None:
+        super().__init__(level=logging.WARNING)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(" ".join(record.getMessage().split()))
+
+
+@contextlib.contextmanager
+def _python_can_notes() -> Iterator[list[str]]:
+    """What python-can warns about while a bus opens (e.g. "Kvaser canlib is unavailable.").
+
+    Without a handler those warnings reach stderr through logging's last resort, as a bare
+    line before our own. They are collected here: a failed open quotes them in its one line,
+    and a successful one repeats them as ``dad-hil: warning:`` lines.
+    """
+    handler = _Notes()
+    logger = logging.getLogger("can")
+    logger.addHandler(handler)
+    opened = False
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
-    except can.CanInterfaceNotImplementedError as exc:
-        raise BusOpenError(f"cannot open CAN bus {where}: {_reason(exc)}") from exc
-    except (can.CanError, OSError, ImportError, ValueError, TypeError) as exc:
-        # TypeError/ValueError: an option the interface does not take, or a bad value for one.
-        raise BusOpenError(f"cannot open CAN bus {where}: {_reason(exc)}") from exc
+        yield handler.lines
+        opened = True
+    finally:
+        logger.removeHandler(handler)
+        if opened:
+            for line in handler.lines:
+                print(f"dad-hil: warning: python-can: {line}", file=sys.stderr)
+
+
+def _noted(notes: list[str]) -> str:
+    return f" (python-can: {'; '.join(notes)})" if notes else ""
 
 
 def _reason(exc: BaseException) -> str:
