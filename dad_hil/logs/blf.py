@@ -40,6 +40,7 @@ from dad_hil.logs.chunk import (
     WIDE_FULL,
     ChannelValue,
     ChunkArrays,
+    Damage,
     FrameChunk,
     LogFormatError,
     assemble,
@@ -507,15 +508,30 @@ def _inflate(inflater: zlib._Decompress, piece: bytes, dec: _Decoder, offset: in
             return
 
 
-def iter_blf(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def iter_blf(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
     """Stream a BLF log as chunks of at most ``chunk_frames`` frames.
 
+    With ``damage`` given, the first damage is recorded there and ends the read (this reader does
+    not resynchronise on the next object yet); every frame before it has been yielded.
+
     Raises:
-        LogFormatError: a damaged header, container or object, or a file cut inside one (the position
-            is the byte offset of the top-level object where the damage was found) -- after every
-            frame before it was yielded.
+        LogFormatError: strict (``damage`` None): a damaged header, container or object, or a file
+            cut inside one (the position is the byte offset of the top-level object where the damage
+            was found) -- after every frame before it was yielded.
         OSError: the file cannot be read.
     """
+    try:
+        yield from _iter_blf(path, chunk_frames)
+    except LogFormatError as error:
+        if damage is None:
+            raise
+        damage.add(error, ends_read=True)
+
+
+def _iter_blf(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+    """`iter_blf`, strict."""
     size = os.path.getsize(path)
     if size == 0:
         return

@@ -18,6 +18,7 @@ with no line end is reported as truncated (python-can would decode the cut line)
 from __future__ import annotations
 
 import io
+import math
 import os
 from collections.abc import Iterator
 from typing import NamedTuple
@@ -36,6 +37,7 @@ from dad_hil.logs.chunk import (
     FD,
     FILLED,
     FULL,
+    MAX_TIMESTAMP_S,
     NEED_MORE,
     REMOTE,
     RX,
@@ -43,12 +45,13 @@ from dad_hil.logs.chunk import (
     WIDE_FULL,
     ChannelValue,
     ChunkArrays,
+    Damage,
     FrameChunk,
     LogFormatError,
-    assemble,
     channel_of,
     code_for,
     flush,
+    shorten,
     store_frame,
     store_payload,
 )
@@ -272,7 +275,9 @@ def _fast_stamp(buf, i):
         mant, nfrac, i = _digits(buf, i + 1, mant)
         nd += nfrac
     if buf[i] == 41 and buf[i + 1] == 32 and 1 <= nd <= 18 and mant < _TWO53:
-        return float(mant) / _POW10[nd - nint], i + 2
+        t = float(mant) / _POW10[nd - nint]
+        if t < MAX_TIMESTAMP_S:  # an absurd one goes the slow way, where it is reported
+            return t, i + 2
     return np.nan, -1
 
 
@@ -548,6 +553,8 @@ def _token_stamp(buf, s0, e0):
     if nd == 0 or nfrac > 22:
         return False, np.nan
     t = float(mant) / _POW10[nfrac]
+    if t >= MAX_TIMESTAMP_S:
+        return False, np.nan  # python's float() then reads it, and the reader reports it
     return True, -t if neg else t
 
 
@@ -589,11 +596,18 @@ def _line_with_python_can(raw: bytes) -> list[can.Message]:
 
 
 class _Reader:
-    """One pass over a candump log: the block buffer, the kernel's tables and the chunk in progress."""
+    """One pass over a candump log: the block buffer, the kernel's tables and the chunk in progress.
 
-    def __init__(self, path: str | os.PathLike[str], chunk_frames: int) -> None:
+    ``damage`` (tolerant read) collects the damaged lines, which are skipped; ``drop`` lists rows
+    of the chunk in progress found damaged after the kernel wrote them (a bad timestamp token).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None) -> None:
         self.path = path
         self.chunk_frames = chunk_frames
+        self.damage = damage
+        self.drop: list[int] = []
+        self.stopped = False
         self.work = _Work.new()
         self.channels = _Channels(self.work)
         self.arrays = ChunkArrays.for_chunk(chunk_frames)
@@ -605,6 +619,24 @@ class _Reader:
     def error(self, line_no: int, message: str) -> LogFormatError:
         return LogFormatError(self.path, line_no, message, "line")
 
+    def damaged(
+        self, error: LogFormatError, *, upto: int | None = None, ends_read: bool = False
+    ) -> Iterator[FrameChunk]:
+        """Strict: yield the frames before the damage (the first ``upto`` rows), then raise.
+        Tolerant: record it and read on (or stop, with ``ends_read``)."""
+        if self.damage is None:
+            yield from self.flush(upto)
+            raise error
+        self.damage.add(error, ends_read=ends_read)
+        self.stopped = ends_read
+
+    def flush(self, upto: int | None = None) -> Iterator[FrameChunk]:
+        """Yield the chunk in progress (its first ``upto`` rows), without the dropped rows."""
+        n = self.arrays.out if upto is None else upto
+        for chunk in flush(self.arrays, self.channels.table, upto=n):
+            yield chunk.without([r for r in self.drop if r < n])
+        self.drop = []
+
     def read_block(self, f: io.RawIOBase) -> Iterator[FrameChunk]:
         """Keep the incomplete last line and fill the rest of the buffer from the file."""
         if self.pos:
@@ -612,8 +644,9 @@ class _Reader:
             self.fill -= self.pos
             self.pos = 0
         if self.fill == _LOG_BLOCK:
-            yield from flush(self.arrays, self.channels.table)
-            raise self.error(self.line_no, f"line longer than {_LOG_BLOCK} bytes: not a candump -L log")
+            error = self.error(self.line_no, f"line longer than {_LOG_BLOCK} bytes: not a candump -L log")
+            yield from self.damaged(error, ends_read=True)
+            return
         nread = f.readinto(self.buf[self.fill : _LOG_BLOCK].data)
         if not nread:
             self.at_eof = True
@@ -632,56 +665,78 @@ class _Reader:
         return status, a, b
 
     def fix_timestamps(self) -> Iterator[FrameChunk]:
-        """Timestamps the kernel did not take: python-can's float(token[1:-1]), exactly."""
+        """Timestamps the kernel did not take: python-can's float(token[1:-1]), exactly.
+
+        A token float() refuses, and a non-finite or absurd value it accepts (``nan``, ``inf``,
+        400 digits), is damage: strict, the read ends before that frame; tolerant, it is dropped.
+        """
         w, ts = self.work, self.arrays.rows.ts
         for k in range(self.n_fix):
             s, e = int(w.fix_start[k]), int(w.fix_end[k])
+            row = int(w.fix_row[k])
             try:
-                ts[w.fix_row[k]] = float(bytes(self.buf[s + 1 : e - 1]))
+                t = float(bytes(self.buf[s + 1 : e - 1]))
             except ValueError:
-                yield from flush(self.arrays, self.channels.table, upto=int(w.fix_row[k]))
-                token = bytes(self.buf[s:e]).decode("ascii", "replace")
-                raise self.error(int(w.fix_line[k]), f"bad timestamp {token!r}") from None
+                t = math.nan
+            if not abs(t) < MAX_TIMESTAMP_S:
+                token = shorten(bytes(self.buf[s:e]).decode("ascii", "replace"), 40)
+                error = self.error(int(w.fix_line[k]), f"bad timestamp {token!r}")
+                self.drop.append(row)
+                yield from self.damaged(error, upto=row)
+            else:
+                ts[row] = t
 
     def slow_line(self, raw: bytes) -> Iterator[FrameChunk]:
-        """Hand one line to python-can; a line python-can refuses is a format error."""
+        """Hand one line to python-can; a line python-can refuses (or dates absurdly) is damage."""
         try:
-            for msg in _line_with_python_can(raw):
-                self.arrays.put_message(msg, self.channels.code(channel_of(msg)))
+            messages = _line_with_python_can(raw)
+            for msg in messages:
+                if not abs(msg.timestamp) < MAX_TIMESTAMP_S:
+                    raise ValueError(f"bad timestamp {msg.timestamp!r}")
         except Exception as exc:  # whatever python-can raises on this line is a format error
-            yield from flush(self.arrays, self.channels.table)
-            shown = raw[:80].decode("ascii", "replace")
-            raise self.error(
-                self.line_no - 1, f"cannot parse {shown!r}: {type(exc).__name__}: {exc}"
-            ) from exc
+            shown = shorten(raw.decode("ascii", "replace"), 60)
+            why = f"{type(exc).__name__}: {exc}" if not isinstance(exc, ValueError) else str(exc)
+            yield from self.damaged(self.error(self.line_no - 1, f"cannot parse {shown!r}: {why}"))
+            return
+        for msg in messages:
+            self.arrays.put_message(msg, self.channels.code(channel_of(msg)))
         if self.arrays.full:
             yield from self.next_chunk()
 
     def next_chunk(self) -> Iterator[FrameChunk]:
-        yield assemble(self.arrays, self.arrays.out, tuple(self.channels.table))
+        yield from self.flush()
         self.arrays = ChunkArrays.for_chunk(self.chunk_frames)
 
 
-def iter_candump(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def iter_candump(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
     """Stream a candump ``-L`` log as chunks of at most ``chunk_frames`` frames.
 
+    With ``damage`` given, a damaged line (one neither the kernel nor python-can parses, a bad or
+    absurd timestamp) is recorded there and skipped, and the read goes on; a line longer than the
+    block or a last line with no line end is recorded and ends the read.
+
     Raises:
-        LogFormatError: a line neither the kernel nor python-can parses, a bad timestamp, a line longer
-            than the block, or a last line with no line end -- after every frame before it was yielded.
+        LogFormatError: strict (``damage`` None): at the first damage, after every frame before it
+            was yielded.
         OSError: the file cannot be read.
     """
-    r = _Reader(path, chunk_frames)
+    r = _Reader(path, chunk_frames, damage)
     need_read = True
     with open(path, "rb", buffering=0) as f:
         while True:
             if need_read and not r.at_eof:
                 yield from r.read_block(f)
+                if r.stopped:
+                    yield from r.flush()
+                    return
             need_read = False
             status, a, b = r.parse()
             yield from r.fix_timestamps()
             if status == NEED_MORE:
                 if r.at_eof:
-                    yield from flush(r.arrays, r.channels.table)
+                    yield from r.flush()
                     return
                 need_read = True
             elif status == FULL:
@@ -691,7 +746,9 @@ def iter_candump(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[Fr
             elif status == _SLOW_LINE:
                 yield from r.slow_line(bytes(r.buf[a:b]))
             elif status == _TRUNCATED:
-                yield from flush(r.arrays, r.channels.table)
-                shown = bytes(r.buf[a : min(b, a + 80)]).decode("ascii", "replace")
-                raise r.error(r.line_no, f"file ends inside line {shown!r} (truncated?)")
+                shown = shorten(bytes(r.buf[a : min(b, a + 80)]).decode("ascii", "replace"), 60)
+                error = r.error(r.line_no, f"file ends inside line {shown!r} (truncated?)")
+                yield from r.damaged(error, ends_read=True)
+                yield from r.flush()
+                return
             # _FIX_FULL: just call again

@@ -1,4 +1,4 @@
-"""The frame container every log reader fills: `FrameChunk`, the chunk in progress, `LogFormatError`.
+"""The frame container every log reader fills: `FrameChunk`, the chunk in progress, `LogFormatError`, `Damage`.
 
 A reader of any format (:mod:`dad_hil.logs.candump`, :mod:`dad_hil.logs.blf`, :mod:`dad_hil.logs.text`,
 python-can's readers through :mod:`dad_hil.logs.frames`) writes its frames row by row into a
@@ -24,9 +24,12 @@ from dad_hil.jit import njit
 
 __all__ = [
     "DEFAULT_CHUNK_FRAMES",
+    "MAX_MESSAGE_CHARS",
+    "MAX_TIMESTAMP_S",
     "ChannelValue",
     "ChunkArrays",
     "ChunkRows",
+    "Damage",
     "FrameChunk",
     "LogFormatError",
     "PositionUnit",
@@ -72,12 +75,65 @@ class LogFormatError(LogError):
         self.path = os.fspath(path)
         self.position = int(position)
         self.unit: PositionUnit = unit
-        self.message = " ".join(str(message).split())  # keep it one line, whatever python-can said
+        # One line of readable length, whatever python-can said: its messages quote the whole
+        # offending token or line (400 kB for a line of NULs).
+        self.message = shorten(" ".join(str(message).split()), MAX_MESSAGE_CHARS)
         super().__init__(f"{self.path}: {unit} {self.position}: {self.message}")
 
     def __reduce__(self) -> tuple[Any, ...]:
         # Exceptions with a custom __init__ need this to survive pickling (multiprocessing workers).
         return (type(self), (self.path, self.position, self.message, self.unit))
+
+
+MAX_TIMESTAMP_S = 1e11
+"""A frame stamped at or beyond this many seconds (the year 5138 as Unix time), or not a finite
+number at all, is damage: loggers write Unix time (~1.8e9 s) or the time since they started."""
+
+MAX_MESSAGE_CHARS = 200
+"""The longest message a `LogFormatError` carries; quoted file content is cut to fit."""
+
+
+def shorten(text: str, width: int) -> str:
+    """``text`` cut to at most ``width`` characters, with an ellipsis where it was cut."""
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+class Damage:
+    """What a tolerant read skipped: every damaged line or object, counted, the first few kept.
+
+    A reader given ``damage=None`` is strict: it raises the first `LogFormatError`, after every
+    frame before it was yielded. Given a `Damage`, it records the error here and reads on where
+    the format lets it find the next good unit (the next line of a text log, the next object of a
+    BLF); where it cannot (python-can's own readers, a file cut short) the error is recorded and
+    the read ends. Either way nothing before the damage is lost.
+    """
+
+    KEEP = 10
+    """How many errors are kept verbatim (all are counted)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.first: list[LogFormatError] = []
+        self.ended_early = False
+        """Whether a damage ended the read (the rest of the file was not read)."""
+
+    def add(self, error: LogFormatError, *, ends_read: bool = False) -> None:
+        """Record one damaged unit; ``ends_read`` when nothing after it could be read."""
+        self.count += 1
+        if len(self.first) < self.KEEP:
+            self.first.append(error)
+        self.ended_early = self.ended_early or ends_read
+
+    def __bool__(self) -> bool:
+        return self.count > 0
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary: the count, whether the read ended early, the first errors."""
+        return {
+            "damaged_units": self.count,
+            "read_ended_early": self.ended_early,
+            "first": [str(e) for e in self.first],
+        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,6 +200,16 @@ class FrameChunk:
         table = np.empty(len(self.channels), dtype=object)
         table[:] = list(self.channels)
         return table[self.channel] if len(self) else np.empty(0, dtype=object)
+
+    def without(self, rows: Sequence[int]) -> FrameChunk:
+        """This chunk without the given rows (a tolerant reader's frames it found damaged late)."""
+        if not rows:
+            return self
+        keep = np.ones(len(self), bool)
+        keep[np.asarray(rows, np.int64)] = False
+        fields = {name: getattr(self, name)[keep] for name in _ARRAY_FIELDS}
+        fields["data"] = np.ascontiguousarray(fields["data"])
+        return FrameChunk(**fields, channels=self.channels)
 
     @staticmethod
     def concat(chunks: Sequence[FrameChunk]) -> FrameChunk:

@@ -44,8 +44,10 @@ from dad_hil.logs.blf import FILE_HEADER, OBJECT_COUNT_FIELD, iter_blf
 from dad_hil.logs.candump import iter_candump
 from dad_hil.logs.chunk import (
     DEFAULT_CHUNK_FRAMES,
+    MAX_TIMESTAMP_S,
     ChannelValue,
     ChunkArrays,
+    Damage,
     FrameChunk,
     LogFormatError,
     assemble,
@@ -70,8 +72,11 @@ __all__ = [
     "reader_for",
 ]
 
-ChunkReader = Callable[[str | os.PathLike[str], int], Iterator[FrameChunk]]
-"""A reader: ``reader(path, chunk_frames)`` streams the file's frames as chunks."""
+ChunkReader = Callable[[str | os.PathLike[str], int, Damage | None], Iterator[FrameChunk]]
+"""A reader: ``reader(path, chunk_frames, damage)`` streams the file's frames as chunks.
+
+``damage`` None: strict, the first damage raises `LogFormatError` after the frames before it.
+A `Damage`: damaged units are recorded there and skipped where the format allows it."""
 
 _FALLBACK_BYTES_PER_FRAME: Final = 40
 
@@ -144,7 +149,11 @@ def reader_for(path: str | os.PathLike[str], *, fast: bool = True, checked: bool
 
 
 def iter_chunks(
-    path: str | os.PathLike[str], chunk_frames: int = DEFAULT_CHUNK_FRAMES, *, fast: bool = True
+    path: str | os.PathLike[str],
+    chunk_frames: int = DEFAULT_CHUNK_FRAMES,
+    *,
+    fast: bool = True,
+    damage: Damage | None = None,
 ) -> Iterator[FrameChunk]:
     """Stream the frames of a CAN log as `FrameChunk` objects of at most ``chunk_frames`` frames each.
 
@@ -155,28 +164,32 @@ def iter_chunks(
             Memory is proportional to it: a chunk takes about 32 bytes a frame (about 100 if it holds
             CAN FD frames of more than 8 bytes), plus ~6 MiB of read buffers, whatever the file size.
         fast: False forces python-can's reader for every suffix (for comparison, or as an escape hatch).
+        damage: None reads strictly (the first damage raises); a `Damage` collects the damage and the
+            read goes on past it where the format allows (see `Damage`).
 
     Yields:
         Chunks in file order; no chunk is empty; an empty file yields nothing.
 
     Raises:
-        LogFormatError: the file is truncated or corrupt — raised only after every complete frame before
-            the damage has been yielded. Reading stops at the first damage.
+        LogFormatError: strict only: the file is truncated or corrupt — raised only after every complete
+            frame before the damage has been yielded. Reading stops at the first damage.
         LogError: the suffix is not a format python-can can read (a ValueError).
         OSError: the file cannot be opened or read.
     """
     if chunk_frames < 1:
         raise ValueError(f"chunk_frames must be >= 1, not {chunk_frames}")
-    return reader_for(path, fast=fast, checked=False)(path, chunk_frames)
+    return reader_for(path, fast=fast, checked=False)(path, chunk_frames, damage)
 
 
 def read_chunks(
-    path: str | os.PathLike[str], chunk_frames: int = DEFAULT_CHUNK_FRAMES
+    path: str | os.PathLike[str], chunk_frames: int = DEFAULT_CHUNK_FRAMES, damage: Damage | None = None
 ) -> Iterator[FrameChunk]:
     """Stream a log of any python-can format (by suffix) as `FrameChunk` objects, text formats checked.
 
+    ``damage``: as for `iter_chunks` (None: strict).
+
     Raises:
-        LogFormatError: truncated or corrupt file, after every frame before the damage was yielded.
+        LogFormatError: strict only: truncated or corrupt file, after every frame before the damage.
         LogError: the file cannot be opened or its suffix is no log format python-can reads.
     """
     p = os.fspath(path)
@@ -184,7 +197,7 @@ def read_chunks(
         raise LogError(f"{p}: is a folder; name the log files in it (e.g. {os.path.join(p, '*.blf')})")
     if not os.path.isfile(p):
         raise LogError(f"{p}: no such log file")
-    return reader_for(p)(p, chunk_frames)
+    return reader_for(p)(p, chunk_frames, damage)
 
 
 def estimate_frames(path: str | os.PathLike[str], sample_bytes: int = 1 << 20) -> int:
@@ -228,7 +241,12 @@ def _release_quietly(exc: BaseException) -> None:
         sys.unraisablehook = hook
 
 
-def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def _iter_python_can(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
+    """python-can's reader for ``path``, batched. It cannot resynchronise, so any damage ends the
+    read (recorded in ``damage``, or raised when strict); a frame with a non-finite or absurd
+    timestamp is skipped as damage (a tolerant read goes on after it)."""
     if os.path.getsize(path) == 0:
         return  # python-can's readers disagree on empty files (some raise); an empty log has no frames
     try:
@@ -237,37 +255,47 @@ def _iter_python_can(path: str | os.PathLike[str], chunk_frames: int) -> Iterato
         if isinstance(exc, ValueError) and "unknown log format" in str(exc):
             raise  # an unsupported suffix, reported as such by the caller
         why = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
-        message = f"python-can cannot open it: {why}"
         _release_quietly(exc)
-        raise LogFormatError(path, 0, message, unit="frame") from None
+        error = LogFormatError(path, 0, f"python-can cannot open it: {why}", unit="frame")
+        if damage is None:
+            raise error from None
+        damage.add(error, ends_read=True)
+        return
     index: dict[ChannelValue, int] = {}
     table: list[ChannelValue] = []
     arrays = ChunkArrays.for_chunk(chunk_frames)
     total = 0
-    failure: LogFormatError | None = None
     failed: list[Exception] = []
     try:
         for msg in messages_until_failure(reader, failed):
             try:
+                if not abs(msg.timestamp) < MAX_TIMESTAMP_S:
+                    raise ValueError(f"bad timestamp {msg.timestamp!r}")
                 arrays.put_message(msg, code_for(index, table, channel_of(msg)))
             except ValueError as exc:
-                failure = LogFormatError(path, total, f"frame {total}: {exc}", unit="frame")
-                break
+                error = LogFormatError(path, total, f"frame {total}: {exc}", unit="frame")
+                if damage is None:
+                    failed.append(error)
+                    break
+                damage.add(error)
+                continue
             total += 1
             if arrays.out == chunk_frames:
                 yield assemble(arrays, arrays.out, tuple(table))
                 arrays = ChunkArrays.for_chunk(chunk_frames)
-        for cause in failed:
-            failure = LogFormatError(
-                path,
-                total,
-                f"python-can's {type(reader).__name__} failed after {total} frames: {type(cause).__name__}: {cause}",
-                unit="frame",
-            )
-            failure.__cause__ = cause
     finally:
         reader.stop()
     if arrays.out:
         yield assemble(arrays, arrays.out, tuple(table))
-    if failure is not None:
-        raise failure
+    for cause in failed:
+        if isinstance(cause, LogFormatError):
+            raise cause
+        error = LogFormatError(
+            path,
+            total,
+            f"python-can's {type(reader).__name__} failed after {total} frames: {type(cause).__name__}: {cause}",
+            unit="frame",
+        )
+        if damage is None:
+            raise error from cause
+        damage.add(error, ends_read=True)

@@ -2,9 +2,12 @@
 
 python-can skips lines it does not understand in ASC and TRC without a word, and decodes a last line
 cut short as if it were whole. Here a line that is not part of the format (a regular expression of
-what python-can reads or deliberately skips), a line python-can's reader fails on or warns about, or
-a last line cut short ends the read with a `~dad_hil.logs.chunk.LogFormatError` naming the line --
-after every frame before it was yielded. The frames themselves are python-can's, batched into chunks.
+what python-can reads or deliberately skips), a line python-can's reader warns about, a frame with a
+non-finite or absurd timestamp, or a last line cut short is damage, named by its line: a strict read
+ends there with a `~dad_hil.logs.chunk.LogFormatError` (after every frame before it was yielded); a
+tolerant one (a `~dad_hil.logs.chunk.Damage` given) records it, skips the line and reads on. A line
+python-can's reader raises on ends the read either way (its generator cannot go on). The frames
+themselves are python-can's, batched into chunks.
 """
 
 from __future__ import annotations
@@ -17,7 +20,14 @@ from typing import Final, TextIO
 
 import can
 
-from dad_hil.logs.chunk import FrameChunk, LogFormatError, frames_from_messages, messages_until_failure
+from dad_hil.logs.chunk import (
+    MAX_TIMESTAMP_S,
+    Damage,
+    FrameChunk,
+    LogFormatError,
+    frames_from_messages,
+    messages_until_failure,
+)
 
 __all__ = ["iter_asc", "iter_csv", "iter_trc"]
 
@@ -51,16 +61,21 @@ _TEXT_READERS: Final[
 
 
 class _CheckedLines:
-    """A text file's lines for a python-can reader, stopping at the first line that is not the format.
+    """A text file's lines for a python-can reader, checked one by one.
 
-    python-can's readers iterate ``self.file``; this iterator ends early at a bad or cut line and
-    keeps the error, so the reader yields exactly the frames before the damage.
+    python-can's readers iterate ``self.file``. Strict (``damage`` None), this iterator ends early
+    at a bad or cut line and keeps the error, so the reader yields exactly the frames before the
+    damage. Tolerant, a bad line is recorded in ``damage`` and withheld from python-can, which
+    reads on at the next line.
     """
 
-    def __init__(self, f: TextIO, path: str, check: Callable[[str], str | None] | None) -> None:
+    def __init__(
+        self, f: TextIO, path: str, check: Callable[[str], str | None] | None, damage: Damage | None
+    ) -> None:
         self._f = f
         self._path = path
         self._check = check
+        self.damage = damage
         self.line_no = 0
         self.error: LogFormatError | None = None
 
@@ -68,29 +83,30 @@ class _CheckedLines:
         return self
 
     def __next__(self) -> str:
-        if self.error is not None:
-            raise StopIteration
-        line = self._f.readline()
-        if not line:
-            raise StopIteration
-        self.line_no += 1
-        if not line.endswith("\n"):
-            if line.strip():
-                self.fail(f"file ends inside the line {_shown(line)} (truncated?)")
-                raise StopIteration
-            return line
-        problem = self._check(line) if self._check is not None else None
-        if problem is not None:
-            self.fail(f"{problem}: {_shown(line)}")
-            raise StopIteration
-        return line
+        while self.error is None:
+            line = self._f.readline()
+            if not line:
+                break
+            self.line_no += 1
+            if not line.endswith("\n"):
+                if line.strip():
+                    self.fail(f"file ends inside the line {_shown(line)} (truncated?)", ends_read=True)
+                    break
+                return line
+            problem = self._check(line) if self._check is not None else None
+            if problem is None:
+                return line
+            self.fail(f"{problem}: {_shown(line)}")  # strict: the loop ends; tolerant: next line
+        raise StopIteration
 
-    def fail(self, message: str, line_no: int | None = None) -> None:
-        """Record the first problem (at the current line unless given) and stop at the next line."""
-        if self.error is None:
-            self.error = LogFormatError(
-                self._path, self.line_no if line_no is None else line_no, message, "line"
-            )
+    def fail(self, message: str, line_no: int | None = None, *, ends_read: bool = False) -> None:
+        """Record a problem at the current line (unless given): strict, the first one, and the
+        lines stop; tolerant, every one, in ``damage``."""
+        error = LogFormatError(self._path, self.line_no if line_no is None else line_no, message, "line")
+        if self.damage is not None:
+            self.damage.add(error, ends_read=ends_read)
+        elif self.error is None:
+            self.error = error
 
     @property
     def closed(self) -> bool:
@@ -117,10 +133,10 @@ class _WarningCatcher(logging.Handler):
             self.lines.fail(f"python-can cannot parse the line: {record.getMessage()}")
 
 
-def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk]:
+def _iter_text(path: str, suffix: str, chunk_frames: int, damage: Damage | None) -> Iterator[FrameChunk]:
     reader_cls, check = _TEXT_READERS[suffix]
     f = open(path, encoding="utf-8", errors="replace")  # noqa: SIM115 (closed by the reader's stop())
-    lines = _CheckedLines(f, path, check)
+    lines = _CheckedLines(f, path, check, damage)
     catcher = _WarningCatcher(lines)
     py_logger = logging.getLogger(reader_cls.__module__)
     py_logger.addHandler(catcher)
@@ -131,12 +147,16 @@ def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk
         for msg in messages_until_failure(reader, failed):
             if lines.error is not None:
                 break  # the warning came from this line: its frame (if any) is not trusted
+            if not abs(msg.timestamp) < MAX_TIMESTAMP_S:
+                lines.fail(f"bad timestamp {msg.timestamp!r}")
+                continue  # strict: the loop ends at the check above
             batch.append(msg)
             if len(batch) == chunk_frames:
                 yield frames_from_messages(batch)
                 batch = []
         for cause in failed:
-            lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {type(cause).__name__}: {cause}")
+            why = f"{type(cause).__name__}: {cause}"
+            lines.fail(f"python-can's {reader_cls.__name__} cannot parse it: {why}", ends_read=True)
     finally:
         py_logger.removeHandler(catcher)
         lines.close()
@@ -146,16 +166,22 @@ def _iter_text(path: str, suffix: str, chunk_frames: int) -> Iterator[FrameChunk
         raise lines.error
 
 
-def iter_asc(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def iter_asc(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
     """Stream a Vector ASC log through python-can's `ASCReader`, refusing lines that are not ASC."""
-    return _iter_text(os.fspath(path), ".asc", chunk_frames)
+    return _iter_text(os.fspath(path), ".asc", chunk_frames, damage)
 
 
-def iter_trc(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def iter_trc(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
     """Stream a PEAK TRC log through python-can's `TRCReader`, refusing lines that are not TRC."""
-    return _iter_text(os.fspath(path), ".trc", chunk_frames)
+    return _iter_text(os.fspath(path), ".trc", chunk_frames, damage)
 
 
-def iter_csv(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
+def iter_csv(
+    path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None = None
+) -> Iterator[FrameChunk]:
     """Stream a python-can CSV log through its `CSVReader` (lines it fails on, or cut, are errors)."""
-    return _iter_text(os.fspath(path), ".csv", chunk_frames)
+    return _iter_text(os.fspath(path), ".csv", chunk_frames, damage)

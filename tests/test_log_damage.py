@@ -1,0 +1,129 @@
+"""Damaged logs read tolerantly: the damage is counted and named, and nothing on either side is lost.
+
+Each case writes a real log with python-can's writer, damages it the way files get damaged (a
+garbage line, a line of NULs, timestamps python's float() reads as ``nan``/``inf`` or 400 digits
+long, a cut last line) and reads it back twice: strictly (the first damage raises, after every
+frame before it) and tolerantly (a `Damage` collects the damage; the frames after a damaged line
+are read too). The frames must be exactly python-can's frames of the undamaged lines.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+import pytest
+
+from dad_hil.logs.chunk import MAX_MESSAGE_CHARS, Damage, FrameChunk, LogFormatError
+from dad_hil.logs.frames import read_chunks
+from tests.test_log_frames import assert_same_frames, python_can_messages, random_messages, write_log
+
+BAD = 137  # 0-based index of the damaged line among 300
+
+
+def _read(
+    path: Path, damage: Damage | None, chunk_frames: int = 1_000_000
+) -> tuple[list[FrameChunk], LogFormatError | None]:
+    chunks: list[FrameChunk] = []
+    try:
+        for chunk in read_chunks(path, chunk_frames, damage):
+            chunks.append(chunk)
+    except LogFormatError as exc:
+        return chunks, exc
+    return chunks, None
+
+
+def _damaged_copy(
+    tmp_path: Path, suffix: str, damage: Callable[[bytes], bytes]
+) -> tuple[Path, list[can.Message], int]:
+    """A python-can log of 300 frames with line ``BAD`` (of the frame lines) damaged; the reference
+    frames without it, and the damaged line's 1-based number in the file."""
+    msgs = random_messages(300, seed=21, fd=False, errors=False)
+    full = write_log(tmp_path / f"full{suffix}", msgs)
+    reference, error = python_can_messages(full)
+    assert error is None
+    lines = full.read_bytes().split(b"\n")
+    # frame lines start with the timestamp ((...) in candump, a number in ASC and TRC), headers
+    # and trailers mostly do not
+    frame_lines = [i for i, line in enumerate(lines) if line.strip() and line.strip()[:1] in b"(0123456789"]
+    frame_lines = frame_lines[-len(reference) :]  # ASC's "0.000000 Start of measurement" first
+    at = frame_lines[BAD]
+    lines[at] = damage(lines[at])
+    path = tmp_path / f"bad{suffix}"
+    path.write_bytes(b"\n".join(lines))
+    return path, reference[:BAD] + reference[BAD + 1 :], at + 1
+
+
+DAMAGES = {
+    "garbage-line": lambda line: b"this is not a log line",
+    "nul-line": lambda line: b"\0" * 5000,
+    "nan-timestamp": lambda line: line.replace(line[: line.index(b")") + 1], b"(nan)", 1),
+    "inf-timestamp": lambda line: line.replace(line[: line.index(b")") + 1], b"(inf)", 1),
+    "400-digit-timestamp": lambda line: line.replace(
+        line[: line.index(b")") + 1], b"(" + b"9" * 400 + b")", 1
+    ),
+    "absurd-timestamp": lambda line: line.replace(
+        line[: line.index(b")") + 1], b"(99999999999999.000000)", 1
+    ),
+    "zeroed-timestamp": lambda line: b"(" + b"\0" * 400 + line[line.index(b")") :],
+}
+
+
+@pytest.mark.parametrize("name", sorted(DAMAGES))
+@pytest.mark.parametrize("chunk_frames", [7, 1_000_000])
+def test_a_damaged_candump_line_is_skipped_and_named(tmp_path: Path, name: str, chunk_frames: int) -> None:
+    path, reference, line_no = _damaged_copy(tmp_path, ".log", DAMAGES[name])
+    strict, error = _read(path, None, chunk_frames)
+    assert error is not None and (error.unit, error.position) == ("line", line_no)
+    assert len(str(error)) <= len(str(path)) + 20 + MAX_MESSAGE_CHARS
+    assert_same_frames(strict, reference[:BAD])
+    damage = Damage()
+    tolerant, error = _read(path, damage, chunk_frames)
+    assert error is None
+    assert_same_frames(tolerant, reference)  # both sides of the damage
+    assert damage.count == 1 and not damage.ended_early
+    assert damage.first[0].position == line_no
+    assert "\n" not in str(damage.first[0]) and len(damage.first[0].message) <= MAX_MESSAGE_CHARS
+
+
+def test_many_damaged_lines_are_all_counted_and_the_first_few_kept(tmp_path: Path) -> None:
+    msgs = random_messages(400, seed=5, fd=False, errors=False)
+    lines = write_log(tmp_path / "full.log", msgs).read_bytes().split(b"\n")
+    for i in range(0, 400, 20):
+        lines[i] = b"garbage %d" % i
+    path = tmp_path / "bad.log"
+    path.write_bytes(b"\n".join(lines))
+    damage = Damage()
+    chunks, error = _read(path, damage)
+    assert error is None
+    assert sum(map(len, chunks)) == 400 - 20
+    assert damage.count == 20 and len(damage.first) == Damage.KEEP
+    assert [e.position for e in damage.first] == [i + 1 for i in range(0, 20 * Damage.KEEP, 20)]
+
+
+def test_a_cut_last_line_ends_a_tolerant_read_with_everything_before_it(tmp_path: Path) -> None:
+    msgs = random_messages(100, seed=3, fd=False, errors=False)
+    full = write_log(tmp_path / "full.log", msgs).read_bytes()
+    reference, _ = python_can_messages(tmp_path / "full.log")
+    path = tmp_path / "cut.log"
+    path.write_bytes(full[: full.rindex(b"\n", 0, len(full) - 1) + 12])  # into the last line
+    damage = Damage()
+    chunks, error = _read(path, damage)
+    assert error is None
+    assert_same_frames(chunks, reference[:-1])
+    assert damage.count == 1 and damage.ended_early
+    assert "truncated" in damage.first[0].message
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".trc"])
+def test_a_garbage_line_in_a_text_log_is_skipped_and_the_rest_read(tmp_path: Path, suffix: str) -> None:
+    path, reference, line_no = _damaged_copy(tmp_path, suffix, DAMAGES["garbage-line"])
+    strict, error = _read(path, None)
+    assert error is not None and error.position == line_no
+    assert_same_frames(strict, reference[:BAD])
+    damage = Damage()
+    tolerant, error = _read(path, damage)
+    assert error is None
+    assert_same_frames(tolerant, reference)
+    assert damage.count == 1 and damage.first[0].position == line_no
