@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from dad_hil.commands.sweep import HEADLINE, parse_assignment
+from dad_hil.sim.studies import HEADLINE, parse_assignment
 
 
 def test_parse_assignment_values_are_yaml_scalars() -> None:

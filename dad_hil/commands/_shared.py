@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.config import Config, ConfigError, default_config_path, load_config
-from dad_hil.results.output import json_safe
+from dad_hil.results.output import ensure_out_dir, json_safe
 
 
 def positive_float(text: str) -> float:
@@ -49,9 +49,24 @@ def read_config(path: str | None) -> Config:
         raise ConfigError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
 
 
+def add_series_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """``--series npz|csv``: the time-series file format of the output folder."""
+    p.add_argument("--series", choices=("npz", "csv"), default="npz", help=help_text)
+
+
 def default_out(command: str) -> Path:
     """Default output folder: ./dad-hil-runs/<command>-<timestamp>."""
     return Path("dad-hil-runs") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def out_dir(args: argparse.Namespace, command: str) -> Path:
+    """The output folder of ``--out`` (default: :func:`default_out`), created."""
+    return ensure_out_dir(Path(args.out) if args.out else default_out(command))
+
+
+def optional_dir(path: str | None) -> Path | None:
+    """The folder of an optional ``--out``/``--plot`` option, created; None when not given."""
+    return ensure_out_dir(Path(path)) if path else None
 
 
 def print_json(obj: Any) -> None:

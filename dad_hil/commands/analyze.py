@@ -13,16 +13,14 @@ the position and the exit status is non-zero.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
 from dad_hil.control.allocations import ALLOCATIONS
-from dad_hil.logs.analysis import analyze_logs, metric_columns, stderr_progress, summary_lines
+from dad_hil.logs.analysis import analyze, metric_columns, stderr_progress, summary_lines
 from dad_hil.results.metrics import METRIC_KEYS
-from dad_hil.results.output import ensure_out_dir
 
 __all__ = ["add_subparser", "main"]
 
@@ -52,9 +50,7 @@ def add_subparser(sub: Any) -> None:
     )
     p.add_argument("--plot", metavar="DIR", help="write the figures (position, torques, bus) here")
     p.add_argument("--out", metavar="DIR", help="write the series and the metrics JSON here")
-    p.add_argument(
-        "--series", choices=("npz", "csv"), default="npz", help="time-series file format for --out"
-    )
+    _shared.add_series_arg(p, "time-series file format for --out")
     p.add_argument(
         "--jobs",
         "-j",
@@ -68,33 +64,28 @@ def add_subparser(sub: Any) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run ``analyze``."""
     cfg = _shared.load(args)
-    plot_dir = ensure_out_dir(Path(args.plot)) if args.plot else None
-    out_dir = ensure_out_dir(Path(args.out)) if args.out else None
-    jobs = args.jobs or min(len(args.logs), os.cpu_count() or 1)
+    plot_dir = _shared.optional_dir(args.plot)
+    out_dir = _shared.optional_dir(args.out)
     label = "analyze" if len(args.logs) > 1 else f"analyze {Path(args.logs[0]).name}"
-    bar = stderr_progress(label)
-    reports = analyze_logs(
+    result = analyze(
         args.logs,
         cfg,
-        jobs=jobs,
+        jobs=args.jobs,
         allocation=args.allocation,
         plot_dir=plot_dir,
         out_dir=out_dir,
         series_format=args.series,
-        progress=bar,
+        progress=stderr_progress(label),
     )
     if args.json:
-        _shared.print_json(reports[0] if len(reports) == 1 else reports)
-    else:
-        usable = [r for r in reports if not r.get("fatal")]
-        if usable:
-            _shared.print_metrics_table(metric_columns(usable), METRIC_KEYS)
-            for r in usable:
-                for line in summary_lines(r):
-                    print(line)
-                for path in r.get("written", []):
-                    print(f"  wrote {path}")
-    failed = [r for r in reports if r.get("error")]
-    for r in failed:
+        _shared.print_json(result.report())
+    elif result.usable:
+        _shared.print_metrics_table(metric_columns(result.usable), METRIC_KEYS)
+        for r in result.usable:
+            for line in summary_lines(r):
+                print(line)
+            for path in r.get("written", []):
+                print(f"  wrote {path}")
+    for r in result.failed:
         print(f"dad-hil: error: {r['error']}", file=sys.stderr)
-    return 1 if failed else 0
+    return 1 if result.failed else 0

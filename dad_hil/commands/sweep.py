@@ -21,31 +21,17 @@ JSON: ``{"keys": [...], "allocations": [...], "rows": [{"point": {key: value}, <
 from __future__ import annotations
 
 import argparse
-import itertools
-from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
-import yaml
-
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.commands.simulate import run_one
-from dad_hil.config import Config, ConfigError, to_dict
 from dad_hil.control.allocations import ALLOCATIONS, Allocation, parse_allocations
-from dad_hil.errors import UsageError
-from dad_hil.results.output import ensure_out_dir, write_metrics
+from dad_hil.results.output import write_metrics
 from dad_hil.results.plots import plot_sweep_lines, plot_sweep_ratios
+from dad_hil.sim.offline import progress_bar
+from dad_hil.sim.studies import HEADLINE, parse_assignment, sweep
 
-__all__ = ["HEADLINE", "add_subparser", "grid", "main", "markdown_table", "parse_assignment"]
+__all__ = ["add_subparser", "main", "markdown_table"]
 
-HEADLINE = (
-    "settling_time_2pct_s",
-    "settling_time_5pct_s",
-    "rms_error_steady_rad",
-    "limit_cycle_amplitude_rad",
-    "gap_open_time_s",
-    "copper_loss_j",
-)
 _SHORT = ("settle 2% s", "settle 5% s", "RMS mrad", "cycle mrad", "gap open s", "copper J")
 _SCALE = {"rms_error_steady_rad": 1e3, "limit_cycle_amplitude_rad": 1e3}
 
@@ -76,70 +62,16 @@ def add_subparser(sub: Any) -> None:
     p.set_defaults(func=main)
 
 
-def parse_assignment(text: str) -> tuple[str, list[Any]]:
-    """``KEY=V1,V2`` → (key, [values]); values are YAML scalars (numbers, true/false, strings)."""
-    key, sep, rest = text.partition("=")
-    key = key.strip()
-    if not sep or not key or not rest.strip():
-        raise UsageError(f"sweep: expected KEY=V1,V2,... (e.g. rig.gear.backlash_deg=0.5,1,2), got {text!r}")
-    values = [_scalar(key, v) for v in rest.split(",") if v.strip()]
-    return key, values
-
-
-def _scalar(key: str, text: str) -> Any:
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        raise UsageError(f"sweep: {key}: {text.strip()!r} is not a YAML value") from None
-
-
-def grid(cfg: Config, assignments: Sequence[tuple[str, list[Any]]]) -> list[tuple[dict[str, Any], Config]]:
-    """Every grid point (cartesian product, first key slowest) with its validated config.
-
-    A key that does not exist, or a value the config refuses, is a ``ConfigError`` naming the key.
-    """
-    keys = [k for k, _ in assignments]
-    if len(set(keys)) != len(keys):
-        raise UsageError(f"sweep: a key is given twice: {', '.join(keys)}")
-    raw = to_dict(cfg)
-    for key in keys:
-        node: Any = raw
-        for part in key.split("."):
-            if not isinstance(node, dict) or part not in node:
-                raise ConfigError(f"{cfg.source}: {key}: no such config key")
-            node = node[part]
-    points = []
-    for values in itertools.product(*(v for _, v in assignments)):
-        point = dict(zip(keys, values, strict=True))
-        points.append((point, cfg.with_changes(**point)))
-    return points
-
-
-def _headline(metrics: dict[str, Any]) -> dict[str, Any]:
-    return {**{k: metrics[k] for k in HEADLINE}, "truth": {k: metrics["truth"][k] for k in HEADLINE}}
-
-
 def main(args: argparse.Namespace) -> int:
     """Run ``sweep``."""
     cfg = _shared.load(args)
     assignments = [parse_assignment(a) for a in args.assignments]
     allocations = parse_allocations(args.allocation) if args.allocation else ALLOCATIONS
-    if not allocations:
-        raise UsageError("--allocation: no allocation given")
-    points = grid(cfg, assignments)
-    keys = [k for k, _ in assignments]
-    rows: list[dict[str, Any]] = []
-    for point, c in points:
-        row: dict[str, Any] = {"point": point}
-        where = " ".join(f"{k}={v}" for k, v in point.items())
-        for alloc in allocations:
-            _, metrics = run_one(c, alloc, args.duration, f"sweep {where} {alloc}")
-            row[alloc.value] = _headline(metrics)
-        rows.append(row)
-    result = {"keys": keys, "allocations": [a.value for a in allocations], "rows": rows}
-    if args.out:
-        out = ensure_out_dir(Path(args.out))
+    result = sweep(cfg, assignments, allocations, args.duration, progress_bar).report()
+    out = _shared.optional_dir(args.out)
+    if out is not None:
         write_metrics(result, out / "sweep.metrics.json")
+        keys = result["keys"]
         if len(keys) == 1:
             plot_sweep_lines(result, HEADLINE, out / "sweep.png")
         elif len(keys) == 2 and Allocation.SINGLE in allocations and len(allocations) > 1:

@@ -7,7 +7,8 @@ same JSON keys) that ``simulate`` and ``run`` report, plus what only a log shows
 message, foreign / malformed / error frames, cycle timing from the SYNC timestamps (period
 p50/p99/max between consecutive counters, jitter, gaps, and the longest interval between SYNC
 frames with the gaps included), feedback latency, bus load over time, drive states, faults and
-commands. :func:`analyze_logs` does several logs in parallel processes.
+commands. :func:`analyze_logs` does several logs in parallel processes; :func:`analyze` is the
+library side of ``dad-hil analyze`` (an :class:`AnalyzeResult`).
 
 Reading: :func:`dad_hil.logs.frames.read_chunks`, whose one table picks the reader by suffix --
 the fast numba readers for ``.log`` and ``.blf``, python-can's readers behind a line checker for
@@ -71,8 +72,10 @@ from dad_hil.wire.protocol import Command, DriveState, FaultCode, MessageKind, P
 __all__ = [
     "ANALYSIS_CHUNK_FRAMES",
     "BUS_LOAD_BIN_S",
+    "AnalyzeResult",
     "LogAnalysis",
     "Reconstruction",
+    "analyze",
     "analyze_log",
     "analyze_logs",
     "estimate_frames",
@@ -693,7 +696,7 @@ def analyze_one(
     An unusable log gives ``{"log": {"path": ...}, "error": "...", "fatal": True}`` instead of raising,
     so that one bad file among several does not hide the others' results.
     """
-    from dad_hil.results.output import write_figures, write_metrics, write_series
+    from dad_hil.results.output import write_run
 
     wanted = outputs.plot_dir is not None or outputs.out_dir is not None
     try:
@@ -701,16 +704,22 @@ def analyze_one(
     except LogError as exc:
         return {"log": {"path": path}, "error": str(exc), "fatal": True}
     prefix = outputs.prefix or _prefix(path)
-    written: list[str] = []
-    if outputs.out_dir is not None:
-        written.append(str(write_series(a.series, outputs.out_dir / prefix, outputs.series_format)))
-        written.append(
-            str(write_series(a.bus_load, outputs.out_dir / f"{prefix}-busload", outputs.series_format))
+    title = f"dad-hil analyze: {Path(path).name} ({a.report['allocation']})"
+    written = [
+        str(x)
+        for x in write_run(
+            prefix,
+            a.series,
+            a.report,
+            out_dir=outputs.out_dir,
+            series_format=outputs.series_format,
+            extra_series={"busload": a.bus_load},
+            plot_dir=outputs.plot_dir,
+            title=title,
+            plot_series=_for_plot(a.series) if outputs.plot_dir is not None else None,
         )
-        written.append(str(write_metrics(a.report, outputs.out_dir / f"{prefix}.metrics.json")))
+    ]
     if outputs.plot_dir is not None:
-        title = f"dad-hil analyze: {Path(path).name} ({a.report['allocation']})"
-        written += [str(x) for x in write_figures(_for_plot(a.series), outputs.plot_dir / prefix, title)]
         written.append(str(plot_bus(a, outputs.plot_dir / f"{prefix}.bus.png", title)))
     if written:
         a.report["written"] = written
@@ -800,6 +809,61 @@ def analyze_logs(
                 # 1.0 only once, when every log is done (a bar ends its line there)
                 progress(min(_PROGRESS_CAP, sum(shared) / len(names)) if pending else 1.0)
         return [f.result() for f in futures]
+
+
+@dataclass(frozen=True)
+class AnalyzeResult:
+    """Result of :func:`analyze`: one report per log, in the order given."""
+
+    reports: list[dict[str, Any]]
+    """What :func:`analyze_one` returns for each log: the metrics (measured; a log holds no plant
+    truth) beside the log, cycle, timing, bus-load, drive and warning sections, ``written`` (the
+    files written), and ``error`` when the log was damaged (``fatal`` when it was unusable)."""
+
+    @property
+    def usable(self) -> list[dict[str, Any]]:
+        """The reports of the logs that could be analysed (damaged ones up to the damage included)."""
+        return [r for r in self.reports if not r.get("fatal")]
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        """The reports with an ``error``: a damaged or unusable log (the command exits non-zero)."""
+        return [r for r in self.reports if r.get("error")]
+
+    def report(self) -> dict[str, Any] | list[dict[str, Any]]:
+        """The JSON of ``dad-hil analyze``: the one report of a single log, else the list."""
+        return self.reports[0] if len(self.reports) == 1 else self.reports
+
+
+def analyze(
+    paths: Sequence[str | os.PathLike[str]],
+    cfg: Config,
+    *,
+    jobs: int | None = None,
+    allocation: Allocation | str | None = None,
+    plot_dir: Path | None = None,
+    out_dir: Path | None = None,
+    series_format: str = "npz",
+    progress: Callable[[float], None] | None = None,
+) -> AnalyzeResult:
+    """Analyse recorded logs with the config of their run, writing the figures to ``plot_dir`` and
+    the series and metrics to ``out_dir`` when given (folders that exist).
+
+    ``jobs`` logs at a time (default: one per core, at most one per log); ``progress`` receives
+    the overall fraction done. An unusable log does not raise: its report says why.
+    """
+    n_jobs = jobs or min(len(paths), os.cpu_count() or 1)
+    reports = analyze_logs(
+        paths,
+        cfg,
+        jobs=n_jobs,
+        allocation=allocation,
+        plot_dir=plot_dir,
+        out_dir=out_dir,
+        series_format=series_format,
+        progress=progress,
+    )
+    return AnalyzeResult(reports)
 
 
 def summary_lines(report: dict[str, Any]) -> list[str]:

@@ -6,6 +6,9 @@ Layout of an output folder (one prefix per run, so ``compare`` writes both alloc
     <prefix>.metrics.json          metrics (same keys for simulate, run and analyze)
     <prefix>.position.png          angle, reference and error
     <prefix>.torques.png           net torque and the two drive torques
+
+:func:`write_run` writes that set for one run; every command that writes an output folder
+(``simulate``, ``compare``, ``run``, ``analyze``) goes through it.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import numpy.typing as npt
 from dad_hil.errors import DadHilError, UsageError, writing
 from dad_hil.results.plots import plot_position, plot_torques
 
-__all__ = ["ensure_out_dir", "json_safe", "write_metrics", "write_series"]
+__all__ = ["ensure_out_dir", "json_safe", "write_figures", "write_metrics", "write_run", "write_series"]
 
 
 def ensure_out_dir(path: Path) -> Path:
@@ -86,3 +89,35 @@ def write_figures(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Pa
         plot_position(series, path_prefix.parent / f"{path_prefix.name}.position.png", title),
         plot_torques(series, path_prefix.parent / f"{path_prefix.name}.torques.png", title),
     ]
+
+
+def write_run(
+    prefix: str,
+    series: Mapping[str, npt.NDArray[np.float64]],
+    metrics: Mapping[str, Any],
+    *,
+    out_dir: Path | None,
+    series_format: str = "npz",
+    extra_series: Mapping[str, Mapping[str, npt.NDArray[np.float64]]] | None = None,
+    plot_dir: Path | None = None,
+    title: str = "",
+    plot_series: Mapping[str, npt.NDArray[np.float64]] | None = None,
+) -> list[Path]:
+    """Write one run's output set (layout: module docstring); returns the paths in writing order.
+
+    In ``out_dir`` (skipped when None): ``<prefix>.<series_format>``, then one
+    ``<prefix>-<name>.<series_format>`` per ``extra_series`` entry (e.g. analyze's bus load),
+    then ``<prefix>.metrics.json``. In ``plot_dir`` (no figures when None): the per-run figures
+    titled ``title``, drawn from ``plot_series`` when given (a decimated copy for a huge log)
+    and from ``series`` otherwise. The folders must exist (:func:`ensure_out_dir`).
+    """
+    paths: list[Path] = []
+    if out_dir is not None:
+        paths.append(write_series(series, out_dir / prefix, series_format))
+        for name, extra in (extra_series or {}).items():
+            paths.append(write_series(extra, out_dir / f"{prefix}-{name}", series_format))
+        paths.append(write_metrics(metrics, out_dir / f"{prefix}.metrics.json"))
+    if plot_dir is not None:
+        drawn = plot_series if plot_series is not None else series
+        paths += write_figures(drawn, plot_dir / prefix, title)
+    return paths
