@@ -23,7 +23,8 @@ from dad_hil import cli
 from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
 from dad_hil.errors import DadHilError
-from dad_hil.logs.replay import IdFilter, check_controller, replay_log
+from dad_hil.logs.controller_check import check_controller
+from dad_hil.logs.replay import IdFilter, replay_log
 from dad_hil.wire.protocol import MessageKind, Protocol
 
 FIRST_FRAME_SLACK_S = 0.05

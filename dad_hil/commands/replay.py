@@ -24,7 +24,8 @@ from dad_hil.commands import _shared, add_command_parser
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.logs.analysis import stderr_progress
-from dad_hil.logs.replay import ControllerCheck, IdFilter, ReplayResult, check_controller, replay_log
+from dad_hil.logs.controller_check import ControllerCheck, check_controller
+from dad_hil.logs.replay import IdFilter, ReplayResult, replay_log
 from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 
 __all__ = ["add_subparser", "main"]
