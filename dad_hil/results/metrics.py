@@ -394,6 +394,202 @@ class _Settle:
         return self.t_settle - t0
 
 
+@dataclass(frozen=True)
+class _Block:
+    """Samples [s, e) of a run, read once and shared by every metric's step."""
+
+    s: int
+    e: int
+    t: Array
+    theta: Array
+    err: Array
+    """e = θ − r."""
+    dt: Array
+    """Each sample's duration (:func:`_block_dt`)."""
+    after: npt.NDArray[np.bool_]
+    """Samples at or after t0."""
+    steady: npt.NDArray[np.bool_]
+    """Samples in the steady window."""
+
+
+@dataclass
+class _ErrorFromT0:
+    """Settling (2 % and 5 %), overshoot and IAE/ISE/ITAE: the error from t0 on."""
+
+    spec: MetricSpec
+    t0: float
+    settle: list[_Settle]
+    n_after: int = 0
+    excursion_max: float = -math.inf
+
+    def __post_init__(self) -> None:
+        self.iae, self.ise, self.itae = _Sum(), _Sum(), _Sum()
+        self.is_step = self.spec.reference_type == "step" and self.spec.size_rad > 0
+        self.direction = math.copysign(1.0, self.spec.reference_final_rad - self.spec.reference_initial_rad)
+
+    def add(self, b: _Block) -> None:
+        ea, dta, ta = b.err[b.after], b.dt[b.after], b.t[b.after]
+        self.n_after += len(ta)
+        for st in self.settle:
+            st.add(ta, ea)
+        if self.is_step and len(ta):
+            excursion = self.direction * (b.theta[b.after] - self.spec.reference_final_rad)
+            self.excursion_max = _nanmax(self.excursion_max, float(excursion.max()))
+        aea = np.abs(ea)
+        self.iae.add(aea * dta)
+        self.ise.add(ea**2 * dta)
+        self.itae.add((ta - self.t0) * aea * dta)
+
+    def result(self, t_steady: float) -> dict[str, Any]:
+        overshoot: float | None = None
+        if self.is_step:
+            overshoot = max(0.0, self.excursion_max) / self.spec.size_rad * 100.0 if self.n_after else 0.0
+        settle2, settle5 = (st.result(self.n_after > 0, self.t0, t_steady) for st in self.settle)
+        return {
+            "settling_time_2pct_s": _opt(settle2),
+            "settling_time_5pct_s": _opt(settle5),
+            "overshoot_pct": _opt(overshoot),
+            "iae": self.iae.value,
+            "ise": self.ise.value,
+            "itae": self.itae.value,
+        }
+
+
+@dataclass
+class _SteadyWindow:
+    """The error over the steady window: RMS, max |e|, and the extremes and sum the limit cycle needs."""
+
+    n: int = 0
+    abs_max: float = -math.inf
+    e_min: float = math.inf
+    e_max: float = -math.inf
+    t_first: float = math.nan
+    t_last: float = math.nan
+
+    def __post_init__(self) -> None:
+        self.sq, self.sum = _Sum(), _Sum()
+
+    def add(self, b: _Block) -> None:
+        es = b.err[b.steady]
+        if not len(es):
+            return
+        ts = b.t[b.steady]
+        if self.n == 0:
+            self.t_first = float(ts[0])
+        self.t_last = float(ts[-1])
+        self.n += len(es)
+        self.sq.add(es**2)
+        self.sum.add(es)
+        self.abs_max = _nanmax(self.abs_max, float(np.max(np.abs(es))))
+        self.e_min = _nanmin(self.e_min, float(es.min()))
+        self.e_max = _nanmax(self.e_max, float(es.max()))
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "rms_error_steady_rad": float(np.sqrt(self.sq.value / self.n)) if self.n else None,
+            "max_abs_error_steady_rad": self.abs_max if self.n else None,
+        }
+
+
+@dataclass
+class _MeshContact:
+    """Time free in the gap and contact losses, from the encoders' mesh deflections."""
+
+    spec: MetricSpec
+    cols: Mapping[str, npt.NDArray[Any]]
+    run: int = 0
+    from_start: bool = False
+    losses: int = 0
+
+    def __post_init__(self) -> None:
+        q_l = 2.0 * math.pi / self.spec.load_cpr
+        q_m = 2.0 * math.pi / self.spec.motor_cpr / self.spec.ratio
+        self.contact_threshold = self.spec.half_gap_rad - (q_l + q_m)
+        self.rad_per_motor_count = 2.0 * math.pi / self.spec.motor_cpr
+        self.gap_time = _Sum()
+
+    def add(self, b: _Block) -> None:
+        in_contact = np.zeros(len(b.t), dtype=bool)
+        for j, engaged in enumerate(self.spec.engaged):
+            if engaged:
+                motor = _f(self.cols[f"motor{j + 1}_counts"], b.s, b.e) * self.rad_per_motor_count
+                in_contact |= np.abs(motor / self.spec.ratio - b.theta) >= self.contact_threshold
+        free = ~in_contact
+        self.gap_time.add(b.dt[free])
+        self.run, self.from_start, self.losses = _runs(
+            free, self.run, self.from_start, self.losses, b.s == 0, 2
+        )
+
+    def result(self) -> dict[str, Any]:
+        losses = self.losses
+        if self.run >= 2 and not self.from_start:
+            losses += 1  # a run still open at the end counts (the series is padded with "in contact")
+        return {"gap_open_time_s": self.gap_time.value, "contact_losses": losses}
+
+
+@dataclass
+class _Currents:
+    """RMS and peak measured current per drive, time at the current limit, copper loss."""
+
+    spec: MetricSpec
+    cols: Mapping[str, npt.NDArray[Any]]
+
+    def __post_init__(self) -> None:
+        self.i_sq = [_Sum(), _Sum()]
+        self.i_peak = [-math.inf, -math.inf]
+        self.sat_time, self.copper = _Sum(), _Sum()
+        # A setpoint within half an LSB of the limit is at it (the wire rounds to the LSB).
+        self.limit = self.spec.current_limit_a - 0.5 * self.spec.current_lsb_a
+
+    def add(self, b: _Block) -> None:
+        i_meas = [_f(self.cols["i1_meas"], b.s, b.e), _f(self.cols["i2_meas"], b.s, b.e)]
+        for j, i in enumerate(i_meas):
+            self.i_sq[j].add(i**2)
+            self.i_peak[j] = _nanmax(self.i_peak[j], float(np.max(np.abs(i))))
+        i1_cmd, i2_cmd = _f(self.cols["i1_cmd"], b.s, b.e), _f(self.cols["i2_cmd"], b.s, b.e)
+        at_limit = (np.abs(i1_cmd) >= self.limit) | (np.abs(i2_cmd) >= self.limit)
+        self.sat_time.add(b.dt[at_limit])
+        self.copper.add(self.spec.resistance_ohm * (i_meas[0] ** 2 + i_meas[1] ** 2) * b.dt)
+
+    def result(self, n: int) -> dict[str, Any]:
+        return {
+            "rms_current_a": [float(np.sqrt(q.value / n)) for q in self.i_sq],
+            "peak_current_a": self.i_peak,
+            "current_saturation_time_s": self.sat_time.value,
+            "copper_loss_j": self.copper.value,
+        }
+
+
+@dataclass
+class _MechanicalLoss:
+    """Paper §3 mechanical loss at the velocity the controller estimates from the load encoder."""
+
+    spec: MetricSpec
+    theta_prev: float = math.nan
+    acc: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.mech = _Sum()
+
+    def add(self, b: _Block) -> None:
+        # Velocity as the controller estimates it: filtered finite difference of the encoder angle.
+        theta = b.theta
+        raw_w = np.diff(theta, prepend=theta[0] if b.s == 0 else self.theta_prev) / np.where(
+            b.dt > 0, b.dt, 1.0
+        )
+        self.theta_prev = float(theta[-1])
+        omega, self.acc = _lowpass(
+            np.ascontiguousarray(raw_w, dtype=np.float64), self.spec.velocity_beta, self.acc
+        )
+        self.mech.add(_mech_power(omega, self.spec) * b.dt)
+
+    def result(self) -> dict[str, Any]:
+        return {"mechanical_loss_j": self.mech.value}
+
+
+_COLUMNS = ("r", "theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "motor1_counts", "motor2_counts")
+
+
 def compute_metrics(
     series: Mapping[str, Array],
     spec: MetricSpec,
@@ -416,129 +612,42 @@ def compute_metrics(
     n = len(t_all)
     if n == 0:
         raise ValueError("no samples to compute metrics from")
-    cols = {
-        name: _col(series, name)
-        for name in ("r", "theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "motor1_counts", "motor2_counts")
-    }
+    cols = {name: _col(series, name) for name in _COLUMNS}
     t_first, t_end = float(t_all[0]), float(t_all[-1])
     t0 = spec.step_time_s + t_first if spec.reference_type == "step" else t_first
     t_steady = t0 + 0.5 * (t_end - t0)
     last_dt = _median_step(t_all, block_samples) if n >= 2 else 0.0
 
     size = spec.size_rad
-    is_step = spec.reference_type == "step" and size > 0
-    direction = math.copysign(1.0, spec.reference_final_rad - spec.reference_initial_rad)
-    q_l = 2.0 * math.pi / spec.load_cpr
-    q_m = 2.0 * math.pi / spec.motor_cpr / spec.ratio
-    contact_threshold = spec.half_gap_rad - (q_l + q_m)
-    limit = spec.current_limit_a - 0.5 * spec.current_lsb_a
-    rad_per_motor_count = 2.0 * math.pi / spec.motor_cpr
-
-    settle = [_Settle(0.02 * size), _Settle(0.05 * size)]
-    n_after = 0
-    excursion_max = -math.inf
-    iae, ise, itae = _Sum(), _Sum(), _Sum()
-    n_steady = 0
-    steady_sq, steady_sum = _Sum(), _Sum()
-    steady_abs_max, steady_min, steady_max = -math.inf, math.inf, -math.inf
-    t_steady_first = t_steady_last = math.nan
-    gap_time, sat_time, copper, mech = _Sum(), _Sum(), _Sum(), _Sum()
-    run, from_start, losses = 0, False, 0
-    i_sq = [_Sum(), _Sum()]
-    i_peak = [-math.inf, -math.inf]
-    theta_prev = math.nan
-    acc = 0.0
-
+    error = _ErrorFromT0(spec, t0, [_Settle(0.02 * size), _Settle(0.05 * size)])
+    steady = _SteadyWindow()
+    contact = _MeshContact(spec, cols)
+    currents = _Currents(spec, cols)
+    mech = _MechanicalLoss(spec)
     for s, e in _blocks(n, block_samples):
         t = _f(t_all, s, e)
         theta = _f(cols["theta"], s, e)
-        err = theta - _f(cols["r"], s, e)
         dt = _block_dt(t_all, t, s, e, last_dt)
-
-        after = t >= t0
-        ea, dta, ta = err[after], dt[after], t[after]
-        n_after += len(ta)
-        for st in settle:
-            st.add(ta, ea)
-        if is_step and len(ta):
-            excursion_max = _nanmax(
-                excursion_max, float((direction * (theta[after] - spec.reference_final_rad)).max())
-            )
-        aea = np.abs(ea)
-        iae.add(aea * dta)
-        ise.add(ea**2 * dta)
-        itae.add((ta - t0) * aea * dta)
-
-        steady = t >= t_steady
-        es = err[steady]
-        if len(es):
-            ts = t[steady]
-            if n_steady == 0:
-                t_steady_first = float(ts[0])
-            t_steady_last = float(ts[-1])
-            n_steady += len(es)
-            steady_sq.add(es**2)
-            steady_sum.add(es)
-            steady_abs_max = _nanmax(steady_abs_max, float(np.max(np.abs(es))))
-            steady_min = _nanmin(steady_min, float(es.min()))
-            steady_max = _nanmax(steady_max, float(es.max()))
-
-        in_contact = np.zeros(len(t), dtype=bool)
-        for j, engaged in enumerate(spec.engaged):
-            if engaged:
-                motor = _f(cols[f"motor{j + 1}_counts"], s, e) * rad_per_motor_count
-                in_contact |= np.abs(motor / spec.ratio - theta) >= contact_threshold
-        free = ~in_contact
-        gap_time.add(dt[free])
-        run, from_start, losses = _runs(free, run, from_start, losses, s == 0, 2)
-
-        i_meas = [_f(cols["i1_meas"], s, e), _f(cols["i2_meas"], s, e)]
-        for j, i in enumerate(i_meas):
-            i_sq[j].add(i**2)
-            i_peak[j] = _nanmax(i_peak[j], float(np.max(np.abs(i))))
-        at_limit = (np.abs(_f(cols["i1_cmd"], s, e)) >= limit) | (np.abs(_f(cols["i2_cmd"], s, e)) >= limit)
-        sat_time.add(dt[at_limit])
-        copper.add(spec.resistance_ohm * (i_meas[0] ** 2 + i_meas[1] ** 2) * dt)
-
-        # Velocity as the controller estimates it: filtered finite difference of the encoder angle.
-        raw_w = np.diff(theta, prepend=theta[0] if s == 0 else theta_prev) / np.where(dt > 0, dt, 1.0)
-        theta_prev = float(theta[-1])
-        omega, acc = _lowpass(np.ascontiguousarray(raw_w, dtype=np.float64), spec.velocity_beta, acc)
-        mech.add(_mech_power(omega, spec) * dt)
-
-    if run >= 2 and not from_start:
-        losses += 1  # a run still open at the end counts (the series is padded with "in contact")
-
-    overshoot: float | None = None
-    if is_step:
-        overshoot = max(0.0, excursion_max) / size * 100.0 if n_after else 0.0
+        block = _Block(s, e, t, theta, theta - _f(cols["r"], s, e), dt, t >= t0, t >= t_steady)
+        for step in (error, steady, contact, currents, mech):
+            step.add(block)
 
     amp, freq, detected = _limit_cycle(
-        t_all, cols, n, n_steady, t_steady, steady_min, steady_max, steady_sum.value,
-        t_steady_last - t_steady_first,
+        t_all, cols, n, steady.n, t_steady, steady.e_min, steady.e_max, steady.sum.value,
+        steady.t_last - steady.t_first,
         2.0 * math.pi / spec.load_cpr if limit_cycle_threshold_rad is None else limit_cycle_threshold_rad,
         block_samples,
     )  # fmt: skip
 
     return {
-        "settling_time_2pct_s": _opt(settle[0].result(n_after > 0, t0, t_steady)),
-        "settling_time_5pct_s": _opt(settle[1].result(n_after > 0, t0, t_steady)),
-        "overshoot_pct": _opt(overshoot),
-        "iae": iae.value,
-        "ise": ise.value,
-        "itae": itae.value,
-        "rms_error_steady_rad": float(np.sqrt(steady_sq.value / n_steady)) if n_steady else None,
-        "max_abs_error_steady_rad": steady_abs_max if n_steady else None,
+        **error.result(t_steady),
+        **steady.result(),
         "limit_cycle_amplitude_rad": amp,
         "limit_cycle_frequency_hz": _opt(freq),
         "limit_cycle_detected": detected,
-        "gap_open_time_s": gap_time.value,
-        "contact_losses": losses,
-        "rms_current_a": [float(np.sqrt(q.value / n)) for q in i_sq],
-        "peak_current_a": i_peak,
-        "current_saturation_time_s": sat_time.value,
-        "copper_loss_j": copper.value,
-        "mechanical_loss_j": mech.value,
+        **contact.result(),
+        **currents.result(n),
+        **mech.result(),
         "duration_s": float(t_end - t_first + last_dt),
         "cycles": n,
     }
