@@ -515,6 +515,35 @@ def _allocate(
 
 
 @njit(cache=True)
+def _power_direction(
+    c: npt.NDArray[np.float64],
+    w1: float,
+    w2: float,
+    rdd: float,
+    u_lin: float,
+    rest1: float,
+    rest2: float,
+) -> tuple[float, float]:
+    """The velocity each motor's gear loss is taken at (its sign: the direction of power).
+
+    The direction of power when this torque acts: the filtered velocities lag by 1/(2π·f_c)
+    and the torque acts one transport delay later, so a reversal of the reference (where the
+    gear's loss flips) is anticipated by its acceleration. Not by the commanded one: at rest
+    that is noise, and the direction of power is better left undecided (the blend) -- unless
+    the rig has true stiction: a rotor at rest then moves, if at all, the way the law pushes
+    it, and the gear's loss (the preload's τ_g·(1/η − η)) is broken away in that direction too.
+    """
+    ahead = (c[C_DELAY] + 1.0 / (2.0 * math.pi * c[C_FC])) * rdd
+    d1 = w1 + ahead
+    d2 = w2 + ahead
+    if c[C_TS_FB] != 0.0:
+        toward = c[C_WS_FB] * math.tanh(u_lin / c[C_UBAND])
+        d1 += toward * rest1
+        d2 += toward * rest2
+    return d1, d2
+
+
+@njit(cache=True)
 def control_step(
     c: npt.NDArray[np.float64],
     s: npt.NDArray[np.float64],
@@ -564,19 +593,7 @@ def control_step(
     # and inertia take (the efficiency applies to it alone; the estimator's deflection term).
     mesh1 = t1 - f1 - jr_a
     mesh2 = 0.0 if single else t2 - f2 - jr_a
-    # The direction of power when this torque acts: the filtered velocities lag by 1/(2π·f_c)
-    # and the torque acts one transport delay later, so a reversal of the reference (where the
-    # gear's loss flips) is anticipated by its acceleration. Not by the commanded one: at rest
-    # that is noise, and the direction of power is better left undecided (the blend) -- unless
-    # the rig has true stiction: a rotor at rest then moves, if at all, the way the law pushes
-    # it, and the gear's loss (the preload's τ_g·(1/η − η)) is broken away in that direction too.
-    ahead = (delay + 1.0 / (2.0 * math.pi * c[C_FC])) * rdd
-    d1 = w1 + ahead
-    d2 = w2 + ahead
-    if c[C_TS_FB] != 0.0:
-        toward = c[C_WS_FB] * math.tanh(u_lin / c[C_UBAND])
-        d1 += toward * rest1
-        d2 += toward * rest2
+    d1, d2 = _power_direction(c, w1, w2, rdd, u_lin, rest1, rest2)
     imax = c[C_IMAX]
     i1, cl1 = _clamp(_current(t1, mesh1, d1, c), imax)
     i2, cl2 = _clamp(_current(t2, mesh2, d2, c), imax)
