@@ -32,6 +32,7 @@ from dad_hil.control.allocations import Allocation
 from dad_hil.errors import DadHilError
 
 __all__ = [
+    "OMEGA_DT_ADVICE",
     "BusConfig",
     "Config",
     "ConfigError",
@@ -46,6 +47,7 @@ __all__ = [
     "default_config_path",
     "load_config",
     "parse_config",
+    "rig_summary",
 ]
 
 
@@ -536,3 +538,38 @@ def to_dict(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {k: to_dict(v) for k, v in obj.items()}
     return obj
+
+
+# --- summary ------------------------------------------------------------------------------
+
+_STANDARD_GRAVITY = 9.80665
+"""m/s², as the physics and the law use it (this module imports neither)."""
+OMEGA_DT_ADVICE = 0.05
+"""Above this mesh ω·dt (but below the 0.2 that is refused) a smaller substep is advised."""
+
+
+def rig_summary(cfg: Config) -> dict[str, Any]:
+    """Key derived numbers of a rig (what ``dad-hil check-config`` prints): pendulum, its
+    small-angle period, gear and mesh resonance, ω·dt, torque per drive, control, reference,
+    drives and bus."""
+    rig, ctl = cfg.rig, cfg.control
+    n = rig.gear.ratio
+    torque_max = rig.drive.current_limit_a * rig.motor.torque_constant_nm_per_a * n * rig.gear.efficiency
+    pendulum = rig.pendulum
+    return {
+        "file": cfg.source,
+        "pendulum": f"{pendulum.configuration} {pendulum.kind}, m={pendulum.mass_kg:g} kg, "
+        f"l={pendulum.length_m:g} m, J={pendulum.inertia_kgm2:.4g} kg·m²",
+        "small_angle_period_s": 2
+        * math.pi
+        * math.sqrt(pendulum.inertia_kgm2 / (pendulum.mass_kg * _STANDARD_GRAVITY * pendulum.com_distance_m)),
+        "gear": f"N={n:g}, backlash {rig.gear.backlash_deg:g}° total, k={rig.gear.stiffness_nm_per_rad:g} N·m/rad",
+        "mesh_resonance_hz": rig.mesh_frequency_rad_s / (2 * math.pi),
+        "omega_dt": rig.mesh_frequency_rad_s * rig.substep_s,
+        "max_load_torque_per_drive_nm": torque_max,
+        "control": f"{1 / ctl.period_s:g} Hz, {cfg.substeps_per_period} physics substeps/cycle, "
+        f"allocation {ctl.allocation}, preload {ctl.preload_nm:g} N·m",
+        "reference": ctl.reference.type,
+        "drives": ", ".join(f"{d.name}=node {d.node_id}" for d in cfg.drives),
+        "bus": f"{cfg.bus.interface} {cfg.bus.channel} @ {cfg.bus.bitrate} bit/s",
+    }
