@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.config import Config, ConfigError, default_config_path, load_config
+from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.results.output import ensure_out_dir, json_safe
 
 
@@ -47,6 +48,11 @@ def read_config(path: str | None) -> Config:
     except UnicodeDecodeError as exc:
         where = path if path is not None else default_config_path()
         raise ConfigError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+
+
+def add_allocation_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """``--allocation NAME``, one of the allocations the law knows (default: None, the config's)."""
+    p.add_argument("--allocation", choices=[a.value for a in ALLOCATIONS], help=help_text)
 
 
 def add_series_arg(p: argparse.ArgumentParser, help_text: str) -> None:

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.logs.analysis import analyze, metric_columns, stderr_progress, summary_lines
 from dad_hil.results.metrics import METRIC_KEYS
 
@@ -40,9 +39,7 @@ def add_subparser(sub: Any) -> None:
     p = add_command_parser(sub, "analyze", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
-    p.add_argument(
-        "--allocation", choices=[a.value for a in ALLOCATIONS], help="allocation of the run (default: config)"
-    )
+    _shared.add_allocation_arg(p, "allocation of the run (default: config)")
     p.add_argument(
         "--json",
         action="store_true",

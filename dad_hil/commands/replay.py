@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.logs.analysis import stderr_progress
 from dad_hil.logs.controller_check import ControllerCheck, check_controller
@@ -63,11 +62,7 @@ def add_subparser(sub: Any) -> None:
     p.add_argument(
         "--controller", action="store_true", help="no bus: re-run the control law on the recorded feedback"
     )
-    p.add_argument(
-        "--allocation",
-        choices=[a.value for a in ALLOCATIONS],
-        help="with --controller: allocation of the run",
-    )
+    _shared.add_allocation_arg(p, "with --controller: allocation of the run")
     p.add_argument("--json", action="store_true", help="print only JSON on stdout")
     p.set_defaults(func=main)
 

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.results.output import write_run
 from dad_hil.sim.offline import progress_bar
@@ -20,11 +19,7 @@ def add_subparser(sub: Any) -> None:
     """Register ``simulate``."""
     p = add_command_parser(sub, "simulate", __doc__)
     add_run_args(p)
-    p.add_argument(
-        "--allocation",
-        choices=[a.value for a in ALLOCATIONS],
-        help="torque allocation (default: the config's)",
-    )
+    _shared.add_allocation_arg(p, "torque allocation (default: the config's)")
     p.set_defaults(func=main)
 
 
