@@ -513,19 +513,41 @@ def test_damaged_mf4_is_a_one_line_error_not_a_crash(
 
 
 @pytest.mark.parametrize("suffix", TEXT_FORMATS)
-def test_text_log_with_a_garbage_line_reports_the_line_and_the_part_before(
+def test_text_log_with_a_garbage_line_reports_the_line_and_reads_past_it(
     cfg: Config,
     runs: Callable[[str], Recording],
     tmp_path: Path,
     suffix: str,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
+    """The line is skipped and named, every frame on both sides is analysed (the metrics equal the
+    whole run's); python-can's CSV reader raises on the line and cannot go on, so a CSV is analysed
+    up to it. ``strict`` stops at the line for every format."""
     path, result, _ = runs(suffix)
     lines = path.read_text().splitlines(keepends=True)
     at = len(lines) // 2
     bad = tmp_path / f"garbage{suffix}"
     bad.write_text("".join([*lines[:at], GARBAGE, *lines[at:]]))
-    _check_partial(cfg, bad, result, f"line {at + 1}", capsys)
+    full = len(result.series["t"])
+    strict = analyze_log(bad, cfg, strict=True)
+    assert strict.error is not None and f"line {at + 1}" in str(strict.error)
+    assert 0 < strict.report["cycles"] < full
+    assert_metrics_equal(strict.report, prefix_metrics(cfg, result.series, strict.report["cycles"]))
+    if suffix == ".csv":
+        assert analyze_log(bad, cfg).report["log"]["damage"]["read_ended_early"]
+        _check_partial(cfg, bad, result, f"line {at + 1}", capsys)
+        return
+    a = analyze_log(bad, cfg)
+    assert a.error is not None and f"line {at + 1}" in str(a.error)
+    assert a.report["log"]["damage"]["damaged_units"] == 1
+    assert a.report["cycles"] == full
+    assert_metrics_equal(a.report, prefix_metrics(cfg, result.series, full))
+    rc, out, err = run_cli(["analyze", str(bad)], capsys)
+    assert rc == 1
+    err_lines = err.strip().splitlines()
+    assert len(err_lines) == 1 and f"line {at + 1}" in err_lines[0]
+    assert "the metrics are of the readable part around the damage" in err_lines[0]
+    assert "iae" in out
 
 
 @pytest.mark.parametrize("suffix", TEXT_FORMATS)

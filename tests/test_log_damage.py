@@ -127,3 +127,34 @@ def test_a_garbage_line_in_a_text_log_is_skipped_and_the_rest_read(tmp_path: Pat
     assert error is None
     assert_same_frames(tolerant, reference)
     assert damage.count == 1 and damage.first[0].position == line_no
+
+
+def test_analyze_reads_a_recording_past_a_damaged_line_and_says_so(tmp_path: Path) -> None:
+    """A real recording (``dad-hil run --lockstep --log``) with one line destroyed in the middle:
+    the tolerant analysis keeps every cycle but the damaged one's, names the damage and marks the
+    metrics; ``--strict`` stops at the line as before."""
+    from dad_hil import cli
+    from dad_hil.config import load_config
+    from dad_hil.logs.analysis import analyze
+
+    log = tmp_path / "run.log"
+    assert cli.main(["run", "--lockstep", "--duration", "1.0", "--log", str(log)]) == 0
+    lines = log.read_bytes().split(b"\n")
+    middle = len(lines) // 2
+    lines[middle] = b"\0" * 3000
+    bad = tmp_path / "bad.log"
+    bad.write_bytes(b"\n".join(lines))
+    cfg = load_config()
+    whole = analyze([log], cfg).reports[0]
+    tolerant = analyze([bad], cfg).reports[0]
+    strict = analyze([bad], cfg, strict=True).reports[0]
+    assert whole["error"] is None and whole["log"]["damage"] is None
+    recorded = whole["cycle_stats"]["recorded"]
+    assert recorded - 1 <= tolerant["cycle_stats"]["recorded"] <= recorded
+    assert strict["cycle_stats"]["recorded"] < 0.6 * recorded
+    assert tolerant["log"]["damage"]["damaged_units"] == 1
+    assert tolerant["log"]["damage"]["read_ended_early"] is False
+    assert f"line {middle + 1}: cannot parse" in tolerant["error"]
+    assert "the metrics are of the readable part around the damage" in tolerant["error"]
+    assert len(tolerant["error"]) < 400
+    assert strict["error"].startswith(f"{bad}: line {middle + 1}: cannot parse")

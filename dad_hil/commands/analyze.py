@@ -6,8 +6,10 @@ those of ``simulate`` and ``run`` (same JSON keys); for a log of our own they eq
 reported. Besides, the report gives frame counts, foreign / malformed / error frames, cycle timing
 from the SYNC timestamps, bus load over time, drive states and faults. Pass the run's config
 (``--config``): the period, drives, reference and rig facts come from it. Several logs are
-analysed in parallel (``--jobs``). A damaged file is analysed up to the damage; the error names
-the position and the exit status is non-zero.
+analysed in parallel (``--jobs``). A damaged file is analysed around the damage where the format
+allows (a damaged line is skipped; ``--strict`` stops at the first one instead), up to it where
+not; the report counts and names the damage, the error line says the metrics are of a damaged
+log, and the exit status is non-zero.
 """
 
 from __future__ import annotations
@@ -49,6 +51,11 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--out", metavar="DIR", help="write the series and the metrics JSON here")
     _shared.add_series_arg(p, "time-series file format for --out")
     p.add_argument(
+        "--strict",
+        action="store_true",
+        help="stop reading a log at its first damage (default: skip damaged lines and read on)",
+    )
+    p.add_argument(
         "--jobs",
         "-j",
         type=_jobs,
@@ -73,6 +80,7 @@ def main(args: argparse.Namespace) -> int:
         out_dir=out_dir,
         series_format=args.series,
         progress=stderr_progress(label),
+        strict=args.strict,
     )
     if args.json:
         _shared.print_json(result.report())

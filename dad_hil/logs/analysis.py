@@ -17,9 +17,12 @@ and TRC without a word; here such a line, or a last line cut short, ends the rea
 :class:`~dad_hil.logs.chunk.LogFormatError` naming the line), and python-can's reader unchanged for
 every other suffix it reads (``.mf4 .db``, ``*.gz``, ...).
 
-Damage: a truncated or corrupt file is analysed up to the damage -- the report holds the metrics
-of the part before it and ``error`` names the position -- so the caller can show both and exit
-non-zero. A log that does not match the CAN database (every frame of one of our messages with the
+Damage: a damaged file is read tolerantly (a :class:`~dad_hil.logs.chunk.Damage` collects it):
+a damaged line of a text log is skipped and the read goes on, so the report covers both sides of
+the damage; where the format cannot be resynchronised (a cut file, python-can's own readers, BLF
+for now) the part before the damage is analysed. The report's ``log.damage`` counts and names the
+damage, ``error`` says in one line that the metrics are of a damaged log, and the caller exits
+non-zero. With ``strict`` the first damage ends the read, as the fast readers do by default. A log that does not match the CAN database (every frame of one of our messages with the
 wrong length, or no SYNC at all) raises :class:`~dad_hil.errors.LogError`: there is nothing
 meaningful to report.
 
@@ -55,6 +58,7 @@ from dad_hil.config import Config
 from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
+from dad_hil.logs.chunk import Damage
 from dad_hil.logs.cycles import BOTH_DRIVES, SERIES_BLOCK, CycleBuilder, CycleRows
 from dad_hil.logs.decode import DecodedChunk, VectorDecoder
 from dad_hil.logs.frames import (
@@ -377,7 +381,9 @@ class Reconstruction:
     bus: _BusLoad
     events: _Events
     error: LogFormatError | None
-    """The damage that stopped the read early, if any (``rows`` holds the cycles before it)."""
+    """The first damage, if any (strict: the read stopped there; ``rows`` holds the cycles before it)."""
+    damage: Damage
+    """Every damage a tolerant read skipped (empty when strict: the one damage is ``error``)."""
 
 
 def reconstruct(
@@ -387,10 +393,12 @@ def reconstruct(
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
     spill: SpillDir | None = None,
+    strict: bool = False,
 ) -> Reconstruction:
     """Stream a log through decode and cycle reconstruction (the shared first half of analyze and replay).
 
-    A damaged file stops the read; the damage is returned in ``error`` with what came before it.
+    Damage is skipped where the format allows and recorded in ``damage``, its first instance in
+    ``error``; with ``strict`` the first damage stops the read (``error``, with what came before).
     Raises :class:`LogError` when the log does not match the CAN database or has no SYNC.
     With ``spill`` the rebuilt rows are memmaps in that directory (bounded memory).
     """
@@ -402,8 +410,9 @@ def reconstruct(
     events = _Events(decoder, cfg)
     estimate = estimate_frames(p) if progress is not None else 1
     error: LogFormatError | None = None
+    damage = Damage()
     try:
-        for chunk in read_chunks(p, chunk_frames):
+        for chunk in read_chunks(p, chunk_frames, None if strict else damage):
             dc = decoder.decode(chunk)
             builder.feed(dc)
             bus.add(chunk)
@@ -414,11 +423,13 @@ def reconstruct(
         error = exc
     except (OSError, UnicodeError) as exc:
         raise LogError(f"{p}: cannot read: {exc}") from exc
+    if damage:
+        error = damage.first[0]
     rows = builder.finish()
     _check_matches_dbc(p, decoder, builder, error)
     if progress is not None:
         progress(1.0)
-    return Reconstruction(decoder, builder, rows, bus, events, error)
+    return Reconstruction(decoder, builder, rows, bus, events, error, damage)
 
 
 def _check_matches_dbc(
@@ -458,6 +469,7 @@ def analyze_log(
     chunk_frames: int = ANALYSIS_CHUNK_FRAMES,
     progress: Callable[[float], None] | None = None,
     full_series: bool = True,
+    strict: bool = False,
 ) -> LogAnalysis:
     """Decode one log into named series and compute the run's metrics (see the module docstring).
 
@@ -465,12 +477,13 @@ def analyze_log(
     ``allocation`` overrides its ``control.allocation``. Raises :class:`LogError` when the log is
     unusable; a damaged file gives a report of the part before the damage with ``error`` set.
     Without ``full_series`` the result holds only the series the metrics need (less memory).
+    ``strict``: the first damage ends the read (default: damage is skipped where it can be).
     """
     p = os.fspath(path)
     # Every per-cycle array lives in this directory's memmaps (unlinked once mapped, so they
     # outlive it): bounded memory however long the log, and nothing left behind on an error.
     with SpillDir() as spill:
-        rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress, spill=spill)
+        rec = reconstruct(p, cfg, chunk_frames=chunk_frames, progress=progress, spill=spill, strict=strict)
         rows, builder, decoder = rec.rows, rec.builder, rec.decoder
         alloc = resolve_allocation(allocation, cfg.control.allocation)
         if len(rows) == 0:
@@ -491,9 +504,22 @@ def analyze_log(
     )
     report["allocation"] = alloc.value  # the report is plain data (JSON)
     report.update(_log_sections(p, cfg, rec))
-    report["error"] = str(rec.error) if rec.error is not None else None
+    report["error"] = _damage_line(rec)
     bus = rec.bus.series()
     return LogAnalysis(p, report, series, rows, bus, rec.error)
+
+
+def _damage_line(rec: Reconstruction) -> str | None:
+    """The report's one-line ``error``: the first damage, how much more, what the metrics cover."""
+    if rec.error is None:
+        return None
+    if not rec.damage:  # strict: the read stopped at the one damage
+        return str(rec.error)
+    d = rec.damage
+    unit = rec.error.unit
+    more = f" and {d.count - 1} more damaged {unit}s" if d.count > 1 else ""
+    cover = "before the damage" if d.ended_early else "around the damage (it was skipped)"
+    return f"{rec.error}{more}; the metrics are of the readable part {cover}"
 
 
 def _add_torques(series: dict[str, NDArray[np.float64]], cfg: Config, spill: SpillDir) -> None:
@@ -615,6 +641,7 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
         "format": Path(path).suffix.lower().lstrip("."),
         **st.as_dict(),
         "complete": rec.error is None,
+        "damage": rec.damage.as_dict() if rec.damage else None,
     }
     t0 = float(ts[0]) if len(ts) else None
     return {
@@ -690,6 +717,7 @@ def analyze_one(
     allocation: Allocation | str | None = None,
     outputs: OutputOptions = OutputOptions(),
     progress: Callable[[float], None] | None = None,
+    strict: bool = False,
 ) -> dict[str, Any]:
     """Analyse one log and write its outputs; always returns a JSON-able report.
 
@@ -700,7 +728,9 @@ def analyze_one(
 
     wanted = outputs.plot_dir is not None or outputs.out_dir is not None
     try:
-        a = analyze_log(path, cfg, allocation=allocation, progress=progress, full_series=wanted)
+        a = analyze_log(
+            path, cfg, allocation=allocation, progress=progress, full_series=wanted, strict=strict
+        )
     except LogError as exc:
         return {"log": {"path": path}, "error": str(exc), "fatal": True}
     prefix = outputs.prefix or _prefix(path)
@@ -736,7 +766,12 @@ def _init_worker(shared: Any) -> None:
 
 
 def _worker(
-    index: int, path: str, cfg: Config, allocation: Allocation | str | None, outputs: OutputOptions
+    index: int,
+    path: str,
+    cfg: Config,
+    allocation: Allocation | str | None,
+    outputs: OutputOptions,
+    strict: bool,
 ) -> dict[str, Any]:
     shared = _SHARED_PROGRESS
 
@@ -744,7 +779,7 @@ def _worker(
         if shared is not None:
             shared[index] = frac
 
-    return analyze_one(path, cfg, allocation, outputs, progress)
+    return analyze_one(path, cfg, allocation, outputs, progress, strict)
 
 
 def _prefix(path: str) -> str:
@@ -774,6 +809,7 @@ def analyze_logs(
     out_dir: Path | None = None,
     series_format: str = "npz",
     progress: Callable[[float], None] | None = None,
+    strict: bool = False,
 ) -> list[dict[str, Any]]:
     """Analyse several logs, ``jobs`` at a time in separate processes; reports in the order given.
 
@@ -791,13 +827,15 @@ def analyze_logs(
                 if progress is not None:
                     progress((i + frac) / len(names))
 
-            reports.append(analyze_one(path, cfg, allocation, o, part if progress is not None else None))
+            reports.append(
+                analyze_one(path, cfg, allocation, o, part if progress is not None else None, strict)
+            )
         return reports
     shared = mp.Array("d", len(names), lock=False)
     workers = min(jobs, len(names))
     with cf.ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(shared,)) as pool:
         futures = [
-            pool.submit(_worker, i, path, cfg, allocation, o)
+            pool.submit(_worker, i, path, cfg, allocation, o, strict)
             for i, (path, o) in enumerate(zip(names, opts, strict=True))
         ]
         pending = set(futures)
@@ -845,12 +883,14 @@ def analyze(
     out_dir: Path | None = None,
     series_format: str = "npz",
     progress: Callable[[float], None] | None = None,
+    strict: bool = False,
 ) -> AnalyzeResult:
     """Analyse recorded logs with the config of their run, writing the figures to ``plot_dir`` and
     the series and metrics to ``out_dir`` when given (folders that exist).
 
     ``jobs`` logs at a time (default: one per core, at most one per log); ``progress`` receives
-    the overall fraction done. An unusable log does not raise: its report says why.
+    the overall fraction done. An unusable log does not raise: its report says why. A damaged
+    one is read past the damage where the format allows, unless ``strict``.
     """
     n_jobs = jobs or min(len(paths), os.cpu_count() or 1)
     reports = analyze_logs(
@@ -862,6 +902,7 @@ def analyze(
         out_dir=out_dir,
         series_format=series_format,
         progress=progress,
+        strict=strict,
     )
     return AnalyzeResult(reports)
 

@@ -51,6 +51,7 @@ from dad_hil.logs.chunk import (
     channel_of,
     code_for,
     flush,
+    quote,
     shorten,
     store_frame,
     store_payload,
@@ -679,8 +680,7 @@ class _Reader:
             except ValueError:
                 t = math.nan
             if not abs(t) < MAX_TIMESTAMP_S:
-                token = shorten(bytes(self.buf[s:e]).decode("ascii", "replace"), 40)
-                error = self.error(int(w.fix_line[k]), f"bad timestamp {token!r}")
+                error = self.error(int(w.fix_line[k]), f"bad timestamp {quote(bytes(self.buf[s:e]), 40)}")
                 self.drop.append(row)
                 yield from self.damaged(error, upto=row)
             else:
@@ -694,9 +694,9 @@ class _Reader:
                 if not abs(msg.timestamp) < MAX_TIMESTAMP_S:
                     raise ValueError(f"bad timestamp {msg.timestamp!r}")
         except Exception as exc:  # whatever python-can raises on this line is a format error
-            shown = shorten(raw.decode("ascii", "replace"), 60)
             why = f"{type(exc).__name__}: {exc}" if not isinstance(exc, ValueError) else str(exc)
-            yield from self.damaged(self.error(self.line_no - 1, f"cannot parse {shown!r}: {why}"))
+            message = f"cannot parse {quote(raw)}: {shorten(why, 80)}"
+            yield from self.damaged(self.error(self.line_no - 1, message))
             return
         for msg in messages:
             self.arrays.put_message(msg, self.channels.code(channel_of(msg)))
@@ -746,8 +746,8 @@ def iter_candump(
             elif status == _SLOW_LINE:
                 yield from r.slow_line(bytes(r.buf[a:b]))
             elif status == _TRUNCATED:
-                shown = shorten(bytes(r.buf[a : min(b, a + 80)]).decode("ascii", "replace"), 60)
-                error = r.error(r.line_no, f"file ends inside line {shown!r} (truncated?)")
+                shown = quote(bytes(r.buf[a : min(b, a + 80)]))
+                error = r.error(r.line_no, f"file ends inside line {shown} (truncated?)")
                 yield from r.damaged(error, ends_read=True)
                 yield from r.flush()
                 return

@@ -34,6 +34,8 @@ __all__ = [
     "LogFormatError",
     "PositionUnit",
     "frames_from_messages",
+    "quote",
+    "shorten",
 ]
 
 #: What a channel code stands for: exactly the value python-can puts in `can.Message.channel`.
@@ -96,6 +98,14 @@ MAX_MESSAGE_CHARS = 200
 def shorten(text: str, width: int) -> str:
     """``text`` cut to at most ``width`` characters, with an ellipsis where it was cut."""
     return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def quote(content: str | bytes, width: int = 60) -> str:
+    """File content quoted for a message: its ``repr`` (so control bytes show as escapes), cut to
+    ``width`` characters (a line of NULs is four characters a byte in its repr)."""
+    text = content.decode("ascii", "replace") if isinstance(content, bytes) else content
+    shown = repr(text.strip())
+    return shown if len(shown) <= width else shown[: width - 2] + "…" + shown[-1]
 
 
 class Damage:

@@ -27,6 +27,7 @@ from dad_hil.logs.chunk import (
     LogFormatError,
     frames_from_messages,
     messages_until_failure,
+    quote,
 )
 
 __all__ = ["iter_asc", "iter_csv", "iter_trc"]
@@ -90,13 +91,13 @@ class _CheckedLines:
             self.line_no += 1
             if not line.endswith("\n"):
                 if line.strip():
-                    self.fail(f"file ends inside the line {_shown(line)} (truncated?)", ends_read=True)
+                    self.fail(f"file ends inside the line {quote(line)} (truncated?)", ends_read=True)
                     break
                 return line
             problem = self._check(line) if self._check is not None else None
             if problem is None:
                 return line
-            self.fail(f"{problem}: {_shown(line)}")  # strict: the loop ends; tolerant: next line
+            self.fail(f"{problem}: {quote(line)}")  # strict: the loop ends; tolerant: next line
         raise StopIteration
 
     def fail(self, message: str, line_no: int | None = None, *, ends_read: bool = False) -> None:
@@ -114,11 +115,6 @@ class _CheckedLines:
 
     def close(self) -> None:
         self._f.close()
-
-
-def _shown(line: str, width: int = 60) -> str:
-    text = line.strip()
-    return repr(text if len(text) <= width else text[:width] + "...")
 
 
 class _WarningCatcher(logging.Handler):
