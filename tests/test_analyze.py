@@ -477,7 +477,7 @@ def test_truncated_blf_reports_the_part_before_and_the_byte_position(
     _check_partial(cfg, cut, result, "byte ", capsys)
 
 
-def test_corrupt_blf_reports_the_part_before_and_the_byte_position(
+def test_corrupt_blf_is_read_past_the_damaged_container_and_strict_stops_there(
     cfg: Config, blf_run: Recording, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path, result, _ = blf_run
@@ -486,7 +486,23 @@ def test_corrupt_blf_reports_the_part_before_and_the_byte_position(
     data[mid : mid + 64] = bytes(64)  # zeros inside a compressed container
     bad = tmp_path / "corrupt.blf"
     bad.write_bytes(bytes(data))
-    _check_partial(cfg, bad, result, "byte ", capsys)
+    full = len(result.series["t"])
+    strict = analyze_log(bad, cfg, strict=True)
+    assert strict.error is not None and strict.error.unit == "byte"
+    n = strict.report["cycles"]
+    assert 0 < n < full
+    assert_metrics_equal(strict.report, prefix_metrics(cfg, result.series, n))
+    # Tolerant (the default): the damaged container is skipped and the read goes on at the next
+    # object, so the cycles after it are analysed too; only the damaged container's are missing.
+    a = analyze_log(bad, cfg)
+    assert a.error is not None and a.error.position == strict.error.position
+    assert n < a.report["cycles"] < full
+    assert a.report["log"]["damage"]["read_ended_early"] is False
+    assert a.report["cycle_stats"]["skipped_cycles"] > 0  # the gap the damage left
+    rc, out, err = run_cli(["analyze", str(bad)], capsys)
+    assert rc == 1 and "iae" in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "the metrics are of the readable part around the damage" in lines[0]
 
 
 @pytest.mark.skipif(not HAVE_ASAMMDF, reason="python-can's .mf4 support needs asammdf")

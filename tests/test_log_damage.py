@@ -17,7 +17,13 @@ import pytest
 
 from dad_hil.logs.chunk import MAX_MESSAGE_CHARS, Damage, FrameChunk, LogFormatError
 from dad_hil.logs.frames import read_chunks
-from tests.test_log_frames import assert_same_frames, python_can_messages, random_messages, write_log
+from tests.test_log_frames import (
+    assert_same_frames,
+    container_offsets,
+    python_can_messages,
+    random_messages,
+    write_log,
+)
 
 BAD = 137  # 0-based index of the damaged line among 300
 
@@ -158,3 +164,80 @@ def test_analyze_reads_a_recording_past_a_damaged_line_and_says_so(tmp_path: Pat
     assert "the metrics are of the readable part around the damage" in tolerant["error"]
     assert len(tolerant["error"]) < 400
     assert strict["error"].startswith(f"{bad}: line {middle + 1}: cannot parse")
+
+
+# ---------------------------------------------------------------------------------------------- BLF
+
+
+def _blf(tmp_path: Path, n: int, seed: int, **writer: int) -> tuple[bytes, list[can.Message]]:
+    path = tmp_path / "full.blf"
+    with can.BLFWriter(path, **writer) as w:
+        for msg in random_messages(n, seed=seed):
+            w.on_message_received(msg)
+    reference, error = python_can_messages(path)
+    assert error is None and len(reference) == n
+    return path.read_bytes(), reference
+
+
+def _assert_around(chunks: list[FrameChunk], reference: list[can.Message], before: int) -> int:
+    """The frames are python-can's first ``before`` frames, then (perhaps) a gap, then its last
+    ones (the read went on past the damage); returns how many came after the gap."""
+    ours = FrameChunk.concat(chunks)
+    after = len(ours) - before
+    assert 0 < after <= len(reference) - before
+    assert_same_frames([ours.without(range(before, len(ours)))], reference[:before])
+    assert_same_frames([ours.without(range(before))], reference[len(reference) - after :])
+    return after
+
+
+def test_a_corrupt_blf_container_is_skipped_and_the_next_ones_read(tmp_path: Path) -> None:
+    full, reference = _blf(tmp_path, 1500, seed=11, max_container_size=2000)
+    victim = container_offsets(full)[6]
+    data = bytearray(full)
+    data[victim + 200] ^= 0xFF  # a compressed byte
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(bytes(data))
+    strict, error = _read(bad, None)
+    assert error is not None and (error.unit, error.position) == ("byte", victim)
+    damage = Damage()
+    tolerant, error = _read(bad, damage, chunk_frames=7)
+    assert error is None and damage.count >= 1 and not damage.ended_early
+    assert damage.first[0].position == victim
+    after = _assert_around(tolerant, reference, sum(map(len, strict)))
+    assert sum(map(len, strict)) + after < len(reference)  # the rest of the victim is lost
+
+
+def test_a_blf_container_size_field_of_4_gib_is_damage_not_a_wait(tmp_path: Path) -> None:
+    """The container's compressed data ends long before the size it claims: the read goes on at
+    the next object instead of buffering the rest of the file as the container's."""
+    full, reference = _blf(tmp_path, 3000, seed=14, max_container_size=4000)
+    victim = container_offsets(full)[3]
+    data = bytearray(full)
+    data[victim + 8 : victim + 12] = (0xFFFFFF00).to_bytes(4, "little")  # obj_size
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(bytes(data))
+    strict, error = _read(bad, None)
+    assert error is not None and error.position == victim and "claims 4294967040 bytes" in error.message
+    damage = Damage()
+    tolerant, error = _read(bad, damage)
+    assert error is None and damage.count == 1 and not damage.ended_early
+    # The compressed data is whole, so nothing is lost: the read goes on where it ends.
+    after = _assert_around(tolerant, reference, sum(map(len, strict)))
+    assert sum(map(len, strict)) + after == len(reference)
+
+
+def test_a_blf_object_size_field_of_4_gib_inside_a_container_is_damage(tmp_path: Path) -> None:
+    full, reference = _blf(tmp_path, 500, seed=12, max_container_size=2000, compression_level=0)
+    victim = container_offsets(full)[4]
+    inner = full.index(b"LOBJ", victim + 32 + 100)  # an object inside the (uncompressed) container
+    data = bytearray(full)
+    data[inner + 8 : inner + 12] = (0xFFFFFF00).to_bytes(4, "little")
+    bad = tmp_path / "bad.blf"
+    bad.write_bytes(bytes(data))
+    strict, error = _read(bad, None)
+    assert error is not None and "more than 1 MiB" in error.message
+    damage = Damage()
+    tolerant, error = _read(bad, damage)
+    assert error is None and damage.count == 1
+    after = _assert_around(tolerant, reference, sum(map(len, strict)))
+    assert sum(map(len, strict)) + after == len(reference) - 1  # exactly the damaged object lost

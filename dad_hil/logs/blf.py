@@ -7,7 +7,13 @@ into a `~dad_hil.logs.chunk.ChunkArrays`. The container layout and the format's 
 python-can's own (its exported structs and object types), so the two readers cannot drift apart;
 the CAN objects inside a container are parsed field by field in the kernels below, one per object
 type. Deliberate differences: a BLF cut inside a container or an object is reported as truncated
-(python-can stops silently), and an object claiming more than 64 valid data bytes is an error.
+(python-can stops silently), an object claiming more than 64 valid data bytes is an error, and so
+is an object inside a container claiming more than 1 MiB (a damaged size field; waiting for its end
+would buffer the rest of the file). A tolerant read (a `~dad_hil.logs.chunk.Damage` given) records
+each damage and goes on at the next object signature: after a damaged object, after a container
+whose compressed data is corrupt (its remaining objects are lost), where a container's compressed
+data ends when its size field claims more, and at the next ``LOBJ`` in the file after a damaged
+top-level header.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import bisect
 import logging
 import os
 import zlib
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from typing import BinaryIO, NamedTuple
 
 import numpy as np
@@ -57,11 +63,13 @@ _ERR_NO_OBJECT = 6  # no "LOBJ" where the next object should start
 _ERR_OBJ_SIZE = 7  # object size smaller than its header/fields
 _ERR_TOO_LONG = 8  # more than 64 valid data bytes
 _FOUND = 9  # (`_find_object`) an object header is at the returned position
+_ERR_HUGE = 10  # object size beyond _BLF_MAX_OBJECT
 
 _BLF_ERRORS = {
     _ERR_NO_OBJECT: "no BLF object signature 'LOBJ' where the next object should start",
     _ERR_OBJ_SIZE: "BLF object size is smaller than its header and fields",
     _ERR_TOO_LONG: "CAN FD object claims more than 64 data bytes",
+    _ERR_HUGE: "BLF object claims more than 1 MiB (a damaged size field)",
 }
 
 FILE_HEADER = _blf.FILE_HEADER_STRUCT
@@ -76,6 +84,11 @@ _ZLIB_DEFLATE = _blf.ZLIB_DEFLATE
 _BLF_PARSE_AT = 4 << 20  # parse the decompressed stream once this much is buffered
 _BLF_READ = 1 << 20  # compressed bytes read at a time
 _BLF_INFLATE_MAX = 4 << 20  # most bytes one decompress() call may produce (bounds zip bombs)
+# An object inside a container larger than this is damage, not data: CAN objects are at most a
+# few hundred bytes and Vector's containers hold 128 KiB. Without the bound, one damaged size
+# field (~4 GiB) made the reader buffer the rest of the file waiting for the object's end.
+_BLF_MAX_OBJECT = 1 << 20
+_SCAN_BLOCK = 1 << 20  # bytes read at a time when searching the file for the next object
 
 # Object types; the kernels freeze them as compile-time constants.
 _CAN_MESSAGE = _blf.CAN_MESSAGE
@@ -200,6 +213,8 @@ def _object_bounds(buf, n, p):
     obj_type = _u32(buf, p + 12)
     if obj_size < 16:
         return _ERR_OBJ_SIZE, p, -1, obj_type, obj_size, header_size
+    if obj_size > _BLF_MAX_OBJECT:
+        return _ERR_HUGE, p, -1, obj_type, obj_size, header_size
     next_pos = p + obj_size
     if next_pos > n:
         return NEED_MORE, p, -1, obj_type, obj_size, header_size
@@ -355,12 +370,21 @@ class _Stream:
 
 
 class _Decoder:
-    """Runs the BLF kernel over the stream and turns its output into chunks."""
+    """Runs the BLF kernel over the stream and turns its output into chunks.
 
-    def __init__(self, path: str | os.PathLike[str], chunk_frames: int, start_ts: float) -> None:
+    ``damage`` None: strict, the first damage raises after the frames before it. A `Damage`: the
+    damage is recorded, and the stream resynchronises on the next object signature ``LOBJ``
+    (``resync``: still looking for it when the buffered bytes ran out).
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], chunk_frames: int, start_ts: float, damage: Damage | None
+    ) -> None:
         self.path = path
         self.chunk_frames = chunk_frames
         self.start_ts = start_ts
+        self.damage = damage
+        self.resync = False
         self.stream = _Stream()
         self.arrays = ChunkArrays.for_chunk(chunk_frames)
         self.channels = _ChannelTable(np.full(65536, -1, np.int16), np.zeros(65536, np.int64))
@@ -368,9 +392,9 @@ class _Decoder:
         self.table: list[ChannelValue] = []
 
     def drain(self) -> Iterator[FrameChunk]:
-        """Parse every complete object in the stream; raise LogFormatError on corrupt data."""
+        """Parse every complete object in the stream; damage is `damaged` (raise, or resync)."""
         st = self.stream
-        while True:
+        while not self.resync or self._find_signature(st.start):
             st.start, n_codes, status, err_pos = _parse_blf(
                 st.buf, st.fill, st.start, self.start_ts, self.arrays.rows, self.channels, self.n_codes
             )
@@ -386,20 +410,53 @@ class _Decoder:
             elif status == WIDE_FULL:
                 self.arrays.grow_wide()
             else:
-                yield from self.flush()
-                raise LogFormatError(
-                    self.path,
-                    st.container_at(err_pos),
-                    f"{_BLF_ERRORS[status]} ({st.where(err_pos)})",
-                    "byte",
-                )
+                where = f"{_BLF_ERRORS[status]} ({st.where(err_pos)})"
+                yield from self.damaged(_error(self.path, st.container_at(err_pos), where))
+                st.start = err_pos + 1  # tolerant: look for the next object after the damage
+
+    def _find_signature(self, start: int) -> bool:
+        """Move the stream to the next ``LOBJ`` at or after ``start``; False (keeping the last three
+        bytes, which may begin one) when the buffered stream has none."""
+        st = self.stream
+        found = st.buf[start : st.fill].tobytes().find(b"LOBJ")
+        if found < 0:
+            st.start = max(start, st.fill - 3)
+            return False
+        st.start = start + found
+        self.resync = False
+        return True
+
+    def damaged(self, error: LogFormatError, *, ends_read: bool = False) -> Iterator[FrameChunk]:
+        """Strict: yield every frame before the damage, then raise ``error``. Tolerant: record it
+        and resynchronise on the next object (``ends_read``: nothing after it can be read)."""
+        if self.damage is None:
+            yield from self.flush()
+            raise error
+        self.damage.add(error, ends_read=ends_read)
+        self.resync = True
+
+    def container_damaged(self, error: LogFormatError, *, cut: bool = True) -> Iterator[FrameChunk]:
+        """Damage found outside the object stream (a container, the file): the objects already
+        in the stream are parsed first, then `damaged`. ``cut``: the stream lost bytes there."""
+        yield from self.drain()
+        yield from self.damaged(error)
+        if cut:
+            # Tolerant: the object the damage cut short starts at the stream's start; its rest
+            # is lost, so the search for the next object begins after its signature.
+            self.stream.start = min(self.stream.start + 1, self.stream.fill)
+
+    def damaged_to_the_end(self) -> None:
+        """Tolerant: no object follows the last damage, so the read ended there."""
+        if self.damage is not None:
+            self.damage.ended_early = True
 
     def flush(self) -> Iterator[FrameChunk]:
         yield from flush(self.arrays, self.table)
         self.arrays = ChunkArrays.for_chunk(self.chunk_frames)
 
     def fail(self, error: LogFormatError) -> Iterator[FrameChunk]:
-        """Yield every frame before the damage, then raise ``error``."""
+        """The file ends inside a unit: every frame before it, then ``error`` (recorded when
+        tolerant; either way the read ends, by the exception `iter_blf` turns into damage)."""
         yield from self.drain()
         yield from self.flush()
         raise error
@@ -449,10 +506,31 @@ def _object_header(
     return obj_size, obj_type
 
 
+def _next_signature(f: BinaryIO, start: int) -> int | None:
+    """File offset of the next ``LOBJ`` at or after ``start`` (None: there is none), read in blocks."""
+    f.seek(start)
+    at, carry = start, b""
+    while True:
+        block = f.read(_SCAN_BLOCK)
+        if not block:
+            return None
+        data = carry + block
+        found = data.find(b"LOBJ")
+        if found >= 0:
+            return at - len(carry) + found
+        carry = data[-3:]
+        at += len(block)
+
+
 def _read_container(
     f: BinaryIO, dec: _Decoder, offset: int, obj_size: int, size: int
 ) -> Iterator[FrameChunk]:
-    """Feed one log container's (inflated) contents to the decoder, parsing as the stream fills."""
+    """Feed one log container's (inflated) contents to the decoder, parsing as the stream fills.
+
+    Returns with the file at the next top-level object: after the container (and its padding), or,
+    tolerant, after its damage -- a container whose compressed data is corrupt is skipped, and one
+    whose compressed data ends before the size it claims ends where the data ends.
+    """
     path, st = dec.path, dec.stream
     head = f.read(_LOG_CONTAINER.size)
     if len(head) < _LOG_CONTAINER.size:
@@ -480,16 +558,32 @@ def _read_container(
             if st.fill - st.start >= _BLF_PARSE_AT:
                 yield from dec.drain()
             continue
-        yield from _inflate(inflater, piece, dec, offset)
+        if not (yield from _inflate(inflater, piece, dec, offset)):
+            f.seek(offset + obj_size + obj_size % 4)  # tolerant: the corrupt container is skipped
+            return
+        if inflater.eof and (remaining or inflater.unused_data):
+            # The compressed data ended before the size the container claims: the size field is
+            # damaged. What follows the data is the next object (reading on would buffer it all).
+            end = f.tell() - len(inflater.unused_data)
+            claimed = f"claims {obj_size} bytes, its compressed data ends after {end - offset}"
+            error = _error(path, offset, f"log container at byte {offset} {claimed}")
+            yield from dec.container_damaged(error, cut=False)  # the stream itself is whole
+            f.seek(end)
+            return
     if inflater is not None and not inflater.eof:
-        yield from dec.fail(
+        yield from dec.container_damaged(
             _error(path, offset, f"log container at byte {offset}: compressed data ends early")
         )
     f.read(obj_size % 4)  # padding, as python-can reads it (missing padding at EOF is harmless)
 
 
-def _inflate(inflater: zlib._Decompress, piece: bytes, dec: _Decoder, offset: int) -> Iterator[FrameChunk]:
-    """Inflate one compressed piece into the stream; max_length bounds what it may expand to."""
+def _inflate(
+    inflater: zlib._Decompress, piece: bytes, dec: _Decoder, offset: int
+) -> Generator[FrameChunk, None, bool]:
+    """Inflate one compressed piece into the stream; max_length bounds what it may expand to.
+
+    Returns False when the data is corrupt (tolerant: recorded; the rest of the container is lost).
+    """
     st = dec.stream
     while True:
         try:
@@ -499,13 +593,14 @@ def _inflate(inflater: zlib._Decompress, piece: bytes, dec: _Decoder, offset: in
                 dec.path, offset, f"log container at byte {offset}: corrupt compressed data ({exc})"
             )
             error.__cause__ = exc
-            yield from dec.fail(error)
+            yield from dec.container_damaged(error)
+            return False
         st.append(inflated)
         if st.fill - st.start >= _BLF_PARSE_AT:
             yield from dec.drain()
         piece = inflater.unconsumed_tail
         if not piece and len(inflated) < _BLF_INFLATE_MAX:
-            return
+            return True
 
 
 def iter_blf(
@@ -513,8 +608,9 @@ def iter_blf(
 ) -> Iterator[FrameChunk]:
     """Stream a BLF log as chunks of at most ``chunk_frames`` frames.
 
-    With ``damage`` given, the first damage is recorded there and ends the read (this reader does
-    not resynchronise on the next object yet); every frame before it has been yielded.
+    With ``damage`` given, a damaged object or container is recorded there and the read goes on at
+    the next object signature (``LOBJ``) after it, as far as the file allows; a file cut inside a
+    unit is recorded and ends the read. Memory stays bounded whatever a size field claims.
 
     Raises:
         LogFormatError: strict (``damage`` None): a damaged header, container or object, or a file
@@ -523,21 +619,21 @@ def iter_blf(
         OSError: the file cannot be read.
     """
     try:
-        yield from _iter_blf(path, chunk_frames)
+        yield from _iter_blf(path, chunk_frames, damage)
     except LogFormatError as error:
         if damage is None:
             raise
         damage.add(error, ends_read=True)
 
 
-def _iter_blf(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[FrameChunk]:
-    """`iter_blf`, strict."""
+def _iter_blf(path: str | os.PathLike[str], chunk_frames: int, damage: Damage | None) -> Iterator[FrameChunk]:
+    """`iter_blf`; a damage it cannot read past is raised, also when tolerant."""
     size = os.path.getsize(path)
     if size == 0:
         return
     with open(path, "rb") as f:
         header_size, start_ts = _read_file_header(f, path, size)
-        dec = _Decoder(path, chunk_frames, start_ts)
+        dec = _Decoder(path, chunk_frames, start_ts, damage)
         st = dec.stream
         offset = header_size
         while True:
@@ -545,19 +641,27 @@ def _iter_blf(path: str | os.PathLike[str], chunk_frames: int) -> Iterator[Frame
             if found is None:
                 break
             if isinstance(found, LogFormatError):
-                yield from dec.fail(found)
-                return  # (fail raises)
+                if "file ends" in found.message or damage is None:
+                    yield from dec.fail(found)
+                yield from dec.container_damaged(found)
+                resume = _next_signature(f, offset + 1)
+                if resume is None:  # (tolerant here: strict raised in fail)
+                    dec.damaged_to_the_end()
+                    break
+                f.seek(offset := resume)
+                continue
             obj_size, obj_type = found
             if obj_type == _LOG_CONTAINER_TYPE:
                 yield from _read_container(f, dec, offset, obj_size, size)
+                offset = f.tell()
             else:  # python-can ignores objects outside containers; skip them (and their padding)
-                f.seek(offset + obj_size + obj_size % 4)
-            offset += obj_size + obj_size % 4
+                offset += obj_size + obj_size % 4
+                f.seek(offset)
         yield from dec.drain()
         tail = dec.leftover()
         yield from dec.flush()
         # Fewer than 8 bytes without an object are padding; anything else is a cut object.
-        if b"LOBJ" in tail[:8] or len(tail) >= 8:
+        if (b"LOBJ" in tail[:8] or len(tail) >= 8) and not dec.resync:
             raise _error(
                 path,
                 st.container_at(st.start),
