@@ -1,0 +1,369 @@
+"""One emulated CiA 402 drive as a CANopen slave: a ``canopen.LocalNode`` plus what it lacks.
+
+canopen's ``LocalNode`` brings the object dictionary (from ``config/cia402_drive.eds``), the SDO
+server, the NMT slave with its heartbeat producer (0x1017) and an EMCY producer. This module adds
+what a drive needs beyond that, none of which ``LocalNode`` does by itself:
+
+* live objects: 0x6041, 0x6061, 0x6064, 0x6077, 0x60E4:1, 0x603F, 0x1001, 0x6076 are answered
+  from the drive (a read callback), so SDO reads and TPDOs see the same values;
+* effects of writes: 0x6040 runs the state machine, 0x6060 switches mode (other modes than 10 and
+  0 are refused with abort 0x06090030, 0x6061 keeps its value), 0x6071 sets the target torque,
+  0x6007 the loss reaction; PDO and supervision parameters are validated and take effect;
+* the PDO engine (:mod:`firmware_model.cia402.pdo`): TPDOs on SYNC (``send_tpdos``, only in
+  NMT OPERATIONAL), synchronous RPDOs held until the next SYNC (``on_sync``), asynchronous ones
+  applied on reception; an RPDO shorter than its mapping is dropped with EMCY 0x8210;
+* supervision (:mod:`firmware_model.cia402.supervision`) of the 0x1016 heartbeats, SYNC (0x1006)
+  and RPDO event timers, checked at every SYNC and at :meth:`Cia402Slave.check`;
+* NMT reset node / reset communication: ``LocalNode`` only sets its state to INITIALISING; here
+  the drive resets (application and/or communication objects to their EDS values), sends its
+  boot-up message again and enters PRE-OPERATIONAL, as CiA 301 has it.
+
+Time: the slave reads no clock of its own; ``clock`` (injected) timestamps receptions and the
+caller passes ``now`` to the cycle, so the lockstep harness makes everything deterministic.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import canopen
+from canopen import LocalNode
+from canopen.sdo import SdoAbortedError
+
+from dad_hil.config import Config, DriveNodeConfig
+from firmware_model.cia402 import objects as obj
+from firmware_model.cia402.drive import Cia402Drive
+from firmware_model.cia402.pdo import PdoChannel, PdoTable
+from firmware_model.cia402.supervision import SYNC_TIMEOUT_FACTOR, CommSupervisor
+
+__all__ = ["Cia402Slave", "SlaveCounters"]
+
+_NMT_RESET_NODE = 0x81
+_NMT_RESET_COMM = 0x82
+_LOSS_EMCY = {"heartbeat": obj.EMCY_HEARTBEAT, "sync": obj.EMCY_SYNC_TIMEOUT, "rpdo": obj.EMCY_RPDO_TIMEOUT}
+
+
+@dataclass
+class SlaveCounters:
+    """What one slave counted since it was made."""
+
+    rpdo_refused: int = 0
+    """RPDO objects the drive refused (e.g. an unsupported mode in 0x6060)."""
+    rpdo_length_errors: int = 0
+    """RPDOs shorter than their mapping (dropped, EMCY 0x8210)."""
+    tpdos: int = 0
+    """TPDOs sent."""
+
+
+class _DriveNode(LocalNode):
+    """A LocalNode that reports each stored write (LocalNode's write callbacks run before the
+    value is stored, so they can refuse it but cannot act on it) and serialises access."""
+
+    def __init__(self, node_id: int, od: Any, after_write: Callable[[int, int], None], lock: threading.RLock):
+        super().__init__(node_id, od)
+        self._after_write = after_write
+        self._lock = lock
+
+    def get_data(self, index: int, subindex: int, check_readable: bool = False) -> bytes:
+        """LocalNode.get_data under the drive's lock."""
+        with self._lock:
+            return super().get_data(index, subindex, check_readable)
+
+    def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
+        """LocalNode.set_data under the drive's lock, then the drive's reaction to the value."""
+        with self._lock:
+            super().set_data(index, subindex, data, check_writable)
+            self._after_write(index, subindex)
+
+
+class Cia402Slave:
+    """One drive on a CANopen network (see the module docstring)."""
+
+    def __init__(
+        self,
+        node_id: int,
+        drive: Cia402Drive,
+        *,
+        clock: Callable[[], float],
+        eds: str | Path | None = None,
+        lock: threading.RLock | None = None,
+        name: str = "",
+    ) -> None:
+        self.name: str = name or f"node{node_id}"
+        self._node_id = node_id
+        self.lock: threading.RLock = lock if lock is not None else threading.RLock()
+        self.clock: Callable[[], float] = clock
+        self.drive: Cia402Drive = drive
+        drive.emcy = self._send_emcy
+        od = canopen.import_od(str(eds if eds is not None else obj.eds_path()), node_id)
+        self.node: _DriveNode = _DriveNode(node_id, od, self._after_write, self.lock)
+        self.supervision: CommSupervisor = CommSupervisor()
+        self.counters: SlaveCounters = SlaveCounters()
+        self.position: int = 0
+        self.load_position: int = 0
+        self.current_actual_a: float = 0.0
+        self._pending: dict[int, bytes] = {}
+        self._tpdo_syncs: dict[int, int] = {}
+        self._subscriptions: list[tuple[int, Callable[[int, bytearray, float], None]]] = []
+        self._live: dict[tuple[int, int], Callable[[], int]] = {
+            (obj.STATUSWORD, 0): lambda: self.drive.statusword,
+            (obj.MODES_DISPLAY, 0): lambda: self.drive.mode,
+            (obj.POSITION_ACTUAL, 0): lambda: self.position,
+            (obj.TORQUE_ACTUAL, 0): lambda: self.drive.torque_actual(self.current_actual_a),
+            (obj.ADDITIONAL_POSITION, 1): lambda: self.load_position,
+            (obj.ERROR_CODE, 0): lambda: self.drive.error_code,
+            (obj.ERROR_REGISTER, 0): lambda: self.drive.error_register,
+            (obj.MOTOR_RATED_TORQUE, 0): lambda: self.drive.rated_torque_mnm,
+        }
+        self.node.add_read_callback(self._read_live)
+        self.node.add_write_callback(self._check_write)
+        self.rpdo: PdoTable = PdoTable(self.node, receive=True)
+        self.tpdo: PdoTable = PdoTable(self.node, receive=False)
+        self._configure_supervision()
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: Config,
+        node: DriveNodeConfig,
+        *,
+        clock: Callable[[], float],
+        lock: threading.RLock | None = None,
+    ) -> Cia402Slave:
+        """The slave for drive ``node`` of a configuration (motor K_t and current limit from it)."""
+        return cls(node.node_id, Cia402Drive.from_config(cfg), clock=clock, lock=lock, name=node.name)
+
+    @property
+    def node_id(self) -> int:
+        """The CANopen node id."""
+        return self._node_id
+
+    @property
+    def nmt_state(self) -> str:
+        """The NMT state as canopen names it ('PRE-OPERATIONAL', 'OPERATIONAL', ...)."""
+        return str(self.node.nmt.state)
+
+    # --- life cycle --------------------------------------------------------------------------
+
+    def attach(self, network: canopen.Network) -> None:
+        """Put the node on ``network`` (before ``network.connect()``); :meth:`boot` once connected."""
+        network[self.node_id] = self.node
+        # After LocalNode's own NMT handler, so a reset is seen once LocalNode has applied it.
+        network.subscribe(obj.NMT_COB_ID, self._on_nmt)
+        self._resubscribe()
+
+    def boot(self) -> None:
+        """Power-on: boot-up message, NMT PRE-OPERATIONAL (heartbeat starts), SWITCH ON DISABLED."""
+        nmt = self.node.nmt
+        nmt.send_command(_NMT_RESET_NODE)  # INITIALISING: LocalNode sends the boot-up frame
+        nmt.send_command(0x80)  # PRE-OPERATIONAL: LocalNode starts the 0x1017 heartbeat
+        with self.lock:
+            self.drive.power_up()
+
+    def close(self) -> None:
+        """Stop the heartbeat and leave the network's subscriptions (the network stays up)."""
+        self.node.nmt.stop_heartbeat()
+        if self.node.has_network():
+            for cob, cb in self._subscriptions:
+                self.node.network.unsubscribe(cob, cb)
+            self.node.network.unsubscribe(obj.NMT_COB_ID, self._on_nmt)
+        self._subscriptions = []
+
+    # --- the cycle ---------------------------------------------------------------------------
+
+    def on_sync(self, now: float) -> float:
+        """SYNC at ``now``: supervision, the held RPDOs, the CST latch; return the motor current."""
+        with self.lock:
+            operational = self.nmt_state == "OPERATIONAL"
+            if operational:
+                self.supervision.seen(("sync", 0), now)
+            self.check(now)
+            if operational:
+                for number in sorted(self._pending):
+                    self._apply_rpdo(self.rpdo.channels[number - 1], self._pending[number])
+            self._pending.clear()
+            return self.drive.on_sync()
+
+    def check(self, now: float) -> None:
+        """Between SYNCs too (a poll): finish a fault reaction, act on expired deadlines."""
+        with self.lock:
+            self.drive.begin_cycle()
+            for kind, _number in self.supervision.expired(now):
+                self.drive.communication_lost(_LOSS_EMCY[kind])
+
+    def latch(self, *, position: int, load_position: int, current_a: float) -> None:
+        """Sensor values sampled at this SYNC: own motor encoder, load encoder, motor current."""
+        with self.lock:
+            self.position = _int32(position)
+            self.load_position = _int32(load_position)
+            self.current_actual_a = current_a
+
+    def send_tpdos(self) -> None:
+        """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC)."""
+        with self.lock:
+            if self.nmt_state != "OPERATIONAL":
+                return
+            frames = []
+            for ch in self.tpdo.channels:
+                if not (ch.valid and ch.entries):
+                    continue
+                count = self._tpdo_syncs.get(ch.number, 0) + 1
+                self._tpdo_syncs[ch.number] = 0 if count >= ch.trans_type else count
+                if count >= ch.trans_type:
+                    frames.append((ch.cob_id, self.tpdo.pack(ch)))
+        for cob, data in frames:  # outside the lock: a send may block on a full bus
+            self.node.network.send_message(cob, data)
+            self.counters.tpdos += 1
+
+    # --- object dictionary hooks -------------------------------------------------------------
+
+    def _read_live(self, index: int, subindex: int, od: Any) -> int | None:
+        get = self._live.get((index, subindex))
+        return None if get is None else get()
+
+    def _check_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
+        value = od.decode_raw(data)
+        if index == obj.MODES_OF_OPERATION and not self.drive.mode_accepted(value):
+            raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+        if index == obj.ABORT_CONNECTION_OPTION and not self.drive.abort_option_accepted(value):
+            raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+        for table in (self.rpdo, self.tpdo):
+            if table.owns(index):
+                table.check_write(index, subindex, value)
+
+    def _after_write(self, index: int, subindex: int) -> None:
+        value = self._stored(index, subindex)
+        if index == obj.CONTROLWORD:
+            self.drive.write_controlword(value)
+        elif index == obj.MODES_OF_OPERATION:
+            self.drive.write_mode(value)
+        elif index == obj.TARGET_TORQUE:
+            self.drive.write_target_torque(value)
+        elif index == obj.ABORT_CONNECTION_OPTION:
+            self.drive.abort_option = value
+        elif self.rpdo.owns(index) or self.tpdo.owns(index):
+            self._reload_pdos()
+        elif index in (obj.COMM_CYCLE_PERIOD, obj.CONSUMER_HEARTBEAT):
+            self._configure_supervision()
+            self._resubscribe()
+
+    def _stored(self, index: int, subindex: int) -> Any:
+        entry = self.node.object_dictionary[index]
+        var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[subindex]
+        return var.decode_raw(self.node.get_data(index, subindex))
+
+    # --- PDOs, supervision, subscriptions ----------------------------------------------------
+
+    def _reload_pdos(self) -> None:
+        self.rpdo.reload()
+        self.tpdo.reload()
+        self._tpdo_syncs.clear()
+        self._pending.clear()
+        self._configure_supervision()
+        self._resubscribe()
+
+    def _apply_rpdo(self, ch: PdoChannel, data: bytes) -> None:
+        for entry, chunk in self.rpdo.unpack(ch, data):
+            try:
+                self.node.set_data(entry.index, entry.subindex, chunk, check_writable=True)
+            except SdoAbortedError:
+                self.counters.rpdo_refused += 1
+
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self.lock:
+            if self.nmt_state != "OPERATIONAL":
+                return  # CiA 301: PDOs only in OPERATIONAL
+            ch = next((c for c in self.rpdo.channels if c.valid and c.cob_id == can_id), None)
+            if ch is None:
+                return
+            if len(data) < ch.length:
+                self.counters.rpdo_length_errors += 1
+                self._send_emcy(obj.EMCY_RPDO_LENGTH, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)
+                return
+            self.supervision.seen(("rpdo", ch.number), self.clock())
+            if ch.synchronous:
+                self._pending[ch.number] = bytes(data)  # the latest one before the SYNC wins
+            else:
+                self._apply_rpdo(ch, bytes(data))
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self.lock:
+            self.supervision.seen(("heartbeat", can_id - obj.HEARTBEAT_BASE), self.clock())
+
+    def _configure_supervision(self) -> None:
+        period_us = int(self._stored(obj.COMM_CYCLE_PERIOD, 0))
+        self.supervision.configure("sync", {0: SYNC_TIMEOUT_FACTOR * period_us * 1e-6})
+        self.supervision.configure(
+            "rpdo", {c.number: c.event_timer_ms * 1e-3 for c in self.rpdo.channels if c.valid}
+        )
+        heartbeats: dict[int, float] = {}
+        for sub in range(1, len(self.node.object_dictionary[obj.CONSUMER_HEARTBEAT])):
+            v = int(self._stored(obj.CONSUMER_HEARTBEAT, sub))
+            node, ms = (v >> 16) & 0xFF, v & 0xFFFF
+            if 0 < node < 128 and ms:
+                heartbeats[node] = ms * 1e-3
+        self.supervision.configure("heartbeat", heartbeats)
+
+    def _resubscribe(self) -> None:
+        """Listen to exactly the valid RPDOs' COB-IDs and the consumed heartbeats."""
+        if not self.node.has_network():
+            return
+        net = self.node.network
+        for cob, cb in self._subscriptions:
+            net.unsubscribe(cob, cb)
+        wanted: list[tuple[int, Callable[[int, bytearray, float], None]]] = [
+            (c.cob_id, self._on_rpdo) for c in self.rpdo.channels if c.valid
+        ]
+        wanted += [
+            (obj.HEARTBEAT_BASE + n, self._on_heartbeat)
+            for kind, n in self._supervised()
+            if kind == "heartbeat"
+        ]
+        for cob, cb in wanted:
+            net.subscribe(cob, cb)
+        self._subscriptions = wanted
+
+    def _supervised(self) -> list[tuple[str, int]]:
+        return [k for k in (("heartbeat", n) for n in range(1, 128)) if self.supervision.watched(k)]
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return
+        command = data[0]
+        with self.lock:
+            if command in (_NMT_RESET_NODE, _NMT_RESET_COMM):
+                self._reset(application=command == _NMT_RESET_NODE)
+            elif self.nmt_state != "OPERATIONAL":
+                # Left OPERATIONAL: no PDOs any more, so no SYNC/RPDO deadlines either.
+                self.supervision.disarm("sync")
+                self.supervision.disarm("rpdo")
+                self._pending.clear()
+        if command in (_NMT_RESET_NODE, _NMT_RESET_COMM):
+            self.boot()
+
+    def _reset(self, *, application: bool) -> None:
+        store = self.node.data_store
+        for index in list(store):
+            if application or index < 0x2000:
+                del store[index]
+        if application:
+            self.drive.reset()
+        self.supervision.disarm()
+        self._reload_pdos()
+
+    def _send_emcy(self, code: int, register: int) -> None:
+        if not self.node.has_network() or self.nmt_state == "STOPPED":
+            return  # CiA 301: no EMCY in STOPPED
+        if code:
+            self.node.emcy.send(code, register)
+        else:
+            self.node.emcy.reset(register)
+
+
+def _int32(v: int) -> int:
+    """Wrap to INTEGER32 (an encoder count register rolls over, it does not saturate)."""
+    return (int(v) + (1 << 31)) % (1 << 32) - (1 << 31)
