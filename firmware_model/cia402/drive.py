@@ -108,8 +108,12 @@ class Cia402Drive:
         """The motor current the drive applies now (0 unless producing torque)."""
         if not self.producing_torque:
             return 0.0
-        i = self._applied_torque / 1000.0 * self.rated_torque_mnm / 1000.0 / self.kt
+        i = self._unclamped_current(self._applied_torque)
         return max(-self.current_limit_a, min(self.current_limit_a, i))
+
+    def _unclamped_current(self, permille: int) -> float:
+        """torque / K_t for a torque in per mille of 0x6076 (mN·m)."""
+        return permille / 1000.0 * self.rated_torque_mnm / 1000.0 / self.kt
 
     def torque_actual(self, current_a: float) -> int:
         """0x6077 for a measured motor current: per mille of rated torque, INTEGER16-clamped."""
@@ -152,8 +156,7 @@ class Cia402Drive:
         """SYNC: latch the target torque (CST) and return the motor current to apply."""
         if self.producing_torque:
             self._applied_torque = self.target_torque
-            i = self._applied_torque / 1000.0 * self.rated_torque_mnm / 1000.0 / self.kt
-            self._limited = abs(i) > self.current_limit_a
+            self._limited = abs(self._unclamped_current(self.target_torque)) > self.current_limit_a
         else:
             self._applied_torque = 0
             self._limited = False

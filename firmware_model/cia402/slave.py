@@ -40,7 +40,7 @@ from firmware_model.cia402.drive import Cia402Drive
 from firmware_model.cia402.pdo import PdoChannel, PdoTable
 from firmware_model.cia402.supervision import SYNC_TIMEOUT_FACTOR, CommSupervisor
 
-__all__ = ["Cia402Slave", "SlaveCounters"]
+__all__ = ["Cia402Slave", "Sensors", "SlaveCounters"]
 
 _NMT_RESET_NODE = 0x81
 _NMT_RESET_COMM = 0x82
@@ -57,6 +57,32 @@ class SlaveCounters:
     """RPDOs shorter than their mapping (dropped, EMCY 0x8210)."""
     tpdos: int = 0
     """TPDOs sent."""
+
+
+@dataclass
+class Sensors:
+    """What the drive latched at the last SYNC (0x6064, 0x60E4:1 and, through K_t, 0x6077)."""
+
+    position: int = 0
+    """Own motor encoder, counts."""
+    load_position: int = 0
+    """Load encoder, counts."""
+    current_a: float = 0.0
+    """Measured motor current."""
+
+
+def _live_objects(drive: Cia402Drive, sensors: Sensors) -> dict[tuple[int, int], Callable[[], int]]:
+    """The objects answered from the drive rather than from the stored values."""
+    return {
+        (obj.STATUSWORD, 0): lambda: drive.statusword,
+        (obj.MODES_DISPLAY, 0): lambda: drive.mode,
+        (obj.POSITION_ACTUAL, 0): lambda: sensors.position,
+        (obj.TORQUE_ACTUAL, 0): lambda: drive.torque_actual(sensors.current_a),
+        (obj.ADDITIONAL_POSITION, 1): lambda: sensors.load_position,
+        (obj.ERROR_CODE, 0): lambda: drive.error_code,
+        (obj.ERROR_REGISTER, 0): lambda: drive.error_register,
+        (obj.MOTOR_RATED_TORQUE, 0): lambda: drive.rated_torque_mnm,
+    }
 
 
 class _DriveNode(LocalNode):
@@ -103,22 +129,11 @@ class Cia402Slave:
         self.node: _DriveNode = _DriveNode(node_id, od, self._after_write, self.lock)
         self.supervision: CommSupervisor = CommSupervisor()
         self.counters: SlaveCounters = SlaveCounters()
-        self.position: int = 0
-        self.load_position: int = 0
-        self.current_actual_a: float = 0.0
+        self.sensors: Sensors = Sensors()
         self._pending: dict[int, bytes] = {}
         self._tpdo_syncs: dict[int, int] = {}
         self._subscriptions: list[tuple[int, Callable[[int, bytearray, float], None]]] = []
-        self._live: dict[tuple[int, int], Callable[[], int]] = {
-            (obj.STATUSWORD, 0): lambda: self.drive.statusword,
-            (obj.MODES_DISPLAY, 0): lambda: self.drive.mode,
-            (obj.POSITION_ACTUAL, 0): lambda: self.position,
-            (obj.TORQUE_ACTUAL, 0): lambda: self.drive.torque_actual(self.current_actual_a),
-            (obj.ADDITIONAL_POSITION, 1): lambda: self.load_position,
-            (obj.ERROR_CODE, 0): lambda: self.drive.error_code,
-            (obj.ERROR_REGISTER, 0): lambda: self.drive.error_register,
-            (obj.MOTOR_RATED_TORQUE, 0): lambda: self.drive.rated_torque_mnm,
-        }
+        self._live = _live_objects(drive, self.sensors)
         self.node.add_read_callback(self._read_live)
         self.node.add_write_callback(self._check_write)
         self.rpdo: PdoTable = PdoTable(self.node, receive=True)
@@ -198,9 +213,9 @@ class Cia402Slave:
     def latch(self, *, position: int, load_position: int, current_a: float) -> None:
         """Sensor values sampled at this SYNC: own motor encoder, load encoder, motor current."""
         with self.lock:
-            self.position = _int32(position)
-            self.load_position = _int32(load_position)
-            self.current_actual_a = current_a
+            self.sensors.position = _int32(position)
+            self.sensors.load_position = _int32(load_position)
+            self.sensors.current_a = current_a
 
     def send_tpdos(self) -> None:
         """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC)."""
@@ -236,7 +251,7 @@ class Cia402Slave:
                 table.check_write(index, subindex, value)
 
     def _after_write(self, index: int, subindex: int) -> None:
-        value = self._stored(index, subindex)
+        value = _stored(self.node, index, subindex)
         if index == obj.CONTROLWORD:
             self.drive.write_controlword(value)
         elif index == obj.MODES_OF_OPERATION:
@@ -250,11 +265,6 @@ class Cia402Slave:
         elif index in (obj.COMM_CYCLE_PERIOD, obj.CONSUMER_HEARTBEAT):
             self._configure_supervision()
             self._resubscribe()
-
-    def _stored(self, index: int, subindex: int) -> Any:
-        entry = self.node.object_dictionary[index]
-        var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[subindex]
-        return var.decode_raw(self.node.get_data(index, subindex))
 
     # --- PDOs, supervision, subscriptions ----------------------------------------------------
 
@@ -295,18 +305,8 @@ class Cia402Slave:
             self.supervision.seen(("heartbeat", can_id - obj.HEARTBEAT_BASE), self.clock())
 
     def _configure_supervision(self) -> None:
-        period_us = int(self._stored(obj.COMM_CYCLE_PERIOD, 0))
-        self.supervision.configure("sync", {0: SYNC_TIMEOUT_FACTOR * period_us * 1e-6})
-        self.supervision.configure(
-            "rpdo", {c.number: c.event_timer_ms * 1e-3 for c in self.rpdo.channels if c.valid}
-        )
-        heartbeats: dict[int, float] = {}
-        for sub in range(1, len(self.node.object_dictionary[obj.CONSUMER_HEARTBEAT])):
-            v = int(self._stored(obj.CONSUMER_HEARTBEAT, sub))
-            node, ms = (v >> 16) & 0xFF, v & 0xFFFF
-            if 0 < node < 128 and ms:
-                heartbeats[node] = ms * 1e-3
-        self.supervision.configure("heartbeat", heartbeats)
+        for kind, timeouts in _supervision_timeouts(self.node, self.rpdo.channels).items():
+            self.supervision.configure(kind, timeouts)
 
     def _resubscribe(self) -> None:
         """Listen to exactly the valid RPDOs' COB-IDs and the consumed heartbeats."""
@@ -319,16 +319,11 @@ class Cia402Slave:
             (c.cob_id, self._on_rpdo) for c in self.rpdo.channels if c.valid
         ]
         wanted += [
-            (obj.HEARTBEAT_BASE + n, self._on_heartbeat)
-            for kind, n in self._supervised()
-            if kind == "heartbeat"
+            (obj.HEARTBEAT_BASE + n, self._on_heartbeat) for n in self.supervision.numbers("heartbeat")
         ]
         for cob, cb in wanted:
             net.subscribe(cob, cb)
         self._subscriptions = wanted
-
-    def _supervised(self) -> list[tuple[str, int]]:
-        return [k for k in (("heartbeat", n) for n in range(1, 128)) if self.supervision.watched(k)]
 
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) < 2 or data[1] not in (0, self.node_id):
@@ -362,6 +357,29 @@ class Cia402Slave:
             self.node.emcy.send(code, register)
         else:
             self.node.emcy.reset(register)
+
+
+def _stored(node: LocalNode, index: int, subindex: int) -> Any:
+    """The value ``node`` holds for an object (decoded as its data type)."""
+    entry = node.object_dictionary[index]
+    var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[subindex]
+    return var.decode_raw(node.get_data(index, subindex))
+
+
+def _supervision_timeouts(node: LocalNode, rpdos: list[PdoChannel]) -> dict[str, dict[int, float]]:
+    """The deadlines the stored 0x1006, 0x1016 and RPDO event timers ask for, in seconds."""
+    heartbeats: dict[int, float] = {}
+    for sub in range(1, len(node.object_dictionary[obj.CONSUMER_HEARTBEAT])):
+        v = int(_stored(node, obj.CONSUMER_HEARTBEAT, sub))
+        producer, ms = (v >> 16) & 0xFF, v & 0xFFFF
+        if 0 < producer < 128 and ms:
+            heartbeats[producer] = ms * 1e-3
+    period_us = int(_stored(node, obj.COMM_CYCLE_PERIOD, 0))
+    return {
+        "heartbeat": heartbeats,
+        "sync": {0: SYNC_TIMEOUT_FACTOR * period_us * 1e-6},
+        "rpdo": {c.number: c.event_timer_ms * 1e-3 for c in rpdos if c.valid},
+    }
 
 
 def _int32(v: int) -> int:

@@ -60,6 +60,10 @@ class CommSupervisor:
         """True if ``key`` has a deadline configured."""
         return key in self._deadlines
 
+    def numbers(self, kind: str) -> list[int]:
+        """The numbers of ``kind`` with a deadline (e.g. the heartbeat producers consumed)."""
+        return sorted(n for k, n in self._deadlines if k == kind)
+
     def seen(self, key: Key, now: float) -> None:
         """``key`` was received at ``now`` (arms its deadline; unknown keys are ignored)."""
         d = self._deadlines.get(key)
