@@ -180,11 +180,14 @@ def test_master_maps_a_tpdo_by_sdo_and_it_comes_every_second_sync(bench: Bench) 
     assert e.value.code == obj.ABORT_NOT_MAPPABLE
 
     got = bench.record(0x381)
+    tpdo1 = bench.record(0x181)
+    bench.master.sync.transmit()  # PRE-OPERATIONAL: no PDOs
+    assert bench.rig.wait_for_syncs(1)
     n.nmt.state = "OPERATIONAL"
     for _ in range(6):
         bench.master.sync.transmit()
-    assert bench.rig.wait_for_syncs(6)
-    assert eventually(lambda: len(got) == 3)
+    assert bench.rig.wait_for_syncs(7)
+    assert eventually(lambda: len(got) == 3 and len(tpdo1) == 6)
     last = got[-1]
     assert len(last) == 8
     assert int.from_bytes(last[0:2], "little") == n.sdo[obj.STATUSWORD].raw

@@ -321,6 +321,7 @@ class Cia402Slave:
         wanted += [
             (obj.HEARTBEAT_BASE + n, self._on_heartbeat) for n in self.supervision.numbers("heartbeat")
         ]
+        wanted = list(dict.fromkeys(wanted))  # two RPDOs on one COB-ID: one subscription
         for cob, cb in wanted:
             net.subscribe(cob, cb)
         self._subscriptions = wanted
