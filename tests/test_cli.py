@@ -299,3 +299,28 @@ def test_a_truncated_mf4_is_one_line_without_a_destructor_traceback(tmp_path: Pa
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"dad-hil: error: {truncated}: "), out.stderr
     assert "python-can cannot open it" in lines[0]
+
+
+def test_output_folders_are_never_reused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two runs with the default folder get two folders (even within one second), and an --out
+    that already holds files is not written into: the next free name is used, and said."""
+    import dad_hil.commands._shared as shared
+
+    monkeypatch.chdir(tmp_path)
+    first = shared.out_dir(argparse.Namespace(out=None), "simulate")
+    second = shared.out_dir(argparse.Namespace(out=None), "simulate")
+    assert first != second and first.is_dir() and second.is_dir()
+    named = tmp_path / "mine"
+    assert shared.out_dir(argparse.Namespace(out=str(named)), "simulate") == named  # new: taken
+    assert shared.out_dir(argparse.Namespace(out=str(named)), "simulate") == named  # still empty
+    (named / "dad-constant.metrics.json").write_text("{}", encoding="utf-8")
+    capsys.readouterr()
+    again = shared.out_dir(argparse.Namespace(out=str(named)), "simulate")
+    assert again == tmp_path / "mine-2" and (named / "dad-constant.metrics.json").read_text() == "{}"
+    assert capsys.readouterr().err == f"dad-hil: note: {named} already holds files; writing to {again}\n"
+    afile = tmp_path / "a-file"
+    afile.write_text("", encoding="utf-8")
+    with pytest.raises(shared.DadHilError, match="exists and is not a folder"):
+        shared.out_dir(argparse.Namespace(out=str(afile)), "simulate")

@@ -15,6 +15,7 @@ from typing import Any
 
 from dad_hil.config import Config, ConfigError, default_config_path, load_config
 from dad_hil.control.allocations import ALLOCATIONS
+from dad_hil.errors import DadHilError
 from dad_hil.results.output import ensure_out_dir, json_safe
 
 
@@ -66,8 +67,40 @@ def default_out(command: str) -> Path:
 
 
 def out_dir(args: argparse.Namespace, command: str) -> Path:
-    """The output folder of ``--out`` (default: :func:`default_out`), created."""
-    return ensure_out_dir(Path(args.out) if args.out else default_out(command))
+    """The output folder of ``--out`` (default: :func:`default_out`), created and empty.
+
+    Nothing already written is overwritten: when the folder exists with files in it (an earlier
+    run's ``--out``, or two runs started in the same second), the next free ``<folder>-2``,
+    ``-3``, ... is used instead, and for an ``--out`` the user named a note says so.
+    """
+    wanted = Path(args.out) if args.out else default_out(command)
+    path = fresh_dir(wanted, reuse_empty=bool(args.out))
+    if args.out and path != wanted:
+        print(f"dad-hil: note: {wanted} already holds files; writing to {path}", file=sys.stderr)
+    return path
+
+
+def fresh_dir(path: Path, *, reuse_empty: bool = True) -> Path:
+    """A new folder: ``path``, or the first free ``path-N``; created.
+
+    ``reuse_empty``: an existing empty ``path`` is taken (a folder the user made for it). Else
+    only a folder this call creates is taken (``mkdir`` fails if it exists), so two runs started
+    in the same second cannot share one.
+    """
+    if path.exists() and not path.is_dir():
+        raise DadHilError(f"{path}: output path exists and is not a folder")
+    if reuse_empty and path.is_dir() and not any(path.iterdir()):
+        return path
+    for n in range(1, 1000):
+        candidate = path if n == 1 else path.with_name(f"{path.name}-{n}")
+        try:
+            candidate.mkdir(parents=True)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise DadHilError(f"{candidate}: cannot create output folder: {exc.strerror}") from exc
+        return candidate
+    raise DadHilError(f"{path}: it and {path.name}-2 ... -999 all exist; choose another --out")
 
 
 def optional_dir(path: str | None) -> Path | None:
