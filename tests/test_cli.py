@@ -324,3 +324,25 @@ def test_output_folders_are_never_reused(
     afile.write_text("", encoding="utf-8")
     with pytest.raises(shared.DadHilError, match="exists and is not a folder"):
         shared.out_dir(argparse.Namespace(out=str(afile)), "simulate")
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        (("node_id: 2", "node_id: 112"), "drives: node ids [1, 112]"),
+        (("bitrate: 1000000", "bitrate: 500000"), "bus: 1000 Hz schedule needs"),
+    ],
+    ids=["sync-id-clash", "bus-load"],
+)
+def test_check_config_refuses_what_run_refuses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], change: tuple[str, str], expected: str
+) -> None:
+    from dad_hil.config import default_config_path
+
+    path = tmp_path / "c.yaml"
+    path.write_text(default_config_path().read_text(encoding="utf-8").replace(*change), encoding="utf-8")
+    assert cli.main(["check-config", str(path)]) == cli.EXIT_ERROR
+    check = capsys.readouterr().err.strip().splitlines()
+    assert len(check) == 1 and check[0].startswith(f"dad-hil: error: {path}: {expected}")
+    assert cli.main(["run", "--config", str(path), "--duration", "0.1"]) == cli.EXIT_ERROR
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

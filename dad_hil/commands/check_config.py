@@ -1,4 +1,9 @@
-"""``dad-hil check-config FILE``: validate a rig config and print a short summary of the rig."""
+"""``dad-hil check-config FILE``: validate a rig config and print a short summary of the rig.
+
+It checks everything ``run`` checks before it opens a bus: the config itself, the wire protocol
+the drives' node ids give (no two frames on one CAN id) and the schedule's worst-case bus load
+against ``bus.max_load``, so a config that passes here is not refused by ``run`` later.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,7 @@ import argparse
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.config import OMEGA_DT_ADVICE, rig_summary
+from dad_hil.config import OMEGA_DT_ADVICE, Config, ConfigError, rig_summary
 
 
 def add_subparser(sub: Any) -> None:
@@ -17,9 +22,22 @@ def add_subparser(sub: Any) -> None:
     p.set_defaults(func=main)
 
 
+def check_runnable(cfg: Config) -> None:
+    """What ``run`` refuses before opening the bus: raises its error (ConfigError, BusLoadError)."""
+    from dad_hil.wire.busload import BusLoadError, schedule_load_from_config  # the DBC, when checking
+    from dad_hil.wire.protocol import Protocol
+
+    Protocol.from_config(cfg)
+    try:
+        schedule_load_from_config(cfg).check(cfg.bus.max_load)
+    except BusLoadError as exc:
+        raise ConfigError(f"{cfg.source}: bus: {exc}") from exc
+
+
 def main(args: argparse.Namespace) -> int:
     """Run ``check-config``."""
     cfg = _shared.read_config(args.file)
+    check_runnable(cfg)
     info = rig_summary(cfg)
     if args.json:
         _shared.print_json({"ok": True, **info})
