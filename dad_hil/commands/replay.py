@@ -112,8 +112,10 @@ def main(args: argparse.Namespace) -> int:
     if result.error is not None:
         print(f"dad-hil: error: {result.error}", file=sys.stderr)
         return 1
-    if result.stopped and not args.loop:
-        return EXIT_SIGNAL
+    if result.stopped:
+        # Also with --loop, where a signal is the only way to end: the shell's convention says the
+        # replay did not finish on its own (128 + the signal).
+        return 128 + got[0] if got else EXIT_SIGNAL
     return 0
 
 
