@@ -35,11 +35,38 @@ from dad_hil.control.law import control_step, make_controller_params, new_contro
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import UsageError
 from dad_hil.jit import njit
-from dad_hil.results.metrics import MEASURED_SIGNALS
+from dad_hil.series import (
+    CLAMPED,
+    ERROR,
+    I1_CMD,
+    I1_MEAS,
+    I2_CMD,
+    I2_MEAS,
+    LOAD_COUNTS,
+    MOTOR1_COUNTS,
+    MOTOR2_COUNTS,
+    OMEGA_EST,
+    SIM_SIGNALS,
+    TAU1_CMD,
+    TAU2_CMD,
+    TAU_D,
+    THETA,
+    TRUE_GAP_OPEN,
+    TRUE_I1,
+    TRUE_I2,
+    TRUE_MESH_TAU1,
+    TRUE_MESH_TAU2,
+    TRUE_OMEGA,
+    TRUE_PEAK_MESH,
+    TRUE_SATURATED,
+    TRUE_THETA,
+    R,
+    T,
+    as_series,
+)
 from dad_hil.wire.protocol import CURRENT_LSB_A
 from firmware_model import physics
 from firmware_model.physics import (
-    TRUTH_SIGNALS,
     advance,
     initial_state,
     make_params,
@@ -49,36 +76,14 @@ from firmware_model.physics import (
 
 __all__ = ["SIGNALS", "SimResult", "simulate"]
 
-# Recorded signals, one row each, in this order. Measured = what the controller saw / sent;
-# "true_" = plant truth, available only in simulation (figures, truth metrics and checks, never
-# the law). Instantaneous truth (angle, velocity, currents, mesh torques) is the plant state at the
-# sampling instant t_k, where the drives latch the encoders; the period quantities (gap-open and
-# current-limited fractions, peak mesh torque) cover the period (t_k, t_k+1] that follows it.
-SIGNALS = (*MEASURED_SIGNALS, *TRUTH_SIGNALS)
+# Recorded signals, one row each, in the order of :data:`dad_hil.series.SIM_SIGNALS`. Measured =
+# what the controller saw / sent; "true_" = plant truth, available only in simulation (figures,
+# truth metrics and checks, never the law). Instantaneous truth (angle, velocity, currents, mesh
+# torques) is the plant state at the sampling instant t_k, where the drives latch the encoders; the
+# period quantities (gap-open and current-limited fractions, peak mesh torque) cover the period
+# (t_k, t_k+1] that follows it.
+SIGNALS = SIM_SIGNALS
 _IDX = {name: i for i, name in enumerate(SIGNALS)}
-# Row indices for the jitted recorder (numba freezes module-level ints as constants).
-_T, _R, _THETA, _ERROR, _OMEGA_EST, _TAU_D, _TAU1, _TAU2 = (
-    _IDX[n] for n in ("t", "r", "theta", "error", "omega_est", "tau_d", "tau1_cmd", "tau2_cmd")
-)
-_I1_CMD, _I2_CMD, _I1_MEAS, _I2_MEAS, _LOAD, _MOTOR1, _MOTOR2, _CLAMPED = (
-    _IDX[n]
-    for n in (
-        "i1_cmd",
-        "i2_cmd",
-        "i1_meas",
-        "i2_meas",
-        "load_counts",
-        "motor1_counts",
-        "motor2_counts",
-        "clamped",
-    )
-)
-_TRUE_THETA, _TRUE_OMEGA, _TRUE_I1, _TRUE_I2, _TRUE_MESH1, _TRUE_MESH2 = (
-    _IDX[n] for n in ("true_theta", "true_omega", "true_i1", "true_i2", "true_mesh_tau1", "true_mesh_tau2")
-)
-_TRUE_GAP, _TRUE_SAT, _TRUE_PEAK = (
-    _IDX[n] for n in ("true_gap_open_fraction", "true_saturated_fraction", "true_peak_mesh_tau")
-)
 
 
 @dataclass
@@ -100,7 +105,7 @@ class SimResult:
 
     def as_dict(self) -> dict[str, npt.NDArray[np.float64]]:
         """Signal name → 1-D array."""
-        return {name: self.data[i] for i, name in enumerate(SIGNALS)}
+        return as_series(self.data, SIGNALS)
 
 
 @njit(cache=True)
@@ -127,39 +132,39 @@ def _run(
         lc, m1, m2 = sample_counts(x, p)
         i1m = round(x[physics.X_I1] / lsb) * lsb
         i2m = round(x[physics.X_I2] / lsb) * lsb
-        rec[_TRUE_THETA, k] = x[physics.X_TL]
-        rec[_TRUE_OMEGA, k] = x[physics.X_WL]
-        rec[_TRUE_I1, k] = x[physics.X_I1]
-        rec[_TRUE_I2, k] = x[physics.X_I2]
+        rec[TRUE_THETA, k] = x[physics.X_TL]
+        rec[TRUE_OMEGA, k] = x[physics.X_WL]
+        rec[TRUE_I1, k] = x[physics.X_I1]
+        rec[TRUE_I2, k] = x[physics.X_I2]
         tau_mesh1, tau_mesh2 = mesh_torques(x, p)
-        rec[_TRUE_MESH1, k] = tau_mesh1
-        rec[_TRUE_MESH2, k] = tau_mesh2
+        rec[TRUE_MESH_TAU1, k] = tau_mesh1
+        rec[TRUE_MESH_TAU2, k] = tau_mesh2
         # 2. ... apply the setpoints of the previous cycle and the plant moves one period.
         advance(x, p, u[0], u[1], n_sub, diag)
         # 3. The controller answers this cycle's feedback (applied at the next SYNC).
         control_step(c, s, q, float(k), float(lc), float(m1), float(m2), out)
         u[0] = out[law.O_I1]
         u[1] = out[law.O_I2]
-        rec[_T, k] = t
-        rec[_R, k] = out[law.O_R]
-        rec[_THETA, k] = lc * rad_per_count  # the load encoder's angle, as a log gives it back
-        rec[_ERROR, k] = out[law.O_E]
-        rec[_OMEGA_EST, k] = out[law.O_OMEGA]
-        rec[_TAU_D, k] = out[law.O_TAU_D]
-        rec[_TAU1, k] = out[law.O_T1]
-        rec[_TAU2, k] = out[law.O_T2]
-        rec[_I1_CMD, k] = out[law.O_I1]
-        rec[_I2_CMD, k] = out[law.O_I2]
-        rec[_I1_MEAS, k] = i1m
-        rec[_I2_MEAS, k] = i2m
-        rec[_LOAD, k] = lc
-        rec[_MOTOR1, k] = m1
-        rec[_MOTOR2, k] = m2
-        rec[_CLAMPED, k] = out[law.O_CLAMPED]
+        rec[T, k] = t
+        rec[R, k] = out[law.O_R]
+        rec[THETA, k] = lc * rad_per_count  # the load encoder's angle, as a log gives it back
+        rec[ERROR, k] = out[law.O_E]
+        rec[OMEGA_EST, k] = out[law.O_OMEGA]
+        rec[TAU_D, k] = out[law.O_TAU_D]
+        rec[TAU1_CMD, k] = out[law.O_T1]
+        rec[TAU2_CMD, k] = out[law.O_T2]
+        rec[I1_CMD, k] = out[law.O_I1]
+        rec[I2_CMD, k] = out[law.O_I2]
+        rec[I1_MEAS, k] = i1m
+        rec[I2_MEAS, k] = i2m
+        rec[LOAD_COUNTS, k] = lc
+        rec[MOTOR1_COUNTS, k] = m1
+        rec[MOTOR2_COUNTS, k] = m2
+        rec[CLAMPED, k] = out[law.O_CLAMPED]
         # Period quantities of (t_k, t_k+1], attributed to cycle k.
-        rec[_TRUE_GAP, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
-        rec[_TRUE_SAT, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
-        rec[_TRUE_PEAK, k] = diag[physics.D_PEAK_MESH]
+        rec[TRUE_GAP_OPEN, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
+        rec[TRUE_SATURATED, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
+        rec[TRUE_PEAK_MESH, k] = diag[physics.D_PEAK_MESH]
 
 
 def simulate(
