@@ -32,31 +32,26 @@ moves by Δ periods, so the watchdog and the heartbeats see the stall's duration
 this is exactly one period per SYNC (lockstep over the bus still equals ``dad-hil simulate``).
 The first SYNC of a session counts as one period, as always.
 
-Plant truth (:meth:`Emulator.record_truth`, off by default). For ``dad-hil run`` against the
-embedded emulator, the emulator records the true plant at every SYNC latch, keyed by the
-session's unwrapped SYNC counter (= the controller's cycle index): ``true_theta``,
-``true_omega``, ``true_i1``, ``true_i2``, ``true_mesh_tau1``, ``true_mesh_tau2`` are the state
-*at* the latch (the same sample instant as that cycle's encoder counts), ``true_gap_open_fraction``,
-``true_saturated_fraction`` and ``true_peak_mesh_tau`` cover the interval from that latch to
-the next SYNC (one period, or Δ periods after a stall), like :mod:`dad_hil.sim.offline`'s series.
-The arrays are preallocated and grow by doubling, so the per-SYNC cost is a few stores; the
-recording goes to the run's output after the run (:meth:`Emulator.truth`), never onto the bus.
+Plant truth (:meth:`Emulator.record_truth`, off by default; :mod:`firmware_model.truth`): the
+true plant at every SYNC latch, keyed by the session's unwrapped SYNC counter (= the
+controller's cycle index), for the run's output after the run (:meth:`Emulator.truth`), never
+onto the bus.
 
 Sessions: the physics is held at the configured initial condition until the first SYNC of a
 session; a new session starts when a drive is ENABLEd while all drives are DISABLED, and it
 resets the plant to the initial condition. So each ``dad-hil run`` against a long-running
 ``dad-hil emulate`` starts from the configured state, as the offline simulator does.
 
-Clocks. The firmware's time is the wall clock in real time and ``SYNC count x period`` in
-lockstep (deterministic: the watchdog and heartbeat fire at the same SYNC on every run; the
-heartbeat every ``round(heartbeat_s / period)`` SYNCs). Lockstep time stops when SYNCs stop, so
-lockstep also runs a wall-clock watchdog of ``max(watchdog_s, 0.5 s)`` since the last accepted
-setpoint or enable: a controller killed mid-run still gets its drives cut to zero current with
-FAULT/WATCHDOG. It is checked in :meth:`Emulator.poll` (receive timeouts, and at least every
-poll interval while frames keep arriving). Frames are timed by their arrival (the receive
-timestamp when plausible, :func:`arrival_time`), not by when this thread got round to reading
-them, so a reader delayed by the GIL or the hypervisor neither trips the watchdog falsely nor
-latches the sensors late.
+Clocks: the wall clock in real time, ``SYNC count x period`` in lockstep, plus a wall-clock
+watchdog in lockstep (:mod:`firmware_model.drive_pair`), checked in :meth:`Emulator.poll`
+(receive timeouts, and at least every poll interval while frames keep arriving). Frames are
+timed by their arrival (the receive timestamp when plausible, :func:`arrival_time`), not by when
+this thread got round to reading them, so a reader delayed by the GIL or the hypervisor neither
+trips the watchdog falsely nor latches the sensors late.
+
+Split by what it does: this module is the bus side (parsing, dispatch, the receive loop, the
+SYNC cycle); :mod:`firmware_model.drive_pair` the drive firmware, :mod:`firmware_model.plant`
+the physics stepping, :mod:`firmware_model.truth` the truth recording.
 
 Robustness: a malformed frame of our ids (:class:`~dad_hil.wire.protocol.ProtocolError`: wrong DLC,
 out-of-range setpoint, undefined enum value, remote frame...) is counted -- in the drive's
@@ -64,8 +59,9 @@ out-of-range setpoint, undefined enum value, remote frame...) is counted -- in t
 ignored with no state change. Foreign ids and error frames are counted. A ``send`` that raises
 (e.g. ENOBUFS on SocketCAN with a short tx queue) is retried a few times, then counted as a tx
 error (:data:`SEND_POLICY`, through :class:`dad_hil.transport.link.Link`); a link that goes down is
-counted too, never raised: the emulator outlives it and answers again once it is back up. Every command is answered with a STATUS (an acknowledgement, even when refused), besides
-the heartbeat and the STATUS at every state change.
+counted too, never raised: the emulator outlives it and answers again once it is back up.
+Every command is answered with a STATUS (an acknowledgement, even when refused), besides the
+heartbeat and the STATUS at every state change.
 """
 
 from __future__ import annotations
@@ -84,11 +80,8 @@ import numpy as np
 from dad_hil.config import Config
 from dad_hil.transport.link import Link, SendPolicy
 from dad_hil.wire.protocol import (
-    Command,
     CommandFrame,
-    DriveState,
     ErrorFrameError,
-    FaultCode,
     FeedbackFrame,
     MessageKind,
     Protocol,
@@ -97,28 +90,22 @@ from dad_hil.wire.protocol import (
     StatusFrame,
     SyncFrame,
 )
-from firmware_model import physics
 from firmware_model.drive import DriveFirmware, DriveStats
+from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S, DrivePair
 from firmware_model.physics import (
     TRUTH_SIGNALS,
-    advance,
-    initial_state,
-    make_params,
-    mesh_torques,
-    sample_counts,
 )
+from firmware_model.plant import Plant
 
 __all__ = [
     "LOCKSTEP_POLL_S",
     "LOCKSTEP_WALL_WATCHDOG_MIN_S",
-    "MAX_CATCHUP_S",
     "MAX_RX_AGE_S",
     "SEND_ATTEMPTS",
     "SEND_POLICY",
     "TRUTH_SIGNALS",
     "Emulator",
     "EmulatorStats",
-    "TruthRecorder",
     "arrival_time",
 ]
 
@@ -132,24 +119,13 @@ SEND_POLICY: Final = SendPolicy(
 """The emulator's sends: any ``CanError`` is a refusal, a frame that still fails is counted
 (``tx_errors``, ``last_tx_error``), never raised -- not even for a link that is gone; python-can's
 own send timeout."""
-LOCKSTEP_WALL_WATCHDOG_MIN_S: Final = 0.5
-"""Floor of the lockstep wall-clock watchdog (a lockstep controller may be slow, never silent)."""
 LOCKSTEP_POLL_S: Final = 0.05
 """Receive timeout / poll interval in lockstep (only the wall watchdog depends on it)."""
-MAX_CATCHUP_S: Final = 1.0
-"""Real time: the most plant time integrated at once; a longer stall of the emulator process is
-skipped (counted in ``physics_skipped_s``) rather than replayed in one burst."""
-SUBSTEP_EPS: Final = 1e-6
-"""Fraction of a substep forgiven when counting elapsed substeps (float rounding of t/dt)."""
 MAX_CONSECUTIVE_RECV_ERRORS: Final = 10
 """Receive failures in a row after which the bus is considered gone and :meth:`Emulator.run` raises."""
 MAX_RX_AGE_S: Final = 0.25
 """A receive timestamp is trusted as the frame's arrival time only if it is at most this old;
 otherwise (another epoch, e.g. boot-relative hardware stamps) the frame is taken as arriving now."""
-
-_TH, _OM, _I1, _I2, _MT1, _MT2, _GAP, _SAT, _PEAK = range(len(TRUTH_SIGNALS))
-TRUTH_INITIAL_CAPACITY: Final = 1 << 16
-"""SYNCs the truth arrays hold before their first doubling (~65 s at 1 kHz)."""
 
 _ADDRESSED_TO_DRIVE: Final = frozenset({MessageKind.COMMAND, MessageKind.SETPOINT})
 """Frame kinds a drive receives; a malformed one of these counts in that drive's rx_errors."""
@@ -193,83 +169,6 @@ class EmulatorStats:
     drives: tuple[DriveStats, ...] = ()
 
 
-class TruthRecorder:
-    """Per-SYNC plant truth of one session, in preallocated arrays that grow by doubling.
-
-    :meth:`latch` opens the row of a SYNC with the state at its latch; :meth:`add` accumulates
-    every physics ``advance`` after it (gap-open and saturated substeps, peak mesh torque) until
-    the next latch (or :meth:`close`) turns them into that row's fractions over the interval.
-    """
-
-    def __init__(self, capacity: int = TRUTH_INITIAL_CAPACITY) -> None:
-        self._k = np.zeros(capacity, dtype=np.int64)
-        self._v = np.full((len(TRUTH_SIGNALS), capacity), np.nan)
-        self._n = 0
-        self._gap = 0.0
-        self._sat = 0.0
-        self._peak = 0.0
-        self._sub = 0
-        self._sealed = False
-
-    def __len__(self) -> int:
-        return self._n
-
-    def reset(self) -> None:
-        """Forget every row (a new session)."""
-        self._n = 0
-        self._v[:] = np.nan
-        self._gap = self._sat = self._peak = 0.0
-        self._sub = 0
-
-    def add(self, diag: np.ndarray, n_sub: int) -> None:
-        """Account for one ``advance`` of ``n_sub`` substeps whose diagnostics are ``diag``."""
-        if n_sub <= 0 or self._sealed:
-            return
-        self._gap += diag[physics.D_GAP_OPEN_SUBSTEPS]
-        self._sat += diag[physics.D_SAT_SUBSTEPS]
-        if diag[physics.D_PEAK_MESH] > self._peak:
-            self._peak = diag[physics.D_PEAK_MESH]
-        self._sub += n_sub
-
-    def close(self) -> None:
-        """Turn what :meth:`add` accumulated into the latest row's interval figures."""
-        if self._n and self._sub:
-            i = self._n - 1
-            self._v[_GAP, i] = self._gap / self._sub
-            self._v[_SAT, i] = self._sat / self._sub
-            self._v[_PEAK, i] = self._peak
-        self._gap = self._sat = self._peak = 0.0
-        self._sub = 0
-
-    def seal(self) -> None:
-        """The controller let go (a drive left ENABLED): close the latest row and take nothing
-        more into it, so its interval ends there and not with the rig coasting after the run."""
-        self.close()
-        self._sealed = True
-
-    def latch(self, k: int, x: np.ndarray, p: np.ndarray) -> None:
-        """SYNC ``k`` latches the plant in state ``x`` (physics parameters ``p``)."""
-        self.close()
-        self._sealed = False
-        n = self._n
-        if n == len(self._k):
-            self._k = np.concatenate([self._k, np.zeros(n, dtype=np.int64)])
-            self._v = np.concatenate([self._v, np.full((len(TRUTH_SIGNALS), n), np.nan)], axis=1)
-        self._k[n] = k
-        col = self._v[:, n]
-        col[_TH] = x[physics.X_TL]
-        col[_OM] = x[physics.X_WL]
-        col[_I1] = x[physics.X_I1]
-        col[_I2] = x[physics.X_I2]
-        col[_MT1], col[_MT2] = mesh_torques(x, p)
-        self._n = n + 1
-
-    def arrays(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """(SYNC index per row, signal name → values), copies of the rows recorded so far."""
-        n = self._n
-        return self._k[:n].copy(), {name: self._v[i, :n].copy() for i, name in enumerate(TRUTH_SIGNALS)}
-
-
 class Emulator:
     """Two emulated drives and the rig physics on ``bus`` (see the module docstring).
 
@@ -294,45 +193,18 @@ class Emulator:
         missing = [d.node_id for d in cfg.drives if d.node_id not in self.protocol.node_ids]
         if missing:
             raise ValueError(f"protocol has no frames for drive node ids {missing}")
-        self._period = cfg.control.period_s
-        self._dt = cfg.rig.substep_s
-        self._n_sub = cfg.substeps_per_period
-        heartbeat = cfg.firmware.heartbeat_s
-        if lockstep:
-            # Lockstep time advances in whole periods: make the heartbeat a whole number of SYNCs.
-            heartbeat = max(1, round(heartbeat / self._period)) * self._period
-        self.drives: tuple[DriveFirmware, ...] = tuple(
-            DriveFirmware.from_config(cfg, node, heartbeat_s=heartbeat) for node in cfg.drives
-        )
-        self._by_node = {d.node_id: d for d in self.drives}
-        # The cycle field's width comes from the DBC (4 bits: SYNC counter mod 16).
-        fb = self.protocol.database.get_message_by_frame_id(
-            self.protocol.frame_id(MessageKind.FEEDBACK, self.drives[0].node_id)
-        )
-        self._cycle_modulus = 1 << fb.get_signal_by_name("cycle").length
-        # A single-drive rig is the same physics with motor 2 disengaged (as dad_hil.sim.offline).
-        self._params = make_params(cfg.rig, engaged=(True, cfg.control.allocation.is_dad))
-        self._x = initial_state(cfg.rig)
-        self._diag = np.zeros(physics.N_DIAG)
-        self._ticks = 0  # periods of SYNC time (Δcounter per SYNC): the lockstep clock
+        self._stats = EmulatorStats(lockstep=lockstep)
+        self._drives = DrivePair(cfg, self.protocol, self._link, self._stats, lockstep=lockstep)
+        self.drives: tuple[DriveFirmware, ...] = self._drives.drives
+        # The field widths come from the DBC (FEEDBACK's cycle: 4 bits, the SYNC counter mod 16).
+        self._cycle_modulus = _modulus(self.protocol, MessageKind.FEEDBACK, "cycle", cfg.drives[0].node_id)
+        self._sync_modulus = _modulus(self.protocol, MessageKind.SYNC, "counter")
+        self._plant = Plant(cfg)
         self._last_counter: int | None = None  # SYNC counter of this session's latest SYNC
         self._session_k = 0  # this session's latest SYNC counter, unwrapped (the cycle index)
-        sync = self.protocol.database.get_message_by_frame_id(self.protocol.frame_id(MessageKind.SYNC))
-        self._sync_modulus = 1 << sync.get_signal_by_name("counter").length
-        self._truth: TruthRecorder | None = None
-        self._running = False  # physics started in this session (first SYNC seen)
-        self._phys_t0 = 0.0  # real time: wall time of the session's first SYNC
-        self._phys_done = 0  # real time: substeps integrated (or skipped) since then
-        self._wall_watchdog_s = max(cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
-        self._wall_ref = {d.node_id: -math.inf for d in self.drives}
         self._last_poll = -math.inf
-        self._stats = EmulatorStats(lockstep=lockstep)
-        self.poll_interval_s: float = LOCKSTEP_POLL_S if lockstep else self._period
+        self.poll_interval_s: float = LOCKSTEP_POLL_S if lockstep else cfg.control.period_s
         """Receive timeout of :meth:`run` and the longest time between two :meth:`poll` calls."""
-        # Load (or compile) the jitted kernels now, not at the first SYNC, where the delay
-        # would look like a dead drive to the controller.
-        sample_counts(self._x, self._params)
-        advance(self._x.copy(), self._params, 0.0, 0.0, 0, self._diag)
 
     # --- public view -------------------------------------------------------------------------
 
@@ -351,6 +223,8 @@ class Emulator:
         link = self._link
         return dataclasses.replace(
             self._stats,
+            physics_substeps=self._plant.substeps,
+            physics_skipped_s=self._plant.skipped_s,
             tx_frames=link.sent,
             tx_retries=link.retries,
             tx_errors=link.failures,
@@ -361,17 +235,16 @@ class Emulator:
     @property
     def plant_state(self) -> np.ndarray:
         """A copy of the true physics state (``physics`` layout); for tests and diagnostics only."""
-        return self._x.copy()
+        return self._plant.x.copy()
 
     @property
     def physics_running(self) -> bool:
         """True once the current session's first SYNC has started the physics."""
-        return self._running
+        return self._plant.running
 
     def record_truth(self) -> None:
-        """Record the plant truth at every SYNC from now on (see the module docstring)."""
-        if self._truth is None:
-            self._truth = TruthRecorder()
+        """Record the plant truth at every SYNC from now on (:mod:`firmware_model.truth`)."""
+        self._plant.record_truth()
 
     def truth(self) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
         """The recorded truth of the current session: (cycle index per SYNC, ``true_*`` arrays).
@@ -380,14 +253,11 @@ class Emulator:
         plant's motion since its SYNC up to now. For diagnostics and run outputs only: nothing
         here ever goes onto the bus.
         """
-        if self._truth is None:
-            return None
-        self._truth.close()
-        return self._truth.arrays()
+        return self._plant.truth()
 
     def firmware_time(self, now: float) -> float:
         """The drives' clock at wall time ``now``: ``now`` in real time, SYNC count x period in lockstep."""
-        return self._ticks * self._period if self.lockstep else now
+        return self._drives.time(now)
 
     # --- events ------------------------------------------------------------------------------
 
@@ -399,9 +269,7 @@ class Emulator:
         """
         st = self._stats
         st.frames_rx += 1
-        if not self.lockstep:
-            # Integrate up to the frame's arrival under the currents that were in force.
-            self._catch_up(now)
+        self._catch_up(now)  # real time: up to the frame's arrival, under the currents in force
         try:
             frame = self.protocol.parse(msg)
         except ErrorFrameError:
@@ -416,12 +284,15 @@ class Emulator:
         if isinstance(frame, SyncFrame):
             self._on_sync(frame, now)
         elif isinstance(frame, SetpointFrame):
-            self._on_setpoint(frame, now)
+            last = self._last_counter  # a setpoint of an older cycle than the last SYNC is late
+            self._drives.on_setpoint(
+                frame, now, late=last is not None and frame.cycle != last % self._cycle_modulus
+            )
         elif isinstance(frame, CommandFrame):
             self._on_command(frame, now)
         elif isinstance(frame, FeedbackFrame | StatusFrame):
             st.unexpected_frames += 1
-        self._send_due_status(self.firmware_time(now))
+        self._drives.send_due_status(self._drives.time(now))
 
     def poll(self, now: float) -> None:
         """Housekeeping at wall time ``now``: physics catch-up (real time), watchdogs, heartbeats.
@@ -429,25 +300,13 @@ class Emulator:
         :meth:`run` calls it on every receive timeout and at least every :attr:`poll_interval_s`.
         """
         self._last_poll = now
-        t = self.firmware_time(now)
-        if self.lockstep:
-            for d in self.drives:
-                if d.state == DriveState.ENABLED and now - self._wall_ref[d.node_id] > self._wall_watchdog_s:
-                    d.trip(FaultCode.WATCHDOG)
-                    self._stats.wall_watchdog_trips += 1
-        else:
-            self._catch_up(now)
-            for d in self.drives:
-                d.check_watchdog(t)
-        self._send_due_status(t)
+        self._catch_up(now)
+        self._drives.housekeeping(now)
 
     def shutdown(self, now: float) -> None:
         """The emulated drives power off: DISABLED, zero current, a last STATUS each (best effort)."""
-        if not self.lockstep:
-            self._catch_up(now)
-        for d in self.drives:
-            d.power_off()
-        self._send_due_status(self.firmware_time(now))
+        self._catch_up(now)
+        self._drives.power_off(now)
 
     def run(
         self,
@@ -508,17 +367,13 @@ class Emulator:
         st.last_rx_error = str(exc)
         owner = self.protocol.kind_of(msg.arbitration_id)
         if owner is not None and owner[0] in _ADDRESSED_TO_DRIVE:
-            drive = self._by_node.get(owner[1])
-            if drive is not None:
-                drive.on_rx_error()
+            self._drives.on_rx_error(owner[1])
 
     def _on_sync(self, frame: SyncFrame, now: float) -> None:
         self._stats.syncs += 1
-        if not self._running or self._last_counter is None:
+        if not self._plant.running or self._last_counter is None:
             # First SYNC of the session: the plant leaves its initial condition from here.
-            self._running = True
-            self._phys_t0 = now
-            self._phys_done = 0
+            self._plant.start(now)
             steps = 1
             self._session_k = frame.counter
         else:
@@ -529,23 +384,12 @@ class Emulator:
             # The skipped slots: no SYNC, so the drives keep applying the currents of the last
             # one (the watchdog still runs, once per slot); the plant moves on under them.
             for _ in range(steps - 1):
-                self._ticks += 1
-                t_skip = self.firmware_time(now)
-                for d in self.drives:
-                    d.check_watchdog(t_skip)
-                d1, d2 = self.drives
-                self._advance(d1.applied_current_a, d2.applied_current_a, self._n_sub)
-        self._ticks += 1
-        t = self.firmware_time(now)
+                self._drives.tick(now)
+                self._plant.advance(*self._drives.applied, self._plant.n_sub)
         # An expired watchdog is seen before the sample, so FEEDBACK reports the true state.
-        for d in self.drives:
-            d.check_watchdog(t)
+        t = self._drives.tick(now)
         # 1. Latch the sensors.
-        x = self._x
-        load, motor1, motor2 = sample_counts(x, self._params)
-        measured = (float(x[physics.X_I1]), float(x[physics.X_I2]))
-        if self._truth is not None:
-            self._truth.latch(self._session_k, x, self._params)
+        load, motor1, motor2, *measured = self._plant.latch(self._session_k)
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
         for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
@@ -556,78 +400,31 @@ class Emulator:
         self._last_counter = frame.counter
         # 4. Lockstep: one control period under those currents (real time: the wall clock moves it).
         if self.lockstep:
-            self._advance(i1, i2, self._n_sub)
-
-    def _advance(self, i1: float, i2: float, n: int) -> None:
-        """``n`` physics substeps under the applied currents (and the truth's bookkeeping)."""
-        advance(self._x, self._params, i1, i2, n, self._diag)
-        self._stats.physics_substeps += n
-        if self._truth is not None:
-            self._truth.add(self._diag, n)
-
-    def _on_setpoint(self, frame: SetpointFrame, now: float) -> None:
-        self._stats.setpoints += 1
-        drive = self._by_node[frame.node]
-        last = self._last_counter
-        late = last is not None and frame.cycle != last % self._cycle_modulus
-        if drive.on_setpoint(frame.current_a, self.firmware_time(now), late=late):
-            self._wall_ref[drive.node_id] = now
+            self._plant.advance(i1, i2, self._plant.n_sub)
 
     def _on_command(self, frame: CommandFrame, now: float) -> None:
-        self._stats.commands += 1
-        drive = self._by_node[frame.node]
-        new_session = frame.command == Command.ENABLE and all(
-            d.state == DriveState.DISABLED for d in self.drives
-        )
-        before = drive.state
-        drive.on_command(frame.command, self.firmware_time(now))
-        if before == DriveState.ENABLED and drive.state != DriveState.ENABLED and self._truth is not None:
-            self._truth.seal()
-        if before != DriveState.ENABLED and drive.state == DriveState.ENABLED:
-            self._wall_ref[drive.node_id] = now
-            if new_session:
-                self._new_session()
-        # Every command is acknowledged with a STATUS, so a controller can confirm even a no-op.
-        drive.request_status()
+        left_enabled, new_session = self._drives.on_command(frame, now)
+        if left_enabled:
+            self._plant.seal_truth()
+        if new_session:
+            self._plant.reset()
+            self._last_counter = None
+            self._session_k = 0
+            self._stats.sessions += 1
 
-    def _new_session(self) -> None:
-        self._x[:] = initial_state(self.cfg.rig)
-        self._diag[:] = 0.0
-        self._running = False
-        self._last_counter = None
-        self._session_k = 0
-        if self._truth is not None:
-            self._truth.reset()
-        self._stats.sessions += 1
-
-    # --- physics and transmission ------------------------------------------------------------
+    # --- physics ----------------------------------------------------------------------------------
 
     def _catch_up(self, now: float) -> None:
-        """Real time: integrate whole substeps up to ``now`` under the drives' applied currents."""
-        if not self._running:
-            return
-        target = math.floor((now - self._phys_t0) / self._dt + SUBSTEP_EPS)
-        n = target - self._phys_done
-        if n <= 0:
-            return
-        limit = max(1, round(MAX_CATCHUP_S / self._dt))
-        if n > limit:
-            skipped = n - limit
-            self._stats.physics_skipped_s += skipped * self._dt
-            self._phys_done += skipped
-            n = limit
-        d1, d2 = self.drives
-        self._advance(d1.applied_current_a, d2.applied_current_a, n)
-        self._phys_done += n
+        """Real time: the plant up to ``now`` under the drives' applied currents (lockstep: the
+        SYNCs move it, nothing to do)."""
+        if not self.lockstep:
+            self._plant.catch_up(now, *self._drives.applied)
 
-    def _send_due_status(self, t: float) -> None:
-        for d in self.drives:
-            if d.status_due(t):
-                msg = self.protocol.status(d.node_id, d.state, d.fault, d.status_rx_errors)
-                if self._link.send(msg):
-                    self._stats.status_frames += 1
-                # Marked sent even if the bus refused it: the next heartbeat retries, no tight loop.
-                d.mark_status_sent(t)
+
+def _modulus(protocol: Protocol, kind: MessageKind, signal: str, node: int | None = None) -> int:
+    """2 ** (bit width of ``signal`` in the frame of ``kind`` (and ``node``)), from the DBC."""
+    frame_id = protocol.frame_id(kind) if node is None else protocol.frame_id(kind, node)
+    return 1 << protocol.database.get_message_by_frame_id(frame_id).get_signal_by_name(signal).length
 
 
 def arrival_time(msg: can.Message, now: float, epoch_offset: float) -> float:
