@@ -19,8 +19,8 @@ import argparse
 import json
 from typing import Any
 
-from dad_hil.commands.run import execute
 from dad_hil.config import load_config
+from dad_hil.loop.run import run_rig
 
 
 def us(v: float | None) -> str:
@@ -51,10 +51,10 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="also dump both reports as JSON")
     args = ap.parse_args()
     cfg = load_config()
-    execute(cfg, lockstep=True, duration=0.2)  # warm caches outside the measurement
-    _, lock = execute(cfg, lockstep=True, duration=args.seconds)
+    run_rig(cfg, lockstep=True, duration=0.2)  # warm caches outside the measurement
+    lock = run_rig(cfg, lockstep=True, duration=args.seconds).report
     show(f"lockstep {args.seconds:g} s (controller compute per cycle)", lock)
-    _, rt = execute(cfg, duration=args.seconds)
+    rt = run_rig(cfg, duration=args.seconds).report
     show(f"real time {args.seconds:g} s at {1 / cfg.control.period_s:g} Hz", rt)
     if args.json:
         print(json.dumps({"lockstep": lock["loop"], "realtime": rt["loop"]}, indent=2, default=str))

@@ -26,16 +26,16 @@ import json
 import time
 from typing import Any
 
-from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
-from dad_hil.loop.controller import StallPattern
+from dad_hil.loop.run import run_rig
+from dad_hil.loop.timing import StallPattern
 
 
 def one(
     cfg: Config, label: str, lockstep: bool, seconds: float, stalls: StallPattern | None
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
-    _, report = execute(cfg, lockstep=lockstep, duration=seconds, stalls=stalls)
+    report = run_rig(cfg, lockstep=lockstep, duration=seconds, stalls=stalls).report
     wall = time.perf_counter() - t0
     truth = report["truth"]  # the run's metrics in plant truth (dad_hil.results.metrics.truth_metrics)
     tim, loop = report["loop"]["timing"], report["loop"]
@@ -114,7 +114,7 @@ def main() -> None:
     p, max_s, *seed = args.stalls.split(",")
     stalls = StallPattern(float(p), float(max_s), int(seed[0]) if seed else 0)
     cfg = load_config()
-    execute(cfg, lockstep=True, duration=0.2)  # load the jitted kernels outside the measurement
+    run_rig(cfg, lockstep=True, duration=0.2)  # load the jitted kernels outside the measurement
     d = args.duration
     rows = [
         one(cfg, "lockstep", True, d, None),

@@ -153,7 +153,7 @@ class InlineEmulator:
     Same emulator, same bus traffic as :class:`EmbeddedEmulator`, but instead of a thread of
     its own it is *serviced*: :meth:`service` handles every frame waiting on its bus (and the
     watchdogs and heartbeats), and the controller's transport calls it whenever it waits for
-    frames (:class:`dad_hil.transport.link.ServicedLink`, built by ``Controller(service=...)``). Why: in one Python process a second thread competes with the control loop for the
+    frames (:class:`dad_hil.transport.link.ServicedLink`, built by ``dad_hil.loop.controller.loop_link(service=...)``). Why: in one Python process a second thread competes with the control loop for the
     GIL and, on a small shared VM, for a CPU, so an emulator thread answers a SYNC anywhere
     between 0.1 and 10 ms later and real-time runs stop on missing feedback. Serviced inline it
     answers as soon as the controller waits, so the default ``dad-hil run`` works on any

@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 
 from dad_hil import cli
-from dad_hil.commands.run import execute
 from dad_hil.config import Config
 from dad_hil.errors import LogError
 from dad_hil.logs.analysis import analyze_log, analyze_logs, read_chunks, reconstruct
@@ -35,6 +34,7 @@ from dad_hil.logs.decode import (
     decode_signals,
 )
 from dad_hil.logs.frames import frames_from_messages
+from dad_hil.loop.run import run_rig
 from dad_hil.results.metrics import METRIC_KEYS, MetricSpec, compute_metrics
 from dad_hil.wire.protocol import (
     Command,
@@ -76,7 +76,7 @@ def assert_metrics_equal(got: dict[str, Any], want: dict[str, Any]) -> None:
 
 def record(cfg: Config, path: Path) -> tuple[Any, dict[str, Any]]:
     """A deterministic 2 s lockstep run over the embedded emulator, every frame recorded to ``path``."""
-    result, report = execute(cfg, lockstep=True, duration=RUN_S, log=str(path))
+    result, report = run_rig(cfg, lockstep=True, duration=RUN_S, log=str(path))
     assert result.error is None and report["cycles"] == round(RUN_S / cfg.control.period_s)
     return result, report
 
@@ -199,7 +199,7 @@ def test_realtime_run_with_whatever_it_skipped_analyzes_to_its_metrics(cfg: Conf
     """A real-time run on this noisy machine may overrun, skip cycles or miss feedback: the log still
     rebuilds exactly what the loop recorded (no timing is asserted, only equality)."""
     path = tmp_path / "rt.blf"
-    result, report = execute(cfg, lockstep=False, duration=1.0, log=str(path))
+    result, report = run_rig(cfg, lockstep=False, duration=1.0, log=str(path))
     if not result.stats.cycles:
         pytest.skip(f"the real-time run recorded no cycle on this machine ({result.error})")
     a = analyze_log(path, cfg)

@@ -15,13 +15,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
 from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
 from dad_hil.logs import analysis
 from dad_hil.logs.analysis import analyze_log, reconstruct
 from dad_hil.logs.spill import SPILL_DIR_ENV, SpillDir
+from dad_hil.loop.run import run_rig
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def cfg() -> Config:
 @pytest.fixture(scope="module")
 def log(cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("spill") / "run.blf"
-    result, _ = execute(cfg, lockstep=True, duration=1.0, log=str(path))
+    result = run_rig(cfg, lockstep=True, duration=1.0, log=str(path)).result
     assert result.error is None
     return path
 

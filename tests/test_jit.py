@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from dad_hil.commands.run import execute
 from dad_hil.config import Config
 from dad_hil.logs.analysis import analyze_log
+from dad_hil.loop.run import run_rig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -102,7 +102,7 @@ def test_plain_python_kernels_analyze_a_log_as_the_compiled_ones(
     Python) gives the compiled run's report: numpy's integer and boolean types do not widen as
     numba's do, so a kernel can be right compiled and wrong without the JIT."""
     path = tmp_path / f"run{suffix}"
-    result, _ = execute(default_cfg, lockstep=True, duration=0.5, log=str(path))
+    result = run_rig(default_cfg, lockstep=True, duration=0.5, log=str(path)).result
     assert result.error is None
     compiled = analyze_log(path, default_cfg).report
     code = (

@@ -15,10 +15,10 @@ import cantools
 import numpy as np
 import pytest
 
-from dad_hil.commands.run import execute
 from dad_hil.config import Config
 from dad_hil.errors import SafetyStop
-from dad_hil.loop.controller import Controller
+from dad_hil.loop.controller import Controller, loop_link
+from dad_hil.loop.run import run_rig
 from dad_hil.results.metrics import MetricSpec, truth_metrics
 from dad_hil.sim.offline import SIGNALS, simulate
 from dad_hil.wire.protocol import Protocol
@@ -29,7 +29,7 @@ from dad_hil.wire.protocol import Protocol
 @pytest.mark.parametrize("allocation", ["dad-constant", "single"])
 def test_lockstep_over_the_bus_equals_the_offline_simulator(default_cfg: Config, allocation: str) -> None:
     seconds = 3.0
-    result, report = execute(default_cfg, lockstep=True, duration=seconds, allocation=allocation)
+    result, report = run_rig(default_cfg, lockstep=True, duration=seconds, allocation=allocation)
     assert result.error is None, result.error
     assert result.stop_reason == "completed"
     offline = simulate(default_cfg, allocation=allocation, duration_s=seconds)
@@ -154,7 +154,7 @@ def slow_cfg(cfg_with: Callable[..., Config]) -> Config:
 
 def _controller(cfg: Config, channel: str) -> tuple[Controller, can.BusABC]:
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    return Controller(cfg, bus, bus_name="test bus", share_gil=True), bus
+    return Controller(cfg, loop_link(bus, cfg, name="test bus", peer_in_process=True)), bus
 
 
 def test_stale_feedback_zeroes_both_setpoints_within_one_cycle_and_disables(
@@ -231,7 +231,7 @@ def test_missing_drive_at_startup_is_named(slow_cfg: Config, channel: str) -> No
 
 def test_realtime_smoke_run_and_its_log_reads_back(default_cfg: Config, tmp_path: Path) -> None:
     log = tmp_path / "run.blf"
-    result, report = execute(default_cfg, duration=5.0, log=str(log))
+    result, report = run_rig(default_cfg, duration=5.0, log=str(log))
     assert result.error is None, result.error
     assert result.stop_reason == "completed"
     cycles = report["cycles"]

@@ -20,7 +20,7 @@ from can.interfaces.virtual import VirtualBus
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.loop.controller import Controller
+from dad_hil.loop.controller import Controller, loop_link
 from firmware_model.embedded import InlineEmulator
 
 
@@ -63,9 +63,8 @@ def test_enetdown_on_send_stops_the_run_at_once_naming_the_bus(lockstep_cfg: Con
     with InlineEmulator(lockstep_cfg, channel, lockstep=True) as emu:
         bus = _LinkGoesDown(channel, up_for=60)  # start-up and ~15 cycles, then down
         try:
-            ctl = Controller(
-                lockstep_cfg, bus, lockstep=True, bus_name="test bus", share_gil=True, service=emu.service
-            )
+            link = loop_link(bus, lockstep_cfg, name="test bus", service=emu.service)
+            ctl = Controller(lockstep_cfg, link, lockstep=True)
             result = ctl.run(2.0)
         finally:
             bus.shutdown()

@@ -20,11 +20,11 @@ import can
 import pytest
 
 from dad_hil import cli
-from dad_hil.commands.run import execute
 from dad_hil.config import Config, load_config
 from dad_hil.errors import DadHilError
 from dad_hil.logs.controller_check import check_controller
 from dad_hil.logs.replay import IdFilter, replay_log
+from dad_hil.loop.run import run_rig
 from dad_hil.wire.protocol import MessageKind, Protocol
 
 FIRST_FRAME_SLACK_S = 0.05
@@ -41,7 +41,7 @@ def cfg() -> Config:
 def recorded(cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     """A deterministic 2 s lockstep run recorded to BLF."""
     path = tmp_path_factory.mktemp("replay") / "run.blf"
-    result, report = execute(cfg, lockstep=True, duration=2.0, log=str(path))
+    result, report = run_rig(cfg, lockstep=True, duration=2.0, log=str(path))
     assert result.error is None
     return path, report
 

@@ -16,9 +16,9 @@ import sys
 import numpy as np
 import pytest
 
-from dad_hil.commands.run import execute, merge_truth
 from dad_hil.config import Config
-from dad_hil.loop.controller import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
+from dad_hil.loop.run import merge_truth, run_rig
+from dad_hil.loop.timing import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
 from firmware_model.emulator import TRUTH_SIGNALS
 
 # --- the threshold --------------------------------------------------------------------------
@@ -84,7 +84,7 @@ def test_stall_pattern_lockstep_slots_never_wrap_the_counter() -> None:
 
 
 def test_lockstep_run_reports_timing_and_records_truth_at_the_latch(default_cfg: Config) -> None:
-    result, report = execute(default_cfg, lockstep=True, duration=1.0)
+    result, report = run_rig(default_cfg, lockstep=True, duration=1.0)
     assert result.error is None, result.error
     tim = report["loop"]["timing"]
     assert tim["scheduled_cycles"] == tim["executed_cycles"] == 1000
@@ -111,7 +111,7 @@ def test_realtime_stalls_skip_slots_and_the_run_says_timing_broke(default_cfg: C
     bookkeeping adds up and the warning fires. Functional only: a sleep is never shorter than asked."""
     n = 600
     stalls = StallPattern(1.0, 0.03, seed=1)
-    result, report = execute(default_cfg, duration=n * default_cfg.control.period_s, stalls=stalls)
+    result, report = run_rig(default_cfg, duration=n * default_cfg.control.period_s, stalls=stalls)
     assert result.error is None, result.error
     loop, tim = report["loop"], report["loop"]["timing"]
     assert tim["scheduled_cycles"] == tim["executed_cycles"] + tim["skipped_slots"] == n
@@ -184,8 +184,8 @@ def test_lockstep_run_that_skips_slots_keeps_the_control_quality_in_truth(defaul
     with or without skips. Both fail this test.
     """
     period = default_cfg.control.period_s
-    clean, clean_report = execute(default_cfg, lockstep=True, duration=SKIP_RUN_S)
-    skipped, report = execute(default_cfg, lockstep=True, duration=SKIP_RUN_S, stalls=SKIPS)
+    clean, clean_report = run_rig(default_cfg, lockstep=True, duration=SKIP_RUN_S)
+    skipped, report = run_rig(default_cfg, lockstep=True, duration=SKIP_RUN_S, stalls=SKIPS)
     assert clean.error is None and skipped.error is None, (clean.error, skipped.error)
     tim = report["loop"]["timing"]
     n = round(SKIP_RUN_S / period)

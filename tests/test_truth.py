@@ -164,10 +164,10 @@ def test_lockstep_run_reports_the_truth_metrics_of_simulate(default_cfg: Config)
     # A lockstep run against the embedded emulator equals the offline simulation point by point,
     # so its truth section must too. The emulator records no true currents, so the run's current
     # metrics come from the measured ones (1 mA resolution): equal to the LSB's effect only.
-    from dad_hil.commands.run import execute
+    from dad_hil.loop.run import run_rig
     from dad_hil.sim.studies import simulate_run
 
-    _, report = execute(default_cfg, duration=3.0, lockstep=True)
+    report = run_rig(default_cfg, duration=3.0, lockstep=True).report
     sim = simulate_run(default_cfg, Allocation(default_cfg.control.allocation), 3.0).metrics
     currents = {"rms_current_a", "peak_current_a", "copper_loss_j"}
     assert report["truth"]["available"] is True

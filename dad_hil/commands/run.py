@@ -11,39 +11,25 @@ emulator at each SYNC latch, merged into the run's series by cycle index after t
 never sees them), and the report's ``truth`` section carries the metrics in plant truth (the
 same keys as the measured ones, :func:`dad_hil.results.metrics.truth_metrics`) beside them. A separate
 emulator or real drives have no truth to give.
+
+This module parses the arguments and prints; the run itself is :func:`dad_hil.loop.run.run_rig`.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import signal
 import sys
-import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import numpy.typing as npt
-
 from dad_hil.commands import _shared, add_command_parser
-from dad_hil.config import Config
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
-from dad_hil.loop.controller import Controller, RunResult, StallPattern
-from dad_hil.loop.recording import Recorder
-from dad_hil.results.metrics import (
-    METRIC_KEYS,
-    TRUTH_EXTRA_KEYS,
-    MetricSpec,
-    compute_metrics,
-    truth_extras,
-    truth_metrics,
-)
+from dad_hil.loop.run import run_rig
+from dad_hil.loop.status import StatusLine
+from dad_hil.loop.timing import StallPattern
+from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.results.output import ensure_out_dir, write_figures, write_metrics, write_series
-from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
-from dad_hil.wire.busload import schedule_load_from_config
-from dad_hil.wire.protocol import Protocol
 
 EXIT_SIGNAL = 130
 
@@ -114,185 +100,24 @@ def _stall_pattern(text: str) -> StallPattern:
     return pattern
 
 
-def execute(
-    cfg: Config,
-    *,
-    bus_arg: str | None = None,
-    interface_arg: str | None = None,
-    duration: float | None = None,
-    log: str | None = None,
-    lockstep: bool = False,
-    allocation: str | None = None,
-    clear_faults: bool = False,
-    status: bool = False,
-    emulator_thread: bool = False,
-    stalls: StallPattern | None = None,
-) -> tuple[RunResult, dict[str, Any]]:
-    """Run the controller (embedded emulator when configured) and return (result, report).
-
-    ``stalls`` injects deliberate controller stalls (tests and benchmarks). With the embedded
-    emulator, the plant truth it recorded is merged into ``result.series`` (``true_*``, by cycle
-    index) after the run, and ``report["truth"]`` says whether there is any.
-    """
-    load = schedule_load_from_config(cfg)
-    load.check(cfg.bus.max_load)
-    spec = resolve_bus(cfg, bus_arg, interface_arg)
-    alloc = allocation or cfg.control.allocation
-    if alloc != cfg.control.allocation:
-        cfg = cfg.with_changes(**{"control.allocation": alloc})
-    seconds = duration if duration is not None else cfg.control.duration_s
-    proto = Protocol.from_config(cfg)
-    embedded = spec.interface == EMBEDDED_INTERFACE
-    emulator_stats: dict[str, Any] | None = None
-    truth: tuple[npt.NDArray[np.int64], dict[str, npt.NDArray[np.float64]]] | None = None
-    with contextlib.ExitStack() as stack:
-        service = None
-        emu: Any = None
-        if embedded:
-            from firmware_model.embedded import EmbeddedEmulator, InlineEmulator  # harness, not law
-
-            # No trailing digits: python-can's log writers read them as a channel number
-            # (BLF fails on "...-a1234567" > 65535); this way every frame logs on one channel.
-            channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
-            if emulator_thread:
-                emu = stack.enter_context(EmbeddedEmulator(cfg, channel, lockstep=lockstep))
-            else:
-                emu = stack.enter_context(InlineEmulator(cfg, channel, lockstep=lockstep))
-                service = emu.service
-            # Before the first SYNC. The recording stays in the emulator until the run is over.
-            emu.emulator.record_truth()
-            bus = open_bus("virtual", channel, spec.bitrate, spec.fd, {"receive_own_messages": False})
-            name = "embedded emulator"
-        else:
-            bus = open_bus(*spec)
-            name = spec.describe()
-        stack.callback(bus.shutdown)
-        recorder = stack.enter_context(Recorder(log)) if log else None
-        got = stack.enter_context(_shared.stop_on_signals())
-        ctl = Controller(
-            cfg,
-            bus,
-            lockstep=lockstep,
-            protocol=proto,
-            recorder=recorder,
-            status_stream=sys.stderr if status and sys.stderr.isatty() else None,
-            bus_name=name,
-            clear_faults=clear_faults,
-            share_gil=embedded,
-            service=service,
-            stalls=stalls,
-        )
-        result = ctl.run(seconds, should_stop=lambda: bool(got))
-        if got:
-            result.stop_reason = f"stopped by {signal.Signals(got[0]).name}"
-        if emu is not None:
-            emulator_stats = _as_plain(emu.stats)
-    if emu is not None:
-        # After the with-block: the emulator (and its thread, if any) has stopped.
-        truth = emu.emulator.truth()
-    if truth is not None:
-        merge_truth(result.series, cfg.control.period_s, *truth)
-    report: dict[str, Any] = {}
-    metric_spec = MetricSpec.from_config(cfg, alloc, proto.current_lsb_a)
-    if result.stats.cycles:
-        report.update(compute_metrics(result.series, metric_spec))
-    report["allocation"] = alloc
-    report["loop"] = {
-        "stop_reason": result.stop_reason,
-        "error": str(result.error) if result.error else None,
-        **result.stats.as_dict(),
-        "lateness_s": result.timing["lateness_s"],
-        "compute_s": result.timing["compute_s"],
-        "compute_excluding_send_s": result.timing["compute_excluding_send_s"],
-        "feedback_latency_s": result.timing["feedback_latency_s"],
-        "lockstep": lockstep,
-        "timing": result.timing["schedule"],
-        "bus": name,
-        "bus_load_worst_case": result.bus_load["worst_case_load"],
-        "bus_load_nominal": result.bus_load["nominal_load"],
-        "bus_bitrate": result.bus_load["bitrate"],
-    }
-    if stalls is not None:
-        report["loop"]["injected_stall_pattern"] = {
-            "probability": stalls.probability,
-            "max_stall_s": stalls.max_stall_s,
-            "seed": stalls.seed,
-        }
-    report["truth"] = (
-        {"available": True, "source": "embedded emulator (true_* series, recorded at each SYNC latch)"}
-        if truth is not None
-        else {"available": False, "source": "not available (external bus)"}
-    )
-    if truth is not None and result.stats.cycles:
-        report["truth"].update(_truth_section(result.series, metric_spec))
-    if log:
-        report["loop"]["log"] = log
-    if emulator_stats is not None:
-        report["emulator"] = emulator_stats
-    return result, report
-
-
-def _truth_section(series: dict[str, npt.NDArray[np.float64]], spec: MetricSpec) -> dict[str, Any]:
-    """Truth metrics of a run, or how many cycles lack a truth row (then no metrics: they would
-    silently be of a different run length than the measured ones)."""
-    missing = int(np.count_nonzero(np.isnan(series["true_theta"])))
-    if missing:
-        return {"missing_cycles": missing}
-    return {**truth_metrics(series, spec), **truth_extras(series)}
-
-
-def merge_truth(
-    series: dict[str, npt.NDArray[np.float64]],
-    period_s: float,
-    ticks: npt.NDArray[np.int64],
-    truth: dict[str, npt.NDArray[np.float64]],
-) -> None:
-    """Add the emulator's ``true_*`` rows to the run's ``series`` by cycle index (in place).
-
-    The run's cycle k is t / T (exact: t is recorded as k·T); ``ticks`` is the emulator's
-    unwrapped SYNC counter per recorded row. A cycle with no truth row gets NaN.
-    """
-    k = np.rint(series["t"] / period_s).astype(np.int64)
-    rows = np.zeros(len(k), dtype=np.int64)
-    found = np.zeros(len(k), dtype=bool)
-    if len(ticks):
-        order = np.argsort(ticks, kind="stable")
-        pos = np.minimum(np.searchsorted(ticks[order], k), len(ticks) - 1)
-        rows = order[pos]
-        found = ticks[rows] == k
-    for name, values in truth.items():
-        merged = np.full(len(k), np.nan)
-        merged[found] = values[rows[found]]
-        series[name] = merged
-
-
-def _as_plain(obj: Any) -> Any:
-    import dataclasses
-
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {k: _as_plain(v) for k, v in dataclasses.asdict(obj).items()}
-    if isinstance(obj, dict):
-        return {str(k): _as_plain(v) for k, v in obj.items()}
-    return obj
-
-
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
     cfg = _shared.load(args)
     out = ensure_out_dir(Path(args.out)) if args.out else None
-    result, report = execute(
+    outcome = run_rig(
         cfg,
-        bus_arg=args.bus,
-        interface_arg=args.interface,
+        bus=args.bus,
+        interface=args.interface,
         duration=args.duration,
         log=args.log,
         lockstep=args.lockstep,
         allocation=args.allocation,
         clear_faults=args.clear_faults,
-        status=not args.json,
+        status=StatusLine(sys.stderr) if not args.json and sys.stderr.isatty() else None,
         emulator_thread=args.emulator_thread,
         stalls=args.inject_stalls,
     )
+    result, report = outcome.result, outcome.report
     if out is not None and result.stats.cycles:
         prefix = out / "run"
         write_series(result.series, prefix, args.series)
@@ -363,4 +188,4 @@ def _print_human(report: dict[str, Any]) -> None:
     print(f"truth: {truth.get('source', 'not available')}")
 
 
-__all__ = ["DadHilError", "add_subparser", "execute", "main", "merge_truth"]
+__all__ = ["DadHilError", "add_subparser", "main"]

@@ -51,8 +51,8 @@ from rig_processes import (
     write_rig_config,
 )
 
-from dad_hil.commands.run import execute
 from dad_hil.config import parse_config
+from dad_hil.loop.run import run_rig
 from dad_hil.results.metrics import MEASURED_SIGNALS, METRIC_KEYS
 from dad_hil.wire.protocol import (
     DriveState,
@@ -103,7 +103,7 @@ def _lockstep_reference(cfg_yaml: str, duration: float) -> tuple[dict[str, Any],
     Cached by the config's text, so the tests that compare against the same rig pay for it once.
     """
     cfg = parse_config(yaml.safe_load(cfg_yaml), source="reference")
-    result, report = execute(cfg, lockstep=True, duration=duration)
+    result, report = run_rig(cfg, lockstep=True, duration=duration)
     assert result.error is None, f"reference run failed: {result.error}"
     return report, result.series
 

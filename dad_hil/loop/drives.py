@@ -1,0 +1,225 @@
+"""The drives as the control loop sees them: start-up, shutdown, and the safety stops on their frames.
+
+:class:`Drives` is the controller's safety side, apart from the cycle's timing: it enables the
+drives and waits until each reports ENABLED (:meth:`Drives.startup`), zeroes and disables them
+whatever happened (:meth:`Drives.shutdown`), classifies every received frame (error, malformed
+and foreign frames are counted and never used as data; a STATUS that leaves ENABLED stops the
+run) and checks each cycle's feedback (:meth:`Drives.take_feedback`: feedback missing for
+``realtime.stale_feedback_cycles`` cycles, or a drive reporting FAULT or leaving ENABLED, raises
+:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason) and sends the setpoints
+(a bus that keeps refusing frames stops the run).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from dad_hil.config import Config
+from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.transport.link import Link
+from dad_hil.wire.protocol import (
+    Command,
+    DriveState,
+    ErrorFrameError,
+    FaultCode,
+    FeedbackFrame,
+    Protocol,
+    ProtocolError,
+    StatusFrame,
+)
+
+if TYPE_CHECKING:
+    from dad_hil.loop.controller import LoopStats
+
+__all__ = ["Drives"]
+
+SHUTDOWN_DRAIN_S = 0.05
+"""How long :meth:`Drives.shutdown` keeps receiving, so a recording has the drives' answers."""
+
+
+class Drives:
+    """The configured drives over ``link``: their start-up, shutdown, frames and feedback.
+
+    Counts into ``stats`` (error, malformed, foreign frames; missed and stale feedback).
+    :attr:`counts` holds each drive's unwrapped (load, motor) encoder counts and
+    :attr:`currents` the measured currents of drive 1 and 2, as of the latest feedback.
+    """
+
+    def __init__(self, cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> None:
+        self.cfg, self.link, self.proto, self.stats = cfg, link, proto, stats
+        self.nodes = [d.node_id for d in cfg.drives]
+        self.names = {d.node_id: d.name for d in cfg.drives}
+        self.counts = {n: (0, 0) for n in self.nodes}
+        self.currents = [0.0, 0.0]
+        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        """Cycles in a row without feedback (or with frames refused) that stop the run."""
+        self.tx_fail_run = 0
+        """Cycles in a row with a frame the bus refused (the caller counts a refused SYNC)."""
+        self._missing_run = dict.fromkeys(self.nodes, 0)
+        self._load_unwrap = {n: proto.load_unwrapper() for n in self.nodes}
+        self._motor_unwrap = {n: proto.motor_unwrapper() for n in self.nodes}
+        self._last_status: dict[int, StatusFrame] = {}
+        self._enabled = False
+        self._fault_code_pending: int | None = None
+
+    def classify(self, msg: can.Message) -> Any:
+        """Parse a received frame; count and drop what is not usable data (None)."""
+        try:
+            parsed = self.proto.parse(msg)
+        except ErrorFrameError:
+            self.stats.error_frames += 1
+            return None
+        except ProtocolError:
+            self.stats.malformed_frames += 1
+            return None
+        if parsed is None:
+            self.stats.foreign_frames += 1
+            return None
+        if isinstance(parsed, StatusFrame):
+            self._last_status[parsed.node] = parsed
+            if self._enabled and parsed.state != DriveState.ENABLED:
+                raise SafetyStop(self._drive_problem(parsed.node, parsed.state, parsed.fault))
+        return parsed
+
+    def is_feedback_node(self, node: int) -> bool:
+        """True for the node id of a configured drive."""
+        return node in self._missing_run
+
+    def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
+        """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
+
+        Raises :class:`~dad_hil.errors.SafetyStop` for feedback missing too long and for a drive
+        that left ENABLED.
+        """
+        ok = True
+        missing, limit = self._missing_run, self.stale_limit
+        for i, n in enumerate(self.nodes):
+            f = fb.get(n)
+            if f is None:
+                missing[n] += 1
+                self.stats.missed_feedback[self.names[n]] += 1
+                ok = False
+                if missing[n] >= limit:
+                    raise SafetyStop(
+                        f"no fresh feedback from {self.names[n]} (node {n}) for {missing[n]} cycles"
+                        f" (limit {limit}); stopped the rig"
+                    )
+                continue
+            missing[n] = 0
+            if f.state != DriveState.ENABLED:
+                raise SafetyStop(self._drive_problem(n, f.state))
+            self.counts[n] = (
+                self._load_unwrap[n].update(f.load_counts),
+                self._motor_unwrap[n].update(f.motor_counts),
+            )
+            self.currents[i] = f.current_a
+        return ok
+
+    def send_setpoints(self, u: list[float], cyc: int, deadline: float) -> None:
+        """One SETPOINT per drive (``u``: drive 1's and 2's current); stop the run when the bus
+        refused frames for :attr:`stale_limit` cycles in a row (:attr:`tx_fail_run`)."""
+        send, setpoint, (n1, n2) = self.link.send, self.proto.setpoint, self.nodes
+        sent = send(setpoint(n1, u[0], cyc), deadline)
+        sent &= send(setpoint(n2, u[1], cyc), deadline)
+        self.tx_fail_run = 0 if sent else self.tx_fail_run + 1
+        if self.tx_fail_run >= self.stale_limit:
+            raise DadHilError(
+                f"{self.link.name}: frames refused for {self.tx_fail_run} cycles in a row"
+                f" ({self.link.failures} send failures); is the interface down?"
+            )
+
+    def final_error(self, error: DadHilError | None) -> DadHilError | None:
+        """The run's error, with the fault code when a drive reported FAULT before its STATUS came.
+
+        The drain in :meth:`shutdown` usually brings the drive's STATUS with the code.
+        """
+        node = self._fault_code_pending
+        if isinstance(error, SafetyStop) and node is not None:
+            st = self._last_status.get(node)
+            if st is not None and st.fault != FaultCode.NONE:
+                return SafetyStop(
+                    f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}"
+                )
+        return error
+
+    def _drive_problem(self, node: int, state: DriveState, fault: FaultCode | None = None) -> str:
+        if fault is None:
+            st = self._last_status.get(node)
+            fault = st.fault if st is not None else None
+        name = self.names.get(node, f"node {node}")
+        if state == DriveState.FAULT:
+            if fault is None or fault == FaultCode.NONE:
+                # FEEDBACK says FAULT before the STATUS with the code has arrived.
+                self._fault_code_pending = node
+                return f"{name} (node {node}) reported FAULT (fault code not received)"
+            return f"{name} (node {node}) reported fault {fault.name}"
+        return f"{name} (node {node}) left ENABLED (state {state.name})"
+
+    # --- start-up and shutdown ----------------------------------------------------------
+
+    def startup(self, clear_faults: bool = False) -> None:
+        """Enable every drive and wait until each reports ENABLED, or fail naming the missing ones."""
+        link, proto, clock = self.link, self.proto, self.link.clock
+        timeout = self.cfg.realtime.startup_timeout_s
+        if clear_faults:
+            for n in self.nodes:
+                link.send(proto.command(n, Command.FAULT_CLEAR))
+        for n in self.nodes:
+            if not link.send(proto.command(n, Command.ENABLE)):
+                raise DadHilError(f"{link.name}: cannot send ENABLE to {self.names[n]} (node {n})")
+        state: dict[int, DriveState | None] = dict.fromkeys(self.nodes)
+        end = clock() + timeout
+        keepalive = 0.0
+        while clock() < end and any(s != DriveState.ENABLED for s in state.values()):
+            now = clock()
+            if now >= keepalive:
+                # Zero setpoints while waiting keep each drive's watchdog fed from the moment
+                # it enables, however slowly the others answer.
+                keepalive = now + 0.4 * self.cfg.firmware.watchdog_s
+                for n in self.nodes:
+                    link.send(proto.setpoint(n, 0.0, 0))
+            msg = link.recv(min(end, keepalive) - clock())
+            if msg is None:
+                continue
+            parsed = self.classify(msg)
+            if isinstance(parsed, StatusFrame | FeedbackFrame) and parsed.node in state:
+                state[parsed.node] = parsed.state
+                if parsed.state == DriveState.FAULT:
+                    fault = parsed.fault if isinstance(parsed, StatusFrame) else None
+                    raise SafetyStop(
+                        f"{self._drive_problem(parsed.node, DriveState.FAULT, fault)} at start-up;"
+                        " clear it with --clear-faults once the cause is fixed"
+                    )
+        missing = [f"{self.names[n]} (node {n})" for n, s in state.items() if s != DriveState.ENABLED]
+        if missing:
+            seen = [f"{self.names[n]}: {s.name}" for n, s in state.items() if s is not None]
+            raise SafetyStop(
+                f"no ENABLED answer within {timeout:g} s from {', '.join(missing)} on {link.name}"
+                f" (seen: {', '.join(seen) or 'nothing'}); is the drive powered and on this bus?"
+            )
+        self._enabled = True
+        for n in self.nodes:  # a first zero setpoint also starts each drive's watchdog cleanly
+            link.send(proto.setpoint(n, 0.0, 0))
+
+    def shutdown(self) -> None:
+        """Zero both setpoints, then disable every drive; never raises."""
+        was = self._enabled
+        self._enabled = False
+        link, proto, clock = self.link, self.proto, self.link.clock
+        # Frame by frame: one refused frame (e.g. an ENETDOWN still pending from a link that has
+        # come back up) must not keep the others from going out.
+        for msg in [proto.setpoint(n, 0.0, 0) for n in self.nodes] + [
+            proto.command(n, Command.DISABLE) for n in self.nodes
+        ]:
+            with contextlib.suppress(Exception):
+                link.send(msg)
+        if was:
+            # Drain briefly so the recording contains the drives' answers.
+            end = clock() + SHUTDOWN_DRAIN_S
+            with contextlib.suppress(Exception):
+                while clock() < end:
+                    if link.recv(end - clock()) is None:
+                        break
