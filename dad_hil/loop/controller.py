@@ -220,6 +220,7 @@ class Controller:
         self.proto = protocol or Protocol.from_config(cfg)
         self.allocation = resolve_allocation(allocation, cfg.control.allocation)
         self.nodes = [d.node_id for d in cfg.drives]
+        self._node_set = frozenset(self.nodes)
         self.stats = LoopStats(missed_feedback={d.name: 0 for d in cfg.drives})
         self.period = cfg.control.period_s
         self.load: ScheduleLoad = schedule_load_from_config(cfg)
@@ -235,6 +236,7 @@ class Controller:
         """Real time: the latest wake-up after a slot's deadline (before any skip)."""
         # State carried from cycle to cycle.
         self._u = [0.0, 0.0]
+        self._i_meas = [0.0, 0.0]
         self._fb: dict[int, FeedbackFrame] = {}
         self._start = 0.0
         rt = cfg.realtime
@@ -353,11 +355,16 @@ class Controller:
         latency, compute = self._collect(cyc, t_sync, collect_end)
         send_before = link.send_s  # this cycle's send_s: the setpoints' time inside bus.send
         t0 = clock()
-        ok = self.drives.take_feedback(self._fb)
+        drives, u, out = self.drives, self._u, self._out
+        ok = drives.take_feedback(self._fb)
         if ok:
-            self._law(k)
+            n1, n2 = self.nodes
+            (load1, motor1), (_, motor2) = drives.counts[n1], drives.counts[n2]
+            control_step(self._c, self._s, self._q, float(k), float(load1), float(motor1), float(motor2), out)
+            u[0] = out[law.O_I1]
+            u[1] = out[law.O_I2]
         # else: hold the previous setpoints for this cycle (no new information)
-        self.drives.send_setpoints(self._u, cyc, deadline + period)
+        drives.send_setpoints(u, cyc, deadline + period)
         compute += clock() - t0
         self._record(col, k, ok)
         col[LATENESS_S] = 0.0 if self.lockstep else t_sync - deadline
@@ -371,7 +378,7 @@ class Controller:
         """This cycle's FEEDBACK (cycle field ``cyc``) into ``_fb`` until ``end``: (latency of
         the last one after the SYNC or NaN, time spent parsing)."""
         clock, recv, fb = self.clock, self.link.recv, self._fb
-        classify, ours = self.drives.classify, self.drives.is_feedback_node
+        classify, ours = self.drives.classify, self._node_set
         n_nodes = len(self.nodes)
         fb.clear()
         latency = math.nan
@@ -386,7 +393,7 @@ class Controller:
                 continue
             t0 = clock()
             parsed = classify(msg)
-            if isinstance(parsed, FeedbackFrame) and ours(parsed.node):
+            if isinstance(parsed, FeedbackFrame) and parsed.node in ours:
                 if parsed.cycle != cyc:
                     self.stats.stale_feedback += 1
                 else:
@@ -394,23 +401,6 @@ class Controller:
                     latency = t0 - t_sync
             compute += clock() - t0
         return latency, compute
-
-    def _law(self, k: int) -> None:
-        """The tracking law on cycle ``k``'s counts: the new setpoints in ``_u``."""
-        n1, n2 = self.nodes
-        counts, out = self.drives.counts, self._out
-        control_step(
-            self._c,
-            self._s,
-            self._q,
-            float(k),
-            float(counts[n1][0]),
-            float(counts[n1][1]),
-            float(counts[n2][1]),
-            out,
-        )
-        self._u[0] = out[law.O_I1]
-        self._u[1] = out[law.O_I2]
 
     def _record(self, col: npt.NDArray[np.float64], k: int, ok: bool) -> None:
         """The measured rows of cycle ``k``'s column (the timing rows are :meth:`_cycle`'s)."""
@@ -427,8 +417,13 @@ class Controller:
         col[TAU2_CMD] = out[law.O_T2]
         col[I1_CMD] = u[0]
         col[I2_CMD] = u[1]
-        col[I1_MEAS] = drives.currents[0]
-        col[I2_MEAS] = drives.currents[1]
+        f1, f2 = self._fb.get(n1), self._fb.get(n2)
+        if f1 is not None:  # else the last current measured (the setpoints were held too)
+            self._i_meas[0] = f1.current_a
+        if f2 is not None:
+            self._i_meas[1] = f2.current_a
+        col[I1_MEAS] = self._i_meas[0]
+        col[I2_MEAS] = self._i_meas[1]
         col[LOAD_COUNTS] = load
         col[MOTOR1_COUNTS] = motor1
         col[MOTOR2_COUNTS] = drives.counts[n2][1]

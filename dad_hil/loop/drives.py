@@ -44,8 +44,8 @@ class Drives:
     """The configured drives over ``link``: their start-up, shutdown, frames and feedback.
 
     Counts into ``stats`` (error, malformed, foreign frames; missed and stale feedback).
-    :attr:`counts` holds each drive's unwrapped (load, motor) encoder counts and
-    :attr:`currents` the measured currents of drive 1 and 2, as of the latest feedback.
+    :attr:`counts` holds each drive's unwrapped (load, motor) encoder counts as of its latest
+    feedback.
     """
 
     def __init__(self, cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> None:
@@ -53,7 +53,6 @@ class Drives:
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
         self.counts = {n: (0, 0) for n in self.nodes}
-        self.currents = [0.0, 0.0]
         self.stale_limit = cfg.realtime.stale_feedback_cycles
         """Cycles in a row without feedback (or with frames refused) that stop the run."""
         self.tx_fail_run = 0
@@ -84,10 +83,6 @@ class Drives:
                 raise SafetyStop(self._drive_problem(parsed.node, parsed.state, parsed.fault))
         return parsed
 
-    def is_feedback_node(self, node: int) -> bool:
-        """True for the node id of a configured drive."""
-        return node in self._missing_run
-
     def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
         """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
 
@@ -96,7 +91,7 @@ class Drives:
         """
         ok = True
         missing, limit = self._missing_run, self.stale_limit
-        for i, n in enumerate(self.nodes):
+        for n in self.nodes:
             f = fb.get(n)
             if f is None:
                 missing[n] += 1
@@ -115,7 +110,6 @@ class Drives:
                 self._load_unwrap[n].update(f.load_counts),
                 self._motor_unwrap[n].update(f.motor_counts),
             )
-            self.currents[i] = f.current_a
         return ok
 
     def send_setpoints(self, u: list[float], cyc: int, deadline: float) -> None:
