@@ -236,6 +236,7 @@ class Controller:
         """Real time: the latest wake-up after a slot's deadline (before any skip)."""
         # State carried from cycle to cycle.
         self._u = [0.0, 0.0]
+        self._tx_fail_run = 0  # cycles in a row with a frame the bus refused
         self._i_meas = [0.0, 0.0]
         self._fb: dict[int, FeedbackFrame] = {}
         self._start = 0.0
@@ -348,23 +349,30 @@ class Controller:
         t_sync = clock()
         sync_sent = link.send(self.proto.sync(k & 0xFF), deadline + period)
         if not sync_sent:
-            self.drives.tx_fail_run += 1
+            self._tx_fail_run += 1
         cyc = k & 0xF
         # The drives always get their share of the period after the SYNC actually left.
         collect_end = t_sync + self._collect_s
         latency, compute = self._collect(cyc, t_sync, collect_end)
         send_before = link.send_s  # this cycle's send_s: the setpoints' time inside bus.send
         t0 = clock()
-        drives, u, out = self.drives, self._u, self._out
+        drives, u, out, (n1, n2) = self.drives, self._u, self._out, self.nodes
         ok = drives.take_feedback(self._fb)
         if ok:
-            n1, n2 = self.nodes
             (load1, motor1), (_, motor2) = drives.counts[n1], drives.counts[n2]
             control_step(self._c, self._s, self._q, float(k), float(load1), float(motor1), float(motor2), out)
             u[0] = out[law.O_I1]
             u[1] = out[law.O_I2]
         # else: hold the previous setpoints for this cycle (no new information)
-        drives.send_setpoints(u, cyc, deadline + period)
+        send, setpoint = link.send, self.proto.setpoint
+        sent = send(setpoint(n1, u[0], cyc), deadline + period)
+        sent &= send(setpoint(n2, u[1], cyc), deadline + period)
+        self._tx_fail_run = 0 if sent else self._tx_fail_run + 1
+        if self._tx_fail_run >= drives.stale_limit:  # a bus that keeps refusing frames stops the run
+            raise DadHilError(
+                f"{self.bus_name}: frames refused for {self._tx_fail_run} cycles in a row"
+                f" ({link.failures} send failures); is the interface down?"
+            )
         compute += clock() - t0
         self._record(col, k, ok)
         col[LATENESS_S] = 0.0 if self.lockstep else t_sync - deadline

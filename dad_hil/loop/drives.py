@@ -6,8 +6,7 @@ whatever happened (:meth:`Drives.shutdown`), classifies every received frame (er
 and foreign frames are counted and never used as data; a STATUS that leaves ENABLED stops the
 run) and checks each cycle's feedback (:meth:`Drives.take_feedback`: feedback missing for
 ``realtime.stale_feedback_cycles`` cycles, or a drive reporting FAULT or leaving ENABLED, raises
-:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason) and sends the setpoints
-(a bus that keeps refusing frames stops the run).
+:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason).
 """
 
 from __future__ import annotations
@@ -55,8 +54,6 @@ class Drives:
         self.counts = {n: (0, 0) for n in self.nodes}
         self.stale_limit = cfg.realtime.stale_feedback_cycles
         """Cycles in a row without feedback (or with frames refused) that stop the run."""
-        self.tx_fail_run = 0
-        """Cycles in a row with a frame the bus refused (the caller counts a refused SYNC)."""
         self._missing_run = dict.fromkeys(self.nodes, 0)
         self._load_unwrap = {n: proto.load_unwrapper() for n in self.nodes}
         self._motor_unwrap = {n: proto.motor_unwrapper() for n in self.nodes}
@@ -111,19 +108,6 @@ class Drives:
                 self._motor_unwrap[n].update(f.motor_counts),
             )
         return ok
-
-    def send_setpoints(self, u: list[float], cyc: int, deadline: float) -> None:
-        """One SETPOINT per drive (``u``: drive 1's and 2's current); stop the run when the bus
-        refused frames for :attr:`stale_limit` cycles in a row (:attr:`tx_fail_run`)."""
-        send, setpoint, (n1, n2) = self.link.send, self.proto.setpoint, self.nodes
-        sent = send(setpoint(n1, u[0], cyc), deadline)
-        sent &= send(setpoint(n2, u[1], cyc), deadline)
-        self.tx_fail_run = 0 if sent else self.tx_fail_run + 1
-        if self.tx_fail_run >= self.stale_limit:
-            raise DadHilError(
-                f"{self.link.name}: frames refused for {self.tx_fail_run} cycles in a row"
-                f" ({self.link.failures} send failures); is the interface down?"
-            )
 
     def final_error(self, error: DadHilError | None) -> DadHilError | None:
         """The run's error, with the fault code when a drive reported FAULT before its STATUS came.
