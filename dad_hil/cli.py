@@ -22,13 +22,14 @@ from typing import TYPE_CHECKING, NoReturn
 
 from dad_hil import __version__
 from dad_hil.commands import COMMANDS, load_command
-from dad_hil.entry import EXIT_INTERRUPTED
+from dad_hil.entry import EXIT_INTERRUPTED, EXIT_TERMINATED
 from dad_hil.errors import DadHilError
+from dad_hil.signals import Terminated
 
 if TYPE_CHECKING:
     from sys import UnraisableHookArgs
 
-__all__ = ["EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_USAGE", "build_parser", "main"]
+__all__ = ["EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_TERMINATED", "EXIT_USAGE", "build_parser", "main"]
 
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -97,10 +98,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if swallowed:
             raise KeyboardInterrupt
         return rc
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
         # A second Ctrl-C (or the group-wide SIGINT a terminal or `timeout` sends again) must
         # not turn the clean-up and this line into a traceback.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if isinstance(exc, Terminated):
+            print("dad-hil: terminated", file=sys.stderr)
+            return EXIT_TERMINATED
         print("dad-hil: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:

@@ -2,8 +2,8 @@
 
 ``dad-hil`` imports this module, not :mod:`dad_hil.cli`: a Ctrl-C while the command line
 module and its imports load (the first tens of milliseconds) is then caught here and ends the
-process with the signal's exit code (130) instead of a ``KeyboardInterrupt`` traceback. From
-then on :func:`dad_hil.cli.main` handles it.
+process with the signal's exit code (130) instead of a ``KeyboardInterrupt`` traceback; SIGTERM
+likewise (143, :mod:`dad_hil.signals`). From then on :func:`dad_hil.cli.main` handles both.
 """
 
 from __future__ import annotations
@@ -11,17 +11,32 @@ from __future__ import annotations
 import sys
 from typing import NoReturn
 
-__all__ = ["run"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_TERMINATED", "run"]
 
 EXIT_INTERRUPTED = 130
 """128 + SIGINT, the shell's convention for a process ended by Ctrl-C."""
 
 
+EXIT_TERMINATED = 143
+"""128 + SIGTERM."""
+
+
 def run() -> NoReturn:
-    """Console-script shim: import the CLI, run it, exit with its code."""
+    """Console-script shim: SIGTERM as an exception, import the CLI, run it, exit with its code."""
     try:
+        from dad_hil.signals import Terminated, terminate_as_exception
+    except KeyboardInterrupt:
+        _stopped("interrupted", EXIT_INTERRUPTED)
+    try:
+        terminate_as_exception()
         from dad_hil.cli import main
     except KeyboardInterrupt:
-        print("dad-hil: interrupted", file=sys.stderr)
-        sys.exit(EXIT_INTERRUPTED)
+        _stopped("interrupted", EXIT_INTERRUPTED)
+    except Terminated:
+        _stopped("terminated", EXIT_TERMINATED)
     sys.exit(main())
+
+
+def _stopped(how: str, code: int) -> NoReturn:
+    print(f"dad-hil: {how}", file=sys.stderr)
+    sys.exit(code)

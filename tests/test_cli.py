@@ -346,3 +346,24 @@ def test_check_config_refuses_what_run_refuses(
     assert len(check) == 1 and check[0].startswith(f"dad-hil: error: {path}: {expected}")
     assert cli.main(["run", "--config", str(path), "--duration", "0.1"]) == cli.EXIT_ERROR
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [
+        ("run.txt", "cannot record in '.txt': use one of .asc .blf .csv .db .log .mf4 .trc"),
+        ("run", "cannot record in 'a file without a suffix'"),
+        ("run.blf.gz", "cannot record in '.blf.gz'"),
+        ("existing.blf", "already exists; an earlier recording is not overwritten"),
+    ],
+)
+def test_run_refuses_a_log_it_could_not_read_back_or_would_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, expected: str
+) -> None:
+    log = tmp_path / name
+    if name.startswith("existing"):
+        log.write_bytes(b"an earlier recording")
+    assert cli.main(["run", "--lockstep", "--duration", "0.1", "--log", str(log)]) == cli.EXIT_ERROR
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"dad-hil: error: {log}: {expected}")
+    assert (log.read_bytes() == b"an earlier recording") if name.startswith("existing") else not log.exists()

@@ -45,3 +45,33 @@ def test_sigint_during_start_up_prints_no_traceback(tmp_path: Path, delay_s: flo
     assert proc.returncode in (0, 130, -signal.SIGINT), (proc.returncode, err)
     if proc.returncode == 130:
         assert err.strip().splitlines()[-1] == "dad-hil: interrupted", err
+
+
+@pytest.mark.skipif(not SCRIPT.exists(), reason="the dad-hil console script is not installed next to python")
+@pytest.mark.parametrize("delay_s", [0.05, 0.3, 1.0, 2.0, 4.0])
+def test_sigterm_at_any_moment_of_a_run_keeps_what_it_recorded(tmp_path: Path, delay_s: float) -> None:
+    """SIGTERM used to kill a run outright while it started (Python's default): no log at all.
+    Now, at any moment: no traceback, exit 143, and the recording (if the run got as far as
+    opening it) reads back whole with python-can."""
+    import can
+
+    log = tmp_path / "run.blf"
+    proc = subprocess.Popen(
+        [str(SCRIPT), "run", "--lockstep", "--duration", "60", "--log", str(log), "--json"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(delay_s)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    if err.startswith("Fatal Python error: init_import_site"):
+        return  # inside the interpreter's own start-up, before dad-hil ran (see the module docstring)
+    assert "Traceback" not in err, err
+    if proc.returncode == -signal.SIGTERM:  # before dad-hil's entry installed its handler
+        assert err == "" and not log.exists()
+        return
+    assert proc.returncode == 143, (proc.returncode, err)
+    if log.exists():
+        frames = list(can.LogReader(str(log)))  # raises on a BLF left unfinished
+        assert all(f.timestamp > 0 for f in frames)

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
-import signal
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -169,23 +167,3 @@ def print_measured_truth_table(
     for name, cells in rows:
         pairs = [cells[i : i + 2] for i in range(0, len(cells), 2)]
         print(f"{name:<{width}}" + "".join(f" {a:>{cell}} {b:>{cell}}" for a, b in pairs))
-
-
-@contextlib.contextmanager
-def stop_on_signals() -> Iterator[list[int]]:
-    """SIGINT/SIGTERM are recorded (not raised) so a loop can stop cleanly at a safe point.
-
-    Yields the list the received signal numbers are appended to; the old handlers come back
-    at exit.
-    """
-    got: list[int] = []
-
-    def handler(signum: int, _frame: Any) -> None:
-        got.append(signum)
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield got
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)

@@ -25,6 +25,7 @@ from dad_hil.errors import DadHilError
 from dad_hil.logs.analysis import stderr_progress
 from dad_hil.logs.controller_check import ControllerCheck, check_controller
 from dad_hil.logs.replay import IdFilter, ReplayResult, replay_log
+from dad_hil.signals import stop_on_signals
 from dad_hil.transport.bus import EMBEDDED_INTERFACE, open_bus, resolve_bus
 
 __all__ = ["add_subparser", "main"]
@@ -91,7 +92,7 @@ def main(args: argparse.Namespace) -> int:
         raise DadHilError(f"{args.log}: no such log file")
     bus = open_bus(*spec)
     try:
-        with _shared.stop_on_signals() as got:
+        with stop_on_signals() as got:
             result = replay_log(
                 args.log,
                 bus,

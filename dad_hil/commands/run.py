@@ -18,8 +18,8 @@ This module parses the arguments and prints; the run itself is :func:`dad_hil.lo
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _shared, add_command_parser
@@ -29,7 +29,7 @@ from dad_hil.loop.run import run_rig
 from dad_hil.loop.status import StatusLine
 from dad_hil.loop.timing import StallPattern
 from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
-from dad_hil.results.output import ensure_out_dir, write_figures, write_metrics, write_series
+from dad_hil.results.output import write_run
 
 EXIT_SIGNAL = 130
 
@@ -103,7 +103,7 @@ def _stall_pattern(text: str) -> StallPattern:
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
     cfg = _shared.load(args)
-    out = ensure_out_dir(Path(args.out)) if args.out else None
+    out = _shared.out_dir(args, "run") if args.out else None
     outcome = run_rig(
         cfg,
         bus=args.bus,
@@ -119,13 +119,15 @@ def main(args: argparse.Namespace) -> int:
     )
     result, report = outcome.result, outcome.report
     if out is not None and result.stats.cycles:
-        prefix = out / "run"
-        write_series(result.series, prefix, args.series)
-        write_metrics(report, out / "run.metrics.json")
-        if not args.no_plots:
-            write_figures(
-                result.series, prefix, f"dad-hil run: {report['allocation']} ({report['loop']['bus']})"
-            )
+        write_run(
+            "run",
+            result.series,
+            report,
+            out_dir=out,
+            series_format=args.series,
+            plot_dir=None if args.no_plots else out,
+            title=f"dad-hil run: {report['allocation']} ({report['loop']['bus']})",
+        )
     if args.json:
         _shared.print_json(report)
     else:
@@ -137,7 +139,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"dad-hil: error: {result.error}", file=sys.stderr)
         return 1
     if result.stop_reason.startswith("stopped by"):
-        return EXIT_SIGNAL
+        # The shell's convention: 128 + the signal that stopped the run (130 SIGINT, 143 SIGTERM).
+        name = result.stop_reason.removeprefix("stopped by ").strip()
+        return 128 + signal.Signals[name] if name in signal.Signals.__members__ else EXIT_SIGNAL
     return 0
 
 

@@ -16,19 +16,50 @@ from pathlib import Path
 from typing import Any
 
 import can
+from can.io.logger import MESSAGE_WRITERS
+from can.io.player import MESSAGE_READERS
 
 from dad_hil.errors import DadHilError
 
-__all__ = ["Recorder"]
+__all__ = ["Recorder", "check_log_path"]
 
 _STOP = object()
 
 
+# python-can writes .txt too (a human-readable printout), but reads no such log back.
+_COMPRESSIBLE = (".asc", ".csv", ".log", ".trc")  # text formats python-can writes and reads as .gz
+
+
+def check_log_path(path: str | Path) -> Path:
+    """Refuse a recording ``dad-hil analyze`` could not read back, or one that would overwrite.
+
+    The suffix must be a format python-can both writes and reads (``.blf .asc .log .csv .trc
+    .mf4 .db``, or ``.asc.gz`` etc. for the text formats), and the file must not exist: an
+    earlier recording is never overwritten. Called before a run starts, so a bad ``--log``
+    costs nothing.
+    """
+    p = Path(path)
+    suffixes = [s.lower() for s in p.suffixes]
+    fmt = suffixes[-2] if suffixes[-1:] == [".gz"] and len(suffixes) > 1 else "".join(suffixes[-1:])
+    readable = sorted(set(MESSAGE_WRITERS) & set(MESSAGE_READERS))
+    if fmt not in readable or (suffixes[-1:] == [".gz"] and fmt not in _COMPRESSIBLE):
+        raise DadHilError(
+            f"{p}: cannot record in {''.join(suffixes[-2:]) or 'a file without a suffix'!r}: "
+            f"use one of {' '.join(readable)} (a format analyze reads back)"
+        )
+    if p.exists():
+        raise DadHilError(
+            f"{p}: already exists; an earlier recording is not overwritten (choose another --log)"
+        )
+    return p
+
+
 class Recorder:
-    """Writes frames to ``path`` in the background; use as a context manager."""
+    """Writes frames to ``path`` (which must not exist: :func:`check_log_path`) in the background;
+    use as a context manager."""
 
     def __init__(self, path: str | Path, flush_s: float = 0.2) -> None:
-        self.path = Path(path)
+        self.path = check_log_path(path)
         try:
             self._writer: Any = can.Logger(str(self.path))
         except ValueError as exc:  # python-can: unknown suffix

@@ -26,14 +26,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.commands._shared import stop_on_signals
 from dad_hil.config import Config
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.ostune import os_switches
-from dad_hil.loop.recording import Recorder
+from dad_hil.loop.recording import Recorder, check_log_path
 from dad_hil.loop.status import LoopObserver
 from dad_hil.loop.timing import StallPattern
 from dad_hil.results.metrics import MetricSpec, compute_metrics, truth_extras, truth_metrics
+from dad_hil.signals import stop_on_signals
 from dad_hil.transport.bus import EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
 from dad_hil.wire.busload import schedule_load_from_config
 from dad_hil.wire.protocol import Protocol
@@ -83,6 +83,8 @@ def run_rig(
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down.
     """
+    if log:
+        check_log_path(log)  # before anything starts: a bad --log costs nothing
     schedule_load_from_config(cfg).check(cfg.bus.max_load)
     spec = resolve_bus(cfg, bus, interface)
     alloc = allocation or cfg.control.allocation
