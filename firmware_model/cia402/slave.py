@@ -120,7 +120,8 @@ class Cia402Slave:
         name: str = "",
     ) -> None:
         self.name: str = name or f"node{node_id}"
-        self._node_id = node_id
+        self.node_id: int = node_id
+        """The CANopen node id."""
         self.lock: threading.RLock = lock if lock is not None else threading.RLock()
         self.clock: Callable[[], float] = clock
         self.drive: Cia402Drive = drive
@@ -151,11 +152,6 @@ class Cia402Slave:
     ) -> Cia402Slave:
         """The slave for drive ``node`` of a configuration (motor K_t and current limit from it)."""
         return cls(node.node_id, Cia402Drive.from_config(cfg), clock=clock, lock=lock, name=node.name)
-
-    @property
-    def node_id(self) -> int:
-        """The CANopen node id."""
-        return self._node_id
 
     @property
     def nmt_state(self) -> str:
