@@ -62,7 +62,9 @@ multi-turn counts.
 from __future__ import annotations
 
 import copy
-import math
+import dataclasses
+import functools
+import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -74,9 +76,9 @@ import can
 import cantools
 from cantools.database.can import Database, Node
 from cantools.database.can import Message as DbcMessage
-from cantools.database.can.signal import Signal
 
 from dad_hil.errors import DadHilError, UsageError
+from dad_hil.wire.layout import DbcError, MessageLayout, SignalLayout
 
 if TYPE_CHECKING:
     from dad_hil.config import Config
@@ -103,6 +105,7 @@ __all__ = [
     "Unwrapper",
     "default_dbc_path",
     "quantize_current",
+    "shipped_message_layouts",
 ]
 
 CAN_STD_ID_MAX: Final = 0x7FF
@@ -113,10 +116,6 @@ NODE_ID_MIN: Final = 1
 NODE_ID_MAX: Final = 127
 SYNC_NODE: Final = 0
 """``.node`` of a SYNC frame: SYNC is a broadcast and belongs to no drive (as CANopen's node 0)."""
-
-# cantools accepts a physical value this many LSBs beyond [min, max] when encoding (float
-# slack); the fast path uses the same tolerance so both agree on what is "in range".
-_RANGE_TOLERANCE_LSB: Final = 1e-6
 
 
 # --- enums (their values must match the DBC's VAL_ tables; checked at load) -------------------
@@ -168,10 +167,6 @@ class ProtocolError(DadHilError, ValueError):
 
 class ErrorFrameError(ProtocolError):
     """The frame is a CAN error frame (a bus event, never data); count it, do not decode it."""
-
-
-class DbcError(DadHilError, ValueError):
-    """The CAN database does not describe the dad-hil protocol (missing/odd message or signal)."""
 
 
 # --- parsed frames ---------------------------------------------------------------------------
@@ -235,22 +230,89 @@ class StatusFrame:
 Parsed: TypeAlias = SyncFrame | CommandFrame | SetpointFrame | FeedbackFrame | StatusFrame
 
 
-# --- the layout as read from the DBC ----------------------------------------------------------
+# --- the message-kind table: which signal becomes which frame field ----------------------------
 
-# The code's contract with the DBC: which signals each kind has. Their placement, size, scale
-# and range come from the file.
-_SIGNALS: Final[dict[MessageKind, tuple[str, ...]]] = {
-    MessageKind.SYNC: ("counter",),
-    MessageKind.COMMAND: ("command",),
-    MessageKind.SETPOINT: ("current_setpoint", "cycle"),
-    MessageKind.FEEDBACK: ("load_position", "motor_position", "current_measured", "cycle", "state"),
-    MessageKind.STATUS: ("state", "fault_code", "rx_errors"),
-}
-_ENUMS: Final[dict[tuple[MessageKind, str], type[IntEnum]]] = {
-    (MessageKind.COMMAND, "command"): Command,
-    (MessageKind.FEEDBACK, "state"): DriveState,
-    (MessageKind.STATUS, "state"): DriveState,
-    (MessageKind.STATUS, "fault_code"): FaultCode,
+
+@dataclass(frozen=True)
+class _FieldSpec:
+    """One signal of a kind: the frame dataclass field (and builder argument) it becomes, and how
+    the builder refuses a value it must not send."""
+
+    signal: str
+    attr: str
+    refusal: str = ""
+    """The builder's ValueError, a ``str.format`` template of ``node``, ``value``, ``lo``, ``hi``."""
+    enum: type[IntEnum] | None = None
+    """The Python enum of the signal's VAL_ table (sent as its int, parsed back to a member)."""
+    wraps: bool = False
+    """Any int is sent, wrapped to the signal's width (positions, counts): no range check."""
+    non_negative: bool = False
+    """With ``wraps``: a negative value is refused (a count of events)."""
+
+
+@dataclass(frozen=True)
+class _KindSpec:
+    """One kind: its frame dataclass, how the receiver's value errors name it, and its fields."""
+
+    frame: type[Any]
+    label: str
+    fields: tuple[_FieldSpec, ...]
+    """In the order of the frame dataclass (after ``node``) and of the builder's arguments."""
+
+
+# The code's contract with the DBC: which signals each kind has and what they mean. Their
+# placement, size, scale and range come from the file.
+_KINDS: Final[dict[MessageKind, _KindSpec]] = {
+    MessageKind.SYNC: _KindSpec(
+        SyncFrame, "SYNC", (_FieldSpec("counter", "counter", "SYNC counter must be {lo}..{hi}, got {value}"),)
+    ),
+    MessageKind.COMMAND: _KindSpec(
+        CommandFrame,
+        "DRIVE_COMMAND",
+        (_FieldSpec("command", "command", "DRIVE_COMMAND: {value!r} is not a Command", Command),),
+    ),
+    MessageKind.SETPOINT: _KindSpec(
+        SetpointFrame,
+        "SETPOINT",
+        (
+            _FieldSpec(
+                "current_setpoint",
+                "current_a",
+                "SETPOINT node {node}: {value} A is outside the DBC range {lo:g}..{hi:g} A",
+            ),
+            _FieldSpec("cycle", "cycle", "SETPOINT node {node}: cycle must be {lo}..{hi}, got {value}"),
+        ),
+    ),
+    MessageKind.FEEDBACK: _KindSpec(
+        FeedbackFrame,
+        "FEEDBACK",
+        (
+            _FieldSpec("load_position", "load_counts", wraps=True),
+            _FieldSpec("motor_position", "motor_counts", wraps=True),
+            _FieldSpec(
+                "current_measured",
+                "current_a",
+                "FEEDBACK node {node}: measured current {value} A is not representable",
+            ),
+            _FieldSpec("cycle", "cycle", "FEEDBACK node {node}: cycle must be {lo}..{hi}, got {value}"),
+            _FieldSpec("state", "state", "FEEDBACK node {node}: {value!r} is not a DriveState", DriveState),
+        ),
+    ),
+    MessageKind.STATUS: _KindSpec(
+        StatusFrame,
+        "STATUS",
+        (
+            _FieldSpec("state", "state", "STATUS node {node}: {value!r} is not a DriveState", DriveState),
+            _FieldSpec("fault_code", "fault", "STATUS node {node}: {value!r} is not a FaultCode", FaultCode),
+            _FieldSpec(
+                "rx_errors",
+                "rx_errors",
+                "STATUS node {node}: rx_errors must be >= 0, got {value}",
+                wraps=True,
+                non_negative=True,
+            ),
+        ),
+    ),
 }
 # Non-enum signals whose DBC range is narrower than their type and that the receiver checks;
 # any other narrowed signal is refused at load, so the DBC never promises a check we skip.
@@ -259,88 +321,44 @@ _KIND_ATTR: Final = "DadKind"
 _NODE_ATTR: Final = "DadNodeId"
 
 
-@dataclass(frozen=True)
-class _Field:
-    """One signal's placement and scaling, precomputed for the int bit-operation fast path."""
+def _slot_setters(spec: _KindSpec) -> tuple[Callable[[Any, Any], None], ...]:
+    """The slot setters of ``spec.frame``'s fields, ``node`` first, for filling a frame in place.
 
-    name: str
-    start: int
-    length: int
-    signed: bool
-    scale: float
-    offset: float
-    raw_lo: int
-    """Smallest raw value the receiver accepts (the DBC minimum, or the type's when none)."""
-    raw_hi: int
-    phys_lo: float
-    """Smallest physical value the sender accepts (DBC minimum less cantools' tolerance)."""
-    phys_hi: float
-    values: frozenset[int] | None
-    """Raw values that have a VAL_ entry, when the signal is an enum."""
-    full_range: bool = True
-    """The DBC range admits every raw value of the signal's type."""
-    # Derived from start/length once, because the hot path reads them every frame.
-    mask: int = 0
-    modulus: int = 0
-    sign_bit: int = 0
+    A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``, which is
+    half the cost of parsing a frame; the parser fills the slots directly instead. That is only
+    the same object if the class is a slotted dataclass whose fields are exactly ``node`` and the
+    table's, with nothing run at init, so that is checked here, once, at import.
+    """
+    cls = spec.frame
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    if names != ("node", *(f.attr for f in spec.fields)) or "__slots__" not in vars(cls):
+        raise TypeError(f"{cls.__name__}: fields {names} do not match the message-kind table")
+    if hasattr(cls, "__post_init__"):
+        raise TypeError(f"{cls.__name__}: the parser fills slots directly and would skip __post_init__")
+    return tuple(getattr(cls, n).__set__ for n in names)
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "mask", (1 << self.length) - 1)
-        object.__setattr__(self, "modulus", 1 << self.length)
-        object.__setattr__(self, "sign_bit", 1 << (self.length - 1) if self.signed else 0)
 
-    def layout_key(self) -> tuple[Any, ...]:
-        return (self.start, self.length, self.signed, self.scale, self.offset, self.raw_lo, self.raw_hi)
+_SETTERS: Final = {kind: _slot_setters(spec) for kind, spec in _KINDS.items()}
 
-    @classmethod
-    def from_signal(cls, sig: Signal, where: str) -> _Field:
-        if sig.byte_order != "little_endian":
-            raise DbcError(f"{where}: signal {sig.name} must be little-endian (Intel)")
-        if sig.is_float or sig.conversion.is_float:
-            raise DbcError(f"{where}: signal {sig.name} must be an integer signal")
-        if sig.multiplexer_ids or sig.is_multiplexer:
-            raise DbcError(f"{where}: signal {sig.name} must not be multiplexed")
-        scale, offset = sig.scale, sig.offset
-        if scale == 0:
-            raise DbcError(f"{where}: signal {sig.name} has scale 0")
-        type_lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
-        type_hi = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
-        tol = abs(scale) * _RANGE_TOLERANCE_LSB
-        phys_lo = sig.minimum - tol if sig.minimum is not None else -math.inf
-        phys_hi = sig.maximum + tol if sig.maximum is not None else math.inf
-        # The raw values whose physical value raw*scale+offset lies in [phys_lo, phys_hi].
-        a, b = (phys_lo - offset) / scale, (phys_hi - offset) / scale
-        lo_f, hi_f = min(a, b), max(a, b)
-        raw_lo = type_lo if math.isinf(lo_f) else max(type_lo, math.ceil(lo_f))
-        raw_hi = type_hi if math.isinf(hi_f) else min(type_hi, math.floor(hi_f))
-        values = frozenset(int(v) for v in sig.choices) if sig.choices else None
-        return cls(
-            name=sig.name,
-            start=sig.start,
-            length=sig.length,
-            signed=sig.is_signed,
-            scale=scale,
-            offset=offset,
-            raw_lo=raw_lo,
-            raw_hi=raw_hi,
-            phys_lo=phys_lo,
-            phys_hi=phys_hi,
-            values=values,
-            full_range=(raw_lo, raw_hi) == (type_lo, type_hi),
-        )
+
+# --- the layout as read from the DBC ----------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class _Layout:
-    """One kind of frame: base id, length, fields, and the DBC message it was read from."""
+class _KindLayout:
+    """One kind of frame: base id, the layout shared by its messages, and the DBC message read."""
 
     kind: MessageKind
     base_id: int
-    dlc: int
-    fields: dict[str, _Field]
+    message: MessageLayout
+    """The layout of the lowest node's message (name and id are that message's)."""
     template: DbcMessage
     template_node: int
     shipped_nodes: frozenset[int]
+
+    def signal(self, name: str) -> SignalLayout:
+        """The layout of signal ``name``."""
+        return self.message.signal(name)
 
 
 def default_dbc_path() -> Path:
@@ -361,7 +379,63 @@ def _attr(msg: DbcMessage, name: str, where: str) -> Any:
     return attrs[name].value
 
 
-def _read_layouts(db: Database, where: str) -> dict[MessageKind, _Layout]:
+def _check_message(kind: MessageKind, node: int, msg: DbcMessage, where: str) -> MessageLayout:
+    """One message against the protocol's contract; its layout."""
+    w = f"{where}: message {msg.name}"
+    if msg.is_extended_frame or msg.is_fd or msg.is_container:
+        raise DbcError(f"{w}: must be a classical frame with an 11-bit id")
+    if kind == MessageKind.SYNC and node != SYNC_NODE:
+        raise DbcError(f"{w}: SYNC must have {_NODE_ATTR} {SYNC_NODE}")
+    if kind != MessageKind.SYNC and not NODE_ID_MIN <= node <= NODE_ID_MAX:
+        raise DbcError(f"{w}: {_NODE_ATTR} must be {NODE_ID_MIN}..{NODE_ID_MAX}, got {node}")
+    expected = tuple(f.signal for f in _KINDS[kind].fields)
+    names = tuple(s.name for s in msg.signals)
+    if sorted(names) != sorted(expected):
+        raise DbcError(f"{w}: signals must be {', '.join(expected)}; got {', '.join(names)}")
+    for s in msg.signals:
+        # The wire contract: all Intel (DBC comment, DESIGN.md), whatever the layouts could do.
+        if s.byte_order != "little_endian":
+            raise DbcError(f"{w}: signal {s.name} must be little-endian (Intel)")
+    layout = MessageLayout.from_message(msg, where)
+    enums = {f.signal: f.enum for f in _KINDS[kind].fields}
+    for f in layout.signals:
+        enum = enums[f.name]
+        if f.choices is None and not f.full_range and (kind, f.name) not in _RANGE_CHECKED:
+            raise DbcError(f"{w}: signal {f.name}: a narrowed [min|max] is not supported here")
+        if enum is not None and f.choices != frozenset(int(e) for e in enum):
+            raise DbcError(f"{w}: signal {f.name} values {sorted(f.choices or ())} != {enum.__name__}")
+    return layout
+
+
+def _kind_layout(kind: MessageKind, members: list[tuple[int, DbcMessage]], where: str) -> _KindLayout:
+    """The layout of ``kind`` from its messages, which must all share it."""
+    if not members:
+        raise DbcError(f"{where}: no message with {_KIND_ATTR} {kind.name}")
+    node0, msg0 = min(members, key=lambda nm: nm[0])
+    base = msg0.frame_id - node0
+    expected = tuple(f.signal for f in _KINDS[kind].fields)
+    ref: tuple[Any, ...] | None = None
+    for node, msg in members:
+        w = f"{where}: message {msg.name}"
+        if msg.frame_id - node != base:
+            raise DbcError(f"{w}: id 0x{msg.frame_id:03X} is not base 0x{base:03X} + node {node}")
+        layout = _check_message(kind, node, msg, where)
+        key = (layout.dlc, tuple(layout.signal(n) for n in expected))
+        if ref is None:
+            ref = key
+        elif key != ref:
+            raise DbcError(f"{w}: layout differs from the other {kind.name} messages")
+    return _KindLayout(
+        kind=kind,
+        base_id=base,
+        message=MessageLayout.from_message(msg0),
+        template=msg0,
+        template_node=node0,
+        shipped_nodes=frozenset(n for n, _ in members),
+    )
+
+
+def _read_layouts(db: Database, where: str) -> dict[MessageKind, _KindLayout]:
     """Check the database against the protocol's contract and extract one layout per kind."""
     groups: dict[MessageKind, list[tuple[int, DbcMessage]]] = {k: [] for k in MessageKind}
     for msg in db.messages:
@@ -371,57 +445,10 @@ def _read_layouts(db: Database, where: str) -> dict[MessageKind, _Layout]:
         except KeyError:
             raise DbcError(f"{where}: message {msg.name}: unknown {_KIND_ATTR} {kind_name!r}") from None
         groups[kind].append((int(_attr(msg, _NODE_ATTR, where)), msg))
-    layouts: dict[MessageKind, _Layout] = {}
-    for kind, members in groups.items():
-        if not members:
-            raise DbcError(f"{where}: no message with {_KIND_ATTR} {kind.name}")
-        node0, msg0 = min(members, key=lambda nm: nm[0])
-        base = msg0.frame_id - node0
-        expected = _SIGNALS[kind]
-        ref: tuple[Any, ...] | None = None
-        fields: dict[str, _Field] = {}
-        for node, msg in members:
-            w = f"{where}: message {msg.name}"
-            if msg.is_extended_frame or msg.is_fd or msg.is_container:
-                raise DbcError(f"{w}: must be a classical frame with an 11-bit id")
-            if kind == MessageKind.SYNC and node != SYNC_NODE:
-                raise DbcError(f"{w}: SYNC must have {_NODE_ATTR} {SYNC_NODE}")
-            if kind != MessageKind.SYNC and not NODE_ID_MIN <= node <= NODE_ID_MAX:
-                raise DbcError(f"{w}: {_NODE_ATTR} must be {NODE_ID_MIN}..{NODE_ID_MAX}, got {node}")
-            if msg.frame_id - node != base:
-                raise DbcError(f"{w}: id 0x{msg.frame_id:03X} is not base 0x{base:03X} + node {node}")
-            if msg.length > CLASSICAL_MAX_DLC:
-                raise DbcError(f"{w}: length {msg.length} exceeds {CLASSICAL_MAX_DLC} bytes")
-            names = tuple(s.name for s in msg.signals)
-            if sorted(names) != sorted(expected):
-                raise DbcError(f"{w}: signals must be {', '.join(expected)}; got {', '.join(names)}")
-            fs = {s.name: _Field.from_signal(s, w) for s in msg.signals}
-            for f in fs.values():
-                if f.start + f.length > 8 * msg.length:
-                    raise DbcError(f"{w}: signal {f.name} does not fit in {msg.length} bytes")
-                if f.values is None and not f.full_range and (kind, f.name) not in _RANGE_CHECKED:
-                    raise DbcError(f"{w}: signal {f.name}: a narrowed [min|max] is not supported here")
-                enum = _ENUMS.get((kind, f.name))
-                if enum is not None and f.values != frozenset(int(e) for e in enum):
-                    raise DbcError(f"{w}: signal {f.name} values {sorted(f.values or ())} != {enum.__name__}")
-            key = (msg.length, tuple(fs[n].layout_key() for n in expected))
-            if ref is None:
-                ref, fields = key, fs
-            elif key != ref:
-                raise DbcError(f"{w}: layout differs from the other {kind.name} messages")
-        layouts[kind] = _Layout(
-            kind=kind,
-            base_id=base,
-            dlc=msg0.length,
-            fields=fields,
-            template=msg0,
-            template_node=node0,
-            shipped_nodes=frozenset(n for n, _ in members),
-        )
-    return layouts
+    return {kind: _kind_layout(kind, members, where) for kind, members in groups.items()}
 
 
-def _load(dbc_path: Path) -> tuple[Database, dict[MessageKind, _Layout]]:
+def _load(dbc_path: Path) -> tuple[Database, dict[MessageKind, _KindLayout]]:
     try:
         db = cantools.database.load_file(str(dbc_path), database_format="dbc")
     except FileNotFoundError:
@@ -433,7 +460,15 @@ def _load(dbc_path: Path) -> tuple[Database, dict[MessageKind, _Layout]]:
     return db, _read_layouts(db, str(dbc_path))
 
 
-# --- wrapped positions -----------------------------------------------------------------------
+@functools.cache
+def _shipped_layouts() -> dict[MessageKind, _KindLayout]:
+    return _load(default_dbc_path())[1]
+
+
+def shipped_message_layouts() -> dict[MessageKind, MessageLayout]:
+    """The layout of each kind in the shipped CAN database (the lowest node's message: the length
+    and signals are every node's)."""
+    return {kind: layout.message for kind, layout in _shipped_layouts().items()}
 
 
 class Unwrapper:
@@ -490,7 +525,136 @@ class Unwrapper:
 
 # --- the protocol ----------------------------------------------------------------------------
 
-_Decoder: TypeAlias = Callable[[int, bytes | bytearray], Parsed]
+
+# --- the codecs compiled from the layouts ------------------------------------------------------
+
+# What the builder does with a value (second item of a compiled sender field): send it wrapped,
+# check it against the raw range, check the physical range and quantise, check it is an enum
+# member, or refuse a negative count.
+_SEND_WRAP, _SEND_RANGE, _SEND_SCALED, _SEND_ENUM, _SEND_COUNT = range(5)
+# What the parser makes of a raw value (fourth item of a compiled receiver field).
+_RECV_RAW, _RECV_ENUM, _RECV_SCALED, _RECV_SCALED_CHECKED = range(4)
+
+_new: Final = object.__new__
+
+_MESSAGE_ARGS: Final = (
+    "timestamp",
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "channel",
+    "dlc",
+    "data",
+    "is_fd",
+    "is_rx",
+    "bitrate_switch",
+)
+if tuple(inspect.signature(can.Message).parameters)[: len(_MESSAGE_ARGS)] != _MESSAGE_ARGS:
+    # The builders pass these positionally (see Protocol._build); a python-can that reorders
+    # them must not silently build wrong frames.
+    raise ImportError(f"python-can {can.__version__}: can.Message's arguments are not {_MESSAGE_ARGS}")
+
+
+def _sender_field(i: int, spec: _FieldSpec, sig: SignalLayout) -> tuple[Any, ...]:
+    """``(i, op, lo, hi, offset, scale, mask, shift, refusal)`` of builder argument ``i``."""
+    lo: Any = None
+    hi: Any = None
+    shown: tuple[Any, Any] = (None, None)
+    if spec.enum is not None:
+        op, lo = _SEND_ENUM, {int(e): e for e in spec.enum}
+    elif spec.wraps:
+        op = _SEND_COUNT if spec.non_negative else _SEND_WRAP
+    elif sig.scale != 1 or sig.offset != 0:
+        op, lo, hi, shown = _SEND_SCALED, sig.phys_lo, sig.phys_hi, sig.physical_range
+    else:
+        op, lo, hi, shown = _SEND_RANGE, sig.raw_lo, sig.raw_hi, (sig.raw_lo, sig.raw_hi)
+    return (i, op, lo, hi, sig.offset, sig.scale, sig.mask, sig.shift, (spec.refusal, *shown))
+
+
+def _receiver_field(kind: MessageKind, spec: _FieldSpec, sig: SignalLayout, put: Any) -> tuple[Any, ...]:
+    """``(shift, mask, sign_bit, conversion, scale, offset, enum_lookup, signal, setter)`` of one field."""
+    if spec.enum is not None:
+        conv = _RECV_ENUM
+    elif sig.scale != 1 or sig.offset != 0:
+        conv = _RECV_SCALED_CHECKED if (kind, sig.name) in _RANGE_CHECKED else _RECV_SCALED
+    else:
+        conv = _RECV_RAW
+    # A dict get is several times cheaper than IntEnum(value) in the hot path.
+    lookup = {int(e): e for e in spec.enum} if spec.enum is not None else None
+    return (sig.shift, sig.mask, sig.sign_bit, conv, sig.scale, sig.offset, lookup, sig, put)
+
+
+def _refused(refusal: tuple[str, Any, Any], node: int, value: Any) -> ValueError:
+    template, lo, hi = refusal
+    return ValueError(template.format(node=node, value=value, lo=lo, hi=hi))
+
+
+def _undefined(kind: MessageKind, node: int, sig: SignalLayout, raw: int) -> ProtocolError:
+    if sig.choices is not None:
+        return ProtocolError(f"{_KINDS[kind].label} node {node}: {sig.name} {raw} is not defined")
+    lo, hi = sig.physical_range
+    phys = sig.to_physical(raw)
+    return ProtocolError(f"{_KINDS[kind].label} node {node}: {sig.name} {phys:g} out of range {lo:g}..{hi:g}")
+
+
+def _frame_ids(
+    layouts: dict[MessageKind, _KindLayout], ids: tuple[int, ...]
+) -> dict[int, tuple[MessageKind, int]]:
+    """``{frame id: (kind, node)}``; any two (kind, node) pairs sharing an id would make traffic ambiguous."""
+    owner: dict[int, tuple[MessageKind, int]] = {}
+    pairs = [(MessageKind.SYNC, SYNC_NODE)] + [
+        (k, n) for k in MessageKind if k != MessageKind.SYNC for n in ids
+    ]
+    for kind, node in pairs:
+        fid = layouts[kind].base_id + node
+        if fid > CAN_STD_ID_MAX:
+            raise UsageError(f"node {node}: {kind.name} id 0x{fid:X} exceeds the 11-bit range")
+        if fid in owner:
+            k2, n2 = owner[fid]
+            raise UsageError(
+                f"node ids {list(ids)}: {kind.name} of node {node} and {k2.name} of node {n2}"
+                f" would share CAN id 0x{fid:03X}; choose other node ids"
+            )
+        owner[fid] = (kind, node)
+    return owner
+
+
+def _with_derived_messages(
+    db: Database, layouts: dict[MessageKind, _KindLayout], nodes: tuple[int, ...]
+) -> Database:
+    """Add messages for configured node ids the DBC does not ship, so cantools decodes them."""
+    added = False
+    for kind, layout in layouts.items():
+        if kind == MessageKind.SYNC:
+            continue
+        for node in nodes:
+            if node in layout.shipped_nodes:
+                continue
+            tmpl = layout.template
+            m = copy.deepcopy(tmpl)
+            m.frame_id = layout.base_id + node
+            m.name = f"{tmpl.name.rsplit('_', 1)[0]}_NODE{node}"
+            if m.comment:
+                m.comment = m.comment.replace(f"node {layout.template_node}", f"node {node}")
+            if m.dbc is not None:
+                m.dbc.attributes[_NODE_ATTR].value = node
+            # Rename the template's drive (sender or receiver) to this node's name.
+            drive = f"NODE{node}"
+            tmpl_drive = f"DRIVE{layout.template_node}"
+            m.senders[:] = [drive if s == tmpl_drive else s for s in m.senders]
+            for s in m.signals:
+                s.receivers[:] = [drive if r == tmpl_drive else r for r in s.receivers]
+            if all(n.name != drive for n in db.nodes):
+                db.nodes.append(Node(drive))
+            db.messages.append(m)
+            added = True
+    if added:
+        db.refresh()
+    return db
+
+
+# --- the protocol ----------------------------------------------------------------------------
 
 
 class Protocol:
@@ -516,63 +680,38 @@ class Protocol:
         if len(set(ids)) != len(ids):
             raise UsageError(f"drive node ids must differ, got {list(ids)}")
         self.node_ids: tuple[int, ...] = ids
-
-        # Frame id table; any two (kind, node) pairs sharing an id would make traffic ambiguous.
+        owner = _frame_ids(layouts, ids)
         self._ids: dict[MessageKind, dict[int, int]] = {k: {} for k in MessageKind}
-        owner: dict[int, tuple[MessageKind, int]] = {}
-        pairs = [(MessageKind.SYNC, SYNC_NODE)] + [
-            (k, n) for k in MessageKind if k != MessageKind.SYNC for n in ids
-        ]
-        for kind, node in pairs:
-            fid = layouts[kind].base_id + node
-            if fid > CAN_STD_ID_MAX:
-                raise UsageError(f"node {node}: {kind.name} id 0x{fid:X} exceeds the 11-bit range")
-            if fid in owner:
-                k2, n2 = owner[fid]
-                raise UsageError(
-                    f"node ids {list(ids)}: {kind.name} of node {node} and {k2.name} of node {n2}"
-                    f" would share CAN id 0x{fid:03X}; choose other node ids"
-                )
-            owner[fid] = (kind, node)
+        for fid, (kind, node) in owner.items():
             self._ids[kind][node] = fid
-        self._sync_id = self._ids[MessageKind.SYNC][SYNC_NODE]
-        self._command_ids = self._ids[MessageKind.COMMAND]
-        self._setpoint_ids = self._ids[MessageKind.SETPOINT]
-        self._feedback_ids = self._ids[MessageKind.FEEDBACK]
-        self._status_ids = self._ids[MessageKind.STATUS]
-
-        f = {k: layouts[k].fields for k in MessageKind}
-        self._f_counter = f[MessageKind.SYNC]["counter"]
-        self._f_command = f[MessageKind.COMMAND]["command"]
-        self._f_sp_current = f[MessageKind.SETPOINT]["current_setpoint"]
-        self._f_sp_cycle = f[MessageKind.SETPOINT]["cycle"]
-        self._f_fb_load = f[MessageKind.FEEDBACK]["load_position"]
-        self._f_fb_motor = f[MessageKind.FEEDBACK]["motor_position"]
-        self._f_fb_current = f[MessageKind.FEEDBACK]["current_measured"]
-        self._f_fb_cycle = f[MessageKind.FEEDBACK]["cycle"]
-        self._f_fb_state = f[MessageKind.FEEDBACK]["state"]
-        self._f_st_state = f[MessageKind.STATUS]["state"]
-        self._f_st_fault = f[MessageKind.STATUS]["fault_code"]
-        self._f_st_rx = f[MessageKind.STATUS]["rx_errors"]
-        self._dlc = {k: layouts[k].dlc for k in MessageKind}
-
-        # Enum lookups: a dict get is several times cheaper than IntEnum(value) in the hot path.
-        self._commands = {int(c): c for c in Command}
-        self._states = {int(s): s for s in DriveState}
-        self._faults = {int(c): c for c in FaultCode}
-
-        decoders: dict[MessageKind, _Decoder] = {
-            MessageKind.SYNC: self._decode_sync,
-            MessageKind.COMMAND: self._decode_command,
-            MessageKind.SETPOINT: self._decode_setpoint,
-            MessageKind.FEEDBACK: self._decode_feedback,
-            MessageKind.STATUS: self._decode_status,
-        }
-        self._rx: dict[int, tuple[_Decoder, int, int, MessageKind]] = {
-            fid: (decoders[kind], node, self._dlc[kind], kind) for fid, (kind, node) in owner.items()
-        }
-        self.database: Database = self._with_derived_messages(db)
+        self.database: Database = _with_derived_messages(db, layouts, ids)
         """The cantools database (shipped messages plus ``<KIND>_NODE<n>`` for other node ids)."""
+        self._messages = {
+            fid: dataclasses.replace(
+                layouts[kind].message, name=self.database.get_message_by_frame_id(fid).name, frame_id=fid
+            )
+            for fid, (kind, _) in owner.items()
+        }
+
+        # Per kind, compiled once: the builder's (ids, dlc, fields, kind) and the parser's fields.
+        tx, rx = {}, {}
+        for kind, spec in _KINDS.items():
+            sigs = [layouts[kind].signal(f.signal) for f in spec.fields]
+            tx[kind] = (
+                self._ids[kind],
+                layouts[kind].message.dlc,
+                tuple(map(_sender_field, range(len(sigs)), spec.fields, sigs)),
+                kind,
+                fd,
+            )
+            set_node, *puts = _SETTERS[kind]
+            fields = tuple(
+                _receiver_field(kind, f, s, p) for f, s, p in zip(spec.fields, sigs, puts, strict=True)
+            )
+            rx[kind] = (set_node, spec.frame, fields)
+        self._tx_sync, self._tx_command, self._tx_setpoint, self._tx_feedback, self._tx_status = tx.values()
+        self._rx = {fid: (kind, node, tx[kind][1], *rx[kind]) for fid, (kind, node) in owner.items()}
+        self._sp_current = layouts[MessageKind.SETPOINT].signal("current_setpoint")
 
     @classmethod
     def from_config(cls, cfg: Config, dbc_path: Path | None = None) -> Protocol:
@@ -589,37 +728,6 @@ class Protocol:
         except UsageError as exc:
             raise ConfigError(f"{cfg.source}: drives: {exc}") from exc
 
-    def _with_derived_messages(self, db: Database) -> Database:
-        """Add messages for configured node ids the DBC does not ship, so cantools decodes them."""
-        added = False
-        for kind, layout in self._layouts.items():
-            if kind == MessageKind.SYNC:
-                continue
-            for node in self.node_ids:
-                if node in layout.shipped_nodes:
-                    continue
-                tmpl = layout.template
-                m = copy.deepcopy(tmpl)
-                m.frame_id = layout.base_id + node
-                m.name = f"{tmpl.name.rsplit('_', 1)[0]}_NODE{node}"
-                if m.comment:
-                    m.comment = m.comment.replace(f"node {layout.template_node}", f"node {node}")
-                if m.dbc is not None:
-                    m.dbc.attributes[_NODE_ATTR].value = node
-                # Rename the template's drive (sender or receiver) to this node's name.
-                drive = f"NODE{node}"
-                tmpl_drive = f"DRIVE{layout.template_node}"
-                m.senders[:] = [drive if s == tmpl_drive else s for s in m.senders]
-                for s in m.signals:
-                    s.receivers[:] = [drive if r == tmpl_drive else r for r in s.receivers]
-                if all(n.name != drive for n in db.nodes):
-                    db.nodes.append(Node(drive))
-                db.messages.append(m)
-                added = True
-        if added:
-            db.refresh()
-        return db
-
     # --- introspection ---------------------------------------------------------------------
 
     def frame_id(self, kind: MessageKind, node: int = SYNC_NODE) -> int:
@@ -635,80 +743,58 @@ class Protocol:
 
     def dlc(self, kind: MessageKind) -> int:
         """Payload length in bytes of ``kind``."""
-        return self._dlc[kind]
+        return self._layouts[kind].message.dlc
+
+    def message_layout(self, kind: MessageKind, node: int = SYNC_NODE) -> MessageLayout:
+        """The bit layout of ``kind`` for ``node``: its :attr:`database` name and id, the DBC's signals."""
+        return self._messages[self.frame_id(kind, node)]
 
     def kind_of(self, arbitration_id: int) -> tuple[MessageKind, int] | None:
         """``(kind, node)`` for one of our ids, None for a foreign id (format flags not checked)."""
         entry = self._rx.get(arbitration_id)
-        return None if entry is None else (entry[3], entry[1])
+        return None if entry is None else (entry[0], entry[1])
 
     @property
     def current_lsb_a(self) -> float:
         """Setpoint current resolution in A per LSB (DBC scale)."""
-        return float(self._f_sp_current.scale)
+        return float(self._sp_current.scale)
 
     @property
     def setpoint_range_a(self) -> tuple[float, float]:
         """The setpoint currents a drive accepts, [min, max] in A (DBC range)."""
-        f = self._f_sp_current
-        return (f.raw_lo * f.scale + f.offset, f.raw_hi * f.scale + f.offset)
+        return self._sp_current.physical_range
 
     @property
     def load_position_bits(self) -> int:
         """Width of the wrapping load position on the wire."""
-        return self._f_fb_load.length
+        return self._layouts[MessageKind.FEEDBACK].signal("load_position").length
 
     @property
     def motor_position_bits(self) -> int:
         """Width of the wrapping motor position on the wire."""
-        return self._f_fb_motor.length
+        return self._layouts[MessageKind.FEEDBACK].signal("motor_position").length
 
     def load_unwrapper(self, reference: int = 0) -> Unwrapper:
         """A fresh :class:`Unwrapper` for FEEDBACK load positions."""
-        return Unwrapper(self._f_fb_load.length, reference)
+        return Unwrapper(self.load_position_bits, reference)
 
     def motor_unwrapper(self, reference: int = 0) -> Unwrapper:
         """A fresh :class:`Unwrapper` for FEEDBACK motor positions."""
-        return Unwrapper(self._f_fb_motor.length, reference)
+        return Unwrapper(self.motor_position_bits, reference)
 
     def quantize_current(self, current_a: float) -> float:
         """The setpoint current the drive will apply for ``current_a`` (no range check)."""
-        f = self._f_sp_current
-        return round((current_a - f.offset) / f.scale) * f.scale + f.offset
+        return self._sp_current.to_physical(self._sp_current.to_raw(current_a))
 
-    # --- builders (fast path) --------------------------------------------------------------
-
-    def _message(self, fid: int, value: int, dlc: int) -> can.Message:
-        fd = self.fd
-        return can.Message(
-            arbitration_id=fid,
-            is_extended_id=False,
-            data=value.to_bytes(dlc, "little"),
-            is_fd=fd,
-            bitrate_switch=fd,
-        )
-
-    @staticmethod
-    def _bad_node(kind: MessageKind, node: int, ids: dict[int, int]) -> ValueError:
-        return ValueError(f"{kind.name}: node {node} is not a configured drive ({sorted(ids)})")
+    # --- builders --------------------------------------------------------------------------
 
     def sync(self, counter: int) -> can.Message:
         """SYNC with the cycle ``counter`` (0..255; the caller wraps it)."""
-        f = self._f_counter
-        if not f.raw_lo <= counter <= f.raw_hi:
-            raise ValueError(f"SYNC counter must be {f.raw_lo}..{f.raw_hi}, got {counter}")
-        return self._message(self._sync_id, (int(counter) & f.mask) << f.start, self._dlc[MessageKind.SYNC])
+        return self._build(self._tx_sync, SYNC_NODE, (counter,))
 
     def command(self, node: int, command: Command) -> can.Message:
         """DRIVE_COMMAND ``command`` to drive ``node``."""
-        try:
-            fid = self._command_ids[node]
-        except KeyError:
-            raise self._bad_node(MessageKind.COMMAND, node, self._command_ids) from None
-        f = self._f_command
-        if command not in self._commands:
-            raise ValueError(f"DRIVE_COMMAND: {command!r} is not a Command")
-        return self._message(fid, (int(command) & f.mask) << f.start, self._dlc[MessageKind.COMMAND])
+        return self._build(self._tx_command, node, (command,))
 
     def setpoint(self, node: int, current_a: float, cycle: int) -> can.Message:
         """SETPOINT of ``current_a`` amperes for drive ``node``, answering SYNC ``cycle`` (0..15).
@@ -716,19 +802,7 @@ class Protocol:
         ``current_a`` is rounded to the nearest LSB; outside the DBC range (±10 A) it raises
         :class:`ValueError` (the controller clamps to the rig's limit before).
         """
-        try:
-            fid = self._setpoint_ids[node]
-        except KeyError:
-            raise self._bad_node(MessageKind.SETPOINT, node, self._setpoint_ids) from None
-        fc, fy = self._f_sp_current, self._f_sp_cycle
-        if not fc.phys_lo <= current_a <= fc.phys_hi:  # also refuses NaN
-            lo, hi = self.setpoint_range_a
-            raise ValueError(f"SETPOINT node {node}: {current_a} A is outside the DBC range {lo:g}..{hi:g} A")
-        if not fy.raw_lo <= cycle <= fy.raw_hi:
-            raise ValueError(f"SETPOINT node {node}: cycle must be {fy.raw_lo}..{fy.raw_hi}, got {cycle}")
-        raw = round((current_a - fc.offset) / fc.scale)
-        value = ((raw & fc.mask) << fc.start) | ((int(cycle) & fy.mask) << fy.start)
-        return self._message(fid, value, self._dlc[MessageKind.SETPOINT])
+        return self._build(self._tx_setpoint, node, (current_a, cycle))
 
     def feedback(
         self,
@@ -742,54 +816,47 @@ class Protocol:
         """FEEDBACK of drive ``node``: encoder counts (any int; they wrap on the wire), the
         measured current (A, rounded to the LSB; outside the signal range raises ValueError),
         the SYNC ``cycle`` (0..15) it answers and the drive ``state``."""
-        try:
-            fid = self._feedback_ids[node]
-        except KeyError:
-            raise self._bad_node(MessageKind.FEEDBACK, node, self._feedback_ids) from None
-        fl, fm, fc, fy, fs = (
-            self._f_fb_load,
-            self._f_fb_motor,
-            self._f_fb_current,
-            self._f_fb_cycle,
-            self._f_fb_state,
-        )
-        if not fc.phys_lo <= current_a <= fc.phys_hi:
-            raise ValueError(f"FEEDBACK node {node}: measured current {current_a} A is not representable")
-        if not fy.raw_lo <= cycle <= fy.raw_hi:
-            raise ValueError(f"FEEDBACK node {node}: cycle must be {fy.raw_lo}..{fy.raw_hi}, got {cycle}")
-        if state not in self._states:
-            raise ValueError(f"FEEDBACK node {node}: {state!r} is not a DriveState")
-        raw_c = round((current_a - fc.offset) / fc.scale)
-        value = (
-            ((int(load_counts) & fl.mask) << fl.start)
-            | ((int(motor_counts) & fm.mask) << fm.start)
-            | ((raw_c & fc.mask) << fc.start)
-            | ((int(cycle) & fy.mask) << fy.start)
-            | ((int(state) & fs.mask) << fs.start)
-        )
-        return self._message(fid, value, self._dlc[MessageKind.FEEDBACK])
+        return self._build(self._tx_feedback, node, (load_counts, motor_counts, current_a, cycle, state))
 
     def status(self, node: int, state: DriveState, fault: FaultCode, rx_errors: int) -> can.Message:
         """STATUS heartbeat of drive ``node``; ``rx_errors`` (>= 0) wraps on the wire."""
-        try:
-            fid = self._status_ids[node]
-        except KeyError:
-            raise self._bad_node(MessageKind.STATUS, node, self._status_ids) from None
-        fs, ff, fr = self._f_st_state, self._f_st_fault, self._f_st_rx
-        if state not in self._states:
-            raise ValueError(f"STATUS node {node}: {state!r} is not a DriveState")
-        if fault not in self._faults:
-            raise ValueError(f"STATUS node {node}: {fault!r} is not a FaultCode")
-        if rx_errors < 0:
-            raise ValueError(f"STATUS node {node}: rx_errors must be >= 0, got {rx_errors}")
-        value = (
-            ((int(state) & fs.mask) << fs.start)
-            | ((int(fault) & ff.mask) << ff.start)
-            | ((int(rx_errors) & fr.mask) << fr.start)
-        )
-        return self._message(fid, value, self._dlc[MessageKind.STATUS])
+        return self._build(self._tx_status, node, (state, fault, rx_errors))
 
-    # --- parser (fast path) ----------------------------------------------------------------
+    def _build(self, tx: tuple[Any, ...], node: int, values: tuple[Any, ...]) -> can.Message:
+        """The frame of one kind: check each value as the receiver would, then pack the word."""
+        ids, dlc, fields, kind, fd = tx
+        fid = ids.get(node)
+        if fid is None:
+            raise ValueError(f"{kind.name}: node {node} is not a configured drive ({sorted(ids)})")
+        word = 0
+        # Each field knows its argument's index: pairing them with zip() costs more than the
+        # rest of the loop (creating a zip object is slow on CPython 3.11).
+        for i, op, lo, hi, offset, scale, mask, shift, refusal in fields:
+            value = values[i]
+            if op == _SEND_SCALED:
+                if not lo <= value <= hi:  # also refuses NaN
+                    raise _refused(refusal, node, value)
+                # SignalLayout.to_raw inlined (a float scale): one call less per field
+                raw = round((value - offset) / scale)
+            else:
+                if op == _SEND_RANGE:
+                    if not lo <= value <= hi:
+                        raise _refused(refusal, node, value)
+                elif op == _SEND_ENUM:
+                    if value not in lo:
+                        raise _refused(refusal, node, value)
+                elif op == _SEND_COUNT and value < 0:
+                    raise _refused(refusal, node, value)
+                raw = int(value)
+            word |= (raw & mask) << shift  # SignalLayout.put inlined
+        # Positional: binding six keywords costs python-can's constructor ~0.2 µs (a third of it).
+        # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel,
+        # dlc, data, is_fd, is_rx, bitrate_switch), checked against python-can at import.
+        return can.Message(
+            0.0, fid, False, False, False, None, dlc, word.to_bytes(dlc, "little"), fd, True, fd
+        )
+
+    # --- parser ----------------------------------------------------------------------------
 
     def parse(self, msg: can.Message) -> Parsed | None:
         """Decode one received frame.
@@ -804,7 +871,7 @@ class Protocol:
         entry = self._rx.get(fid)
         if entry is None:
             return None
-        decoder, node, dlc, kind = entry
+        kind, node, dlc, set_node, frame_cls, fields = entry
         if msg.is_extended_id:
             raise ProtocolError(f"extended id 0x{fid:08X} collides with our 11-bit {kind.name} id")
         if msg.is_remote_frame:
@@ -815,90 +882,36 @@ class Protocol:
         data = msg.data
         if msg.dlc != dlc or len(data) != dlc:
             raise ProtocolError(f"{kind.name} id 0x{fid:03X}: DLC {msg.dlc} ({len(data)} bytes), want {dlc}")
-        return decoder(node, data)
-
-    @staticmethod
-    def _raw(value: int, f: _Field) -> int:
-        raw = (value >> f.start) & f.mask
-        if raw & f.sign_bit:
-            raw -= f.modulus
-        return raw
-
-    @staticmethod
-    def _out_of_range(kind: str, node: int, f: _Field, raw: int) -> ProtocolError:
-        phys = raw * f.scale + f.offset
-        lo, hi = f.raw_lo * f.scale + f.offset, f.raw_hi * f.scale + f.offset
-        return ProtocolError(f"{kind} node {node}: {f.name} {phys:g} out of range {lo:g}..{hi:g}")
-
-    def _decode_sync(self, node: int, data: bytes | bytearray) -> SyncFrame:
-        return SyncFrame(node, self._raw(int.from_bytes(data, "little"), self._f_counter))
-
-    def _decode_command(self, node: int, data: bytes | bytearray) -> CommandFrame:
-        raw = self._raw(int.from_bytes(data, "little"), self._f_command)
-        cmd = self._commands.get(raw)
-        if cmd is None:
-            raise ProtocolError(f"DRIVE_COMMAND node {node}: command {raw} is not defined")
-        return CommandFrame(node, cmd)
-
-    def _decode_setpoint(self, node: int, data: bytes | bytearray) -> SetpointFrame:
-        v = int.from_bytes(data, "little")
-        fc, fy = self._f_sp_current, self._f_sp_cycle
-        raw = (v >> fc.start) & fc.mask
-        if raw & fc.sign_bit:
-            raw -= fc.modulus
-        if not fc.raw_lo <= raw <= fc.raw_hi:
-            raise self._out_of_range("SETPOINT", node, fc, raw)
-        return SetpointFrame(node, raw * fc.scale + fc.offset, (v >> fy.start) & fy.mask)
-
-    def _decode_feedback(self, node: int, data: bytes | bytearray) -> FeedbackFrame:
-        v = int.from_bytes(data, "little")
-        fl, fm, fc, fy, fs = (
-            self._f_fb_load,
-            self._f_fb_motor,
-            self._f_fb_current,
-            self._f_fb_cycle,
-            self._f_fb_state,
-        )
-        load = (v >> fl.start) & fl.mask
-        if load & fl.sign_bit:
-            load -= fl.modulus
-        motor = (v >> fm.start) & fm.mask
-        if motor & fm.sign_bit:
-            motor -= fm.modulus
-        cur = (v >> fc.start) & fc.mask
-        if cur & fc.sign_bit:
-            cur -= fc.modulus
-        state = self._states.get((v >> fs.start) & fs.mask)
-        if state is None:
-            raise ProtocolError(f"FEEDBACK node {node}: state {(v >> fs.start) & fs.mask} is not defined")
-        return FeedbackFrame(node, load, motor, cur * fc.scale + fc.offset, (v >> fy.start) & fy.mask, state)
-
-    def _decode_status(self, node: int, data: bytes | bytearray) -> StatusFrame:
-        v = int.from_bytes(data, "little")
-        fs, ff, fr = self._f_st_state, self._f_st_fault, self._f_st_rx
-        state = self._states.get((v >> fs.start) & fs.mask)
-        if state is None:
-            raise ProtocolError(f"STATUS node {node}: state {(v >> fs.start) & fs.mask} is not defined")
-        fault = self._faults.get((v >> ff.start) & ff.mask)
-        if fault is None:
-            raise ProtocolError(f"STATUS node {node}: fault_code {(v >> ff.start) & ff.mask} is not defined")
-        return StatusFrame(node, state, fault, (v >> fr.start) & fr.mask)
+        word = int.from_bytes(data, "little")
+        frame = _new(frame_cls)  # filled slot by slot: see _slot_setters
+        set_node(frame, node)
+        # Inline SignalLayout.get (sign extension included) for every field of the kind.
+        for shift, mask, sign, conv, scale, offset, lookup, sig, put in fields:
+            raw = (word >> shift) & mask
+            if raw & sign:
+                raw -= sign << 1
+            if conv == _RECV_RAW:
+                put(frame, raw)
+            elif conv == _RECV_ENUM:
+                value = lookup.get(raw)
+                if value is None:
+                    raise _undefined(kind, node, sig, raw)
+                put(frame, value)
+            else:
+                if conv == _RECV_SCALED_CHECKED and not sig.raw_lo <= raw <= sig.raw_hi:
+                    raise _undefined(kind, node, sig, raw)
+                put(frame, raw * scale + offset)
+        return frame
 
 
 # --- module-level quantization of the shipped database ---------------------------------------
 
-
-def _shipped_setpoint_field() -> _Field:
-    _, layouts = _load(default_dbc_path())
-    return layouts[MessageKind.SETPOINT].fields["current_setpoint"]
-
-
-_SP: Final = _shipped_setpoint_field()
+_SP: Final = _shipped_layouts()[MessageKind.SETPOINT].signal("current_setpoint")
 CURRENT_LSB_A: Final[float] = float(_SP.scale)
 """Setpoint current resolution of the shipped DBC, A per LSB (0.001)."""
-SETPOINT_MIN_A: Final[float] = _SP.raw_lo * _SP.scale + _SP.offset
+SETPOINT_MIN_A: Final[float] = _SP.physical_range[0]
 """Smallest setpoint a drive accepts (shipped DBC), A."""
-SETPOINT_MAX_A: Final[float] = _SP.raw_hi * _SP.scale + _SP.offset
+SETPOINT_MAX_A: Final[float] = _SP.physical_range[1]
 """Largest setpoint a drive accepts (shipped DBC), A."""
 
 
@@ -908,4 +921,4 @@ def quantize_current(a: float) -> float:
     Same arithmetic as the SETPOINT encoder and cantools (ties to even); no range check, so
     the offline simulator clamps first, as the controller does.
     """
-    return round((a - _SP.offset) / _SP.scale) * _SP.scale + _SP.offset
+    return _SP.to_physical(_SP.to_raw(a))
