@@ -6,10 +6,10 @@ decoded here; :mod:`dad_hil.logs.cycles` rebuilds the control cycles from the de
 **Decode** (:class:`VectorDecoder`): one numpy pass per chunk. Every row gets a *code* (foreign,
 error frame, malformed, or one of our messages) from a lookup table indexed by arbitration id;
 rows of each message are grouped with one stable sort by code; each signal is then
-``(word >> start) & mask`` (sign-extended, scaled) over the message's 64-bit payload words. The
-start bits, lengths, signedness, scales, offsets, ranges and enum tables are read from the CAN
-database through :class:`~dad_hil.wire.protocol.Protocol` (its ``database`` and id table), so the DBC
-stays the one source of truth; the tests prove the result equal to cantools' ``decode_message``
+``(word >> shift) & mask`` (sign-extended, scaled) over the message's 64-bit payload words. The
+layouts are the protocol's own (:meth:`Protocol.message_layout`, i.e. :mod:`dad_hil.wire.layout`
+read from the CAN database), so the DBC stays the one source of truth and the real-time parser
+and this decoder cannot read a signal differently; the tests prove the result equal to cantools' ``decode_message``
 and the accept/reject decision equal to :meth:`Protocol.parse` on the same frames. Receiver rules
 (as :meth:`Protocol.parse`): an error frame is never data; a frame of one of our ids that is
 extended, remote, of the wrong length or carries an undefined enum / out-of-range value is
@@ -19,17 +19,17 @@ checked, because some log formats (CSV) do not store it.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
-from cantools.database.can.signal import Signal
 from numpy.typing import NDArray
 
 from dad_hil.errors import LogError
 from dad_hil.logs.chunk import FrameChunk
+from dad_hil.wire.layout import WORD_BYTES, SignalLayout
+from dad_hil.wire.layout import MessageLayout as WireMessageLayout
 from dad_hil.wire.protocol import SYNC_NODE, MessageKind, Protocol
 
 __all__ = [
@@ -56,10 +56,6 @@ _FIRST_MESSAGE_CODE: Final = 3
 
 _STD_ID_SPACE: Final = 1 << 11
 """Size of the 11-bit id space; larger ids index the table's last slot (foreign)."""
-_WORD_BYTES: Final = 8
-"""Our payloads fit one little-endian 64-bit word (the protocol refuses longer messages)."""
-_RANGE_SLACK_LSB: Final = 1e-6
-"""Float slack (in LSB) on a DBC [min|max], the same as the protocol's receiver applies."""
 
 # Why a frame of one of our ids is malformed (columns of DecodeStats.malformed).
 MALFORMED_REASONS: Final = ("extended", "remote", "length", "value")
@@ -73,84 +69,13 @@ _FOREIGN_IDS_KEPT: Final = 4096
 
 
 @dataclass(frozen=True)
-class SignalLayout:
-    """One signal's bit placement, scaling and receiver checks, read from the CAN database."""
+class MessageLayout(WireMessageLayout):
+    """One of our messages as the decoder sees it: the wire layout plus its kind, drive node and
+    row code. Its signals are :class:`~dad_hil.wire.layout.SignalLayout` (the protocol's own)."""
 
-    name: str
-    start: int
-    length: int
-    signed: bool
-    scale: float
-    offset: float
-    raw_lo: int
-    """Smallest raw value the receiver accepts."""
-    raw_hi: int
-    choices: frozenset[int] | None
-    """Raw values with a VAL_ entry when the signal is an enum (others are rejected)."""
-
-    @property
-    def checked(self) -> bool:
-        """Whether some raw value of the signal's type is rejected (so decoding must check)."""
-        type_lo = -(1 << (self.length - 1)) if self.signed else 0
-        type_hi = (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
-        return self.choices is not None or (self.raw_lo, self.raw_hi) != (type_lo, type_hi)
-
-    @classmethod
-    def from_signal(cls, sig: Signal) -> SignalLayout:
-        """Read a cantools signal; the protocol has already refused what the fast path cannot do."""
-        if sig.byte_order != "little_endian" or sig.start + sig.length > 8 * _WORD_BYTES:
-            raise LogError(f"signal {sig.name}: only little-endian signals within 8 bytes are supported")
-        type_lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
-        type_hi = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
-        scale, offset = float(sig.scale), float(sig.offset)
-        lo_phys = -math.inf if sig.minimum is None else (float(sig.minimum) - offset) / scale
-        hi_phys = math.inf if sig.maximum is None else (float(sig.maximum) - offset) / scale
-        lo_raw, hi_raw = min(lo_phys, hi_phys), max(lo_phys, hi_phys)
-        raw_lo = type_lo if math.isinf(lo_raw) else max(type_lo, math.ceil(lo_raw - _RANGE_SLACK_LSB))
-        raw_hi = type_hi if math.isinf(hi_raw) else min(type_hi, math.floor(hi_raw + _RANGE_SLACK_LSB))
-        choices = frozenset(int(v) for v in sig.choices) if sig.choices else None
-        return cls(sig.name, sig.start, sig.length, sig.is_signed, scale, offset, raw_lo, raw_hi, choices)
-
-    def raw(self, words: NDArray[np.uint64]) -> NDArray[np.int64]:
-        """The raw (integer) values of this signal in each 64-bit little-endian payload word."""
-        mask = np.uint64((1 << self.length) - 1)
-        raw = ((words >> np.uint64(self.start)) & mask).astype(np.int64)
-        if self.signed:
-            sign = np.int64(1 << (self.length - 1))
-            # two's complement: subtract 2^length where the sign bit is set, without a branch
-            raw -= (raw & sign) << np.int64(1)
-        return raw
-
-    def physical(self, raw: NDArray[np.signedinteger[Any]]) -> NDArray[np.float64]:
-        """``raw·scale + offset``, the same float arithmetic as cantools' decode."""
-        return np.asarray(raw * self.scale + self.offset, dtype=np.float64)
-
-    def valid(self, raw: NDArray[np.int64]) -> NDArray[np.bool_]:
-        """Which raw values the receiver accepts (DBC range and enum table)."""
-        ok = (raw >= self.raw_lo) & (raw <= self.raw_hi)
-        if self.choices is not None:
-            ok &= np.isin(raw, np.fromiter(self.choices, np.int64))
-        return ok
-
-
-@dataclass(frozen=True)
-class MessageLayout:
-    """One of our messages: DBC name, id, kind, drive node, length, signals, and its row code."""
-
-    name: str
-    frame_id: int
     kind: MessageKind
     node: int
-    dlc: int
     code: int
-    signals: tuple[SignalLayout, ...]
-
-    def signal(self, name: str) -> SignalLayout:
-        """The signal called ``name``."""
-        for s in self.signals:
-            if s.name == name:
-                return s
-        raise KeyError(f"{self.name} has no signal {name}")
 
 
 # --- decoded chunks ------------------------------------------------------------------------------
@@ -232,16 +157,14 @@ class DecodeStats:
 
 
 def _layouts(proto: Protocol) -> tuple[MessageLayout, ...]:
-    """Every message of the protocol's configured nodes, with signals read from its CAN database."""
+    """Every message of the protocol's configured nodes, with the protocol's own signal layouts."""
     out: list[MessageLayout] = []
     code = _FIRST_MESSAGE_CODE
     for kind in MessageKind:
         nodes = (SYNC_NODE,) if kind == MessageKind.SYNC else proto.node_ids
         for node in nodes:
-            fid = proto.frame_id(kind, node)
-            msg = proto.database.get_message_by_frame_id(fid)
-            signals = tuple(SignalLayout.from_signal(s) for s in msg.signals)
-            out.append(MessageLayout(msg.name, fid, kind, node, proto.dlc(kind), code, signals))
+            m = proto.message_layout(kind, node)
+            out.append(MessageLayout(m.name, m.frame_id, m.dlc, m.signals, kind=kind, node=node, code=code))
             code += 1
     if code > np.iinfo(np.int8).max:
         raise LogError(f"too many configured drives ({len(proto.node_ids)}) for the decoder's row codes")
@@ -326,7 +249,7 @@ class VectorDecoder:
     @staticmethod
     def _words(data: NDArray[np.uint8]) -> NDArray[np.uint64]:
         """The first 8 payload bytes of every row as one little-endian uint64 (bytes past length are 0)."""
-        head = data if data.shape[1] == _WORD_BYTES else np.ascontiguousarray(data[:, :_WORD_BYTES])
+        head = data if data.shape[1] == WORD_BYTES else np.ascontiguousarray(data[:, :WORD_BYTES])
         return head.view("<u8").reshape(len(head))
 
     def _reason(self, name: str, reason: int, n: int) -> None:

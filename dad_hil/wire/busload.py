@@ -2,7 +2,8 @@
 
 Every control cycle puts 1 SYNC + n SETPOINT + n FEEDBACK frames on the bus, and each drive
 sends one STATUS heartbeat per heartbeat period (DRIVE_COMMAND frames are rare events and
-are not part of the schedule). The frame lengths (DLCs) are those of the shipped CAN database.
+are not part of the schedule). The frame lengths (DLCs) are those of the shipped CAN database, as
+the layout engine (:mod:`dad_hil.wire.layout`) reads it.
 :func:`schedule_load` turns that into bits per second and a load fraction, worst case (maximum
 bit stuffing) and nominal (no stuffing); :meth:`ScheduleLoad.check` raises
 :class:`BusLoadError` when the worst case exceeds the design ceiling (70 % by default in the
@@ -46,11 +47,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import cache
 from typing import TYPE_CHECKING, Final
 
 from dad_hil.errors import DadHilError
-from dad_hil.wire.protocol import MessageKind, Protocol
+from dad_hil.wire.protocol import MessageKind, Protocol, shipped_message_layouts
 
 if TYPE_CHECKING:
     from dad_hil.config import Config
@@ -166,11 +166,9 @@ def frame_time_s(
     return slow / bitrate + fast / dbr
 
 
-@cache
 def _shipped_dlcs() -> dict[MessageKind, int]:
-    # Node ids do not change frame lengths; the default drives just make the DBC load.
-    proto = Protocol([1, 2])
-    return {k: proto.dlc(k) for k in MessageKind}
+    # Node ids do not change frame lengths, so the kinds' layouts (read once) are enough.
+    return {kind: layout.dlc for kind, layout in shipped_message_layouts().items()}
 
 
 @dataclass(frozen=True)
