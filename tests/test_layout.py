@@ -3,9 +3,11 @@ a small DBC with big-endian, signed, scaled and offset signals; and scalar path 
 
 from __future__ import annotations
 
+import dataclasses
 import random
 from typing import Any
 
+import can
 import cantools
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from cantools.database.can import Database
 from cantools.database.errors import EncodeError
 
 from dad_hil.logs.decode import VectorDecoder
+from dad_hil.wire import protocol
 from dad_hil.wire.layout import DbcError, MessageLayout, SignalLayout
 from dad_hil.wire.protocol import MessageKind, Protocol, default_dbc_path, shipped_message_layouts
 
@@ -196,3 +199,48 @@ def test_the_protocol_decoder_and_bus_load_share_the_layouts() -> None:
             assert ours.name == proto.database.get_message_by_frame_id(ours.frame_id).name
             assert ours.signals == shipped[kind].signals
             assert ours == MessageLayout.from_message(proto.database.get_message_by_frame_id(ours.frame_id))
+
+
+def test_built_frames_equal_keyword_built_messages() -> None:
+    """The builders call can.Message positionally (for speed); the frame is the one the keywords
+    would make, in classical and FD mode."""
+    for fd in (False, True):
+        proto = Protocol([1, 2], fd=fd)
+        msg = proto.setpoint(2, -1.5, 9)
+        want = can.Message(
+            arbitration_id=0x202, is_extended_id=False, data=msg.data, is_fd=fd, bitrate_switch=fd
+        )
+        assert msg.equals(want, timestamp_delta=None)
+        assert (msg.timestamp, msg.channel, msg.is_rx, msg.dlc, msg.is_remote_frame) == (
+            0.0,
+            None,
+            True,
+            3,
+            False,
+        )
+        assert type(msg.data) is bytearray
+
+
+def test_frame_classes_must_match_the_kind_table() -> None:
+    """The parser fills frames slot by slot; a frame class it cannot fill so is refused at import."""
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Wrong:
+        node: int
+        other: int
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class WithInit:
+        node: int
+        counter: int
+
+        def __post_init__(self) -> None:
+            pass
+
+    fields = (protocol._FieldSpec("counter", "counter"),)
+    with pytest.raises(TypeError, match="do not match"):
+        protocol._slot_setters(protocol._KindSpec(Wrong, "X", fields))
+    with pytest.raises(TypeError, match="__post_init__"):
+        protocol._slot_setters(protocol._KindSpec(WithInit, "X", fields))
+    frame = Protocol([1, 2]).parse(Protocol([1, 2]).sync(7))
+    assert frame == protocol.SyncFrame(0, 7) and hash(frame) == hash(protocol.SyncFrame(0, 7))

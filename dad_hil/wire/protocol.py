@@ -32,12 +32,18 @@ COMMAND, SETPOINT, FEEDBACK, STATUS) and ``DadNodeId``; the base id of a kind is
 ``frame_id - DadNodeId``, and frames for any other configured node id are ``base + n`` with the
 same layout (:attr:`Protocol.database` gets derived ``<KIND>_NODE<n>`` messages for them).
 
+How: the DBC is read once by the layout engine (:mod:`dad_hil.wire.layout`, shared with the log
+decoder and the bus-load model), then checked against the protocol's contract, a message-kind
+table (kind -> frame dataclass; signal -> field and builder argument; the builder's refusal
+texts). Every kind is built and parsed by the same two loops over that table, compiled per kind
+in :class:`Protocol` into tuples of precomputed shifts, masks, sign bits, scales and ranges.
+
 Speed: the real-time loop has < 100 µs per cycle for decoding 2 feedback frames, the law,
-encoding 2 setpoints and a SYNC. cantools' encode costs ~8-15 µs per frame (its decode is
-cheaper, ~3-4 µs, but checks nothing), so the builders and :meth:`Protocol.parse` use a fast
-path of plain int bit operations (``int.from_bytes``, shifts, masks) whose shifts, masks and
-scales are precomputed from the DBC; the tests prove it byte-for-byte equal to cantools on the
-same DBC, and ``benchmarks/bench_protocol.py`` measures both.
+encoding 2 setpoints and a SYNC. cantools' encode costs ~3-7 µs per frame (its decode is
+cheaper, ~1-2 µs, but checks nothing), so the builders and :meth:`Protocol.parse` use plain
+int bit operations (``int.from_bytes``, shifts, masks) on those precomputed constants, ~1 µs a
+frame; the tests prove them byte-for-byte equal to cantools on the same DBC, and
+``benchmarks/bench_protocol.py`` measures both.
 
 Rules the receiver applies (:meth:`Protocol.parse`):
 
@@ -471,6 +477,9 @@ def shipped_message_layouts() -> dict[MessageKind, MessageLayout]:
     return {kind: layout.message for kind, layout in _shipped_layouts().items()}
 
 
+# --- wrapped positions -----------------------------------------------------------------------
+
+
 class Unwrapper:
     """Turns a wrapping ``bits``-wide two's-complement position into a multi-turn count.
 
@@ -523,17 +532,15 @@ class Unwrapper:
         return self._value
 
 
-# --- the protocol ----------------------------------------------------------------------------
-
-
 # --- the codecs compiled from the layouts ------------------------------------------------------
 
 # What the builder does with a value (second item of a compiled sender field): send it wrapped,
 # check it against the raw range, check the physical range and quantise, check it is an enum
 # member, or refuse a negative count.
 _SEND_WRAP, _SEND_RANGE, _SEND_SCALED, _SEND_ENUM, _SEND_COUNT = range(5)
-# What the parser makes of a raw value (fourth item of a compiled receiver field).
-_RECV_RAW, _RECV_ENUM, _RECV_SCALED, _RECV_SCALED_CHECKED = range(4)
+# What the parser makes of a raw value (fourth item of a compiled receiver field): keep it, look
+# up its enum member, scale it, or range-check and then scale it.
+_RECV_RAW, _RECV_ENUM, _RECV_SCALED, _RECV_CHECKED = range(4)
 
 _new: Final = object.__new__
 
@@ -557,7 +564,10 @@ if tuple(inspect.signature(can.Message).parameters)[: len(_MESSAGE_ARGS)] != _ME
 
 
 def _sender_field(i: int, spec: _FieldSpec, sig: SignalLayout) -> tuple[Any, ...]:
-    """``(i, op, lo, hi, offset, scale, mask, shift, refusal)`` of builder argument ``i``."""
+    """``(i, op, lo, hi, offset, scale, mask, shift, refusal)`` of builder argument ``i``.
+
+    ``sig.shift`` is its one run of bits: the contract admits only Intel signals.
+    """
     lo: Any = None
     hi: Any = None
     shown: tuple[Any, Any] = (None, None)
@@ -576,8 +586,10 @@ def _receiver_field(kind: MessageKind, spec: _FieldSpec, sig: SignalLayout, put:
     """``(shift, mask, sign_bit, conversion, scale, offset, enum_lookup, signal, setter)`` of one field."""
     if spec.enum is not None:
         conv = _RECV_ENUM
+    elif (kind, sig.name) in _RANGE_CHECKED:
+        conv = _RECV_CHECKED
     elif sig.scale != 1 or sig.offset != 0:
-        conv = _RECV_SCALED_CHECKED if (kind, sig.name) in _RANGE_CHECKED else _RECV_SCALED
+        conv = _RECV_SCALED
     else:
         conv = _RECV_RAW
     # A dict get is several times cheaper than IntEnum(value) in the hot path.
@@ -898,7 +910,7 @@ class Protocol:
                     raise _undefined(kind, node, sig, raw)
                 put(frame, value)
             else:
-                if conv == _RECV_SCALED_CHECKED and not sig.raw_lo <= raw <= sig.raw_hi:
+                if conv == _RECV_CHECKED and not sig.raw_lo <= raw <= sig.raw_hi:
                     raise _undefined(kind, node, sig, raw)
                 put(frame, raw * scale + offset)
         return frame
