@@ -9,8 +9,9 @@ rows of each message are grouped with one stable sort by code; each signal is th
 ``(word >> shift) & mask`` (sign-extended, scaled) over the message's 64-bit payload words. The
 layouts are the protocol's own (:meth:`Protocol.message_layout`, i.e. :mod:`dad_hil.wire.layout`
 read from the CAN database), so the DBC stays the one source of truth and the real-time parser
-and this decoder cannot read a signal differently; the tests prove the result equal to cantools' ``decode_message``
-and the accept/reject decision equal to :meth:`Protocol.parse` on the same frames. Receiver rules
+and this decoder cannot read a signal differently; the tests prove the result equal to
+cantools' ``decode_message`` and the accept/reject decision equal to :meth:`Protocol.parse` on
+the same frames. Receiver rules
 (as :meth:`Protocol.parse`): an error frame is never data; a frame of one of our ids that is
 extended, remote, of the wrong length or carries an undefined enum / out-of-range value is
 *malformed* (counted, not used); every other id is *foreign* (counted). The CAN FD flag is not

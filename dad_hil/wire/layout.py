@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from dad_hil.errors import DadHilError
 
 __all__ = [
+    "RANGE_TOLERANCE_LSB",
     "WORD_BYTES",
     "DbcError",
     "MessageLayout",

@@ -714,7 +714,6 @@ class Protocol:
                 layouts[kind].message.dlc,
                 tuple(map(_sender_field, range(len(sigs)), spec.fields, sigs)),
                 kind,
-                fd,
             )
             set_node, *puts = _SETTERS[kind]
             fields = tuple(
@@ -836,7 +835,7 @@ class Protocol:
 
     def _build(self, tx: tuple[Any, ...], node: int, values: tuple[Any, ...]) -> can.Message:
         """The frame of one kind: check each value as the receiver would, then pack the word."""
-        ids, dlc, fields, kind, fd = tx
+        ids, dlc, fields, kind = tx
         fid = ids.get(node)
         if fid is None:
             raise ValueError(f"{kind.name}: node {node} is not a configured drive ({sorted(ids)})")
@@ -861,6 +860,7 @@ class Protocol:
                     raise _refused(refusal, node, value)
                 raw = int(value)
             word |= (raw & mask) << shift  # SignalLayout.put inlined
+        fd = self.fd  # read per frame, as the parser does: it is a public attribute
         # Positional: binding six keywords costs python-can's constructor ~0.2 µs (a third of it).
         # (timestamp, arbitration_id, is_extended_id, is_remote_frame, is_error_frame, channel,
         # dlc, data, is_fd, is_rx, bitrate_switch), checked against python-can at import.
