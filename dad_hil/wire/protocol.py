@@ -536,7 +536,8 @@ class Unwrapper:
 
 # What the builder does with a value (second item of a compiled sender field): send it wrapped,
 # check it against the raw range, check the physical range and quantise, check it is an enum
-# member, or refuse a negative count.
+# member, or refuse a negative count. The order matters to Protocol._build: 0 is no check, and
+# the two range checks are the codes up to _SEND_SCALED.
 _SEND_WRAP, _SEND_RANGE, _SEND_SCALED, _SEND_ENUM, _SEND_COUNT = range(5)
 # What the parser makes of a raw value (fourth item of a compiled receiver field): keep it, look
 # up its enum member, scale it, or range-check and then scale it.
@@ -563,8 +564,10 @@ if tuple(inspect.signature(can.Message).parameters)[: len(_MESSAGE_ARGS)] != _ME
     raise ImportError(f"python-can {can.__version__}: can.Message's arguments are not {_MESSAGE_ARGS}")
 
 
-def _sender_field(i: int, spec: _FieldSpec, sig: SignalLayout) -> tuple[Any, ...]:
-    """``(i, op, lo, hi, offset, scale, mask, shift, refusal)`` of builder argument ``i``.
+def _sender_field(
+    i: int, spec: _FieldSpec, sig: SignalLayout
+) -> tuple[tuple[Any, ...], tuple[str, Any, Any]]:
+    """``(i, op, lo, hi, offset, scale, mask, shift)`` of builder argument ``i``, and its refusal.
 
     ``sig.shift`` is its one run of bits: the contract admits only Intel signals.
     """
@@ -579,7 +582,7 @@ def _sender_field(i: int, spec: _FieldSpec, sig: SignalLayout) -> tuple[Any, ...
         op, lo, hi, shown = _SEND_SCALED, sig.phys_lo, sig.phys_hi, sig.physical_range
     else:
         op, lo, hi, shown = _SEND_RANGE, sig.raw_lo, sig.raw_hi, (sig.raw_lo, sig.raw_hi)
-    return (i, op, lo, hi, sig.offset, sig.scale, sig.mask, sig.shift, (spec.refusal, *shown))
+    return (i, op, lo, hi, sig.offset, sig.scale, sig.mask, sig.shift), (spec.refusal, *shown)
 
 
 def _receiver_field(kind: MessageKind, spec: _FieldSpec, sig: SignalLayout, put: Any) -> tuple[Any, ...]:
@@ -709,12 +712,8 @@ class Protocol:
         tx, rx = {}, {}
         for kind, spec in _KINDS.items():
             sigs = [layouts[kind].signal(f.signal) for f in spec.fields]
-            tx[kind] = (
-                self._ids[kind],
-                layouts[kind].message.dlc,
-                tuple(map(_sender_field, range(len(sigs)), spec.fields, sigs)),
-                kind,
-            )
+            send, refusals = zip(*map(_sender_field, range(len(sigs)), spec.fields, sigs), strict=True)
+            tx[kind] = (self._ids[kind], layouts[kind].message.dlc, send, kind, refusals)
             set_node, *puts = _SETTERS[kind]
             fields = tuple(
                 _receiver_field(kind, f, s, p) for f, s, p in zip(spec.fields, sigs, puts, strict=True)
@@ -835,30 +834,26 @@ class Protocol:
 
     def _build(self, tx: tuple[Any, ...], node: int, values: tuple[Any, ...]) -> can.Message:
         """The frame of one kind: check each value as the receiver would, then pack the word."""
-        ids, dlc, fields, kind = tx
+        ids, dlc, fields, kind, refusals = tx
         fid = ids.get(node)
         if fid is None:
             raise ValueError(f"{kind.name}: node {node} is not a configured drive ({sorted(ids)})")
         word = 0
         # Each field knows its argument's index: pairing them with zip() costs more than the
         # rest of the loop (creating a zip object is slow on CPython 3.11).
-        for i, op, lo, hi, offset, scale, mask, shift, refusal in fields:
+        for i, op, lo, hi, offset, scale, mask, shift in fields:
             value = values[i]
-            if op == _SEND_SCALED:
-                if not lo <= value <= hi:  # also refuses NaN
-                    raise _refused(refusal, node, value)
-                # SignalLayout.to_raw inlined (a float scale): one call less per field
-                raw = round((value - offset) / scale)
-            else:
-                if op == _SEND_RANGE:
-                    if not lo <= value <= hi:
-                        raise _refused(refusal, node, value)
+            if op:  # ordered so that the common cases take the fewest comparisons
+                if op <= _SEND_SCALED:
+                    if not lo <= value <= hi:  # also refuses NaN
+                        raise _refused(refusals[i], node, value)
                 elif op == _SEND_ENUM:
                     if value not in lo:
-                        raise _refused(refusal, node, value)
-                elif op == _SEND_COUNT and value < 0:
-                    raise _refused(refusal, node, value)
-                raw = int(value)
+                        raise _refused(refusals[i], node, value)
+                elif value < 0:
+                    raise _refused(refusals[i], node, value)
+            # SignalLayout.to_raw inlined (a scaled signal has a float scale): one call less a field
+            raw = round((value - offset) / scale) if op == _SEND_SCALED else int(value)
             word |= (raw & mask) << shift  # SignalLayout.put inlined
         fd = self.fd  # read per frame, as the parser does: it is a public attribute
         # Positional: binding six keywords costs python-can's constructor ~0.2 µs (a third of it).
