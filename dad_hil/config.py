@@ -348,15 +348,25 @@ class Config:
 # --- parsing --------------------------------------------------------------------------------
 
 
-def default_config_path() -> Path:
-    """Path of the shipped default rig config (package data when installed, else ./config)."""
+def shipped_file(name: str) -> Path:
+    """Path of a file of the repository's ``config/`` folder: the rig config, the CAN database,
+    the EDS of the emulated CiA 402 drive.
+
+    Installed, they are the package data ``dad_hil.data`` (so the tool works from any folder);
+    in a checkout without an install, the ``config/`` folder itself.
+    """
     try:
-        p = Path(str(resources.files("dad_hil.data").joinpath("default.yaml")))
+        p = Path(str(resources.files("dad_hil.data").joinpath(name)))
         if p.is_file():
             return p
     except ModuleNotFoundError:
         pass
-    return Path(__file__).resolve().parent.parent / "config" / "default.yaml"
+    return Path(__file__).resolve().parent.parent / "config" / name
+
+
+def default_config_path() -> Path:
+    """Path of the shipped default rig config (:func:`shipped_file`)."""
+    return shipped_file("default.yaml")
 
 
 def load_config(path: str | Path | None = None) -> Config:

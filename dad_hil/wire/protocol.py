@@ -74,7 +74,6 @@ import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Final, TypeAlias
 
@@ -83,6 +82,7 @@ import cantools
 from cantools.database.can import Database, Node
 from cantools.database.can import Message as DbcMessage
 
+from dad_hil.config import shipped_file
 from dad_hil.errors import DadHilError, UsageError
 from dad_hil.wire.layout import DbcError, MessageLayout, SignalLayout
 
@@ -368,14 +368,8 @@ class _KindLayout:
 
 
 def default_dbc_path() -> Path:
-    """Path of the shipped CAN database (package data when installed, else ./config)."""
-    try:
-        p = Path(str(resources.files("dad_hil.data").joinpath("dad_hil.dbc")))
-        if p.is_file():
-            return p
-    except ModuleNotFoundError:
-        pass
-    return Path(__file__).resolve().parents[2] / "config" / "dad_hil.dbc"
+    """Path of the shipped CAN database (:func:`dad_hil.config.shipped_file`)."""
+    return shipped_file("dad_hil.dbc")
 
 
 def _attr(msg: DbcMessage, name: str, where: str) -> Any:

@@ -6,9 +6,10 @@ other modules read as the standards do; the EDS itself is ``config/cia402_drive.
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 from typing import Final
+
+from dad_hil.config import shipped_file
 
 __all__ = [
     "ABORT_GENERAL_PARAMETER",
@@ -87,11 +88,5 @@ ABORT_VALUE_RANGE: Final = 0x06090030
 
 
 def eds_path() -> Path:
-    """Path of ``cia402_drive.eds`` (package data when installed, else ./config of the checkout)."""
-    try:
-        p = Path(str(resources.files("dad_hil.data").joinpath("cia402_drive.eds")))
-        if p.is_file():
-            return p
-    except ModuleNotFoundError:
-        pass
-    return Path(__file__).resolve().parents[2] / "config" / "cia402_drive.eds"
+    """Path of ``cia402_drive.eds`` (:func:`dad_hil.config.shipped_file`)."""
+    return shipped_file("cia402_drive.eds")
