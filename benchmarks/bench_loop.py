@@ -10,7 +10,7 @@ Run:  python benchmarks/bench_loop.py [--seconds 60]
 2. **Real-time run**: ``seconds`` at 1 kHz against the embedded emulator (same process, its own
    thread): cycle lateness p50/p99/max, overruns and skipped slots, missed feedback, feedback
    latency, and the schedule's bus load. On a shared VM the tails come from the hypervisor
-   (DESIGN.md §6), so read p99/max with that in mind.
+   (docs/design.md §5), so read p99/max with that in mind.
 """
 
 from __future__ import annotations

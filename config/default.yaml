@@ -1,4 +1,4 @@
-# dad-hil default rig: the emulated Drive-Anti-Drive pendulum rig of DESIGN.md §4.
+# dad-hil default rig: the emulated Drive-Anti-Drive pendulum rig of docs/design.md §3.
 # Units are in the key names. Every run of `dad-hil simulate|compare|run|emulate` reads
 # this file unless --config names another. `dad-hil check-config FILE` validates a file.
 

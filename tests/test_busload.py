@@ -59,7 +59,7 @@ def test_fd_model() -> None:
     t_fd = frame_time_s(8, 1e6, fd=True, data_bitrate=5e6)
     t_classical = frame_time_s(8, 1e6)
     assert t_classical == pytest.approx(135e-6)
-    assert 45e-6 < t_fd < 60e-6  # DESIGN.md §3: "~50 µs"
+    assert 45e-6 < t_fd < 60e-6  # docs/design.md §2: "~50 µs"
     assert frame_time_s(8, 1e6, fd=True, data_bitrate=5e6, worst_case=False) < t_fd
     # Without a bit-rate switch FD is longer than classical (more overhead bits).
     assert frame_time_s(8, 1e6, fd=True) > t_classical

@@ -1,7 +1,7 @@
 """Cycle reconstruction: the decoded frames of a recorded run -> one row per control cycle.
 
 **Reconstruct** (:class:`CycleBuilder`): a jitted state machine over the decoded frames in log
-order rebuilds the controller's view of every cycle (DESIGN.md §3, :mod:`dad_hil.loop.controller`):
+order rebuilds the controller's view of every cycle (docs/design.md §2, :mod:`dad_hil.loop.controller`):
 
 * SYNC opens cycle k. The run numbers its cycles from 0 and SYNC carries k mod 256, so the
   first SYNC's counter is its k (cycles the run skipped before it included); from there k

@@ -2,7 +2,7 @@
 
 `read_chunks(path)` and `iter_chunks(path)` stream a log as a sequence of `FrameChunk` objects, each
 holding at most ``chunk_frames`` frames as parallel numpy arrays, so that the analysis can decode
-signals per arbitration id with numpy instead of one python-can `Message` at a time (DESIGN.md §8).
+signals per arbitration id with numpy instead of one python-can `Message` at a time (docs/design.md §7).
 
 The reader is chosen by the file suffix (case-insensitive) in one table, `READERS`, as python-can's
 ``can.io.player.MESSAGE_READERS`` does; `reader_for` is the one lookup:

@@ -34,7 +34,7 @@ from dad_hil.transport.link import DEFAULT_SPIN_S, Link, SendPolicy
 __all__ = ["IdFilter", "ReplayResult", "replay_log"]
 
 SPIN_S: Final = DEFAULT_SPIN_S
-"""Sleep until this long before a deadline, then spin (DESIGN.md §6)."""
+"""Sleep until this long before a deadline, then spin (docs/design.md §5)."""
 MAX_SLEEP_S: Final = 0.1
 """Longest single sleep, so that a stop request is seen promptly during long gaps in a log."""
 START_DELAY_S: Final = 0.005

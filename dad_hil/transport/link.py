@@ -59,7 +59,7 @@ blaming the drives for missing feedback. SocketCAN reports the downing of a link
 ``send`` or ``recv`` of each socket, whichever comes first: both must stop a run."""
 
 DEFAULT_SPIN_S: Final = 0.0002
-"""Sleep until this long before a deadline, then spin (DESIGN.md §6)."""
+"""Sleep until this long before a deadline, then spin (docs/design.md §5)."""
 
 SERVICE_IDLE_S: Final = 50e-6
 """Idle step while waiting on a serviced in-process peer that has nothing to say yet."""

@@ -21,7 +21,7 @@ Frames (classical CAN, 11-bit ids, all signals little-endian/Intel; ``n`` = driv
     STATUS         0x700 + n  4    D->C   state u8 (0:8) DriveState; fault_code u8 (8:8) FaultCode;
                                           rx_errors u16 (16:16), wrapping count of bad frames
 
-The cycle (DESIGN.md §3): the controller sends SYNC; on SYNC each drive samples and sends
+The cycle (docs/design.md §2): the controller sends SYNC; on SYNC each drive samples and sends
 FEEDBACK and applies the setpoint received in the previous cycle; the controller then sends
 one SETPOINT per drive. STATUS is the drive's heartbeat (every ``firmware.heartbeat_s`` and at
 once on a state change).
@@ -393,7 +393,7 @@ def _check_message(kind: MessageKind, node: int, msg: DbcMessage, where: str) ->
     if sorted(names) != sorted(expected):
         raise DbcError(f"{w}: signals must be {', '.join(expected)}; got {', '.join(names)}")
     for s in msg.signals:
-        # The wire contract: all Intel (DBC comment, DESIGN.md), whatever the layouts could do.
+        # The wire contract: all Intel (DBC comment, docs/design.md), whatever the layouts could do.
         if s.byte_order != "little_endian":
             raise DbcError(f"{w}: signal {s.name} must be little-endian (Intel)")
     layout = MessageLayout.from_message(msg, where)

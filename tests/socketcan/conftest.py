@@ -3,7 +3,7 @@
 Every test in this folder is marked ``socketcan`` automatically. Such tests are skipped, with the reason
 shown by ``pytest -ra``, when the kernel has no SocketCAN (``AF_CAN`` raw sockets fail, as on the dev/CI
 host) or when ``vcan0`` is missing or down. On a host without CAN they run inside a VM with
-``bash .ci/socketcan-vm`` (see DESIGN.md §7); on your own Linux, create ``vcan0`` as the README says.
+``bash .ci/socketcan-vm`` (see docs/design.md §6); on your own Linux, create ``vcan0`` as the README says.
 
 Fixtures for reuse:
 

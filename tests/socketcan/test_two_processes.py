@@ -13,7 +13,7 @@ themselves (a test-side socket, ``candump``, ``cansend``, ``ip``/``tc``). No moc
 
 Waits are on what is on the wire (the emulator's boot STATUS, SETPOINT frames) and are bounded only as
 hang guards; nothing asserts how fast anything is. Everything runs in lockstep at 100 Hz with short
-runs, because under the VM's software emulation Python is 10-50x slower (DESIGN.md §7).
+runs, because under the VM's software emulation Python is 10-50x slower (docs/design.md §6).
 """
 
 from __future__ import annotations
