@@ -91,3 +91,8 @@ firmware:                          # the (emulated) drives
                                    # 100 ms survives the 30-70 ms scheduling stalls of a shared VM;
                                    # on a real-time kernel with real drives use 10-20 ms.
   heartbeat_s: 0.1                 # STATUS frame period
+
+faults: []                         # faults injected on purpose into the emulated drives (README, Safety), e.g.
+                                   # - {kind: drop-feedback, drive: drive1, start_cycle: 200, duration_cycles: 20}
+                                   # kinds: drop-feedback delay-feedback duplicate-feedback corrupt-feedback
+                                   # frozen-feedback encoder-glitch overcurrent supply-sag reboot stall babble error-frames

@@ -30,6 +30,7 @@ import yaml
 
 from dad_hil.control.allocations import Allocation
 from dad_hil.errors import DadHilError
+from dad_hil.fault_spec import CorruptMode, FaultKind, FaultSpec, fault_problems
 
 __all__ = [
     "OMEGA_DT_ADVICE",
@@ -37,8 +38,11 @@ __all__ = [
     "Config",
     "ConfigError",
     "ControlConfig",
+    "CorruptMode",
     "DriveNodeConfig",
     "Estimator",
+    "FaultKind",
+    "FaultSpec",
     "FrictionCompensation",
     "FrictionModel",
     "RealtimeConfig",
@@ -323,6 +327,8 @@ class Config:
     drives: tuple[DriveNodeConfig, ...] = field(default_factory=_default_drives)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
+    faults: tuple[FaultSpec, ...] = ()
+    """Faults injected on purpose into the emulated rig (:mod:`dad_hil.fault_spec`)."""
     source: str = field(default="<memory>", compare=False, metadata={"internal": True})
 
     @property
@@ -536,6 +542,8 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
         raise _fail(source, "drives", f"names must differ, got {names}")
     if cfg.firmware.watchdog_s < period:
         raise _fail(source, "firmware.watchdog_s", f"must be at least one control period ({period:g} s)")
+    for key, problem in fault_problems(cfg):
+        raise _fail(source, key, problem)
 
 
 def to_dict(obj: Any) -> Any:
