@@ -242,6 +242,15 @@ class DriveFirmware:
         self._set_state(DriveState.DISABLED)
         self._status_requested = True
 
+    def reboot(self) -> None:
+        """The firmware restarts (a brown-out, a watchdog reset of the MCU): DISABLED, no fault,
+        currents 0, the boot-up STATUS due; the counters survive (they are the emulator's view)."""
+        self._zero()
+        self._fault = FaultCode.NONE
+        self._watchdog_ref = -math.inf
+        self._state = DriveState.DISABLED
+        self._status_requested = True
+
     # --- heartbeat ---------------------------------------------------------------------------
 
     def request_status(self) -> None:

@@ -51,7 +51,9 @@ trips the watchdog falsely nor latches the sensors late.
 
 Split by what it does: this module is the bus side (parsing, dispatch, the receive loop, the
 SYNC cycle); :mod:`firmware_model.drive_pair` the drive firmware, :mod:`firmware_model.plant`
-the physics stepping, :mod:`firmware_model.truth` the truth recording.
+the physics stepping, :mod:`firmware_model.truth` the truth recording, :mod:`firmware_model.faults`
+the faults injected on purpose (``cfg.faults``; with none configured there is no injector and
+the SYNC cycle pays one ``is None`` test).
 
 Robustness: a malformed frame of our ids (:class:`~dad_hil.wire.protocol.ProtocolError`: wrong DLC,
 out-of-range setpoint, undefined enum value, remote frame...) is counted -- in the drive's
@@ -92,6 +94,7 @@ from dad_hil.wire.protocol import (
 )
 from firmware_model.drive import DriveFirmware, DriveStats
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S, DrivePair
+from firmware_model.faults import FaultInjector, MutableLink
 from firmware_model.physics import (
     TRUTH_SIGNALS,
 )
@@ -166,6 +169,8 @@ class EmulatorStats:
     last_rx_error: str = ""
     """Reason of the last malformed frame (one line)."""
     last_tx_error: str = ""
+    faults_injected: int = 0
+    """Faulty events the configured faults carried out (``faults:``; 0 without any)."""
     drives: tuple[DriveStats, ...] = ()
 
 
@@ -187,7 +192,7 @@ class Emulator:
                 f"the rig has two motors; the emulator needs exactly two drives, got {len(cfg.drives)}"
             )
         self.cfg: Config = cfg
-        self._link = Link(bus, name="emulator bus", policy=SEND_POLICY)
+        self._link = (MutableLink if cfg.faults else Link)(bus, name="emulator bus", policy=SEND_POLICY)
         self.lockstep: bool = lockstep
         self.protocol: Protocol = protocol if protocol is not None else Protocol.from_config(cfg)
         missing = [d.node_id for d in cfg.drives if d.node_id not in self.protocol.node_ids]
@@ -200,6 +205,9 @@ class Emulator:
         self._cycle_modulus = _modulus(self.protocol, MessageKind.FEEDBACK, "cycle", cfg.drives[0].node_id)
         self._sync_modulus = _modulus(self.protocol, MessageKind.SYNC, "counter")
         self._plant = Plant(cfg)
+        self._faults = FaultInjector.build(
+            cfg, self.protocol, self.drives, self._plant.params, self._link, self._stats
+        )
         self._last_counter: int | None = None  # SYNC counter of this session's latest SYNC
         self._session_k = 0  # this session's latest SYNC counter, unwrapped (the cycle index)
         self._last_poll = -math.inf
@@ -276,7 +284,7 @@ class Emulator:
             st.error_frames += 1
             return
         except ProtocolError as exc:
-            self._malformed(msg, exc)
+            _malformed(self, msg, exc)
             return
         if frame is None:
             st.foreign_frames += 1
@@ -361,14 +369,6 @@ class Emulator:
 
     # --- frame handlers ----------------------------------------------------------------------
 
-    def _malformed(self, msg: can.Message, exc: ProtocolError) -> None:
-        st = self._stats
-        st.malformed_frames += 1
-        st.last_rx_error = str(exc)
-        owner = self.protocol.kind_of(msg.arbitration_id)
-        if owner is not None and owner[0] in _ADDRESSED_TO_DRIVE:
-            self._drives.on_rx_error(owner[1])
-
     def _on_sync(self, frame: SyncFrame, now: float) -> None:
         self._stats.syncs += 1
         if not self._plant.running or self._last_counter is None:
@@ -392,9 +392,12 @@ class Emulator:
         load, motor1, motor2, *measured = self._plant.latch(self._session_k)
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
-        for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
-            if self._link.send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
-                self._stats.feedback_frames += 1
+        if self._faults is not None:  # faults configured: the injector makes and sends the frames
+            self._faults.cycle(self._session_k, load, (motor1, motor2), measured, cycle)
+        else:
+            for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
+                if self._link.send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
+                    self._stats.feedback_frames += 1
         # 3. Apply the setpoints received in the previous cycle.
         i1, i2 = (d.on_sync(t) for d in self.drives)
         self._last_counter = frame.counter
@@ -408,6 +411,8 @@ class Emulator:
             self._plant.seal_truth()
         if new_session:
             self._plant.reset()
+            if self._faults is not None:
+                self._faults.reset()
             self._last_counter = None
             self._session_k = 0
             self._stats.sessions += 1
@@ -419,6 +424,16 @@ class Emulator:
         SYNCs move it, nothing to do)."""
         if not self.lockstep:
             self._plant.catch_up(now, *self._drives.applied)
+
+
+def _malformed(emulator: Emulator, msg: can.Message, exc: ProtocolError) -> None:
+    """Count a malformed frame of our ids (in the drive's rx_errors when addressed to one)."""
+    st = emulator._stats
+    st.malformed_frames += 1
+    st.last_rx_error = str(exc)
+    owner = emulator.protocol.kind_of(msg.arbitration_id)
+    if owner is not None and owner[0] in _ADDRESSED_TO_DRIVE:
+        emulator._drives.on_rx_error(owner[1])
 
 
 def _modulus(protocol: Protocol, kind: MessageKind, signal: str, node: int | None = None) -> int:

@@ -1,0 +1,297 @@
+"""Faults injected on purpose into the emulated rig (the config's ``faults:``, ``--fault``).
+
+:class:`FaultInjector` carries out the :class:`~dad_hil.fault_spec.FaultSpec` entries of a
+config at the SYNC cycle they name, in the session's cycle index (the controller's cycle), so
+in lockstep each fault happens at the same cycle on every run; a random one (``probability``
+< 1) draws from its own generator seeded by its ``seed``, re-seeded at every session.
+
+The :class:`~firmware_model.emulator.Emulator` builds an injector only when the config lists
+faults; without one, each hook is a single ``is None`` test per SYNC (the no-fault path costs
+nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
+
+* frame faults on the drive's FEEDBACK (:meth:`FaultInjector.feedback`): dropped, delayed one
+  cycle, duplicated, corrupted (DLC one short, or a state value the DBC does not define),
+  frozen (the frame of the first faulty cycle is sent again, cycle counter and all), and the
+  load-encoder glitch (the reported load counts jump by ``counts``);
+* the drive's protections, which only an injected fault can provoke here (the emulated current
+  loop clamps at the limit and the supply is ideal): over-current -- the measured current off
+  by ``current_a``, beyond :data:`OVERCURRENT_FACTOR` x the current limit for
+  :data:`OVERCURRENT_SAMPLES` SYNCs in a row trips OVERCURRENT; supply sag -- the shared supply
+  (both motors' voltage limit in the physics) drops to ``voltage_v``, and every drive trips
+  UNDERVOLTAGE while it is below :data:`UNDERVOLTAGE_FRACTION` of the nominal supply;
+* a reboot: the drive's firmware restarts (DISABLED, boot-up STATUS);
+* a stall: the emulator sends nothing for the duration (:class:`MutableLink` mutes its
+  transmit side; it still takes frames, so its drives obey a DISABLE);
+* a babbling node and error-frame bursts: extra frames at every SYNC of the window (on a
+  python-can virtual bus there is no arbitration: they load the controller's receive path).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Final
+
+import can
+import numpy as np
+
+from dad_hil.config import Config, CorruptMode, FaultKind, FaultSpec
+from dad_hil.transport.link import Link
+from dad_hil.wire.protocol import DriveState, FaultCode, Protocol
+from firmware_model import physics
+from firmware_model.drive import DriveFirmware
+
+if TYPE_CHECKING:
+    from firmware_model.emulator import EmulatorStats
+
+__all__ = [
+    "OVERCURRENT_FACTOR",
+    "OVERCURRENT_SAMPLES",
+    "UNDERVOLTAGE_FRACTION",
+    "FaultInjector",
+    "MutableLink",
+]
+
+OVERCURRENT_FACTOR: Final = 1.5
+"""The over-current protection's level, times the drive's current limit (the current loop
+never goes past the limit itself, so only a measurement or power-stage fault gets there)."""
+OVERCURRENT_SAMPLES: Final = 3
+"""SYNC samples in a row above the level before the drive trips (a filter against one bad sample)."""
+UNDERVOLTAGE_FRACTION: Final = 0.75
+"""The under-voltage threshold, times the nominal supply."""
+_FRAME_KINDS: Final = frozenset(
+    {
+        FaultKind.DROP_FEEDBACK,
+        FaultKind.DELAY_FEEDBACK,
+        FaultKind.DUPLICATE_FEEDBACK,
+        FaultKind.CORRUPT_FEEDBACK,
+        FaultKind.FROZEN_FEEDBACK,
+    }
+)
+
+
+class MutableLink(Link):
+    """The emulator's :class:`Link` when faults are configured: :attr:`muted` swallows every send
+    (a stalled transmit side), counted in :attr:`muted_frames`."""
+
+    muted: bool = False
+    muted_frames: int = 0
+
+    def send(self, msg: can.Message, deadline: float | None = None) -> bool:
+        """As :meth:`Link.send`, unless muted (then the frame is lost, and said to be sent)."""
+        if self.muted:
+            self.muted_frames += 1
+            return True
+        return super().send(msg, deadline)
+
+
+@dataclass
+class _Active:
+    """One configured fault and its state in the current session."""
+
+    spec: FaultSpec
+    drive: int
+    """Index of the drive it hits (0 or 1)."""
+    first: int
+    end: int
+    rng: np.random.Generator = field(init=False)
+    fired: bool = False
+    held: can.Message | None = None
+    """Delayed: the frame to send next cycle; frozen: the frame sent again and again."""
+
+    def __post_init__(self) -> None:
+        self.rng = np.random.default_rng(self.spec.seed)
+
+    def on(self, k: int) -> bool:
+        return self.first <= k < self.end
+
+    def hits(self, k: int) -> bool:
+        """In the window and, for a random fault, drawn this time."""
+        if not self.on(k):
+            return False
+        p = self.spec.probability
+        return p >= 1.0 or float(self.rng.random()) < p
+
+
+class FaultInjector:
+    """The configured faults of one emulator (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        protocol: Protocol,
+        drives: tuple[DriveFirmware, ...],
+        params: np.ndarray,
+        link: MutableLink,
+        stats: EmulatorStats,
+    ) -> None:
+        self._cfg, self._protocol, self._drives = cfg, protocol, drives
+        self._params, self._link, self._stats = params, link, stats
+        self._supply_v = cfg.rig.drive.supply_voltage_v
+        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
+        self._oc_run = [0] * len(drives)
+        names = [d.name for d in cfg.drives]
+        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
+        self._faults: list[_Active] = []
+        self.reset()
+
+    @classmethod
+    def build(
+        cls,
+        cfg: Config,
+        protocol: Protocol,
+        drives: tuple[DriveFirmware, ...],
+        params: np.ndarray,
+        link: Link,
+        stats: EmulatorStats,
+    ) -> FaultInjector | None:
+        """The injector of an emulator: None without ``cfg.faults`` (then nothing is hooked),
+        else one on ``link`` (a :class:`MutableLink`), counting into ``stats.faults_injected``."""
+        if not cfg.faults:
+            return None
+        if not isinstance(link, MutableLink):
+            raise TypeError("faults need the emulator's MutableLink (a stall mutes it)")
+        return cls(cfg, protocol, drives, params, link, stats)
+
+    @property
+    def injected(self) -> int:
+        """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
+        return self._stats.faults_injected
+
+    @injected.setter
+    def injected(self, n: int) -> None:
+        self._stats.faults_injected = n
+
+    def cycle(
+        self, k: int, load: int, motors: tuple[int, int], currents: Sequence[float], cycle: int
+    ) -> None:
+        """Session cycle ``k``'s faults and FEEDBACK frames, after the sensor latch (``load``
+        counts, each drive's motor counts and current), for the FEEDBACK cycle field ``cycle``."""
+        link, stats = self._link, self._stats
+        for extra in self._begin(k):
+            link.send(extra)
+        for i, (d, motor, current) in enumerate(zip(self._drives, motors, currents, strict=True)):
+            for msg in self.feedback(k, i, d, (load, motor, current), cycle):
+                if link.send(msg):
+                    stats.feedback_frames += 1
+
+    def reset(self) -> None:
+        """A new session: every fault armed again, every generator re-seeded."""
+        period = self._cfg.control.period_s
+        self._faults = [_Active(s, i, *s.window(period)) for s, i in self._specs]
+        self._oc_run = [0] * len(self._drives)
+        self._params[physics.P_VS] = self._supply_v
+        self._link.muted = False
+
+    def _begin(self, k: int) -> list[can.Message]:
+        """Session cycle ``k`` starts: reboots, sags, stalls; the extra frames (babble, error
+        frames) to send first."""
+        supply, muted = self._supply_v, False
+        extra: list[can.Message] = []
+        for f in self._faults:
+            kind = f.spec.kind
+            if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
+                f.fired = True
+                self._drives[f.drive].reboot()
+                self.injected += 1
+            elif not f.on(k):
+                continue
+            elif kind == FaultKind.SUPPLY_SAG:
+                supply = min(supply, f.spec.voltage_v or 0.5 * self._supply_v)
+            elif kind == FaultKind.STALL:
+                muted = True
+            elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
+                extra += _noise(f.spec)
+        self._params[physics.P_VS] = supply
+        if supply < UNDERVOLTAGE_FRACTION * self._supply_v:
+            for d in self._drives:
+                if d.state == DriveState.ENABLED:
+                    d.trip(FaultCode.UNDERVOLTAGE)
+                    self.injected += 1
+        self._link.muted = muted
+        self.injected += len(extra)
+        return extra
+
+    def feedback(
+        self, k: int, i: int, drive: DriveFirmware, sample: tuple[int, int, float], cycle: int
+    ) -> list[can.Message]:
+        """The FEEDBACK frames drive ``i`` sends at session cycle ``k`` for its latched
+        ``sample`` (load counts, motor counts, current): none, one or more."""
+        load, motor, current = sample
+        for f in self._faults:
+            if f.drive != i or not f.on(k):
+                continue
+            if f.spec.kind == FaultKind.ENCODER_GLITCH:
+                load += f.spec.counts
+                self.injected += 1
+            elif f.spec.kind == FaultKind.OVERCURRENT:
+                current += f.spec.current_a or 2.0 * drive.current_limit_a
+                self.injected += 1
+        self._protect(i, drive, current)
+        frames = [self._protocol.feedback(drive.node_id, load, motor, current, cycle, drive.state)]
+        for f in self._faults:
+            if f.drive == i and f.spec.kind in _FRAME_KINDS:
+                frames = self._frame_fault(f, k, frames)
+        return frames
+
+    def _protect(self, i: int, drive: DriveFirmware, measured: float) -> None:
+        """The over-current protection on the measured current of this SYNC's sample."""
+        self._oc_run[i] = self._oc_run[i] + 1 if abs(measured) > self._oc_level else 0
+        if self._oc_run[i] >= OVERCURRENT_SAMPLES and drive.state == DriveState.ENABLED:
+            drive.trip(FaultCode.OVERCURRENT)
+            self.injected += 1
+
+    def _frame_fault(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
+        """Apply one frame fault to this cycle's frames."""
+        kind = f.spec.kind
+        if kind == FaultKind.DELAY_FEEDBACK:
+            late, f.held = f.held, None
+            if f.hits(k):
+                f.held, frames = frames[-1], frames[:-1]
+                self.injected += 1
+            return frames if late is None else [late, *frames]
+        if kind == FaultKind.FROZEN_FEEDBACK:
+            if not f.on(k):
+                return frames
+            if f.held is None:
+                f.held = frames[-1]
+            self.injected += 1
+            return [*frames[:-1], _copy(f.held)]
+        if not f.hits(k):
+            return frames
+        self.injected += 1
+        if kind == FaultKind.DROP_FEEDBACK:
+            return frames[:-1]
+        if kind == FaultKind.DUPLICATE_FEEDBACK:
+            return [*frames, _copy(frames[-1])]
+        return [*frames[:-1], _corrupt(frames[-1], f.spec.mode)]
+
+
+def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
+    """A damaged copy: one byte short, or the state nibble (bits 60..63) at 15, undefined."""
+    data = bytearray(msg.data)
+    if mode == CorruptMode.DLC:
+        del data[-1]
+    else:
+        data[7] |= 0xF0
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
+
+
+def _noise(spec: FaultSpec) -> list[can.Message]:
+    """One cycle of a babbling node or of an error-frame burst."""
+    if spec.kind == FaultKind.BABBLE:
+        frame = can.Message(arbitration_id=spec.arbitration_id, data=bytes(8), is_extended_id=False)
+    else:
+        frame = can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, dlc=8)
+    return [frame] + [_copy(frame) for _ in range(spec.frames - 1)]
+
+
+def _copy(msg: can.Message) -> can.Message:
+    """A fresh copy (a python-can message is mutable: a frame sent twice must be two objects)."""
+    return can.Message(
+        arbitration_id=msg.arbitration_id,
+        data=bytes(msg.data),
+        is_extended_id=msg.is_extended_id,
+        is_error_frame=msg.is_error_frame,
+        dlc=msg.dlc,
+    )
