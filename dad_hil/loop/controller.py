@@ -106,6 +106,10 @@ SEND_POLICY = SendPolicy(attempts=3, timeout_s=0.05, deadline_timeout_s=0.0005, 
 transient; a refusal is a ``CanOperationError``), a short ``bus.send`` timeout for frames of a
 cycle (they have a deadline), and a link that is gone stops the run at once
 (:data:`dad_hil.transport.link.LINK_GONE_ERRNOS`)."""
+SERVICED_LOCKSTEP_COLLECT_S = 0.02
+"""Lockstep with an inline emulator (a :class:`ServicedLink`): how long a cycle waits for feedback.
+The peer answers inside the link's own ``service()`` call, so what has not come after a few
+service rounds never will (a lost frame must not cost a second, as with a peer of its own)."""
 
 
 def loop_link(
@@ -152,6 +156,12 @@ class LoopStats:
     """Stalls of a :class:`~dad_hil.loop.timing.StallPattern` (tests and benchmarks only)."""
     missed_feedback: dict[str, int] = field(default_factory=dict)
     stale_feedback: int = 0
+    implausible_feedback: int = 0
+    """FEEDBACK whose load position moved more than the rig can (:mod:`dad_hil.loop.plausibility`)."""
+    duplicate_feedback: int = 0
+    """A drive's FEEDBACK for the same cycle more than once (the last one is used)."""
+    stop_cycle: int = -1
+    """The cycle a safety stop ended the run in (-1: none)."""
     error_frames: int = 0
     malformed_frames: int = 0
     foreign_frames: int = 0
@@ -242,9 +252,10 @@ class Controller:
         self._start = 0.0
         rt = cfg.realtime
         # How long after its SYNC a cycle takes feedback (lockstep: waits for it, deadline-free).
-        self._collect_s = (
-            max(rt.startup_timeout_s, 1.0) if lockstep else rt.feedback_deadline_fraction * self.period
-        )
+        serviced = isinstance(link, ServicedLink)  # an inline peer: its answer is there or lost
+        wait = SERVICED_LOCKSTEP_COLLECT_S if serviced else max(rt.startup_timeout_s, 1.0)
+        self._collect_s = wait if lockstep else rt.feedback_deadline_fraction * self.period
+        self._k = -1  # the slot of the cycle running now (-1: none yet), for the stop message
 
     def run(self, duration_s: float, should_stop: Callable[[], bool] = lambda: False) -> RunResult:
         """Start up, run ``duration_s`` seconds of cycles, shut down. Never leaves drives enabled.
@@ -269,7 +280,7 @@ class Controller:
         finally:
             self.drives.shutdown()
             self.stats.count_link(self.link)
-        return _result(self, rec, reason, self.drives.final_error(error))
+        return _result(self, rec, reason, self.drives.final_error(error, self._k))
 
     def _cycles(self, rec: npt.NDArray[np.float64], n_cycles: int, should_stop: Callable[[], bool]) -> int:
         """Run the cycles into ``rec``; the slot that was next when ``should_stop`` said so, else n_cycles."""
@@ -283,6 +294,7 @@ class Controller:
             k = self._slot(k, n_cycles)
             if k >= n_cycles:
                 break
+            self._k = k
             t_sync = self._cycle(rec[:, k], k)
             if status is not None and t_sync >= status_next:
                 status_next = t_sync + status.interval_s
@@ -405,6 +417,8 @@ class Controller:
                 if parsed.cycle != cyc:
                     self.stats.stale_feedback += 1
                 else:
+                    if parsed.node in fb:
+                        self.stats.duplicate_feedback += 1
                     fb[parsed.node] = parsed
                     latency = t0 - t_sync
             compute += clock() - t0

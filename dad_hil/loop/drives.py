@@ -6,7 +6,9 @@ whatever happened (:meth:`Drives.shutdown`), classifies every received frame (er
 and foreign frames are counted and never used as data; a STATUS that leaves ENABLED stops the
 run) and checks each cycle's feedback (:meth:`Drives.take_feedback`: feedback missing for
 ``realtime.stale_feedback_cycles`` cycles, or a drive reporting FAULT or leaving ENABLED, raises
-:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason).
+:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason). A load position that moved
+more than the rig can (:mod:`dad_hil.loop.plausibility`) is rejected like missing feedback:
+counted, never acted on, and a stop when it lasts as long.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop.plausibility import EncoderGate
 from dad_hil.transport.link import Link
 from dad_hil.wire.protocol import (
     Command,
@@ -57,6 +60,9 @@ class Drives:
         self._missing_run = dict.fromkeys(self.nodes, 0)
         self._load_unwrap = {n: proto.load_unwrapper() for n in self.nodes}
         self._motor_unwrap = {n: proto.motor_unwrapper() for n in self.nodes}
+        # Encoder glitches beyond what the rig can move are rejected, never acted on.
+        self._gate = EncoderGate(cfg, self.nodes, proto.load_position_bits)
+        self._implausible: dict[int, str] = {}
         self._last_status: dict[int, StatusFrame] = {}
         self._enabled = False
         self._fault_code_pending: int | None = None
@@ -91,26 +97,45 @@ class Drives:
         for n in self.nodes:
             f = fb.get(n)
             if f is None:
+                self._gate.missed(n)
+            elif f.state != DriveState.ENABLED:
+                raise SafetyStop(self._drive_problem(n, f.state))
+            elif not self._plausible(n, f):
+                f = None  # an impossible position: as good as no feedback, never acted on
+            if f is None:
                 missing[n] += 1
                 self.stats.missed_feedback[self.names[n]] += 1
                 ok = False
                 if missing[n] >= limit:
+                    why = self._implausible.get(n) or "no fresh feedback"
                     raise SafetyStop(
-                        f"no fresh feedback from {self.names[n]} (node {n}) for {missing[n]} cycles"
+                        f"{why} from {self.names[n]} (node {n}) for {missing[n]} cycles"
                         f" (limit {limit}); stopped the rig"
                     )
                 continue
             missing[n] = 0
-            if f.state != DriveState.ENABLED:
-                raise SafetyStop(self._drive_problem(n, f.state))
             self.counts[n] = (
                 self._load_unwrap[n].update(f.load_counts),
                 self._motor_unwrap[n].update(f.motor_counts),
             )
         return ok
 
-    def final_error(self, error: DadHilError | None) -> DadHilError | None:
-        """The run's error, with the fault code when a drive reported FAULT before its STATUS came.
+    def _plausible(self, n: int, f: FeedbackFrame) -> bool:
+        """Whether ``f``'s load position is one the rig can have reached (counted when not)."""
+        gate = self._gate
+        if gate.check(n, f.load_counts):
+            self._implausible.pop(n, None)
+            return True
+        self.stats.implausible_feedback += 1
+        self._implausible[n] = (
+            f"implausible load encoder (jump of {gate.last_jump} counts > {gate.last_bound})"
+        )
+        return False
+
+    def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
+        """The run's error, with the fault code when a drive reported FAULT before its STATUS came,
+        and a safety stop during the cycles (``cycle`` >= 0) naming its cycle (also kept in
+        ``stats.stop_cycle``): one line naming the drive, the fault and the cycle.
 
         The drain in :meth:`shutdown` usually brings the drive's STATUS with the code.
         """
@@ -118,9 +143,12 @@ class Drives:
         if isinstance(error, SafetyStop) and node is not None:
             st = self._last_status.get(node)
             if st is not None and st.fault != FaultCode.NONE:
-                return SafetyStop(
+                error = SafetyStop(
                     f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}"
                 )
+        if isinstance(error, SafetyStop) and cycle >= 0:
+            self.stats.stop_cycle = cycle
+            error = SafetyStop(f"{error} at cycle {cycle}")
         return error
 
     def _drive_problem(self, node: int, state: DriveState, fault: FaultCode | None = None) -> str:
@@ -199,5 +227,14 @@ class Drives:
             end = clock() + SHUTDOWN_DRAIN_S
             with contextlib.suppress(Exception):
                 while clock() < end:
-                    if link.recv(end - clock()) is None:
+                    got = link.recv(end - clock())
+                    if got is None:
                         break
+                    self._note_status(got)
+
+    def _note_status(self, msg: can.Message) -> None:
+        """Keep a drained STATUS (its fault code names the stop); everything else is dropped."""
+        with contextlib.suppress(ProtocolError, ErrorFrameError):
+            parsed = self.proto.parse(msg)
+            if isinstance(parsed, StatusFrame):
+                self._last_status[parsed.node] = parsed
