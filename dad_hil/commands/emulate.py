@@ -23,7 +23,7 @@ from typing import Any
 
 import can
 
-from dad_hil.commands import _shared, add_command_parser
+from dad_hil.commands import _faults, _shared, add_command_parser
 from dad_hil.errors import DadHilError
 from dad_hil.transport.bus import (
     DEFAULT_CHANNEL_INTERFACE,
@@ -52,12 +52,13 @@ def add_subparser(sub: Any) -> None:
     )
     p.add_argument("--duration", type=_shared.positive_float, metavar="S", help="stop after S wall seconds")
     p.add_argument("--json", action="store_true", help="print only JSON (the counters) on stdout")
+    _faults.add_fault_arg(p, "the emulated drives")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     """Run ``emulate``."""
-    cfg = _shared.load(args)
+    cfg = _faults.with_faults(_shared.load(args), args.fault)
     spec = resolve_bus(cfg, args.bus, args.interface)
     if spec.interface == EMBEDDED_INTERFACE:
         raise DadHilError(

@@ -22,7 +22,7 @@ import signal
 import sys
 from typing import Any
 
-from dad_hil.commands import _shared, add_command_parser
+from dad_hil.commands import _faults, _shared, add_command_parser
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.loop.run import run_rig
@@ -30,6 +30,7 @@ from dad_hil.loop.status import StatusLine
 from dad_hil.loop.timing import StallPattern
 from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.results.output import write_run
+from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
 
 EXIT_SIGNAL = 130
 
@@ -81,6 +82,7 @@ def add_subparser(sub: Any) -> None:
         " for up to MAX_S seconds (seeded; real time: really sleeps; lockstep: skips round(stall/T)"
         " slots). 0.011,0.02 skips ~10 %% of the slots",
     )
+    _faults.add_fault_arg(p, "the embedded emulator (bus.interface: embedded only)")
     p.set_defaults(func=main)
 
 
@@ -102,7 +104,12 @@ def _stall_pattern(text: str) -> StallPattern:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
-    cfg = _shared.load(args)
+    cfg = _faults.with_faults(_shared.load(args), args.fault)
+    if args.fault and resolve_bus(cfg, args.bus, args.interface).interface != EMBEDDED_INTERFACE:
+        raise DadHilError(
+            "--fault needs the embedded emulator (bus.interface: embedded);"
+            " against another bus give --fault to the dad-hil emulate that answers on it"
+        )
     out = _shared.out_dir(args, "run") if args.out else None
     outcome = run_rig(
         cfg,
