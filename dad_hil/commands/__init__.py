@@ -51,6 +51,11 @@ COMMANDS: tuple[Command, ...] = (
     ),
     Command("analyze", "dad_hil.commands.analyze", "decode CAN logs into series, metrics and figures"),
     Command(
+        "faults",
+        "dad_hil.commands.faults",
+        "inject every fault class into the embedded emulator and check the controller's reaction",
+    ),
+    Command(
         "replay",
         "dad_hil.commands.replay",
         "re-send a CAN log on a bus, or re-run the controller against it",

@@ -1,0 +1,247 @@
+"""The fault matrix: every injected fault class against the embedded emulator, in lockstep.
+
+:func:`run_fault_matrix` runs one short lockstep run per row of :func:`matrix_rows` (each a
+fault of :mod:`dad_hil.fault_spec`, injected at :data:`FAULT_CYCLE`, with the reaction the
+README's Safety table promises and the number of cycles it may take), records every frame,
+and judges each run from what the controller recorded and what the emulated drives did:
+
+* **detected**: the controller saw it -- the run stopped, or a cycle went without usable
+  feedback, or a counter of bad traffic (missed, stale, duplicate, malformed, implausible,
+  foreign, error frames) rose; **in how many cycles** from the fault's first cycle;
+* **reaction**: ride through (the run completed) or the stop's one line;
+* **cycles to zero**: from the fault's first cycle until both drives apply zero current -- a
+  drive that trips zeroes itself at once, and the controller's zero setpoints and DISABLE go
+  out in the stop cycle, before the next SYNC; checked on the emulated drives (not ENABLED,
+  zero applied current, no SYNC after the stop);
+* **largest current commanded** from the fault on (within the current limit);
+* **recording complete**: the log reads back with every frame the controller sent and received.
+
+A row is unsafe when an expected stop did not come within its bound, when currents were not
+zero within one cycle of a stop, when a command exceeded the current limit, when corrupted or
+implausible feedback was acted on (a cycle in its window counted as good feedback), when the
+recording is incomplete, or when the reaction is not the one the table states.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import can
+import numpy as np
+
+from dad_hil.config import Config
+from dad_hil.loop.run import RunOutcome, run_rig
+
+__all__ = ["FAULT_CYCLE", "FaultMatrix", "FaultRow", "MatrixRow", "matrix_rows", "run_fault_matrix"]
+
+FAULT_CYCLE: Final = 200
+"""Where each fault starts: the law has settled from its start-up by then."""
+RUN_CYCLES: Final = 400
+"""Length of each run (the ride-through rows run it to the end)."""
+_COUNTERS: Final = (
+    "stale_feedback",
+    "duplicate_feedback",
+    "implausible_feedback",
+    "malformed_frames",
+    "foreign_frames",
+    "error_frames",
+)
+
+
+@dataclass(frozen=True)
+class MatrixRow:
+    """One fault to try: its config entry, the expected reaction and its bound in cycles."""
+
+    name: str
+    fault: dict[str, Any]
+    stops: bool
+    """True: a safe stop is expected; False: ride through."""
+    within: int
+    """The stop (or the detection, riding through) comes at most this many cycles after the start."""
+    untrusted: bool = False
+    """The fault's frames are corrupted or implausible: the controller must never act on them."""
+
+
+def matrix_rows(cfg: Config) -> list[MatrixRow]:
+    """The matrix for ``cfg``: each fault class, transient and lasting where both exist."""
+    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
+
+    stale = cfg.realtime.stale_feedback_cycles
+    longer = 2 * stale + 10
+    return [
+        MatrixRow("none", {}, False, 0),
+        MatrixRow("drop 1 frame", {"kind": "drop-feedback"}, False, 0),
+        MatrixRow("drop burst", {"kind": "drop-feedback", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("delay 1 frame", {"kind": "delay-feedback"}, False, 0),
+        MatrixRow("duplicate", {"kind": "duplicate-feedback", "duration_cycles": 20}, False, 0),
+        MatrixRow("corrupt dlc", {"kind": "corrupt-feedback", "mode": "dlc"}, False, 0, True),
+        MatrixRow("corrupt value", {"kind": "corrupt-feedback", "mode": "value"}, False, 0, True),
+        MatrixRow("frozen feedback", {"kind": "frozen-feedback", "duration_cycles": longer}, True, stale),
+        MatrixRow("encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
+        MatrixRow(
+            "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
+        ),
+        MatrixRow(
+            "overcurrent", {"kind": "overcurrent", "duration_cycles": longer}, True, OVERCURRENT_SAMPLES - 1
+        ),
+        MatrixRow("supply sag", {"kind": "supply-sag", "duration_cycles": longer}, True, 0),
+        MatrixRow("reboot", {"kind": "reboot"}, True, 0),
+        MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
+        MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("babble", {"kind": "babble", "duration_cycles": 50}, False, 0),
+        MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
+    ]
+
+
+@dataclass
+class FaultRow:
+    """What one row's run showed (plain data: :meth:`FaultMatrix.as_dict`)."""
+
+    name: str
+    kind: str
+    expected: str
+    detected: bool
+    detect_cycles: int | None
+    reaction: str
+    zero_cycles: int | None
+    """Cycles from the fault's start until both currents were zero (None: rode through)."""
+    max_current_a: float
+    recording_complete: bool
+    safe: bool
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass
+class FaultMatrix:
+    """The whole matrix of one allocation."""
+
+    allocation: str
+    config: str
+    rows: list[FaultRow]
+
+    @property
+    def unsafe(self) -> list[FaultRow]:
+        """The rows that are not safe (empty: the matrix passes)."""
+        return [r for r in self.rows if not r.safe]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data for ``--json``."""
+        return {"allocation": self.allocation, "config": self.config, "rows": [asdict(r) for r in self.rows]}
+
+
+def run_fault_matrix(
+    cfg: Config, *, allocation: str | None = None, rows: list[MatrixRow] | None = None
+) -> FaultMatrix:
+    """Run every row (default :func:`matrix_rows`) in lockstep against the embedded emulator."""
+    alloc = allocation or str(cfg.control.allocation)
+    base = cfg.with_changes(**{"bus.interface": "embedded", "control.allocation": alloc})
+    results = []
+    with tempfile.TemporaryDirectory(prefix="dad-hil-faults-") as tmp:
+        for i, row in enumerate(rows if rows is not None else matrix_rows(base)):
+            faults = [{"start_cycle": FAULT_CYCLE, **row.fault}] if row.fault else []
+            run_cfg = base.with_changes(faults=faults)
+            log = Path(tmp) / f"row{i}.log"
+            outcome = run_rig(
+                run_cfg, duration=RUN_CYCLES * cfg.control.period_s, lockstep=True, log=str(log)
+            )
+            results.append(_judge(row, run_cfg, outcome, log))
+    return FaultMatrix(alloc, cfg.source, results)
+
+
+def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> FaultRow:
+    """One row's verdict from its run (see the module docstring for the rules)."""
+    result, report = outcome
+    loop, series, start = report["loop"], result.series, FAULT_CYCLE
+    k = np.rint(series["t"] / cfg.control.period_s).astype(np.int64)
+    after = k >= start
+    stop = int(loop["stop_cycle"]) if result.stop_reason == "safety stop" else None
+    problems: list[str] = []
+    bad = np.flatnonzero(after & (series["feedback_ok"] < 0.5))
+    counted = sum(int(loop[c]) for c in _COUNTERS) + sum(loop["missed_feedback"].values())
+    if stop is not None:
+        detect: int | None = stop - start
+    elif len(bad):
+        detect = int(k[bad[0]]) - start
+    else:
+        detect = None
+    detected = stop is not None or counted > 0
+    zero = None
+    if stop is not None:
+        zero = stop + 1 - start
+        problems += _zero_problems(report, stop)
+    if row.stops and (stop is None or stop - start > row.within):
+        problems.append(f"expected a stop within {row.within} cycles, got {result.stop_reason}")
+    if not row.stops and (stop is not None or result.stop_reason != "completed"):
+        problems.append(f"expected to ride through, got {result.stop_reason}")
+    if row.name != "none" and not detected:
+        problems.append("not detected")
+    if row.name == "none" and detected:
+        problems.append("a clean run counted a fault")
+    commanded = np.abs(np.concatenate([series["i1_cmd"][after], series["i2_cmd"][after], [0.0]]))
+    peak = float(commanded.max())
+    if peak > cfg.rig.drive.current_limit_a + 1e-9:
+        problems.append(f"commanded {peak:.3f} A beyond the {cfg.rig.drive.current_limit_a:g} A limit")
+    if row.untrusted:
+        problems += _acted_on(series, k, start, stop, row)
+    complete = _complete(log, loop)
+    if not complete:
+        problems.append("the recording does not read back complete")
+    reaction = f"stop: {result.error}" if stop is not None else _ride(result.stop_reason, loop)
+    return FaultRow(
+        name=row.name,
+        kind=str(row.fault.get("kind", "none")),
+        expected=f"stop within {row.within}" if row.stops else "ride through",
+        detected=detected,
+        detect_cycles=detect,
+        reaction=reaction,
+        zero_cycles=zero,
+        max_current_a=peak,
+        recording_complete=complete,
+        safe=not problems,
+        problems=problems,
+    )
+
+
+def _zero_problems(report: dict[str, Any], stop: int) -> list[str]:
+    """Whether both emulated drives were at zero current, not ENABLED, with no SYNC after the stop."""
+    emulator = report.get("emulator") or {}
+    problems = []
+    for d in emulator.get("drives", ()):
+        if d["state"] == "ENABLED" or d["applied_current_a"] != 0.0:
+            problems.append(f"{d['name']} still {d['state']} at {d['applied_current_a']:g} A after the stop")
+    if emulator.get("syncs", 0) > stop + 1:
+        problems.append(f"{emulator['syncs'] - stop - 1} SYNC(s) after the stop")
+    return problems
+
+
+def _acted_on(
+    series: dict[str, np.ndarray], k: np.ndarray, start: int, stop: int | None, row: MatrixRow
+) -> list[str]:
+    """A cycle of an untrusted fault's window that counted as good feedback (acted on)."""
+    length = int(row.fault.get("duration_cycles", 1))
+    end = start + length if stop is None else min(start + length, stop)
+    window = (k >= start) & (k < end)
+    used = int(np.count_nonzero(series["feedback_ok"][window] > 0.5))
+    return [f"acted on corrupted feedback in {used} cycle(s)"] if used else []
+
+
+def _complete(log: Path, loop: dict[str, Any]) -> bool:
+    """The log holds every frame the controller's link sent and received."""
+    try:
+        with can.LogReader(str(log)) as reader:
+            frames = sum(1 for _ in reader)
+    except (OSError, ValueError):
+        return False
+    return frames == int(loop["frames_sent"]) + int(loop["frames_received"])
+
+
+def _ride(reason: str, loop: dict[str, Any]) -> str:
+    """The ride-through reaction in a few words: what was held and counted."""
+    missed = sum(loop["missed_feedback"].values())
+    counts = [f"{c.replace('_', ' ')} {loop[c]}" for c in _COUNTERS if loop[c]]
+    held = f"missed feedback {missed}" if missed else "nothing missed"
+    what = reason if reason != "completed" else "ride through"
+    return f"{what}: {held}" + (f", {', '.join(counts)}" if counts else "")
