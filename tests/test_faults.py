@@ -124,6 +124,11 @@ def test_a_bad_fault_option_is_one_line_naming_it(capsys: pytest.CaptureFixture[
     ]
     assert cli.main(["run", "--bus", "vcan0", "--fault", "stall"]) == cli.EXIT_ERROR
     assert "--fault needs the embedded emulator" in capsys.readouterr().err
+    # emulate checks its faults before it opens any bus.
+    assert cli.main(["emulate", "--bus", "vcan0", "--fault", "reboot:drive=drive3"]) == cli.EXIT_ERROR
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "dad-hil: error: --fault reboot:drive=drive3: faults[0].drive: no drive named 'drive3' (drives: drive1, drive2)"
+    ]
 
 
 def test_the_encoder_bound_comes_from_the_rig(cfg: Config) -> None:
