@@ -14,11 +14,13 @@ subcommands (:mod:`dad_hil.commands`) and :mod:`dad_hil.errors` at the top.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
+import threading
 import traceback
 from collections.abc import Collection, Sequence
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from dad_hil import __version__
 from dad_hil.commands import COMMANDS, load_command
@@ -80,14 +82,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dad-hil`` console script; returns the exit code."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args_list
-    swallowed: list[object] = []
     default_hook = sys.unraisablehook
+    swallowed: list[BaseException] = []
+    signalled, handlers_before = _note_signals()
 
     def unraisable(info: UnraisableHookArgs) -> None:
-        # A Ctrl-C that lands in a destructor (llvmlite's, while numba compiles) is "ignored" by
-        # Python with a traceback on stderr, and the command would run on as if never stopped.
-        if isinstance(info.exc_value, KeyboardInterrupt):
-            swallowed.append(info.exc_value)
+        # A Ctrl-C or SIGTERM that lands in a destructor (llvmlite's, while numba compiles) is
+        # "ignored" by Python with a traceback on stderr, and the command would run on as if
+        # never stopped. Deliver the signal again, from a timer thread a moment later: raised
+        # here it would land in this hook and be ignored too. Its handler then runs in ordinary
+        # code (it raises there, or a control loop's handler records it and the loop stops).
+        exc = info.exc_value
+        if isinstance(exc, KeyboardInterrupt | Terminated):
+            swallowed.append(exc)
+            sig = signal.SIGINT if isinstance(exc, KeyboardInterrupt) else signal.SIGTERM
+            threading.Timer(0.01, os.kill, (os.getpid(), sig)).start()
+        elif signalled and not debug:
+            pass  # collateral of the interrupt (llvmlite's half-built objects): not the user's news
         else:
             default_hook(info)
 
@@ -95,8 +106,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _parse(args_list)
         rc: int = args.func(args)
-        if swallowed:
-            raise KeyboardInterrupt
+        if swallowed:  # the command ended before the signal came back: it was still asked to stop
+            raise swallowed[0]
         return rc
     except (KeyboardInterrupt, Terminated) as exc:
         # A second Ctrl-C (or the group-wide SIGINT a terminal or `timeout` sends again) must
@@ -126,6 +137,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_ERROR
     finally:
         sys.unraisablehook = default_hook
+        if not signalled:  # (after a signal both stay ignored: see the except clause above)
+            for sig, before in handlers_before.items():
+                signal.signal(sig, before)
+
+
+def _note_signals() -> tuple[list[int], dict[signal.Signals, Any]]:
+    """Keep SIGINT's and SIGTERM's behaviour (raise KeyboardInterrupt / Terminated) and note each
+    in the returned list, so that what an interrupted compilation leaves behind can be told apart.
+    Also returns the handlers it replaced (``main`` puts them back)."""
+    got: list[int] = []
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: Any) -> None:
+        got.append(signum)
+        before = previous[signal.Signals(signum)]
+        if callable(before):
+            before(signum, frame)  # Python's KeyboardInterrupt, or dad_hil.signals' Terminated
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated
+
+    for s in previous:
+        signal.signal(s, handler)
+    return got, previous
 
 
 def _one_line(exc: BaseException) -> str:

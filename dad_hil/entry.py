@@ -34,9 +34,25 @@ def run() -> NoReturn:
         _stopped("interrupted", EXIT_INTERRUPTED)
     except Terminated:
         _stopped("terminated", EXIT_TERMINATED)
-    sys.exit(main())
+    code = main()
+    if code in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        # Stopped by a signal, everything is closed (the with-blocks ran). Skip the interpreter's
+        # finalisation: a numba compilation interrupted half-way leaves LLVM objects whose
+        # destructors can crash at exit (seen as SIGSEGV after "interrupted").
+        _hard_exit(code)
+    sys.exit(code)
 
 
 def _stopped(how: str, code: int) -> NoReturn:
     print(f"dad-hil: {how}", file=sys.stderr)
-    sys.exit(code)
+    _hard_exit(code)
+
+
+def _hard_exit(code: int) -> NoReturn:
+    import contextlib
+    import os
+
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):
+            stream.flush()
+    os._exit(code)

@@ -93,8 +93,11 @@ def run_rig(
     seconds = duration if duration is not None else cfg.control.duration_s
     proto = Protocol.from_config(cfg)
     with contextlib.ExitStack() as stack:
-        emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
+        # First in, last out: from here until the recording is finished and the bus shut down,
+        # SIGINT/SIGTERM are only noted (a signal raised inside the recorder's close would leave
+        # the log unfinished); the run stops at its next safe point instead.
         got = stack.enter_context(stop_on_signals())
+        emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
         ctl = Controller(
             cfg,
             link,
