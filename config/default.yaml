@@ -71,7 +71,10 @@ bus:
   max_load: 0.7                    # refuse a schedule whose worst-case bus load exceeds this
   options: {}                      # passed to python-can's Bus(...) as keyword arguments
 
-drives:                            # drive (pushes +) and anti-drive (pushes −)
+drives:                            # drive (pushes +) and anti-drive (pushes −); each may also say
+                                   # profile: native (dad-hil's DBC, the default) | cia402 (CANopen
+                                   # CiA 402 cyclic synchronous torque; one profile for all drives)
+                                   # and, for cia402, eds: FILE (default: the shipped cia402_drive.eds)
   - name: drive1
     node_id: 1
   - name: drive2

@@ -40,6 +40,7 @@ __all__ = [
     "ControlConfig",
     "CorruptMode",
     "DriveNodeConfig",
+    "DriveProfile",
     "Estimator",
     "FaultKind",
     "FaultSpec",
@@ -270,12 +271,28 @@ class ControlConfig:
     """How θ and ω are estimated from the encoders (see :mod:`dad_hil.control.law`)."""
 
 
+class DriveProfile(enum.StrEnum):
+    """How the controller speaks to a drive: dad-hil's own DBC protocol, or CANopen CiA 402
+    cyclic synchronous torque (:mod:`dad_hil.loop.cia402`)."""
+
+    NATIVE = "native"
+    CIA402 = "cia402"
+
+
 @dataclass(frozen=True, kw_only=True)
 class DriveNodeConfig:
     """One amplifier on the bus."""
 
     name: str
     node_id: int = field(metadata={"check": _node_id})
+    profile: DriveProfile = DriveProfile.NATIVE
+    eds: str = ""
+    """cia402: the drive's EDS file (empty: the shipped ``config/cia402_drive.eds``)."""
+
+    @property
+    def eds_path(self) -> Path:
+        """The EDS file of a cia402 drive: :attr:`eds`, or the shipped one (:func:`shipped_file`)."""
+        return Path(self.eds) if self.eds else shipped_file("cia402_drive.eds")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -330,6 +347,11 @@ class Config:
     faults: tuple[FaultSpec, ...] = ()
     """Faults injected on purpose into the emulated rig (:mod:`dad_hil.fault_spec`)."""
     source: str = field(default="<memory>", compare=False, metadata={"internal": True})
+
+    @property
+    def profile(self) -> DriveProfile:
+        """The drives' profile (one for all drives of a run, checked at parsing)."""
+        return self.drives[0].profile
 
     @property
     def substeps_per_period(self) -> int:
@@ -540,6 +562,12 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
     names = [d.name for d in cfg.drives]
     if len(set(names)) != len(names):
         raise _fail(source, "drives", f"names must differ, got {names}")
+    profiles = [str(d.profile) for d in cfg.drives]
+    if len(set(profiles)) != 1:
+        raise _fail(source, "drives", f"all drives must share one profile, got {', '.join(profiles)}")
+    for i, d in enumerate(cfg.drives):
+        if d.eds and not d.eds_path.is_file():
+            raise _fail(source, f"drives[{i}].eds", f"no such EDS file: {d.eds}")
     if cfg.firmware.watchdog_s < period:
         raise _fail(source, "firmware.watchdog_s", f"must be at least one control period ({period:g} s)")
     for key, problem in fault_problems(cfg):
