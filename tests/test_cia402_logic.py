@@ -230,7 +230,12 @@ def test_the_cia402_package_never_imports_the_control_law() -> None:
         tree = ast.parse(path.read_text())
         names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-        bad = {n for n in names if n.startswith("dad_hil") and n != "dad_hil.config"}
+        # The config schema and the wire layer (units shared with the master) are shared; no law.
+        bad = {
+            n
+            for n in names
+            if n.startswith("dad_hil") and n != "dad_hil.config" and not n.startswith("dad_hil.wire")
+        }
         assert not bad, f"{path} imports {bad}"
 
 

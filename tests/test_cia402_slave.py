@@ -20,6 +20,7 @@ from canopen.profiles.p402 import BaseNode402
 from canopen.sdo import SdoAbortedError
 
 from dad_hil.config import Config
+from dad_hil.wire.cia402 import amps_per_permille
 from firmware_model.cia402 import Cia402Rig, State, eds_path
 from firmware_model.cia402 import objects as obj
 from firmware_model.physics import Rig
@@ -213,7 +214,7 @@ def test_positive_torque_turns_motor_and_load_forward_in_lockstep(bench: Bench) 
 
     # The same plant offline under the current the drive must have applied: equal to the bit.
     kt = bench.cfg.rig.motor.torque_constant_nm_per_a
-    current = 0.5 * n.sdo[obj.MOTOR_RATED_TORQUE].raw / 1000.0 / kt
+    current = 500 * amps_per_permille(n.sdo[obj.MOTOR_RATED_TORQUE].raw, kt)  # the drive's own conversion
     assert bench.rig.slaves[0].drive.current_a == pytest.approx(current)
     offline = Rig.from_config(bench.cfg.rig, bench.cfg.control.period_s)
     for _ in range(cycles - 1):

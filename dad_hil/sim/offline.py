@@ -9,7 +9,8 @@ cycle the real bus runs (DESIGN §3), so a lockstep run over CAN reproduces it:
                             controller computes u_k from y_k (one cycle of actuation delay)
 
 The quantisation is the wire's: positions in whole encoder counts, measured currents and
-current setpoints in the protocol's current LSB. The controller sees only y_k. The plant truth
+current setpoints in the protocol's current LSB (1 mA native; one per mille of the rated
+torque 0x6076 for the cia402 profile, :func:`dad_hil.wire.cia402.current_lsb_a`). The controller sees only y_k. The plant truth
 (``true_*``) is recorded beside it at the same latch instant t_k, so ``true_theta[k]`` is the
 angle the load encoder of cycle k floored.
 
@@ -64,7 +65,7 @@ from dad_hil.series import (
     T,
     as_series,
 )
-from dad_hil.wire.protocol import CURRENT_LSB_A
+from dad_hil.wire.cia402 import current_lsb_a
 from firmware_model import physics
 from firmware_model.physics import (
     advance,
@@ -190,7 +191,8 @@ def simulate(
     engaged = (True, alloc.is_dad)
     p = make_params(cfg.rig, engaged=engaged)
     x = initial_state(cfg.rig)
-    c = make_controller_params(cfg, CURRENT_LSB_A, allocation=alloc)
+    lsb = current_lsb_a(cfg)  # the wire's: 1 mA native, one per mille of 0x6076 for cia402
+    c = make_controller_params(cfg, lsb, allocation=alloc)
     s = new_controller_state()
     q = make_reference_params(cfg.control.reference)
     u = np.zeros(2)
@@ -198,7 +200,7 @@ def simulate(
     chunk = max(1, round(1.0 / period))
     for k0 in range(0, n_cycles, chunk):
         k1 = min(n_cycles, k0 + chunk)
-        _run(x, p, c, s, q, cfg.substeps_per_period, period, CURRENT_LSB_A, u, k0, k1, rec)
+        _run(x, p, c, s, q, cfg.substeps_per_period, period, lsb, u, k0, k1, rec)
         if progress is not None:
             progress(k1 / n_cycles)
     return SimResult(config=cfg, allocation=alloc, data=rec, extra={"clamp_cycles": int(s[law.S_CLAMPS])})

@@ -28,7 +28,7 @@ from dad_hil.errors import UsageError
 from dad_hil.results.metrics import MetricSpec, compute_metrics, truth_extras, truth_metrics
 from dad_hil.sim.offline import simulate
 from dad_hil.sim.scenarios import SCENARIOS
-from dad_hil.wire.protocol import CURRENT_LSB_A
+from dad_hil.wire.cia402 import current_lsb_a
 
 __all__ = [
     "HEADLINE",
@@ -124,7 +124,7 @@ def simulate_run(
     alloc = Allocation(allocation or cfg.control.allocation)
     result = simulate(cfg, allocation=alloc, duration_s=duration_s, progress=progress)
     series = result.as_dict()
-    spec = MetricSpec.from_config(cfg, alloc, CURRENT_LSB_A)
+    spec = MetricSpec.from_config(cfg, alloc, current_lsb_a(cfg))
     metrics = compute_metrics(series, spec)
     metrics["allocation"] = alloc.value
     metrics["current_setpoint_clamped_cycles"] = result.extra["clamp_cycles"]

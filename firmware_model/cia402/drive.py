@@ -23,6 +23,7 @@ from collections.abc import Callable
 from typing import Final
 
 from dad_hil.config import Config
+from dad_hil.wire.cia402 import amps_per_permille, emulated_rated_torque_mnm
 from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.statemachine import State, StateMachine
 
@@ -61,7 +62,9 @@ class Cia402Drive:
         self.kt: float = torque_constant_nm_per_a
         self.current_limit_a: float = current_limit_a
         # 1000 per mille = the torque of the current limit, to the mN·m (0x6076 is whole mN·m).
-        self.rated_torque_mnm: int = max(1, round(torque_constant_nm_per_a * current_limit_a * 1000.0))
+        self.rated_torque_mnm: int = emulated_rated_torque_mnm(torque_constant_nm_per_a, current_limit_a)
+        # One conversion constant shared with the master and the simulator (bit-equal lockstep).
+        self.amps_per_permille: float = amps_per_permille(self.rated_torque_mnm, torque_constant_nm_per_a)
         self.emcy: EmcySink = emcy
         self.machine: StateMachine = StateMachine()
         self.abort_option: int = 1
@@ -113,11 +116,11 @@ class Cia402Drive:
 
     def _unclamped_current(self, permille: int) -> float:
         """torque / K_t for a torque in per mille of 0x6076 (mN·m)."""
-        return permille / 1000.0 * self.rated_torque_mnm / 1000.0 / self.kt
+        return permille * self.amps_per_permille
 
     def torque_actual(self, current_a: float) -> int:
         """0x6077 for a measured motor current: per mille of rated torque, INTEGER16-clamped."""
-        permille = round(self.kt * current_a * 1.0e6 / self.rated_torque_mnm)
+        permille = round(current_a / self.amps_per_permille)
         return max(-32768, min(32767, permille))
 
     # --- writes from the master --------------------------------------------------------------
