@@ -55,7 +55,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.config import Config
+from dad_hil.config import Config, DriveProfile
 from dad_hil.control import law
 from dad_hil.control.allocations import Allocation, resolve_allocation
 from dad_hil.control.law import control_step, make_controller_params, new_controller_state
@@ -241,7 +241,7 @@ class Controller:
         self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
         control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
-        self.drives = Drives(cfg, link, self.proto, self.stats)
+        self.drives, self._frames = _drive_side(cfg, link, self.proto, self.stats)
         self.woke_late_max_s = 0.0
         """Real time: the latest wake-up after a slot's deadline (before any skip)."""
         # State carried from cycle to cycle.
@@ -269,6 +269,7 @@ class Controller:
         reason = "completed"
         try:
             self.drives.startup(clear_faults=self.clear_faults)
+            self._c[law.C_LSB] = self._frames.current_lsb_a  # cia402: per mille of the 0x6076 read
             if self._cycles(rec, n_cycles, should_stop) < n_cycles:
                 reason = "stopped by signal"
         except SafetyStop as exc:
@@ -359,7 +360,7 @@ class Controller:
         # Lateness against the absolute grid (start + k·T of the slot used), taken when the SYNC
         # actually goes out -- after any skip and its wait, so it is never re-based.
         t_sync = clock()
-        sync_sent = link.send(self.proto.sync(k & 0xFF), deadline + period)
+        sync_sent = link.send(self._frames.sync(k & 0xFF), deadline + period)
         if not sync_sent:
             self._tx_fail_run += 1
         cyc = k & 0xF
@@ -376,7 +377,7 @@ class Controller:
             u[0] = out[law.O_I1]
             u[1] = out[law.O_I2]
         # else: hold the previous setpoints for this cycle (no new information)
-        send, setpoint = link.send, self.proto.setpoint
+        send, setpoint = link.send, self._frames.setpoint
         sent = send(setpoint(n1, u[0], cyc), deadline + period)
         sent &= send(setpoint(n2, u[1], cyc), deadline + period)
         self._tx_fail_run = 0 if sent else self._tx_fail_run + 1
@@ -451,6 +452,17 @@ class Controller:
         col[MOTOR2_COUNTS] = drives.counts[n2][1]
         col[CLAMPED] = out[law.O_CLAMPED]
         col[FEEDBACK_OK] = 1.0 if ok else 0.0
+
+
+def _drive_side(cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> tuple[Any, Any]:
+    """(the drives' start-up/checks/shutdown, the builder of the SYNC and the setpoints): the
+    DBC protocol's, or the CiA 402 master (imported only for that profile: it brings canopen)."""
+    if cfg.profile is DriveProfile.CIA402:
+        from dad_hil.loop.cia402 import Cia402Drives
+
+        cia = Cia402Drives(cfg, link, stats)
+        return cia, cia
+    return Drives(cfg, link, proto, stats), proto
 
 
 def _result(

@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from dad_hil.config import Config
+from dad_hil.config import Config, DriveProfile
+from dad_hil.errors import UsageError
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.ostune import os_switches
 from dad_hil.loop.recording import Recorder, check_log_path
@@ -36,6 +37,7 @@ from dad_hil.results.metrics import MetricSpec, compute_metrics, truth_extras, t
 from dad_hil.signals import stop_on_signals
 from dad_hil.transport.bus import EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
 from dad_hil.wire.busload import schedule_load_from_config
+from dad_hil.wire.cia402 import current_lsb_a
 from dad_hil.wire.protocol import Protocol
 
 __all__ = ["RunOutcome", "merge_truth", "run_rig"]
@@ -116,7 +118,7 @@ def run_rig(
     truth: Truth | None = emu.emulator.truth() if emu is not None else None
     if truth is not None:
         merge_truth(result.series, cfg.control.period_s, *truth)
-    metric_spec = MetricSpec.from_config(cfg, alloc, proto.current_lsb_a)
+    metric_spec = MetricSpec.from_config(cfg, alloc, current_lsb_a(cfg))
     report = _report(result, metric_spec, alloc, name, lockstep, stalls, truth is not None)
     if log:
         report["loop"]["log"] = log
@@ -145,7 +147,9 @@ def _open(
     # No trailing digits: python-can's log writers read them as a channel number (BLF fails
     # on "...-a1234567" > 65535); this way every frame logs on one channel.
     channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
-    kind = EmbeddedEmulator if emulator_thread else InlineEmulator
+    kind: Any = EmbeddedEmulator if emulator_thread else InlineEmulator
+    if cfg.profile is DriveProfile.CIA402:
+        kind, emulator_thread = _cia402_rig(lockstep), True  # canopen's thread answers
     emu: Any = stack.enter_context(kind(cfg, channel, lockstep=lockstep))
     # Before the first SYNC. The recording stays in the emulator until the run is over.
     emu.emulator.record_truth()
@@ -155,6 +159,18 @@ def _open(
     service = None if emulator_thread else emu.service
     link = loop_link(bus, cfg, name=name, recorder=recorder, service=service, peer_in_process=True)
     return emu, link, name
+
+
+def _cia402_rig(lockstep: bool) -> Any:
+    """The embedded CiA 402 rig's class; it runs in lockstep only (UsageError otherwise)."""
+    if not lockstep:
+        raise UsageError(
+            "profile cia402 with bus.interface embedded runs in lockstep only (the emulated CiA 402"
+            " rig advances its physics one period per SYNC); add --lockstep, or run against a bus"
+        )
+    from firmware_model.cia402.embedded import EmbeddedCia402Rig  # harness, not law
+
+    return EmbeddedCia402Rig
 
 
 def _report(

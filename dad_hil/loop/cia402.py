@@ -1,0 +1,243 @@
+"""The CiA 402 drives as the control loop sees them (``profile: cia402``): the master's cycle.
+
+:class:`Cia402Drives` stands where :class:`dad_hil.loop.drives.Drives` stands for the native
+protocol, with the same duties and the same rules, and also builds the cycle's frames (the
+controller asks it for the SYNC and the setpoints instead of the DBC protocol):
+
+* start-up: :class:`~dad_hil.loop.cia402_master.Cia402Master` (canopen: NMT, SDO checks, PDO
+  mapping, mode 10, the state machine to OPERATION ENABLED), whose receive thread is stopped
+  before the first SYNC;
+* the cycle: the controller's own deadline loop sends SYNC (0x080, no data: CiA 301 without a
+  SYNC counter) -- not ``network.sync.start()``, whose timer is not the loop's schedule --, reads
+  the TPDOs itself through ``Link.recv`` (no canopen listener: no thread hand-off and no GIL
+  contention in the hot path) and unpacks them with the precomputed structs of the mapping it
+  configured (:class:`~dad_hil.wire.cia402.PdoLayout`); each drive's TPDO1 (statusword, motor
+  position, torque) and TPDO2 (load position) make one
+  :class:`~dad_hil.wire.protocol.FeedbackFrame`, so the controller's collection, deadline and
+  stale rules are the native ones. TPDOs carry no cycle counter: a TPDO received before the
+  SYNC of the cycle left (by its receive timestamp) is stale;
+* setpoints: RPDO1 = controlword 0x0F (enable operation) + target torque in per mille of the
+  drive's 0x6076, from the law's motor current (``round(i / amps_per_permille)``);
+* safety: an EMCY (0x080 + node, code not 0), a statusword with the fault or warning bit or out of
+  OPERATION ENABLED, or a heartbeat that says the drive left NMT OPERATIONAL stops the run with
+  one line naming the drive and the code's meaning; feedback missing for
+  ``realtime.stale_feedback_cycles`` cycles too, as for native;
+* shutdown, on every path: RPDO target torque 0 (still enable operation) + SYNC, then RPDO
+  disable voltage + SYNC, then NMT pre-operational (no more PDOs); before the cycle started, the
+  same by SDO.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import TYPE_CHECKING, Any, Final
+
+import can
+
+from dad_hil.config import Config
+from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop.cia402_master import Cia402Master, DriveSetup
+from dad_hil.transport.link import Link
+from dad_hil.wire import cia402 as w
+from dad_hil.wire.cia402 import current_lsb_a, emcy_text, state_name
+from dad_hil.wire.protocol import DriveState, FeedbackFrame, Unwrapper
+
+if TYPE_CHECKING:
+    from dad_hil.loop.controller import LoopStats
+
+__all__ = ["Cia402Drives"]
+
+SHUTDOWN_DRAIN_S: Final = 0.05
+_TPDO1, _TPDO2, _EMCY, _HEARTBEAT, _SDO = range(5)
+_NMT_PRE_OPERATIONAL: Final = 0x80
+_NMT_STATES: Final = {0x00: "boot-up", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+_INT16: Final = (-32768, 32767)
+
+
+class Cia402Drives:
+    """The configured CiA 402 drives over ``link`` (see the module docstring)."""
+
+    def __init__(self, cfg: Config, link: Link, stats: LoopStats) -> None:
+        self.cfg, self.link, self.stats = cfg, link, stats
+        self.nodes = [d.node_id for d in cfg.drives]
+        self.names = {d.node_id: d.name for d in cfg.drives}
+        self.counts = {n: (0, 0) for n in self.nodes}
+        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        self.master = Cia402Master(cfg, link)
+        self.current_lsb_a = current_lsb_a(cfg)
+        """The law's setpoint resolution: one per mille of drive 1's 0x6076 once started."""
+        self.setups: dict[int, DriveSetup] = {}
+        self._missing_run = dict.fromkeys(self.nodes, 0)
+        self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
+        self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
+        self._routes: dict[int, tuple[int, int]] = {}
+        self._half: dict[int, list[Any]] = {n: [None, None] for n in self.nodes}
+        self._statusword = dict.fromkeys(self.nodes, 0)
+        self._sync_msg = can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False)
+        self._cyc = 0
+        self._cyclic = False
+
+    # --- start-up and shutdown ----------------------------------------------------------------
+
+    def startup(self, clear_faults: bool = False) -> None:
+        """Configure every drive and bring it to OPERATION ENABLED (canopen, by SDO), then hand
+        the bus to the cycle; a refusal raises one line naming the drive and the object."""
+        self.master.listen()
+        setups = self.master.configure()
+        self.setups = {s.node_id: s for s in setups}
+        self.current_lsb_a = setups[0].amps_per_permille
+        self.master.enable(clear_faults)
+        self.master.stop_listening()
+        for s in setups:
+            n = s.node_id
+            self._routes[s.tpdo1.cob_id] = (_TPDO1, n)
+            self._routes[s.tpdo2.cob_id] = (_TPDO2, n)
+            self._routes[w.EMCY_BASE + n] = (_EMCY, n)
+            self._routes[w.HEARTBEAT_BASE + n] = (_HEARTBEAT, n)
+            self._routes[w.SDO_TX_BASE + n] = (_SDO, n)
+        self._cyclic = True
+
+    def shutdown(self) -> None:
+        """Torque 0, then disable voltage, on every drive, then NMT pre-operational; never raises."""
+        if self._cyclic:
+            self._cyclic = False
+            for cw in (w.CW_ENABLE_OPERATION, w.CW_DISABLE_VOLTAGE):
+                for n in self.nodes:
+                    with contextlib.suppress(Exception):
+                        self.link.send(self._rpdo(n, cw, 0))
+                with contextlib.suppress(Exception):
+                    self.link.send(self.sync(0))  # synchronous RPDOs act at the next SYNC
+                self._drain()
+        else:
+            self.master.sdo_disable()
+        self.master.stop_listening()
+        for n in self.nodes:
+            with contextlib.suppress(Exception):
+                nmt = can.Message(
+                    arbitration_id=0, data=bytes((_NMT_PRE_OPERATIONAL, n)), is_extended_id=False
+                )
+                self.link.send(nmt)
+
+    def _drain(self) -> None:
+        """Receive briefly, so the recording has the drives' answers to a shutdown SYNC."""
+        clock = self.link.clock
+        end = clock() + SHUTDOWN_DRAIN_S
+        with contextlib.suppress(Exception):
+            while clock() < end:
+                if self.link.recv(end - clock()) is None:
+                    break
+
+    def final_error(self, error: DadHilError | None) -> DadHilError | None:
+        """The run's error as it is (EMCY and statusword stops already name drive and code)."""
+        return error
+
+    # --- the cycle's frames ---------------------------------------------------------------------
+
+    def sync(self, counter: int) -> can.Message:
+        """The SYNC of cycle ``counter`` (0-byte: no SYNC counter); TPDOs after it belong to it."""
+        self._cyc = counter & 0xF
+        for half in self._half.values():
+            half[0] = half[1] = None
+        self._sync_msg = can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False)
+        return self._sync_msg
+
+    def setpoint(self, node: int, current_a: float, cycle: int) -> can.Message:
+        """RPDO1 of drive ``node``: enable operation + the torque of ``current_a`` (per mille)."""
+        permille = round(current_a / self.setups[node].amps_per_permille)
+        return self._rpdo(node, w.CW_ENABLE_OPERATION, max(_INT16[0], min(_INT16[1], permille)))
+
+    def _rpdo(self, node: int, controlword: int, permille: int) -> can.Message:
+        s = self.setups[node]
+        data = s.rpdo1.codec.pack(controlword, permille)  # the order the master mapped
+        return can.Message(arbitration_id=s.rpdo1.cob_id, data=data, is_extended_id=False, check=False)
+
+    # --- received frames ------------------------------------------------------------------------
+
+    def classify(self, msg: can.Message) -> Any:
+        """A drive's complete feedback of this cycle (a FeedbackFrame) or None; raises SafetyStop
+        on an EMCY or a heartbeat out of NMT OPERATIONAL. Unusable frames are counted."""
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            return None
+        route = self._routes.get(msg.arbitration_id)
+        if route is None:
+            self.stats.foreign_frames += 1
+            return None
+        kind, n = route
+        if kind in (_TPDO1, _TPDO2):
+            return self._tpdo(kind, n, msg)
+        if kind == _EMCY:
+            self._emcy(n, msg.data)
+        elif kind == _HEARTBEAT and self._cyclic and msg.data and msg.data[0] != w.NMT_OPERATIONAL_STATE:
+            state = _NMT_STATES.get(msg.data[0], f"0x{msg.data[0]:02X}")
+            raise SafetyStop(f"{self._who(n)} left NMT OPERATIONAL (heartbeat: {state}); stopped the rig")
+        return None
+
+    def _tpdo(self, kind: int, n: int, msg: can.Message) -> FeedbackFrame | None:
+        s = self.setups[n]
+        layout = s.tpdo1 if kind == _TPDO1 else s.tpdo2
+        if len(msg.data) < layout.size:
+            self.stats.malformed_frames += 1
+            return None
+        if msg.timestamp < self._sync_msg.timestamp:  # received before this cycle's SYNC left
+            self.stats.stale_feedback += 1
+            return None
+        values = layout.codec.unpack_from(msg.data)
+        half = self._half[n]
+        half[kind] = values
+        a, b = half
+        if a is None or b is None:
+            return None
+        half[0] = half[1] = None
+        sw, motor, torque = a
+        self._statusword[n] = sw
+        state = DriveState.FAULT if sw & w.SW_FAULT else DriveState.ENABLED
+        if sw & w.SW_STATE_MASK != w.SW_OPERATION_ENABLED or sw & w.SW_WARNING:
+            state = DriveState.FAULT if sw & w.SW_FAULT else DriveState.DISABLED
+        return FeedbackFrame(n, b[0], motor, torque * s.amps_per_permille, self._cyc, state)
+
+    def _emcy(self, n: int, data: bytes | bytearray) -> None:
+        if len(data) < 3:
+            self.stats.malformed_frames += 1
+            return
+        code = data[0] | data[1] << 8
+        if code:  # 0 is "error reset"
+            raise SafetyStop(
+                f"{self._who(n)} sent EMCY 0x{code:04X} ({emcy_text(code)}), error register"
+                f" 0x{data[2]:02X}; stopped the rig"
+            )
+
+    def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
+        """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
+
+        SafetyStop for feedback missing ``stale_limit`` cycles in a row and for a drive whose
+        statusword is not OPERATION ENABLED or has the fault or warning bit.
+        """
+        ok = True
+        for n in self.nodes:
+            f = fb.get(n)
+            if f is None:
+                self._missing_run[n] += 1
+                self.stats.missed_feedback[self.names[n]] += 1
+                ok = False
+                if self._missing_run[n] >= self.stale_limit:
+                    raise SafetyStop(
+                        f"no fresh TPDOs from {self._who(n)} for {self._missing_run[n]} cycles"
+                        f" (limit {self.stale_limit}); stopped the rig"
+                    )
+                continue
+            self._missing_run[n] = 0
+            if f.state != DriveState.ENABLED:
+                sw = self._statusword[n]
+                why = "warning bit set, " if sw & w.SW_WARNING else ""
+                raise SafetyStop(
+                    f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
+                )
+            self.counts[n] = (
+                self._load_unwrap[n].update(f.load_counts),
+                self._motor_unwrap[n].update(f.motor_counts),
+            )
+        return ok
+
+    def _who(self, n: int) -> str:
+        return f"{self.names[n]} (node {n})"

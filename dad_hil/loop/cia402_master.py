@@ -1,0 +1,300 @@
+"""CiA 402 start-up by SDO and NMT with ``canopen``: the master's configuration of each drive.
+
+:class:`Cia402Master` holds one ``canopen.Network`` on the controller's own bus (the
+:class:`~dad_hil.transport.link.Link`'s: its sends go through :meth:`Link.send`, so they are
+retried and recorded like every other frame) with one ``RemoteNode`` per drive, built from the
+drive's EDS (``drives[i].eds``, default the shipped one). canopen needs a receiving thread for its
+SDO client: :meth:`Cia402Master.listen` starts a ``can.Notifier`` on the bus for the start-up and
+:meth:`Cia402Master.stop_listening` stops it before the first SYNC, so that in the cycle the
+controller alone reads the bus (``Link.recv``), with no thread hand-off in the hot path.
+
+Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a refusal:
+
+1. NMT pre-operational;
+2. 0x1000 device type: profile 402; 0x6502 supported drive modes: bit 9 (CST); 0x6076 rated
+   torque (> 0, mN·m: the unit of the torque objects);
+3. the PDOs with canopen's ``PdoMap.save()`` (the CiA 301 procedure): RPDO1 = 0x6040 controlword
+   + 0x6071 target torque; TPDO1 = 0x6041 statusword + 0x6064 position actual + 0x6077 torque
+   actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder); all transmission type
+   1 (every SYNC); every other PDO invalidated;
+4. 0x6007 abort connection option = 1 (fault on a communication loss); 0x1006 communication
+   cycle period = the control period (SYNC supervision), where the EDS has it;
+5. 0x6060 modes of operation = 10, confirmed in 0x6061.
+
+Then (:meth:`Cia402Master.enable`) NMT operational and the state machine by SDO: a drive in
+FAULT is refused unless ``clear_faults`` (then a fault reset edge), then disable voltage,
+shutdown, switch on, enable operation, each confirmed in 0x6041. An SDO abort, an object the
+EDS lacks, a drive that does not answer or a value that does not fit stops the start-up with a
+:class:`~dad_hil.errors.DadHilError` of one line naming the drive, the object and the abort
+code's meaning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, Final
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from dad_hil.config import Config, DriveNodeConfig
+from dad_hil.errors import DadHilError
+from dad_hil.transport.link import Link
+from dad_hil.wire import cia402 as w
+from dad_hil.wire.cia402 import PdoLayout, amps_per_permille, emcy_text, sdo_abort_text, state_name
+
+__all__ = ["Cia402Master", "DriveSetup"]
+
+NOTIFIER_CYCLE_S: Final = 0.02
+"""The start-up notifier's receive timeout (canopen's default, 1 s, would make each stop last 1 s)."""
+ABORT_OPTION_FAULT: Final = 1
+STATE_POLL_S: Final = 0.002
+_PDO_VALID_BIT: Final = 1 << 31
+
+
+@dataclass(frozen=True)
+class DriveSetup:
+    """What the start-up found and configured on one drive."""
+
+    node_id: int
+    name: str
+    rated_torque_mnm: int
+    amps_per_permille: float
+    rpdo1: PdoLayout
+    tpdo1: PdoLayout
+    tpdo2: PdoLayout
+
+
+class _LinkNetwork(canopen.Network):
+    """A canopen Network that sends through the controller's Link (retries, recording)."""
+
+    def __init__(self, link: Link) -> None:
+        super().__init__(link.bus)
+        self.link = link
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """Send one frame through the Link; a frame given up on raises like a bus would."""
+        msg = can.Message(
+            arbitration_id=can_id, data=bytes(data), is_extended_id=False, is_remote_frame=remote
+        )
+        with self.send_lock:
+            if not self.link.send(msg):
+                raise can.CanOperationError(f"{self.link.name}: {self.link.last_error or 'frame refused'}")
+
+
+class _Recorder(can.Listener):
+    """Gives the Link's recorder the frames the start-up notifier receives."""
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """Record one received frame."""
+        if self.link.recorder is not None:
+            self.link.recorder(msg)
+
+
+class Cia402Master:
+    """The configuration side of the CiA 402 master (see the module docstring)."""
+
+    def __init__(self, cfg: Config, link: Link) -> None:
+        self.cfg, self.link = cfg, link
+        self.network = _LinkNetwork(link)
+        self.network.listeners.append(_Recorder(link))  # type: ignore[arg-type]  # canopen types it narrowly
+        self.nodes: dict[int, canopen.RemoteNode] = {}
+        self.drives: dict[int, DriveNodeConfig] = {d.node_id: d for d in cfg.drives}
+        for d in cfg.drives:
+            od = canopen.import_od(str(d.eds_path), d.node_id)
+            self.nodes[d.node_id] = self.network.add_node(canopen.RemoteNode(d.node_id, od))
+        self.notifier: can.Notifier | None = None
+
+    def who(self, node_id: int) -> str:
+        """'drive1 (node 1)'."""
+        return f"{self.drives[node_id].name} (node {node_id})"
+
+    # --- the receive thread of the start-up -----------------------------------------------------
+
+    def listen(self) -> None:
+        """Start canopen's receiving (its SDO client needs it) on the Link's bus."""
+        if self.notifier is None:
+            self.notifier = can.Notifier(self.link.bus, self.network.listeners, NOTIFIER_CYCLE_S)
+            self.network.notifier = self.notifier
+
+    def stop_listening(self) -> None:
+        """Stop the start-up's receive thread: from here on only the controller reads the bus."""
+        if self.notifier is not None:
+            self.notifier.stop(1.0)
+            self.notifier = None
+            self.network.notifier = None
+
+    # --- start-up ---------------------------------------------------------------------------------
+
+    def configure(self) -> list[DriveSetup]:
+        """Steps 1-5 of the module docstring on every drive; their set-ups in config order."""
+        return [self._configure(d) for d in self.cfg.drives]
+
+    def _configure(self, d: DriveNodeConfig) -> DriveSetup:
+        n, who = d.node_id, self.who(d.node_id)
+        node = self.nodes[n]
+        node.nmt.state = "PRE-OPERATIONAL"
+        device = self.read(n, w.DEVICE_TYPE, 0, "device type")
+        if device & 0xFFFF != w.DRIVE_PROFILE_402:
+            raise DadHilError(
+                f"{who}: device type 0x1000 = 0x{device:08X} is device profile {device & 0xFFFF},"
+                " not CiA 402 (a drive); start-up refused"
+            )
+        modes = self.read(n, w.SUPPORTED_MODES, 0, "supported drive modes")
+        if not modes & w.CST_SUPPORTED_BIT:
+            raise DadHilError(
+                f"{who}: supported drive modes 0x6502 = 0x{modes:08X}: cyclic synchronous torque"
+                " (bit 9) not supported; start-up refused"
+            )
+        rated = self.read(n, w.MOTOR_RATED_TORQUE, 0, "motor rated torque")
+        if rated <= 0:
+            raise DadHilError(f"{who}: motor rated torque 0x6076 = {rated} mN·m; start-up refused")
+        rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who)
+        self.write(n, w.ABORT_CONNECTION_OPTION, 0, ABORT_OPTION_FAULT, "abort connection option code")
+        if w.COMM_CYCLE_PERIOD in node.object_dictionary:
+            period_us = round(self.cfg.control.period_s * 1e6)
+            self.write(n, w.COMM_CYCLE_PERIOD, 0, period_us, "communication cycle period")
+        self.write(n, w.MODES_OF_OPERATION, 0, w.MODE_CST, "modes of operation")
+        shown = self.read(n, w.MODES_DISPLAY, 0, "modes of operation display")
+        if shown != w.MODE_CST:
+            raise DadHilError(
+                f"{who}: modes of operation display 0x6061 = {shown} after writing 10 (cyclic"
+                " synchronous torque) to 0x6060; start-up refused"
+            )
+        kt = self.cfg.rig.motor.torque_constant_nm_per_a
+        return DriveSetup(d.node_id, d.name, rated, amps_per_permille(rated, kt), rpdo1, tpdo1, tpdo2)
+
+    def _configure_pdos(self, n: int, who: str) -> tuple[PdoLayout, PdoLayout, PdoLayout]:
+        node = self.nodes[n]
+        wanted = (
+            ("RPDO1", node.rpdo[1], w.RPDO1_BASE + n, ((w.CONTROLWORD, 0), (w.TARGET_TORQUE, 0))),
+            (
+                "TPDO1",
+                node.tpdo[1],
+                w.TPDO1_BASE + n,
+                ((w.STATUSWORD, 0), (w.POSITION_ACTUAL, 0), (w.TORQUE_ACTUAL, 0)),
+            ),
+            ("TPDO2", node.tpdo[2], w.TPDO2_BASE + n, ((w.ADDITIONAL_POSITION, 1),)),
+        )
+        layouts = []
+        for label, pdo, cob, objects in wanted:
+            pdo.clear()
+            for index, sub in objects:
+                if pdo.add_variable(index, sub) is None:
+                    raise DadHilError(
+                        f"{who}: its EDS has no object 0x{index:04X}:{sub} to map into {label};"
+                        " a CiA 402 CST drive must offer it; start-up refused"
+                    )
+            pdo.cob_id, pdo.trans_type, pdo.enabled = cob, 1, True
+            with self.refusal(who, pdo.com_record.od.index, 0, f"{label} configuration"):
+                pdo.save()
+            entries = [(v.index, v.subindex, v.length, v.od.data_type) for v in pdo.map]
+            layouts.append(PdoLayout.from_mapping(cob, entries))
+        for table, used in ((node.rpdo, 1), (node.tpdo, 2)):
+            for number in range(used + 1, 5):
+                self._invalidate(n, table[number].com_record.od.index)
+        return layouts[0], layouts[1], layouts[2]
+
+    def _invalidate(self, n: int, comm_index: int) -> None:
+        """Mark a PDO we do not use invalid (fewer frames on the bus, none we do not expect)."""
+        if comm_index not in self.nodes[n].object_dictionary:
+            return
+        cob = self.read(n, comm_index, 1, "PDO COB-ID")
+        if not cob & _PDO_VALID_BIT:
+            self.write(n, comm_index, 1, cob | _PDO_VALID_BIT, "PDO COB-ID")
+
+    def enable(self, clear_faults: bool) -> None:
+        """NMT operational, then every drive to OPERATION ENABLED by SDO (see the module docstring)."""
+        timeout = self.cfg.realtime.startup_timeout_s
+        for node in self.nodes.values():
+            node.nmt.state = "OPERATIONAL"
+        for n, node in self.nodes.items():
+            who = self.who(n)
+            sw = self.read(n, w.STATUSWORD, 0, "statusword")
+            if sw & w.SW_FAULT:
+                if not clear_faults:
+                    code = (
+                        self.read(n, w.ERROR_CODE, 0, "error code")
+                        if w.ERROR_CODE in node.object_dictionary
+                        else 0
+                    )
+                    raise DadHilError(
+                        f"{who} is in {state_name(sw)} at start-up (error code 0x603F = 0x{code:04X}:"
+                        f" {emcy_text(code)}); clear it with --clear-faults once the cause is fixed"
+                    )
+                self.write(n, w.CONTROLWORD, 0, w.CW_DISABLE_VOLTAGE, "controlword")
+                self.write(n, w.CONTROLWORD, 0, w.CW_FAULT_RESET, "controlword (fault reset)")
+            self.write(n, w.TARGET_TORQUE, 0, 0, "target torque")
+            for cw, state in (
+                (w.CW_DISABLE_VOLTAGE, "SWITCH ON DISABLED"),
+                (w.CW_SHUTDOWN, "READY TO SWITCH ON"),
+                (w.CW_SWITCH_ON, "SWITCHED ON"),
+                (w.CW_ENABLE_OPERATION, "OPERATION ENABLED"),
+            ):
+                self.write(n, w.CONTROLWORD, 0, cw, "controlword")
+                self._wait_state(n, who, cw, state, timeout)
+
+    def _wait_state(self, n: int, who: str, cw: int, state: str, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while True:
+            sw = self.read(n, w.STATUSWORD, 0, "statusword")
+            if state_name(sw) == state:
+                return
+            if time.monotonic() >= end:
+                raise DadHilError(
+                    f"{who}: controlword 0x{cw:04X} did not bring it to {state} within {timeout:g} s"
+                    f" (statusword 0x{sw:04X}: {state_name(sw)}); start-up refused"
+                )
+            time.sleep(STATE_POLL_S)
+
+    # --- shutdown before the cycle ----------------------------------------------------------------
+
+    def sdo_disable(self) -> None:
+        """Target torque 0, then disable voltage, by SDO on every drive; never raises."""
+        for node in self.nodes.values():
+            for index, value in ((w.TARGET_TORQUE, 0), (w.CONTROLWORD, w.CW_DISABLE_VOLTAGE)):
+                with contextlib.suppress(Exception):
+                    node.sdo[index].raw = value
+
+    # --- SDO with one-line refusals ---------------------------------------------------------------
+
+    def read(self, n: int, index: int, sub: int, what: str) -> Any:
+        """SDO upload of ``index:sub`` from drive ``n``, refusals as one line (:meth:`refusal`)."""
+        with self.refusal(self.who(n), index, sub, what):
+            return _sdo_var(self.nodes[n], index, sub).raw
+
+    def write(self, n: int, index: int, sub: int, value: int, what: str) -> None:
+        """SDO download of ``value`` to ``index:sub`` of drive ``n``, refusals as one line."""
+        with self.refusal(self.who(n), index, sub, what):
+            _sdo_var(self.nodes[n], index, sub).raw = value
+
+    @contextlib.contextmanager
+    def refusal(self, who: str, index: int, sub: int, what: str) -> Iterator[None]:
+        """Turn canopen's errors for object ``index:sub`` into one-line start-up refusals."""
+        obj = f"{what} 0x{index:04X}" + (f":{sub}" if sub else "")
+        try:
+            yield
+        except SdoAbortedError as exc:
+            raise DadHilError(
+                f"{who}: {obj}: SDO abort 0x{exc.code:08X} ({sdo_abort_text(exc.code)}); start-up refused"
+            ) from exc
+        except SdoCommunicationError as exc:
+            raise DadHilError(
+                f"{who}: {obj}: no SDO answer on {self.link.name} ({exc}); is the drive powered and on this bus?"
+            ) from exc
+        except KeyError as exc:
+            raise DadHilError(f"{who}: its EDS has no object {obj}; start-up refused") from exc
+
+
+def _sdo_var(node: canopen.RemoteNode, index: int, sub: int) -> Any:
+    """The SDO variable of ``index`` (a plain object) or of ``index:sub`` (a record or array)."""
+    entry = node.object_dictionary[index]  # KeyError: not in the EDS
+    var = node.sdo[index]
+    return var if isinstance(entry, canopen.objectdictionary.ODVariable) else var[sub]
