@@ -30,16 +30,6 @@ from firmware_model.cia402 import objects as obj
 CIA402_YAML = shipped_file("cia402.yaml")
 
 
-def eventually(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
-    """Poll ``pred`` until it holds (frames cross threads); False if it never does."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.002)
-    return pred()
-
-
 @pytest.fixture
 def cia402_cfg(cfg_with: Callable[..., Config]) -> Config:
     """The default rig with both drives cia402."""
@@ -121,7 +111,10 @@ def test_startup_walk_configures_the_drives_and_shutdown_leaves_them_off(
             # Shutdown: torque 0, then disabled through the controlword, then NMT pre-operational.
             assert slave.drive.target_torque == 0 and slave.drive.current_a == 0.0
             assert slave.drive.state is State.SWITCH_ON_DISABLED
-            assert eventually(lambda s=slave: s.nmt_state == "PRE-OPERATIONAL")  # crosses a thread
+            end = time.monotonic() + 5.0  # the NMT command crosses a thread: bounded, not timed
+            while slave.nmt_state != "PRE-OPERATIONAL" and time.monotonic() < end:
+                time.sleep(0.002)
+            assert slave.nmt_state == "PRE-OPERATIONAL"
         assert ctl.stats.cycles == 200 and ctl.stats.stale_feedback == 0
 
 

@@ -10,6 +10,25 @@ from pathlib import Path
 from typing import Final
 
 from dad_hil.config import shipped_file
+from dad_hil.wire.cia402 import (  # one set of numbers for both sides of the bus
+    ABORT_CONNECTION_OPTION as ABORT_CONNECTION_OPTION,
+)
+from dad_hil.wire.cia402 import ADDITIONAL_POSITION as ADDITIONAL_POSITION
+from dad_hil.wire.cia402 import COMM_CYCLE_PERIOD as COMM_CYCLE_PERIOD
+from dad_hil.wire.cia402 import CONTROLWORD as CONTROLWORD
+from dad_hil.wire.cia402 import DEVICE_TYPE as DEVICE_TYPE
+from dad_hil.wire.cia402 import ERROR_CODE as ERROR_CODE
+from dad_hil.wire.cia402 import HEARTBEAT_BASE as HEARTBEAT_BASE
+from dad_hil.wire.cia402 import MODE_CST as MODE_CST
+from dad_hil.wire.cia402 import MODES_DISPLAY as MODES_DISPLAY
+from dad_hil.wire.cia402 import MODES_OF_OPERATION as MODES_OF_OPERATION
+from dad_hil.wire.cia402 import MOTOR_RATED_TORQUE as MOTOR_RATED_TORQUE
+from dad_hil.wire.cia402 import POSITION_ACTUAL as POSITION_ACTUAL
+from dad_hil.wire.cia402 import STATUSWORD as STATUSWORD
+from dad_hil.wire.cia402 import SUPPORTED_MODES as SUPPORTED_MODES
+from dad_hil.wire.cia402 import SYNC_COB_ID as SYNC_COB_ID
+from dad_hil.wire.cia402 import TARGET_TORQUE as TARGET_TORQUE
+from dad_hil.wire.cia402 import TORQUE_ACTUAL as TORQUE_ACTUAL
 
 __all__ = [
     "ABORT_GENERAL_PARAMETER",
@@ -30,9 +49,7 @@ __all__ = [
 ]
 
 # --- CiA 301 communication objects ------------------------------------------------------------
-DEVICE_TYPE: Final = 0x1000
 ERROR_REGISTER: Final = 0x1001
-COMM_CYCLE_PERIOD: Final = 0x1006
 CONSUMER_HEARTBEAT: Final = 0x1016
 PRODUCER_HEARTBEAT: Final = 0x1017
 RPDO_COMM: Final = 0x1400
@@ -43,27 +60,11 @@ N_PDO: Final = 4
 """RPDOs and TPDOs the EDS offers (each mapping holds up to 8 objects, 64 bits)."""
 MAX_MAPPED: Final = 8
 
-SYNC_COB_ID: Final = 0x080
 NMT_COB_ID: Final = 0x000
-HEARTBEAT_BASE: Final = 0x700
 
-# --- CiA 402 objects --------------------------------------------------------------------------
-ABORT_CONNECTION_OPTION: Final = 0x6007
-ERROR_CODE: Final = 0x603F
-CONTROLWORD: Final = 0x6040
-STATUSWORD: Final = 0x6041
-MODES_OF_OPERATION: Final = 0x6060
-MODES_DISPLAY: Final = 0x6061
-POSITION_ACTUAL: Final = 0x6064
-TARGET_TORQUE: Final = 0x6071
-MOTOR_RATED_TORQUE: Final = 0x6076
-TORQUE_ACTUAL: Final = 0x6077
-ADDITIONAL_POSITION: Final = 0x60E4
-SUPPORTED_MODES: Final = 0x6502
+# --- CiA 402 objects: the master's numbers (dad_hil.wire.cia402), re-exported here --------------
 
 MODE_NONE: Final = 0
-MODE_CST: Final = 10
-"""Cyclic synchronous torque, the only operating mode this drive has."""
 SUPPORTED_DRIVE_MODES: Final = 1 << 9
 """0x6502: bit 9 = cyclic synchronous torque (bit n-1 for mode n)."""
 
