@@ -1,13 +1,18 @@
 """Real-time loop figures: per-cycle controller CPU time, and a 60 s real-time run at 1 kHz.
 
-Run:  python benchmarks/bench_loop.py [--seconds 60]
+Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|both]
 
 1. **Per-cycle controller compute** -- the time the controller spends in one cycle on decoding
    the feedback frames, the law, encoding the setpoints and handing them to the bus (the
    ``compute_s`` column the loop records itself, i.e. the real code path, not a model of it).
    Measured in a lockstep run against the embedded emulator, so no waiting is included;
    the python-can virtual bus's ``send`` (a deep copy per receiver) is part of it.
-2. **Real-time run**: ``seconds`` at 1 kHz against the embedded emulator (same process, its own
+   With ``--profile cia402`` (or ``both``, the default) the same lockstep run over CiA 402
+   (``config/cia402.yaml``: SYNC, two TPDOs per drive unpacked with precomputed structs, one
+   RPDO per drive), beside native, and the PDO paths alone: canopen's per-message path
+   (``PdoMap.on_message`` + ``PdoVariable.raw`` per object, ``.raw =`` setters) against the
+   struct path the loop uses, per cycle (two drives: 4 TPDOs decoded, 2 RPDOs encoded).
+2. **Real-time run** (native only: the embedded CiA 402 rig runs in lockstep only): ``seconds`` at 1 kHz against the embedded emulator (same process, its own
    thread): cycle lateness p50/p99/max, overruns and skipped slots, missed feedback, feedback
    latency, and the schedule's bus load. On a shared VM the tails come from the hypervisor
    (docs/design.md §5), so read p99/max with that in mind.
@@ -17,10 +22,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from typing import Any
 
-from dad_hil.config import load_config
+import can
+import canopen
+import numpy as np
+
+from dad_hil.config import load_config, shipped_file
 from dad_hil.loop.run import run_rig
+from dad_hil.wire import cia402 as w
+from dad_hil.wire.cia402 import PdoLayout
 
 
 def us(v: float | None) -> str:
@@ -45,19 +57,84 @@ def show(title: str, report: dict[str, Any]) -> None:
     )
 
 
+def _pdo_maps(node: canopen.RemoteNode) -> tuple[Any, Any, Any]:
+    """RPDO1 / TPDO1 / TPDO2 of ``node`` mapped as the master maps them (locally, no SDO)."""
+    maps = (
+        (node.rpdo[1], 0x201, ((w.CONTROLWORD, 0), (w.TARGET_TORQUE, 0))),
+        (node.tpdo[1], 0x181, ((w.STATUSWORD, 0), (w.POSITION_ACTUAL, 0), (w.TORQUE_ACTUAL, 0))),
+        (node.tpdo[2], 0x281, ((w.ADDITIONAL_POSITION, 1),)),
+    )
+    for pdo, cob, objects in maps:
+        pdo.clear()
+        for index, sub in objects:
+            pdo.add_variable(index, sub)
+        pdo.cob_id, pdo.trans_type, pdo.enabled = cob, 1, True
+    return maps[0][0], maps[1][0], maps[2][0]
+
+
+def pdo_paths(n: int = 20000) -> dict[str, list[float]]:
+    """Per-cycle cost of the PDO work for two drives: canopen's path vs precomputed structs."""
+    node = canopen.RemoteNode(1, canopen.import_od(str(shipped_file("cia402_drive.eds")), 1))
+    canopen.Network().add_node(node)
+    rpdo, tpdo1, tpdo2 = _pdo_maps(node)
+    lay = {
+        m: PdoLayout.from_mapping(m.cob_id, [(v.index, v.subindex, v.length, v.od.data_type) for v in m.map])
+        for m in (rpdo, tpdo1, tpdo2)
+    }
+    d1, d2 = bytearray(lay[tpdo1].codec.pack(0x1237, 123456, -42)), bytearray(lay[tpdo2].codec.pack(-98765))
+
+    def canopen_cycle() -> None:
+        for _ in range(2):
+            tpdo1.on_message(0x181, d1, 0.0)
+            tpdo2.on_message(0x281, d2, 0.0)
+            _ = (tpdo1.map[0].raw, tpdo1.map[1].raw, tpdo1.map[2].raw, tpdo2.map[0].raw)
+            rpdo.map[0].raw = 0x0F
+            rpdo.map[1].raw = 321
+            can.Message(arbitration_id=0x201, data=bytes(rpdo.data), is_extended_id=False, check=False)
+
+    t1, t2, r = lay[tpdo1].codec, lay[tpdo2].codec, lay[rpdo].codec
+
+    def struct_cycle() -> None:
+        for _ in range(2):
+            _ = (t1.unpack_from(d1), t2.unpack_from(d2))
+            can.Message(arbitration_id=0x201, data=r.pack(0x0F, 321), is_extended_id=False, check=False)
+
+    out: dict[str, list[float]] = {}
+    for name, fn in (("canopen per-message path", canopen_cycle), ("precomputed struct path", struct_cycle)):
+        samples = np.empty(n)
+        for i in range(n):
+            t0 = time.perf_counter()
+            fn()
+            samples[i] = time.perf_counter() - t0
+        out[name] = [float(np.percentile(samples, q)) for q in (50, 99)] + [float(samples.max())]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--profile", choices=("native", "cia402", "both"), default="both")
     ap.add_argument("--json", action="store_true", help="also dump both reports as JSON")
     args = ap.parse_args()
     cfg = load_config()
-    run_rig(cfg, lockstep=True, duration=0.2)  # warm caches outside the measurement
-    lock = run_rig(cfg, lockstep=True, duration=args.seconds).report
-    show(f"lockstep {args.seconds:g} s (controller compute per cycle)", lock)
+    profiles = ["native", "cia402"] if args.profile == "both" else [args.profile]
+    lock: dict[str, Any] = {}
+    for profile in profiles:
+        c = cfg if profile == "native" else load_config(shipped_file("cia402.yaml"))
+        run_rig(c, lockstep=True, duration=0.2)  # warm caches outside the measurement
+        lock[profile] = run_rig(c, lockstep=True, duration=args.seconds).report
+        show(f"{profile}, lockstep {args.seconds:g} s (controller compute per cycle)", lock[profile])
+    if "cia402" in profiles:
+        print("== CiA 402 PDO work per cycle (2 drives: 4 TPDOs decoded, 2 RPDOs encoded)")
+        for name, (p50, p99, mx) in pdo_paths().items():
+            print(f"  {name:<26} p50 {us(p50)}  p99 {us(p99)}  max {us(mx)}")
+    if "native" not in profiles:
+        return
     rt = run_rig(cfg, duration=args.seconds).report
     show(f"real time {args.seconds:g} s at {1 / cfg.control.period_s:g} Hz", rt)
     if args.json:
-        print(json.dumps({"lockstep": lock["loop"], "realtime": rt["loop"]}, indent=2, default=str))
+        dump = {f"lockstep_{p}": r["loop"] for p, r in lock.items()} | {"realtime": rt["loop"]}
+        print(json.dumps(dump, indent=2, default=str))
 
 
 if __name__ == "__main__":
