@@ -24,6 +24,7 @@ from dad_hil.config import Config, DriveProfile, load_config, shipped_file
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.offline import simulate
+from dad_hil.wire.busload import schedule_load_from_config
 from firmware_model.cia402 import Cia402Rig, State
 from firmware_model.cia402 import objects as obj
 
@@ -101,11 +102,10 @@ def test_startup_walk_configures_the_drives_and_shutdown_leaves_them_off(
         assert result.error is None, result.error
         assert rig.wait_for_syncs(ctl.stats.cycles + 2)  # the two shutdown SYNCs
         for slave in rig.slaves:
-            rpdo1, tpdo1, tpdo2 = slave.rpdo.channels[0], slave.tpdo.channels[0], slave.tpdo.channels[1]
+            rpdo1, tpdo1 = slave.rpdo.channels[0], slave.tpdo.channels[0]
             assert [(e.index, e.subindex) for e in rpdo1.entries] == [(0x6040, 0), (0x6071, 0)]
             assert [(e.index, e.subindex) for e in tpdo1.entries] == [(0x6041, 0), (0x6064, 0), (0x6077, 0)]
-            assert [(e.index, e.subindex) for e in tpdo2.entries] == [(0x60E4, 1)]
-            assert rpdo1.trans_type == tpdo1.trans_type == tpdo2.trans_type == 1
+            assert rpdo1.trans_type == tpdo1.trans_type == 1
             assert not any(c.valid for c in slave.rpdo.channels[1:] + slave.tpdo.channels[2:])
             assert slave.drive.mode == obj.MODE_CST and slave.drive.abort_option == 1
             # Shutdown: torque 0, then disabled through the controlword, then NMT pre-operational.
@@ -115,6 +115,10 @@ def test_startup_walk_configures_the_drives_and_shutdown_leaves_them_off(
             while slave.nmt_state != "PRE-OPERATIONAL" and time.monotonic() < end:
                 time.sleep(0.002)
             assert slave.nmt_state == "PRE-OPERATIONAL"
+        # The load encoder comes from the first drive only (both latch the same one).
+        first, second = (s.tpdo.channels[1] for s in rig.slaves)
+        assert [(e.index, e.subindex) for e in first.entries] == [(0x60E4, 1)]
+        assert first.valid and first.trans_type == 1 and not second.valid
         assert ctl.stats.cycles == 200 and ctl.stats.stale_feedback == 0
 
 
@@ -226,3 +230,15 @@ def test_a_drive_in_fault_is_refused_unless_clear_faults(cia402_cfg: Config, cha
             bus.shutdown()
         assert result.error is None, result.error
         assert rig.slaves[0].drive.error_code == 0
+
+
+def test_bus_load_of_the_cia402_schedule(cfg_with: Callable[..., Config]) -> None:
+    """1 kHz at 1 Mbit/s: SYNC 55 + 2 x (RPDO 95 + TPDO1 135) + TPDO2 95 = 610 bits worst case
+    per cycle, plus two 65-bit heartbeats every 100 ms: 61.13 %; 500 kbit/s cannot carry it."""
+    load = schedule_load_from_config(load_config(CIA402_YAML))
+    assert load.frames_per_cycle == 6
+    assert load.cycle_time_worst_s == pytest.approx(610e-6)
+    assert load.worst_load == pytest.approx(0.6113)
+    slow = load_config(CIA402_YAML).with_changes(**{"bus.bitrate": 500_000})
+    with pytest.raises(ValueError, match=r"122\.3 % of 500 kbit/s"):
+        run_rig(slow, lockstep=True, duration=0.1)

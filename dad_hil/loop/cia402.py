@@ -12,7 +12,7 @@ controller asks it for the SYNC and the setpoints instead of the DBC protocol):
   the TPDOs itself through ``Link.recv`` (no canopen listener: no thread hand-off and no GIL
   contention in the hot path) and unpacks them with the precomputed structs of the mapping it
   configured (:class:`~dad_hil.wire.cia402.PdoLayout`); each drive's TPDO1 (statusword, motor
-  position, torque) and TPDO2 (load position) make one
+  position, torque) and, for the first drive, TPDO2 (load position) make one
   :class:`~dad_hil.wire.protocol.FeedbackFrame`, so the controller's collection, deadline and
   stale rules are the native ones. TPDOs carry no cycle counter: a TPDO received before the
   SYNC of the cycle left (by its receive timestamp) is stale;
@@ -91,7 +91,8 @@ class Cia402Drives:
         for s in setups:
             n = s.node_id
             self._routes[s.tpdo1.cob_id] = (_TPDO1, n)
-            self._routes[s.tpdo2.cob_id] = (_TPDO2, n)
+            if s.tpdo2 is not None:
+                self._routes[s.tpdo2.cob_id] = (_TPDO2, n)
             self._routes[w.EMCY_BASE + n] = (_EMCY, n)
             self._routes[w.HEARTBEAT_BASE + n] = (_HEARTBEAT, n)
             self._routes[w.SDO_TX_BASE + n] = (_SDO, n)
@@ -175,7 +176,7 @@ class Cia402Drives:
 
     def _tpdo(self, kind: int, n: int, msg: can.Message) -> FeedbackFrame | None:
         s = self.setups[n]
-        layout = s.tpdo1 if kind == _TPDO1 else s.tpdo2
+        layout = s.tpdo1 if kind == _TPDO1 or s.tpdo2 is None else s.tpdo2
         if len(msg.data) < layout.size:
             self.stats.malformed_frames += 1
             return None
@@ -186,7 +187,7 @@ class Cia402Drives:
         half = self._half[n]
         half[kind] = values
         a, b = half
-        if a is None or b is None:
+        if a is None or (b is None and s.tpdo2 is not None):
             return None
         half[0] = half[1] = None
         sw, motor, torque = a
@@ -194,7 +195,8 @@ class Cia402Drives:
         state = DriveState.FAULT if sw & w.SW_FAULT else DriveState.ENABLED
         if sw & w.SW_STATE_MASK != w.SW_OPERATION_ENABLED or sw & w.SW_WARNING:
             state = DriveState.FAULT if sw & w.SW_FAULT else DriveState.DISABLED
-        return FeedbackFrame(n, b[0], motor, torque * s.amps_per_permille, self._cyc, state)
+        load = 0 if b is None else b[0]  # a drive without TPDO2: the law reads drive 1's load encoder
+        return FeedbackFrame(n, load, motor, torque * s.amps_per_permille, self._cyc, state)
 
     def _emcy(self, n: int, data: bytes | bytearray) -> None:
         if len(data) < 3:

@@ -15,8 +15,9 @@ Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a 
    torque (> 0, mN·m: the unit of the torque objects);
 3. the PDOs with canopen's ``PdoMap.save()`` (the CiA 301 procedure): RPDO1 = 0x6040 controlword
    + 0x6071 target torque; TPDO1 = 0x6041 statusword + 0x6064 position actual + 0x6077 torque
-   actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder); all transmission type
-   1 (every SYNC); every other PDO invalidated;
+   actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder), on the first drive
+   only (both latch the same encoder; the law reads the first's); all transmission type 1 (every
+   SYNC); every other PDO invalidated;
 4. 0x6007 abort connection option = 1 (fault on a communication loss); 0x1006 communication
    cycle period = the control period (SYNC supervision), where the EDS has it;
 5. 0x6060 modes of operation = 10, confirmed in 0x6061.
@@ -66,7 +67,8 @@ class DriveSetup:
     amps_per_permille: float
     rpdo1: PdoLayout
     tpdo1: PdoLayout
-    tpdo2: PdoLayout
+    tpdo2: PdoLayout | None
+    """The load angle: configured on the first drive only (None on the others)."""
 
 
 class _LinkNetwork(canopen.Network):
@@ -156,7 +158,9 @@ class Cia402Master:
         rated = self.read(n, w.MOTOR_RATED_TORQUE, 0, "motor rated torque")
         if rated <= 0:
             raise DadHilError(f"{who}: motor rated torque 0x6076 = {rated} mN·m; start-up refused")
-        rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who)
+        # Both drives latch the same load encoder: only the first one sends it (the law reads
+        # drive 1's), which keeps the 1 kHz schedule at 61 % of 1 Mbit/s instead of 70.5 %.
+        rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who, load_angle=d is self.cfg.drives[0])
         self.write(n, w.ABORT_CONNECTION_OPTION, 0, ABORT_OPTION_FAULT, "abort connection option code")
         if w.COMM_CYCLE_PERIOD in node.object_dictionary:
             period_us = round(self.cfg.control.period_s * 1e6)
@@ -171,7 +175,9 @@ class Cia402Master:
         kt = self.cfg.rig.motor.torque_constant_nm_per_a
         return DriveSetup(d.node_id, d.name, rated, amps_per_permille(rated, kt), rpdo1, tpdo1, tpdo2)
 
-    def _configure_pdos(self, n: int, who: str) -> tuple[PdoLayout, PdoLayout, PdoLayout]:
+    def _configure_pdos(
+        self, n: int, who: str, *, load_angle: bool
+    ) -> tuple[PdoLayout, PdoLayout, PdoLayout | None]:
         node = self.nodes[n]
         wanted = (
             ("RPDO1", node.rpdo[1], w.RPDO1_BASE + n, ((w.CONTROLWORD, 0), (w.TARGET_TORQUE, 0))),
@@ -182,7 +188,7 @@ class Cia402Master:
                 ((w.STATUSWORD, 0), (w.POSITION_ACTUAL, 0), (w.TORQUE_ACTUAL, 0)),
             ),
             ("TPDO2", node.tpdo[2], w.TPDO2_BASE + n, ((w.ADDITIONAL_POSITION, 1),)),
-        )
+        )[: 3 if load_angle else 2]
         layouts = []
         for label, pdo, cob, objects in wanted:
             pdo.clear()
@@ -197,10 +203,10 @@ class Cia402Master:
                 pdo.save()
             entries = [(v.index, v.subindex, v.length, v.od.data_type) for v in pdo.map]
             layouts.append(PdoLayout.from_mapping(cob, entries))
-        for table, used in ((node.rpdo, 1), (node.tpdo, 2)):
+        for table, used in ((node.rpdo, 1), (node.tpdo, len(wanted) - 1)):
             for number in range(used + 1, 5):
                 self._invalidate(n, table[number].com_record.od.index)
-        return layouts[0], layouts[1], layouts[2]
+        return layouts[0], layouts[1], layouts[2] if load_angle else None
 
     def _invalidate(self, n: int, comm_index: int) -> None:
         """Mark a PDO we do not use invalid (fewer frames on the bus, none we do not expect)."""

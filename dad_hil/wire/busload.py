@@ -2,7 +2,7 @@
 
 Every control cycle puts 1 SYNC + n SETPOINT + n FEEDBACK frames on the bus, and each drive
 sends one STATUS heartbeat per heartbeat period (DRIVE_COMMAND frames are rare events and
-are not part of the schedule). The frame lengths (DLCs) are those of the shipped CAN database, as
+are not part of the schedule). The CiA 402 profile's schedule is :func:`cia402_schedule_load`. The frame lengths (DLCs) are those of the shipped CAN database, as
 the layout engine (:mod:`dad_hil.wire.layout`) reads it.
 :func:`schedule_load` turns that into bits per second and a load fraction, worst case (maximum
 bit stuffing) and nominal (no stuffing); :meth:`ScheduleLoad.check` raises
@@ -59,6 +59,7 @@ __all__ = [
     "DEFAULT_HEARTBEAT_S",
     "BusLoadError",
     "ScheduleLoad",
+    "cia402_schedule_load",
     "classical_frame_bits",
     "fd_frame_bits",
     "fd_payload_length",
@@ -299,8 +300,63 @@ def schedule_load(
     )
 
 
+def cia402_schedule_load(
+    period_s: float,
+    bitrate: float,
+    n_drives: int = 2,
+    heartbeat_s: float = DEFAULT_HEARTBEAT_S,
+    fd: bool = False,
+    data_bitrate: float | None = None,
+) -> ScheduleLoad:
+    """Bus load of the CiA 402 schedule (:mod:`dad_hil.loop.cia402`) per ``period_s``.
+
+    Per cycle: one SYNC (0 bytes), per drive one RPDO1 (controlword + target torque, 4 bytes)
+    and one TPDO1 (statusword + position actual + torque actual, 8 bytes), and the first drive's
+    TPDO2 (the load encoder, 4 bytes); each drive's NMT heartbeat (1 byte) every ``heartbeat_s``.
+    At 1 kHz and 1 Mbit/s that is 610 bits per cycle worst case: 61.1 % with the heartbeats.
+    """
+    dbr = bitrate if data_bitrate is None or not fd else data_bitrate
+
+    def t(n_data: int, worst: bool) -> float:
+        return frame_time_s(n_data, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst)
+
+    def cycle(worst: bool) -> float:
+        return t(0, worst) + n_drives * (t(4, worst) + t(8, worst)) + (t(4, worst) if n_drives else 0.0)
+
+    rate, hb_rate = 1.0 / period_s, n_drives / heartbeat_s
+    worst_load = rate * cycle(True) + hb_rate * t(1, True)
+    nominal_load = rate * cycle(False) + hb_rate * t(1, False)
+    frames = 1 + 2 * n_drives + (1 if n_drives else 0)
+    return ScheduleLoad(
+        period_s=period_s,
+        bitrate=bitrate,
+        n_drives=n_drives,
+        heartbeat_s=heartbeat_s,
+        fd=fd,
+        data_bitrate=dbr,
+        frames_per_cycle=frames,
+        frames_per_s=rate * frames + hb_rate,
+        cycle_time_worst_s=cycle(True),
+        worst_bits_per_s=worst_load * bitrate,
+        nominal_bits_per_s=nominal_load * bitrate,
+        worst_load=worst_load,
+        nominal_load=nominal_load,
+        heartbeat_load=hb_rate * t(1, True),
+    )
+
+
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
-    """The load of a configuration's schedule (control period, bus, drives, heartbeat)."""
+    """The load of a configuration's schedule (control period, bus, drives, heartbeat), for its
+    drive profile (the drives' heartbeat period is ``firmware.heartbeat_s`` for both)."""
+    if str(cfg.profile) == "cia402":
+        return cia402_schedule_load(
+            cfg.control.period_s,
+            cfg.bus.bitrate,
+            n_drives=len(cfg.drives),
+            heartbeat_s=cfg.firmware.heartbeat_s,
+            fd=cfg.bus.fd,
+            data_bitrate=cfg.bus.data_bitrate,
+        )
     proto = Protocol.from_config(cfg)
     return schedule_load(
         cfg.control.period_s,
