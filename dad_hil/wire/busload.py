@@ -259,6 +259,25 @@ def schedule_load(
     ``dlcs`` overrides the frame lengths (default: the shipped DBC's). ``data_bitrate`` is the
     CAN FD data-phase rate (default: ``bitrate``, i.e. no bit-rate switch); ignored for classical.
     """
+    d = dict(_shipped_dlcs()) if dlcs is None else dict(dlcs)
+    frames = [d[MessageKind.SYNC]] + n_drives * [d[MessageKind.SETPOINT], d[MessageKind.FEEDBACK]]
+    return _frames_load(
+        period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, d[MessageKind.STATUS]
+    )
+
+
+def _frames_load(
+    period_s: float,
+    bitrate: float,
+    n_drives: int,
+    heartbeat_s: float,
+    fd: bool,
+    data_bitrate: float | None,
+    cycle_dlcs: list[int],
+    heartbeat_dlc: int,
+) -> ScheduleLoad:
+    """The load of one cycle of frames of ``cycle_dlcs`` bytes per ``period_s``, plus one
+    heartbeat of ``heartbeat_dlc`` bytes per drive per ``heartbeat_s``."""
     if period_s <= 0:
         raise ValueError(f"period must be > 0, got {period_s}")
     if bitrate <= 0:
@@ -267,21 +286,18 @@ def schedule_load(
         raise ValueError(f"n_drives must be >= 0, got {n_drives}")
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat period must be > 0, got {heartbeat_s}")
-    d = dict(_shipped_dlcs()) if dlcs is None else dict(dlcs)
     dbr = bitrate if data_bitrate is None or not fd else data_bitrate
 
-    def t(kind: MessageKind, worst: bool) -> float:
-        return frame_time_s(d[kind], bitrate, fd=fd, data_bitrate=dbr, worst_case=worst)
+    def t(n_data: int, worst: bool) -> float:
+        return frame_time_s(n_data, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst)
 
     def cycle(worst: bool) -> float:
-        return t(MessageKind.SYNC, worst) + n_drives * (
-            t(MessageKind.SETPOINT, worst) + t(MessageKind.FEEDBACK, worst)
-        )
+        return sum(t(n, worst) for n in cycle_dlcs)
 
     rate = 1.0 / period_s
     hb_rate = n_drives / heartbeat_s
-    worst_load = rate * cycle(True) + hb_rate * t(MessageKind.STATUS, True)
-    nominal_load = rate * cycle(False) + hb_rate * t(MessageKind.STATUS, False)
+    worst_load = rate * cycle(True) + hb_rate * t(heartbeat_dlc, True)
+    nominal_load = rate * cycle(False) + hb_rate * t(heartbeat_dlc, False)
     return ScheduleLoad(
         period_s=period_s,
         bitrate=bitrate,
@@ -289,14 +305,14 @@ def schedule_load(
         heartbeat_s=heartbeat_s,
         fd=fd,
         data_bitrate=dbr,
-        frames_per_cycle=1 + 2 * n_drives,
-        frames_per_s=rate * (1 + 2 * n_drives) + hb_rate,
+        frames_per_cycle=len(cycle_dlcs),
+        frames_per_s=rate * len(cycle_dlcs) + hb_rate,
         cycle_time_worst_s=cycle(True),
         worst_bits_per_s=worst_load * bitrate,
         nominal_bits_per_s=nominal_load * bitrate,
         worst_load=worst_load,
         nominal_load=nominal_load,
-        heartbeat_load=hb_rate * t(MessageKind.STATUS, True),
+        heartbeat_load=hb_rate * t(heartbeat_dlc, True),
     )
 
 
@@ -315,34 +331,8 @@ def cia402_schedule_load(
     TPDO2 (the load encoder, 4 bytes); each drive's NMT heartbeat (1 byte) every ``heartbeat_s``.
     At 1 kHz and 1 Mbit/s that is 610 bits per cycle worst case: 61.1 % with the heartbeats.
     """
-    dbr = bitrate if data_bitrate is None or not fd else data_bitrate
-
-    def t(n_data: int, worst: bool) -> float:
-        return frame_time_s(n_data, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst)
-
-    def cycle(worst: bool) -> float:
-        return t(0, worst) + n_drives * (t(4, worst) + t(8, worst)) + (t(4, worst) if n_drives else 0.0)
-
-    rate, hb_rate = 1.0 / period_s, n_drives / heartbeat_s
-    worst_load = rate * cycle(True) + hb_rate * t(1, True)
-    nominal_load = rate * cycle(False) + hb_rate * t(1, False)
-    frames = 1 + 2 * n_drives + (1 if n_drives else 0)
-    return ScheduleLoad(
-        period_s=period_s,
-        bitrate=bitrate,
-        n_drives=n_drives,
-        heartbeat_s=heartbeat_s,
-        fd=fd,
-        data_bitrate=dbr,
-        frames_per_cycle=frames,
-        frames_per_s=rate * frames + hb_rate,
-        cycle_time_worst_s=cycle(True),
-        worst_bits_per_s=worst_load * bitrate,
-        nominal_bits_per_s=nominal_load * bitrate,
-        worst_load=worst_load,
-        nominal_load=nominal_load,
-        heartbeat_load=hb_rate * t(1, True),
-    )
+    frames = [0] + n_drives * [4, 8] + ([4] if n_drives else [])
+    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 1)
 
 
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
