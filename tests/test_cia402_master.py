@@ -194,7 +194,8 @@ def test_an_emcy_during_the_run_is_a_safe_stop_naming_the_drive(cia402_cfg: Conf
         t.join()
         assert result.stop_reason == "safety stop"
         assert str(result.error) == (
-            "drive2 (node 2) sent EMCY 0x2310 (continuous over-current), error register 0x01; stopped the rig"
+            "drive2 (node 2) sent EMCY 0x2310 (continuous over-current), error register 0x01;"
+            f" stopped the rig at cycle {ctl.stats.stop_cycle}"
         )
         assert ctl.stats.cycles < 5000
         assert rig.wait_for_syncs(rig.syncs)  # the shutdown has gone out

@@ -37,6 +37,7 @@ import can
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.loop.cia402_master import Cia402Master, DriveSetup
+from dad_hil.loop.plausibility import EncoderGate
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.cia402 import current_lsb_a, emcy_text, state_name
@@ -68,6 +69,9 @@ class Cia402Drives:
         """The law's setpoint resolution: one per mille of drive 1's 0x6076 once started."""
         self.setups: dict[int, DriveSetup] = {}
         self._missing_run = dict.fromkeys(self.nodes, 0)
+        # Encoder glitches beyond what the rig can move are rejected, as native (INTEGER32 wire).
+        self._gate = EncoderGate(cfg, self.nodes, 32)
+        self._implausible: dict[int, str] = {}
         self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
         self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
         self._routes: dict[int, tuple[int, int]] = {}
@@ -128,8 +132,12 @@ class Cia402Drives:
                 if self.link.recv(end - clock()) is None:
                     break
 
-    def final_error(self, error: DadHilError | None) -> DadHilError | None:
-        """The run's error as it is (EMCY and statusword stops already name drive and code)."""
+    def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
+        """The run's error (EMCY and statusword stops already name drive and code); a safety stop
+        during the cycles (``cycle`` >= 0) names its cycle, as native (``stats.stop_cycle``)."""
+        if isinstance(error, SafetyStop) and cycle >= 0:
+            self.stats.stop_cycle = cycle
+            error = SafetyStop(f"{error} at cycle {cycle}")
         return error
 
     # --- the cycle's frames ---------------------------------------------------------------------
@@ -219,27 +227,42 @@ class Cia402Drives:
         for n in self.nodes:
             f = fb.get(n)
             if f is None:
-                self._missing_run[n] += 1
-                self.stats.missed_feedback[self.names[n]] += 1
-                ok = False
-                if self._missing_run[n] >= self.stale_limit:
-                    raise SafetyStop(
-                        f"no fresh TPDOs from {self._who(n)} for {self._missing_run[n]} cycles"
-                        f" (limit {self.stale_limit}); stopped the rig"
-                    )
-                continue
-            self._missing_run[n] = 0
-            if f.state != DriveState.ENABLED:
+                self._gate.missed(n)
+            elif f.state != DriveState.ENABLED:
                 sw = self._statusword[n]
                 why = "warning bit set, " if sw & w.SW_WARNING else ""
                 raise SafetyStop(
                     f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
                 )
+            elif not self._plausible(n, f):
+                f = None  # an impossible position: as good as no feedback, never acted on
+            if f is None:
+                self._missing_run[n] += 1
+                self.stats.missed_feedback[self.names[n]] += 1
+                ok = False
+                if self._missing_run[n] >= self.stale_limit:
+                    why = self._implausible.get(n) or "no fresh TPDOs"
+                    raise SafetyStop(
+                        f"{why} from {self._who(n)} for {self._missing_run[n]} cycles"
+                        f" (limit {self.stale_limit}); stopped the rig"
+                    )
+                continue
+            self._missing_run[n] = 0
             self.counts[n] = (
                 self._load_unwrap[n].update(f.load_counts),
                 self._motor_unwrap[n].update(f.motor_counts),
             )
         return ok
+
+    def _plausible(self, n: int, f: FeedbackFrame) -> bool:
+        """Whether ``f``'s load position is one the rig can have reached (counted when not)."""
+        if self._gate.check(n, f.load_counts):
+            self._implausible.pop(n, None)
+            return True
+        self.stats.implausible_feedback += 1
+        jump, bound = self._gate.last_jump, self._gate.last_bound
+        self._implausible[n] = f"implausible load encoder (jump of {jump} counts > {bound})"
+        return False
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (node {n})"

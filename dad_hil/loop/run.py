@@ -149,7 +149,7 @@ def _open(
     channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
     kind: Any = EmbeddedEmulator if emulator_thread else InlineEmulator
     if cfg.profile is DriveProfile.CIA402:
-        kind, emulator_thread = _cia402_rig(lockstep), True  # canopen's thread answers
+        kind, emulator_thread = _cia402_rig(cfg, lockstep), True  # canopen's thread answers
     emu: Any = stack.enter_context(kind(cfg, channel, lockstep=lockstep))
     # Before the first SYNC. The recording stays in the emulator until the run is over.
     emu.emulator.record_truth()
@@ -161,8 +161,11 @@ def _open(
     return emu, link, name
 
 
-def _cia402_rig(lockstep: bool) -> Any:
-    """The embedded CiA 402 rig's class; it runs in lockstep only (UsageError otherwise)."""
+def _cia402_rig(cfg: Config, lockstep: bool) -> Any:
+    """The embedded CiA 402 rig's class; it runs in lockstep only, without injected faults
+    (UsageError otherwise: the native emulator is the one that injects them)."""
+    if cfg.faults:
+        raise UsageError("faults: are injected by the native emulator only; not with profile cia402")
     if not lockstep:
         raise UsageError(
             "profile cia402 with bus.interface embedded runs in lockstep only (the emulated CiA 402"
