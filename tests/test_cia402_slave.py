@@ -73,12 +73,27 @@ def hanging_cfg(cfg_with: Callable[..., Config]) -> Config:
     return cfg_with(**{"rig.pendulum.configuration": "hanging", "rig.pendulum.initial_angle_rad": 0.0})
 
 
+class PatientNode402(BaseNode402):
+    """canopen's own master, with its state-switch waits widened.
+
+    Its defaults (0.4-0.8 s) assume a drive answering within a few SYNCs of a real-time master;
+    here the emulated drive's statusword comes back on SYNCs a test thread sends, which a loaded
+    shared machine can hold up for longer. These are bounds on a wait, not timing assertions:
+    a walk that works returns as soon as the state is reached.
+    """
+
+    TIMEOUT_SWITCH_OP_MODE = 10.0
+    TIMEOUT_SWITCH_STATE_FINAL = 20.0
+    TIMEOUT_SWITCH_STATE_SINGLE = 10.0
+    TIMEOUT_CHECK_TPDO = 2.0
+
+
 @pytest.fixture
 def bench(hanging_cfg: Config, channel: str) -> Iterator[Bench]:
     master = canopen.Network(can.Bus(interface="virtual", channel=channel))
     master.NOTIFIER_CYCLE = 0.02  # its receive timeout: how long disconnect() waits for it
     master.connect()
-    drives = (BaseNode402(1, str(eds_path())), BaseNode402(2, str(eds_path())))
+    drives = (PatientNode402(1, str(eds_path())), PatientNode402(2, str(eds_path())))
     for d in drives:
         master.add_node(d)
     b = Bench(hanging_cfg, master, drives, rig=None)  # type: ignore[arg-type]
