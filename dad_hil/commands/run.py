@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 from dad_hil.commands import _faults, _shared, add_command_parser
@@ -125,8 +126,9 @@ def main(args: argparse.Namespace) -> int:
         stalls=args.inject_stalls,
     )
     result, report = outcome.result, outcome.report
+    written: list[Path] = []
     if out is not None and result.stats.cycles:
-        write_run(
+        written = write_run(
             "run",
             result.series,
             report,
@@ -139,6 +141,9 @@ def main(args: argparse.Namespace) -> int:
         _shared.print_json(report)
     else:
         _print_human(report)
+        # Where everything went, the recording included (the summary above is only the start).
+        if written or args.log:
+            print(f"wrote {', '.join(str(p) for p in [*written, *([args.log] if args.log else [])])}")
     warning = report["loop"]["timing"]["warning"]
     if warning is not None:
         print(f"dad-hil: warning: {warning}", file=sys.stderr)

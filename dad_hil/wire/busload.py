@@ -49,6 +49,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
+from dad_hil.config import DriveProfile
 from dad_hil.errors import DadHilError
 from dad_hil.wire.protocol import MessageKind, Protocol, shipped_message_layouts
 
@@ -338,7 +339,7 @@ def cia402_schedule_load(
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
     """The load of a configuration's schedule (control period, bus, drives, heartbeat), for its
     drive profile (the drives' heartbeat period is ``firmware.heartbeat_s`` for both)."""
-    if str(cfg.profile) == "cia402":
+    if cfg.profile is DriveProfile.CIA402:
         return cia402_schedule_load(
             cfg.control.period_s,
             cfg.bus.bitrate,
