@@ -55,6 +55,11 @@ class FaultKind(enum.StrEnum):
     """A babbling node floods ``arbitration_id`` (high priority) with ``frames`` per cycle."""
     ERROR_FRAMES = "error-frames"
     """A burst of ``frames`` error frames per cycle."""
+    REORDER_FEEDBACK = "reorder-feedback"
+    """Two cycles' FEEDBACK of the drive swapped: a cycle's frame goes out after the next one's."""
+    FLIP_BIT = "flip-bit"
+    """One random bit (drawn from ``seed``) of the drive's FEEDBACK payload is flipped: a
+    corrupted sender (CAN's CRC would catch a bit error on the wire)."""
 
 
 class CorruptMode(enum.StrEnum):
@@ -76,6 +81,10 @@ def _positive(v: Any) -> str | None:
 
 def _fraction(v: Any) -> str | None:
     return None if 0 < v <= 1 else f"must be in (0, 1], got {v}"
+
+
+def _bit(v: Any) -> str | None:
+    return None if -1 <= v <= 63 else f"must be a payload bit 0..63 (or -1: random), got {v}"
 
 
 def _can_id(v: Any) -> str | None:
@@ -109,6 +118,9 @@ class FaultSpec:
     arbitration_id: int = field(default=0x001, metadata={"check": _can_id})
     """``babble``: the flooded id (low ids win arbitration)."""
     mode: CorruptMode = CorruptMode.DLC
+    bit: int = field(default=-1, metadata={"check": _bit})
+    """``flip-bit``: the payload bit flipped (0..63, little-endian bit numbering as the DBC);
+    -1: a random one each time, drawn from ``seed``."""
 
     def window(self, period_s: float) -> tuple[int, int]:
         """(first cycle, first cycle after) of the fault, in the session's cycle index."""

@@ -19,6 +19,9 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
   :data:`OVERCURRENT_SAMPLES` SYNCs in a row trips OVERCURRENT; supply sag -- the shared supply
   (both motors' voltage limit in the physics) drops to ``voltage_v``, and every drive trips
   UNDERVOLTAGE while it is below :data:`UNDERVOLTAGE_FRACTION` of the nominal supply;
+* reordered FEEDBACK (two cycles swapped: the frame of a hit cycle goes out after the next
+  cycle's own) and a flipped bit (one payload bit, drawn from the seeded generator, inverted:
+  a corrupted sender, since CAN's CRC catches bit errors on the wire);
 * a reboot: the drive's firmware restarts (DISABLED, boot-up STATUS);
 * a stall: the emulator sends nothing for the duration (:class:`MutableLink` mutes its
   transmit side; it still takes frames, so its drives obey a DISABLE);
@@ -66,6 +69,8 @@ _FRAME_KINDS: Final = frozenset(
         FaultKind.DUPLICATE_FEEDBACK,
         FaultKind.CORRUPT_FEEDBACK,
         FaultKind.FROZEN_FEEDBACK,
+        FaultKind.REORDER_FEEDBACK,
+        FaultKind.FLIP_BIT,
     }
 )
 
@@ -250,6 +255,8 @@ class FaultInjector:
                 f.held, frames = frames[-1], frames[:-1]
                 self.injected += 1
             return frames if late is None else [late, *frames]
+        if kind == FaultKind.REORDER_FEEDBACK:
+            return self._reorder(f, k, frames)
         if kind == FaultKind.FROZEN_FEEDBACK:
             if not f.on(k):
                 return frames
@@ -264,7 +271,28 @@ class FaultInjector:
             return frames[:-1]
         if kind == FaultKind.DUPLICATE_FEEDBACK:
             return [*frames, _copy(frames[-1])]
+        if kind == FaultKind.FLIP_BIT:
+            return [*frames[:-1], _flip(frames[-1], f.spec.bit, f.rng)]
         return [*frames[:-1], _corrupt(frames[-1], f.spec.mode)]
+
+    def _reorder(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
+        """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
+        late, f.held = f.held, None
+        if late is not None:
+            return [*frames, late]
+        if f.hits(k) and frames:
+            f.held = frames[-1]
+            self.injected += 1
+            return frames[:-1]
+        return frames
+
+
+def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
+    """A copy with payload ``bit`` (-1: one drawn from ``rng``) flipped (a corrupted sender)."""
+    data = bytearray(msg.data)
+    bit = bit if 0 <= bit < 8 * len(data) else int(rng.integers(0, 8 * len(data)))
+    data[bit // 8] ^= 1 << (bit % 8)
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
 
 
 def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:

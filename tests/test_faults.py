@@ -171,6 +171,55 @@ def test_a_late_frame_is_counted_stale_and_never_used(cfg: Config, tmp_path: Pat
     _not_used(outcome, START, START + 1)
 
 
+def test_two_swapped_cycles_ride_through_the_old_frame_stale(cfg: Config, tmp_path: Path) -> None:
+    # START's frame goes out after START+1's own: START missed, the late one stale, never used.
+    outcome, frames = _run(cfg, tmp_path, {"kind": "reorder-feedback", "drive": "drive2"})
+    loop = _rode_through(outcome, frames)
+    assert loop["stale_feedback"] == 1 and loop["missed_feedback"] == {"drive1": 0, "drive2": 1}
+    _not_used(outcome, START, START + 1)
+
+
+# A corrupted sender: which bit flips decides what the controller can see (bits as the DBC's:
+# load 0-15, motor 16-39, current 40-55, cycle 56-59, state 60-63; drive1 is ENABLED = 1).
+FLIPS = [
+    (14, "implausible_feedback"),  # a load jump of 16384 counts: beyond the rig's reach
+    (57, "stale_feedback"),  # the cycle field no longer this cycle's
+    (62, "malformed_frames"),  # the state field undefined
+    (2, None),  # a load error of 4 counts: plausible, used, cannot be told apart
+    (30, None),  # motor counts: no plausibility bound on them, used
+    (54, None),  # the current's high bits: within the signal range, used
+]
+
+
+@pytest.mark.parametrize(("bit", "counter"), FLIPS)
+def test_a_flipped_bit_is_counted_or_passes_within_bounds(
+    cfg: Config, tmp_path: Path, bit: int, counter: str | None
+) -> None:
+    outcome, frames = _run(cfg, tmp_path, {"kind": "flip-bit", "bit": bit})
+    loop = _rode_through(outcome, frames)
+    counted = {c: loop[c] for c in ("implausible_feedback", "stale_feedback", "malformed_frames")}
+    assert counted == {c: int(c == counter) for c in counted}
+    assert loop["missed_feedback"]["drive1"] == (counter is not None)
+    if counter:
+        _not_used(outcome, START, START + 1)
+    assert np.nanmax(np.abs(np.diff(outcome.result.series["load_counts"]))) < load_step_bound_counts(cfg)
+
+
+def test_a_flipped_state_bit_that_reads_disabled_stops_the_rig(cfg: Config, tmp_path: Path) -> None:
+    # ENABLED (1) with bit 60 flipped reads DISABLED, a defined state: the controller stops.
+    outcome, frames = _run(cfg, tmp_path, {"kind": "flip-bit", "bit": 60})
+    _stopped(outcome, frames, 0, "drive1 (node 1) left ENABLED (state DISABLED)")
+
+
+def test_a_random_flipped_bit_is_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
+    fault = {"kind": "flip-bit", "seed": 3, "duration_cycles": 5}
+    first = _rode_through(*_run(cfg, tmp_path, fault))
+    (tmp_path / "run.log").unlink()
+    second = _rode_through(*_run(cfg, tmp_path, fault))
+    keys = ("implausible_feedback", "stale_feedback", "malformed_frames", "missed_feedback")
+    assert [first[c] for c in keys] == [second[c] for c in keys]
+
+
 def test_duplicated_frames_are_counted(cfg: Config, tmp_path: Path) -> None:
     loop = _rode_through(*_run(cfg, tmp_path, {"kind": "duplicate-feedback", "duration_cycles": 10}))
     assert loop["duplicate_feedback"] == 10 and loop["missed_feedback"]["drive1"] == 0

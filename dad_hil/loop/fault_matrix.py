@@ -76,10 +76,13 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
         MatrixRow("drop 1 frame", {"kind": "drop-feedback"}, False, 0),
         MatrixRow("drop burst", {"kind": "drop-feedback", "duration_cycles": longer}, True, stale - 1),
         MatrixRow("delay 1 frame", {"kind": "delay-feedback"}, False, 0),
+        MatrixRow("reorder 2 cycles", {"kind": "reorder-feedback"}, False, 0),
         MatrixRow("duplicate", {"kind": "duplicate-feedback", "duration_cycles": 20}, False, 0),
         MatrixRow("corrupt dlc", {"kind": "corrupt-feedback", "mode": "dlc"}, False, 0, True),
         MatrixRow("corrupt value", {"kind": "corrupt-feedback", "mode": "value"}, False, 0, True),
         MatrixRow("frozen feedback", {"kind": "frozen-feedback", "duration_cycles": longer}, True, stale),
+        MatrixRow("flip bit (load)", {"kind": "flip-bit", "bit": 14}, False, 0, True),
+        MatrixRow("flip bit (state)", {"kind": "flip-bit", "bit": 62}, False, 0, True),
         MatrixRow("encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
         MatrixRow(
             "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
