@@ -55,6 +55,8 @@ class FaultKind(enum.StrEnum):
     """A babbling node floods ``arbitration_id`` (high priority) with ``frames`` per cycle."""
     ERROR_FRAMES = "error-frames"
     """A burst of ``frames`` error frames per cycle."""
+    DROP_SETPOINT = "drop-setpoint"
+    """The drive's SETPOINT frames are lost (controller to drive; each with ``probability``)."""
     REORDER_FEEDBACK = "reorder-feedback"
     """Two cycles' FEEDBACK of the drive swapped: a cycle's frame goes out after the next one's."""
     FLIP_BIT = "flip-bit"

@@ -270,11 +270,9 @@ class Emulator:
     # --- events ------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message, now: float) -> None:
-        """Process one received frame that arrived at wall time ``now`` (seconds on a monotonic
-        clock, e.g. perf_counter; :meth:`run` passes :func:`arrival_time`).
-
-        Never raises for bad traffic: malformed, foreign and error frames are counted and ignored.
-        """
+        """Process one received frame that arrived at wall time ``now`` (monotonic seconds, e.g.
+        perf_counter; :meth:`run` passes :func:`arrival_time`). Never raises for bad traffic:
+        malformed, foreign and error frames are counted and ignored."""
         st = self._stats
         st.frames_rx += 1
         self._catch_up(now)  # real time: up to the frame's arrival, under the currents in force
@@ -292,6 +290,8 @@ class Emulator:
         if isinstance(frame, SyncFrame):
             self._on_sync(frame, now)
         elif isinstance(frame, SetpointFrame):
+            if self._faults is not None and self._faults.drops_setpoint(self._session_k, frame.node):
+                return  # lost on its way to the drive (an injected fault)
             last = self._last_counter  # a setpoint of an older cycle than the last SYNC is late
             self._drives.on_setpoint(
                 frame, now, late=last is not None and frame.cycle != last % self._cycle_modulus

@@ -22,6 +22,8 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
 * reordered FEEDBACK (two cycles swapped: the frame of a hit cycle goes out after the next
   cycle's own) and a flipped bit (one payload bit, drawn from the seeded generator, inverted:
   a corrupted sender, since CAN's CRC catches bit errors on the wire);
+* dropped SETPOINTs (:meth:`FaultInjector.drops_setpoint`): the drive never receives them, so
+  it holds its pending setpoint, and its watchdog trips WATCHDOG when the loss lasts longer;
 * a reboot: the drive's firmware restarts (DISABLED, boot-up STATUS);
 * a stall: the emulator sends nothing for the duration (:class:`MutableLink` mutes its
   transmit side; it still takes frames, so its drives obey a DISABLE);
@@ -238,6 +240,15 @@ class FaultInjector:
             if f.drive == i and f.spec.kind in _FRAME_KINDS:
                 frames = self._frame_fault(f, k, frames)
         return frames
+
+    def drops_setpoint(self, k: int, node: int) -> bool:
+        """Whether the SETPOINT to drive ``node`` arriving in session cycle ``k`` is lost."""
+        i = next(j for j, d in enumerate(self._drives) if d.node_id == node)
+        for f in self._faults:
+            if f.spec.kind == FaultKind.DROP_SETPOINT and f.drive == i and f.hits(k):
+                self.injected += 1
+                return True
+        return False
 
     def _protect(self, i: int, drive: DriveFirmware, measured: float) -> None:
         """The over-current protection on the measured current of this SYNC's sample."""

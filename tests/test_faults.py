@@ -155,6 +155,22 @@ def test_a_burst_of_dropped_frames_stops_within_the_stale_limit(cfg: Config, tmp
     assert _stopped(outcome, frames, limit - 1, "drive2 (node 2)", "no fresh feedback") == START + limit - 1
 
 
+def test_a_single_dropped_setpoint_is_held_by_the_drive(cfg: Config, tmp_path: Path) -> None:
+    outcome, frames = _run(cfg, tmp_path, {"kind": "drop-setpoint", "drive": "drive2"})
+    loop = _rode_through(outcome, frames)
+    assert sum(loop["missed_feedback"].values()) == 0
+    assert outcome.report["emulator"]["faults_injected"] == 1
+
+
+def test_a_burst_of_dropped_setpoints_trips_the_watchdog_and_stops_the_rig(
+    cfg: Config, tmp_path: Path
+) -> None:
+    watchdog = round(cfg.firmware.watchdog_s / cfg.control.period_s)
+    burst = {"kind": "drop-setpoint", "drive": "drive2", "duration_cycles": watchdog + 20}
+    outcome, frames = _run(cfg, tmp_path, burst, cycles=START + watchdog + 50)
+    assert _stopped(outcome, frames, watchdog, "drive2 (node 2) reported fault WATCHDOG") == START + watchdog
+
+
 def test_random_drops_are_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
     fault = {"kind": "drop-feedback", "duration_cycles": 100, "probability": 0.05, "seed": 7}
     first = _rode_through(*_run(cfg, tmp_path, fault))

@@ -63,6 +63,8 @@ class MatrixRow:
     """The stop (or the detection, riding through) comes at most this many cycles after the start."""
     untrusted: bool = False
     """The fault's frames are corrupted or implausible: the controller must never act on them."""
+    visible: bool = True
+    """False: nothing of it reaches the controller (a lost setpoint the drive rides through)."""
 
 
 def matrix_rows(cfg: Config) -> list[MatrixRow]:
@@ -71,10 +73,18 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
 
     stale = cfg.realtime.stale_feedback_cycles
     longer = 2 * stale + 10
+    watchdog = round(cfg.firmware.watchdog_s / cfg.control.period_s)
     return [
         MatrixRow("none", {}, False, 0),
         MatrixRow("drop 1 frame", {"kind": "drop-feedback"}, False, 0),
         MatrixRow("drop burst", {"kind": "drop-feedback", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("drop 1 setpoint", {"kind": "drop-setpoint"}, False, 0, visible=False),
+        MatrixRow(
+            "drop setpoint burst",
+            {"kind": "drop-setpoint", "duration_cycles": watchdog + 20},
+            True,
+            watchdog + 1,
+        ),
         MatrixRow("delay 1 frame", {"kind": "delay-feedback"}, False, 0),
         MatrixRow("reorder 2 cycles", {"kind": "reorder-feedback"}, False, 0),
         MatrixRow("duplicate", {"kind": "duplicate-feedback", "duration_cycles": 20}, False, 0),
@@ -179,7 +189,7 @@ def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> Fault
         problems.append(f"expected a stop within {row.within} cycles, got {result.stop_reason}")
     if not row.stops and (stop is not None or result.stop_reason != "completed"):
         problems.append(f"expected to ride through, got {result.stop_reason}")
-    if row.name != "none" and not detected:
+    if row.name != "none" and row.visible and not detected:
         problems.append("not detected")
     if row.name == "none" and detected:
         problems.append("a clean run counted a fault")
