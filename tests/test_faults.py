@@ -98,6 +98,7 @@ def test_a_fault_entry_is_validated_like_any_config_key(cfg: Config) -> None:
         ({"kind": "stall", "start_cycle": 3, "start_s": 0.1}, "faults[0].start_s: give start_cycle or"),
         ({"kind": "supply-sag", "voltage_v": 30}, "faults[0].voltage_v: must be below the supply"),
         ({"kind": "babble", "colour": 1}, "faults[0].colour: unknown key"),
+        ({"kind": "flip-bit", "bit": 64}, "faults[0].bit: must be a payload bit 0..63"),
     ]
     for entry, text in bad:
         with pytest.raises(ConfigError) as info:
