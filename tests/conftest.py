@@ -28,6 +28,17 @@ def cfg_with(default_cfg: Config) -> Callable[..., Config]:
 
 
 @pytest.fixture
+def cia402_cfg(cfg_with: Callable[..., Config]) -> Config:
+    """The default rig with both drives cia402 (1 ms cycle, 100 ms heartbeats)."""
+    return cfg_with(
+        drives=[
+            {"name": "drive1", "node_id": 1, "profile": "cia402"},
+            {"name": "drive2", "node_id": 2, "profile": "cia402"},
+        ]
+    )
+
+
+@pytest.fixture
 def channel() -> str:
     """A unique python-can virtual channel name, so tests never hear each other."""
     return f"dad-hil-test-{uuid.uuid4().hex[:12]}"

@@ -31,17 +31,6 @@ from firmware_model.cia402 import objects as obj
 CIA402_YAML = shipped_file("cia402.yaml")
 
 
-@pytest.fixture
-def cia402_cfg(cfg_with: Callable[..., Config]) -> Config:
-    """The default rig with both drives cia402."""
-    return cfg_with(
-        drives=[
-            {"name": "drive1", "node_id": 1, "profile": "cia402"},
-            {"name": "drive2", "node_id": 2, "profile": "cia402"},
-        ]
-    )
-
-
 @contextmanager
 def rig_and_controller(cfg: Config, channel: str) -> Iterator[tuple[Cia402Rig, Controller]]:
     """The emulated rig and a lockstep controller on two virtual buses of one channel."""

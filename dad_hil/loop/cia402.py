@@ -22,6 +22,9 @@ controller asks it for the SYNC and the setpoints instead of the DBC protocol):
   OPERATION ENABLED, or a heartbeat that says the drive left NMT OPERATIONAL stops the run with
   one line naming the drive and the code's meaning; feedback missing for
   ``realtime.stale_feedback_cycles`` cycles too, as for native;
+* heartbeat: the master sends its own (0x700 + ``MASTER_NODE_ID``, NMT OPERATIONAL) from the
+  cycle, every ``heartbeat_cycles`` cycles starting with the first (not a canopen timer thread:
+  lockstep stays deterministic); the drives consume it (0x1016, set at start-up);
 * shutdown, on every path: RPDO target torque 0 (still enable operation) + SYNC, then RPDO
   disable voltage + SYNC, then NMT pre-operational (no more PDOs); before the cycle started, the
   same by SDO.
@@ -80,6 +83,14 @@ class Cia402Drives:
         self._sync_msg = can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False)
         self._cyc = 0
         self._cyclic = False
+        self.heartbeat_cycles = self.master.heartbeat_cycles()
+        """The master heartbeat's period in cycles."""
+        self._beat_msg = can.Message(
+            arbitration_id=w.HEARTBEAT_BASE + w.MASTER_NODE_ID,
+            data=bytes((w.NMT_OPERATIONAL_STATE,)),
+            is_extended_id=False,
+        )
+        self._cycles = 0
 
     # --- start-up and shutdown ----------------------------------------------------------------
 
@@ -220,9 +231,13 @@ class Cia402Drives:
     def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
         """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
 
+        Every ``heartbeat_cycles`` cycles (from the first) it sends the master's heartbeat first.
         SafetyStop for feedback missing ``stale_limit`` cycles in a row and for a drive whose
         statusword is not OPERATION ENABLED or has the fault or warning bit.
         """
+        if self._cycles % self.heartbeat_cycles == 0:
+            self.link.send(self._beat_msg)  # a refused beat: the drives' consumer will tell
+        self._cycles += 1
         ok = True
         for n in self.nodes:
             f = fb.get(n)

@@ -19,7 +19,11 @@ Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a 
    only (both latch the same encoder; the law reads the first's); all transmission type 1 (every
    SYNC); every other PDO invalidated;
 4. 0x6007 abort connection option = 1 (fault on a communication loss); 0x1006 communication
-   cycle period = the control period (SYNC supervision), where the EDS has it;
+   cycle period = the control period (SYNC supervision), where the EDS has it; heartbeats,
+   where the EDS has them: 0x1017 producer = ``firmware.heartbeat_s`` in ms, 0x1016:1 consumer =
+   the master's (node ``MASTER_NODE_ID`` << 16 | 3 heartbeat periods in ms), so a drive notices
+   a master that fell silent (the master sends its heartbeat from the cycle, every
+   :meth:`Cia402Master.heartbeat_cycles` cycles);
 5. 0x6060 modes of operation = 10, confirmed in 0x6061.
 
 Then (:meth:`Cia402Master.enable`) NMT operational and the state machine by SDO: a drive in
@@ -165,6 +169,7 @@ class Cia402Master:
         if w.COMM_CYCLE_PERIOD in node.object_dictionary:
             period_us = round(self.cfg.control.period_s * 1e6)
             self.write(n, w.COMM_CYCLE_PERIOD, 0, period_us, "communication cycle period")
+        self._configure_heartbeats(n)
         self.write(n, w.MODES_OF_OPERATION, 0, w.MODE_CST, "modes of operation")
         shown = self.read(n, w.MODES_DISPLAY, 0, "modes of operation display")
         if shown != w.MODE_CST:
@@ -174,6 +179,24 @@ class Cia402Master:
             )
         kt = self.cfg.rig.motor.torque_constant_nm_per_a
         return DriveSetup(d.node_id, d.name, rated, amps_per_permille(rated, kt), rpdo1, tpdo1, tpdo2)
+
+    def heartbeat_ms(self) -> int:
+        """The heartbeat period (``firmware.heartbeat_s``) in whole ms, at least 1."""
+        return max(1, round(self.cfg.firmware.heartbeat_s * 1e3))
+
+    def heartbeat_cycles(self) -> int:
+        """The heartbeat period in control cycles (at least 1): the master beats every that many."""
+        return max(1, round(self.heartbeat_ms() * 1e-3 / self.cfg.control.period_s))
+
+    def _configure_heartbeats(self, n: int) -> None:
+        """0x1017 = the heartbeat period; 0x1016:1 = the master, timeout 3 periods (EDS permitting)."""
+        od = self.nodes[n].object_dictionary
+        ms = self.heartbeat_ms()
+        if w.PRODUCER_HEARTBEAT in od:
+            self.write(n, w.PRODUCER_HEARTBEAT, 0, ms, "producer heartbeat time")
+        if w.CONSUMER_HEARTBEAT in od:
+            consumer = w.MASTER_NODE_ID << 16 | ms * w.HEARTBEAT_TIMEOUT_PERIODS
+            self.write(n, w.CONSUMER_HEARTBEAT, 1, consumer, "consumer heartbeat time")
 
     def _configure_pdos(
         self, n: int, who: str, *, load_angle: bool

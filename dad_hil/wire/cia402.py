@@ -49,6 +49,8 @@ __all__ = [
 # --- objects (CiA 301 / CiA 402) ---------------------------------------------------------------
 DEVICE_TYPE: Final = 0x1000
 COMM_CYCLE_PERIOD: Final = 0x1006
+CONSUMER_HEARTBEAT: Final = 0x1016
+PRODUCER_HEARTBEAT: Final = 0x1017
 ABORT_CONNECTION_OPTION: Final = 0x6007
 ERROR_CODE: Final = 0x603F
 CONTROLWORD: Final = 0x6040
@@ -76,6 +78,10 @@ RPDO1_BASE: Final = 0x200
 HEARTBEAT_BASE: Final = 0x700
 SDO_TX_BASE: Final = 0x580
 NMT_OPERATIONAL_STATE: Final = 0x05
+MASTER_NODE_ID: Final = 0x7F
+"""The master's own node id: its heartbeat is 0x700 + this (what the drives' 0x1016 consume)."""
+HEARTBEAT_TIMEOUT_PERIODS: Final = 3
+"""A heartbeat consumer's timeout, in producer periods."""
 
 # --- controlword commands and statusword states ------------------------------------------------
 CW_DISABLE_VOLTAGE: Final = 0x0000
