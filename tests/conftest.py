@@ -40,8 +40,12 @@ def cia402_cfg(cfg_with: Callable[..., Config]) -> Config:
 
 @pytest.fixture
 def channel() -> str:
-    """A unique python-can virtual channel name, so tests never hear each other."""
-    return f"dad-hil-test-{uuid.uuid4().hex[:12]}"
+    """A unique python-can virtual channel name, so tests never hear each other.
+
+    It never ends in digits: python-can's log writers read trailing digits of a channel name as
+    a channel number, and BLF's is 16 bits (a name ending "...-a1234567" failed the recording
+    whenever the random hex happened to end in enough digits)."""
+    return f"dad-hil-test-{uuid.uuid4().hex[:12]}-bus"
 
 
 @pytest.fixture(autouse=True)

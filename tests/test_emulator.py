@@ -62,7 +62,7 @@ def decode(db: Database, frame_id: int, data: bytes | bytearray) -> dict[str, An
 
 
 def unique_channel() -> str:
-    return f"dad-hil-test-{uuid.uuid4().hex}"
+    return f"dad-hil-test-{uuid.uuid4().hex}-bus"  # no trailing digits (see conftest.channel)
 
 
 class Bench:

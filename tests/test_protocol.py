@@ -511,7 +511,7 @@ def test_unwrapper_start_and_reset(proto: Protocol) -> None:
 
 
 def test_frames_cross_a_virtual_bus(proto: Protocol) -> None:
-    channel = f"dad-hil-test-{uuid.uuid4().hex}"
+    channel = f"dad-hil-test-{uuid.uuid4().hex}-bus"
     with (
         can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as controller,
         can.Bus(interface="virtual", channel=channel, receive_own_messages=False) as drives,

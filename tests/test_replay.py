@@ -59,7 +59,7 @@ def key(m: can.Message) -> tuple[Any, ...]:
 @pytest.fixture
 def buses() -> Iterator[tuple[can.BusABC, can.BusABC, str]]:
     """A sender and a listener on a fresh virtual channel (closed afterwards)."""
-    channel = f"dad-hil-replay-{uuid.uuid4().hex[:12]}"
+    channel = f"dad-hil-replay-{uuid.uuid4().hex[:12]}-bus"
     tx = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     rx = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
