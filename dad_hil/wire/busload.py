@@ -339,25 +339,12 @@ def cia402_schedule_load(
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
     """The load of a configuration's schedule (control period, bus, drives, heartbeat), for its
     drive profile (the drives' heartbeat period is ``firmware.heartbeat_s`` for both)."""
+    args = (cfg.control.period_s, cfg.bus.bitrate, len(cfg.drives), cfg.firmware.heartbeat_s, cfg.bus.fd)
     if cfg.profile is DriveProfile.CIA402:
-        return cia402_schedule_load(
-            cfg.control.period_s,
-            cfg.bus.bitrate,
-            n_drives=len(cfg.drives),
-            heartbeat_s=cfg.firmware.heartbeat_s,
-            fd=cfg.bus.fd,
-            data_bitrate=cfg.bus.data_bitrate,
-        )
+        return cia402_schedule_load(*args, data_bitrate=cfg.bus.data_bitrate)
     proto = Protocol.from_config(cfg)
-    return schedule_load(
-        cfg.control.period_s,
-        cfg.bus.bitrate,
-        n_drives=len(cfg.drives),
-        heartbeat_s=cfg.firmware.heartbeat_s,
-        fd=cfg.bus.fd,
-        data_bitrate=cfg.bus.data_bitrate,
-        dlcs={k: proto.dlc(k) for k in MessageKind},
-    )
+    dlcs = {k: proto.dlc(k) for k in MessageKind}
+    return schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, dlcs=dlcs)
 
 
 def max_rate_hz(

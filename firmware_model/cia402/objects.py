@@ -16,6 +16,7 @@ from dad_hil.wire.cia402 import (  # one set of numbers for both sides of the bu
 from dad_hil.wire.cia402 import ADDITIONAL_POSITION as ADDITIONAL_POSITION
 from dad_hil.wire.cia402 import COMM_CYCLE_PERIOD as COMM_CYCLE_PERIOD
 from dad_hil.wire.cia402 import CONTROLWORD as CONTROLWORD
+from dad_hil.wire.cia402 import CST_SUPPORTED_BIT
 from dad_hil.wire.cia402 import DEVICE_TYPE as DEVICE_TYPE
 from dad_hil.wire.cia402 import ERROR_CODE as ERROR_CODE
 from dad_hil.wire.cia402 import HEARTBEAT_BASE as HEARTBEAT_BASE
@@ -65,8 +66,8 @@ NMT_COB_ID: Final = 0x000
 # --- CiA 402 objects: the master's numbers (dad_hil.wire.cia402), re-exported here --------------
 
 MODE_NONE: Final = 0
-SUPPORTED_DRIVE_MODES: Final = 1 << 9
-"""0x6502: bit 9 = cyclic synchronous torque (bit n-1 for mode n)."""
+SUPPORTED_DRIVE_MODES: Final = CST_SUPPORTED_BIT
+"""0x6502's value: cyclic synchronous torque only (bit n-1 for mode n)."""
 
 # --- EMCY error codes (CiA 301) and error register bits ---------------------------------------
 EMCY_SYNC_TIMEOUT: Final = 0x8100
