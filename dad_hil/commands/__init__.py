@@ -56,6 +56,11 @@ COMMANDS: tuple[Command, ...] = (
         "inject every fault class into the embedded emulator and check the controller's reaction",
     ),
     Command(
+        "export-dbc",
+        "dad_hil.commands.export_dbc",
+        "write the CAN database of the config's traffic (CiA 402: the PDO mapping configured)",
+    ),
+    Command(
         "replay",
         "dad_hil.commands.replay",
         "re-send a CAN log on a bus, or re-run the controller against it",

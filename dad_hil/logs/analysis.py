@@ -60,7 +60,7 @@ from dad_hil.control.reference import make_reference_params
 from dad_hil.errors import LogError
 from dad_hil.logs.chunk import Damage
 from dad_hil.logs.cycles import BOTH_DRIVES, SERIES_BLOCK, CycleBuilder, CycleRows
-from dad_hil.logs.decode import DecodedChunk, VectorDecoder
+from dad_hil.logs.decode import DecodedChunk, FrameDecoder, VectorDecoder
 from dad_hil.logs.frames import (
     FrameChunk,
     LogFormatError,
@@ -254,7 +254,7 @@ class _DriveEvents:
 class _Events:
     """Drive states, faults and commands over the whole log (bounded lists, full counts)."""
 
-    def __init__(self, decoder: VectorDecoder, cfg: Config) -> None:
+    def __init__(self, decoder: FrameDecoder, cfg: Config) -> None:
         self.drives = [_DriveEvents(d.name, d.node_id) for d in cfg.drives]
         self.status = {d.node: decoder.layout(MessageKind.STATUS, d.node).name for d in self.drives}
         self.command = {d.node: decoder.layout(MessageKind.COMMAND, d.node).name for d in self.drives}
@@ -372,7 +372,7 @@ class LogAnalysis:
 class Reconstruction:
     """What :func:`reconstruct` rebuilt from one log (the shared first half of analyze and replay)."""
 
-    decoder: VectorDecoder
+    decoder: FrameDecoder
     """The decoder, with the frame counts of the whole log in ``decoder.stats``."""
     builder: CycleBuilder
     """The cycle builder (its counters, and the setpoint / current signal layouts)."""
@@ -384,6 +384,23 @@ class Reconstruction:
     """The first damage, if any (strict: the read stopped there; ``rows`` holds the cycles before it)."""
     damage: Damage
     """Every damage a tolerant read skipped (empty when strict: the one damage is ``error``)."""
+    profile: str = "native"
+    """The drive profile the log was read as (``cia402``: :mod:`dad_hil.logs.cia402`)."""
+    profile_source: str = "config"
+    """``config`` (the config's drive profile), or how the log itself showed it."""
+
+
+def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, str, str]:
+    """The decoder of ``cfg``'s drive profile, or of the profile the log's first chunk shows when
+    the config says native and the SYNC frames are CiA 402's (0 bytes: no counter)."""
+    from dad_hil.config import DriveProfile
+    from dad_hil.logs.cia402 import Cia402Decoder, as_cia402, sniff_profile
+
+    if cfg.profile is DriveProfile.CIA402:
+        return Cia402Decoder(cfg), "cia402", "config"
+    if first is not None and sniff_profile(first) is DriveProfile.CIA402:
+        return Cia402Decoder(as_cia402(cfg)), "cia402", "log (0-byte SYNC frames: CiA 402, no counter)"
+    return VectorDecoder(Protocol.from_config(cfg)), "native", "config"
 
 
 def reconstruct(
@@ -403,37 +420,49 @@ def reconstruct(
     With ``spill`` the rebuilt rows are memmaps in that directory (bounded memory).
     """
     p = os.fspath(path)
-    proto = Protocol.from_config(cfg)
-    decoder = VectorDecoder(proto)
-    builder = CycleBuilder(decoder, cfg.control.period_s, spill)
     bus = _BusLoad(cfg.bus.bitrate, cfg.bus.data_bitrate)
-    events = _Events(decoder, cfg)
     estimate = estimate_frames(p) if progress is not None else 1
     error: LogFormatError | None = None
     damage = Damage()
+    parts: list[Any] = []  # decoder, builder, events, profile, source: made on the first chunk
+
+    def start(first: FrameChunk | None) -> None:
+        decoder, profile, source = _decoder_for(cfg, first)
+        parts.extend((decoder, CycleBuilder(decoder, cfg.control.period_s, spill), _Events(decoder, cfg)))
+        parts.extend((profile, source))
+
     try:
         for chunk in read_chunks(p, chunk_frames, None if strict else damage):
-            dc = decoder.decode(chunk)
-            builder.feed(dc)
+            if not parts:
+                start(chunk)
+            dc = parts[0].decode(chunk)
+            parts[1].feed(dc)
             bus.add(chunk)
-            events.add(dc)
+            parts[2].add(dc)
             if progress is not None:
-                progress(min(_PROGRESS_CAP, decoder.stats.frames / estimate))
+                progress(min(_PROGRESS_CAP, parts[0].stats.frames / estimate))
     except LogFormatError as exc:
         error = exc
     except (OSError, UnicodeError) as exc:
         raise LogError(f"{p}: cannot read: {exc}") from exc
+    if not parts:
+        start(None)
+    decoder, builder, events, profile, source = parts
+    tail = decoder.flush()  # a CiA 402 decoder holds the rows from the last SYNC back
+    if tail is not None:
+        builder.feed(tail)
+        events.add(tail)
     if damage:
         error = damage.first[0]
     rows = builder.finish()
     _check_matches_dbc(p, decoder, builder, error)
     if progress is not None:
         progress(1.0)
-    return Reconstruction(decoder, builder, rows, bus, events, error, damage)
+    return Reconstruction(decoder, builder, rows, bus, events, error, damage, profile, source)
 
 
 def _check_matches_dbc(
-    path: str, decoder: VectorDecoder, builder: CycleBuilder, error: LogFormatError | None
+    path: str, decoder: FrameDecoder, builder: CycleBuilder, error: LogFormatError | None
 ) -> None:
     """Refuse a log that is not ours: a message whose every frame has the wrong length, or no SYNC."""
     st = decoder.stats
@@ -639,6 +668,8 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
     log = {
         "path": path,
         "format": Path(path).suffix.lower().lstrip("."),
+        "profile": rec.profile,
+        "profile_from": rec.profile_source,
         **st.as_dict(),
         "complete": rec.error is None,
         "damage": rec.damage.as_dict() if rec.damage else None,

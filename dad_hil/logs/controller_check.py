@@ -144,8 +144,10 @@ def check_controller(
     period = cfg.control.period_s
     got = np.zeros((len(rows), 2))
     _rerun(c, new_controller_state(), q, period, rows.k, rows.fb_mask, rows.load0, rows.motor, got)
-    sig = builder.setpoint_signal
-    got_raw = np.rint((got - sig.offset) / sig.scale).astype(np.int64)
+    sigs = builder.setpoint_signals  # per drive (a CiA 402 drive's per mille is its own)
+    got_raw = np.stack(
+        [np.rint((got[:, j] - sigs[j].offset) / sigs[j].scale).astype(np.int64) for j in range(2)], axis=1
+    )
     present = np.stack([(rows.sp_mask & 1) != 0, (rows.sp_mask & 2) != 0], axis=1)
     diff = np.where(present, got_raw - rows.setpoint_raw, 0)
     names = [d.name for d in cfg.drives]
@@ -156,8 +158,8 @@ def check_controller(
             cycle=int(rows.k[i]),
             time_s=float(rows.k[i] * period),
             drive=names[j],
-            expected_a=float(sig.physical(rows.setpoint_raw[i : i + 1, j])[0]),
-            got_a=float(sig.physical(got_raw[i : i + 1, j])[0]),
+            expected_a=float(sigs[j].physical(rows.setpoint_raw[i : i + 1, j])[0]),
+            got_a=float(sigs[j].physical(got_raw[i : i + 1, j])[0]),
             diff_lsb=int(diff[i, j]),
         )
 

@@ -40,8 +40,9 @@ from numpy.typing import NDArray
 from dad_hil.control.reference import reference
 from dad_hil.errors import LogError
 from dad_hil.jit import njit
-from dad_hil.logs.decode import DecodedChunk, VectorDecoder
+from dad_hil.logs.decode import DecodedChunk, FrameDecoder
 from dad_hil.logs.spill import ColumnFile, SpillDir
+from dad_hil.wire.layout import SignalLayout
 from dad_hil.wire.protocol import Command, MessageKind
 
 __all__ = ["BOTH_DRIVES", "SERIES_BLOCK", "CycleBuilder", "CycleRows"]
@@ -471,7 +472,7 @@ class CycleBuilder:
     a cycle otherwise).
     """
 
-    def __init__(self, decoder: VectorDecoder, period_s: float, spill: SpillDir | None = None) -> None:
+    def __init__(self, decoder: FrameDecoder, period_s: float, spill: SpillDir | None = None) -> None:
         proto = decoder.proto
         if len(proto.node_ids) != 2:
             raise LogError(f"log reconstruction needs exactly 2 drives, the config has {len(proto.node_ids)}")
@@ -502,9 +503,7 @@ class CycleBuilder:
             )
             self._plan.append((sp[j].name, EV_SP0 + j, [("current_setpoint", "a"), ("cycle", "cyc")]))
             self._plan.append((cmd[j].name, EV_CMD0 + j, [("command", "a")]))
-        self.setpoint_signal = sp[0].signal("current_setpoint")
-        self.measured_signal = fb[0].signal("current_measured")
-        for sig in (self.setpoint_signal, self.measured_signal):
+        for sig in (*self.setpoint_signals, *self.measured_signals):
             if sig.length > _RAW_CURRENT_BITS:
                 raise LogError(f"signal {sig.name}: more than {_RAW_CURRENT_BITS} bits is not supported")
         self.sync_name = sync.name
@@ -514,6 +513,27 @@ class CycleBuilder:
         self._rows: CycleRows | None = None
         self._spill = spill
         self._files: dict[str, ColumnFile] = {}
+
+    # The current signals are looked up when used: a CiA 402 decoder learns each drive's scale
+    # (its rated torque 0x6076) from the log's SDO answers while it reads.
+    @property
+    def setpoint_signals(self) -> tuple[SignalLayout, SignalLayout]:
+        """Per drive, the signal whose raw values ``setpoint_raw`` holds (its scale: A per LSB)."""
+        n1, n2 = self.decoder.proto.node_ids
+        a, b = (self.decoder.layout(MessageKind.SETPOINT, n).signal("current_setpoint") for n in (n1, n2))
+        return a, b
+
+    @property
+    def measured_signals(self) -> tuple[SignalLayout, SignalLayout]:
+        """Per drive, the signal whose raw values ``measured_raw`` holds."""
+        n1, n2 = self.decoder.proto.node_ids
+        a, b = (self.decoder.layout(MessageKind.FEEDBACK, n).signal("current_measured") for n in (n1, n2))
+        return a, b
+
+    @property
+    def setpoint_signal(self) -> SignalLayout:
+        """Drive 1's setpoint signal (both drives share it on the native protocol)."""
+        return self.setpoint_signals[0]
 
     def _keep(self, cols: dict[str, NDArray[Any]]) -> None:
         if self._spill is None:
@@ -619,7 +639,7 @@ class CycleBuilder:
         self, rows: CycleRows, s: int, e: int, rad_per_count: float, q: NDArray[np.float64], full: bool
     ) -> dict[str, NDArray[np.float64]]:
         """The series of rows [s, e)."""
-        sp, fb = self.setpoint_signal, self.measured_signal
+        (sp1, sp2), (fb1, fb2) = self.setpoint_signals, self.measured_signals
         law_k = np.asarray(rows.law_k[s:e])
         ran = law_k >= 0
         theta = np.where(ran, rows.theta_counts[s:e].astype(np.float64) * rad_per_count, 0.0)
@@ -627,10 +647,10 @@ class CycleBuilder:
             "t": rows.k[s:e].astype(np.float64) * self.period,
             "r": _references(q, law_k, self.period),
             "theta": theta,
-            "i1_cmd": sp.physical(rows.setpoint_raw[s:e, 0]),
-            "i2_cmd": sp.physical(rows.setpoint_raw[s:e, 1]),
-            "i1_meas": fb.physical(rows.measured_raw[s:e, 0]),
-            "i2_meas": fb.physical(rows.measured_raw[s:e, 1]),
+            "i1_cmd": sp1.physical(rows.setpoint_raw[s:e, 0]),
+            "i2_cmd": sp2.physical(rows.setpoint_raw[s:e, 1]),
+            "i1_meas": fb1.physical(rows.measured_raw[s:e, 0]),
+            "i2_meas": fb2.physical(rows.measured_raw[s:e, 1]),
             "motor1_counts": rows.motor[s:e, 0].astype(np.float64),
             "motor2_counts": rows.motor[s:e, 1].astype(np.float64),
         }

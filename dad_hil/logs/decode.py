@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
+from typing import Protocol as TypingProtocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +41,7 @@ __all__ = [
     "DecodeStats",
     "DecodedChunk",
     "DecodedMessage",
+    "FrameDecoder",
     "MessageLayout",
     "SignalLayout",
     "VectorDecoder",
@@ -172,6 +174,38 @@ def _layouts(proto: Protocol) -> tuple[MessageLayout, ...]:
     return tuple(out)
 
 
+class FrameDecoder(TypingProtocol):
+    """What cycle reconstruction and analysis need of a decoder: :class:`VectorDecoder` (native)
+    or :class:`dad_hil.logs.cia402.Cia402Decoder` (a CiA 402 recording)."""
+
+    @property
+    def proto(self) -> Any:
+        """``node_ids``, ``load_position_bits``, ``motor_position_bits``, ``dbc_path``, ``current_lsb_a``."""
+        ...
+
+    @property
+    def stats(self) -> DecodeStats:
+        """Frame counts of everything decoded so far."""
+        ...
+
+    @property
+    def by_name(self) -> Mapping[str, MessageLayout]:
+        """Every message by name (its frame id and length for the report)."""
+        ...
+
+    def layout(self, kind: MessageKind, node: int = SYNC_NODE) -> MessageLayout:
+        """The layout of ``kind`` for drive ``node``."""
+        ...
+
+    def decode(self, chunk: FrameChunk, *, count: bool = True) -> DecodedChunk:
+        """One chunk's frames as cycle messages."""
+        ...
+
+    def flush(self) -> DecodedChunk | None:
+        """What is still held back at the end of the log (None: nothing)."""
+        ...
+
+
 class VectorDecoder:
     """Decodes whole chunks of frames with numpy, per arbitration id, from the protocol's DBC."""
 
@@ -246,6 +280,10 @@ class VectorDecoder:
         if count:
             self._count(chunk, codes, messages)
         return DecodedChunk(codes, chunk.timestamp, messages)
+
+    def flush(self) -> DecodedChunk | None:
+        """Nothing is held back between chunks: None."""
+        return None
 
     @staticmethod
     def _words(data: NDArray[np.uint8]) -> NDArray[np.uint64]:

@@ -203,14 +203,10 @@ class Cia402Master:
     ) -> tuple[PdoLayout, PdoLayout, PdoLayout | None]:
         node = self.nodes[n]
         wanted = (
-            ("RPDO1", node.rpdo[1], w.RPDO1_BASE + n, ((w.CONTROLWORD, 0), (w.TARGET_TORQUE, 0))),
-            (
-                "TPDO1",
-                node.tpdo[1],
-                w.TPDO1_BASE + n,
-                ((w.STATUSWORD, 0), (w.POSITION_ACTUAL, 0), (w.TORQUE_ACTUAL, 0)),
-            ),
-            ("TPDO2", node.tpdo[2], w.TPDO2_BASE + n, ((w.ADDITIONAL_POSITION, 1),)),
+            # the wire layer's lists: the DBC export and the log reader map the same objects
+            ("RPDO1", node.rpdo[1], w.RPDO1_BASE + n, w.RPDO1_OBJECTS),
+            ("TPDO1", node.tpdo[1], w.TPDO1_BASE + n, w.TPDO1_OBJECTS),
+            ("TPDO2", node.tpdo[2], w.TPDO2_BASE + n, w.TPDO2_OBJECTS),
         )[: 3 if load_angle else 2]
         layouts = []
         for label, pdo, cob, objects in wanted:

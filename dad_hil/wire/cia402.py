@@ -32,16 +32,23 @@ if TYPE_CHECKING:
 __all__ = [
     "ADDITIONAL_POSITION",
     "CONTROLWORD",
+    "MASTER_HEARTBEAT_COB_ID",
     "MODE_CST",
     "POSITION_ACTUAL",
+    "RPDO1_OBJECTS",
     "STATUSWORD",
     "TARGET_TORQUE",
     "TORQUE_ACTUAL",
+    "TPDO1_OBJECTS",
+    "TPDO2_OBJECTS",
+    "DrivePdos",
     "PdoLayout",
     "amps_per_permille",
     "current_lsb_a",
+    "emcy_codes",
     "emcy_text",
     "emulated_rated_torque_mnm",
+    "planned_pdos",
     "sdo_abort_text",
     "state_name",
 ]
@@ -80,6 +87,8 @@ SDO_TX_BASE: Final = 0x580
 NMT_OPERATIONAL_STATE: Final = 0x05
 MASTER_NODE_ID: Final = 0x7F
 """The master's own node id: its heartbeat is 0x700 + this (what the drives' 0x1016 consume)."""
+MASTER_HEARTBEAT_COB_ID: Final = HEARTBEAT_BASE + MASTER_NODE_ID
+"""0x77F: the master's heartbeat (1 byte, NMT state), sent from the cycle."""
 HEARTBEAT_TIMEOUT_PERIODS: Final = 3
 """A heartbeat consumer's timeout, in producer periods."""
 
@@ -194,9 +203,74 @@ class PdoLayout:
         """Bytes of data."""
         return self.codec.size
 
+    def fields(self) -> list[tuple[int, int, bool]]:
+        """(byte offset, size in bytes, signed) of each mapped object, in mapping order."""
+        out, offset = [], 0
+        for code in self.codec.format.lstrip("<"):
+            size = struct.calcsize("<" + code)
+            out.append((offset, size, code.islower() and code != "?"))
+            offset += size
+        return out
+
     def position(self, index: int, subindex: int = 0) -> int:
         """Where object (index, subindex) sits in :meth:`struct.Struct.unpack`'s tuple."""
         return self.objects.index((index, subindex))
+
+
+# --- the mapping the master configures ------------------------------------------------------------
+
+RPDO1_OBJECTS: Final = ((CONTROLWORD, 0), (TARGET_TORQUE, 0))
+"""RPDO1 (0x200 + node) of every drive: controlword, target torque, in this order."""
+TPDO1_OBJECTS: Final = ((STATUSWORD, 0), (POSITION_ACTUAL, 0), (TORQUE_ACTUAL, 0))
+"""TPDO1 (0x180 + node) of every drive: statusword, position actual, torque actual."""
+TPDO2_OBJECTS: Final = ((ADDITIONAL_POSITION, 1),)
+"""TPDO2 (0x280 + node) of the first drive only: the load angle (both drives latch one encoder)."""
+
+
+@dataclass(frozen=True)
+class DrivePdos:
+    """The PDO layouts the master configures on one drive (what its DBC export and the log reader use)."""
+
+    node_id: int
+    name: str
+    rpdo1: PdoLayout
+    tpdo1: PdoLayout
+    tpdo2: PdoLayout | None
+    """The load angle: the first drive only."""
+
+
+def _od_entry(od: object, index: int, sub: int) -> tuple[int, int, int, int]:
+    """(index, sub, bits, data type) of object ``index:sub`` in a canopen object dictionary."""
+    import canopen
+
+    entry = od[index]  # type: ignore[index]  # KeyError: not in the EDS
+    var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[sub]
+    return (index, sub, len(var), int(var.data_type or 0))  # 0: no type, refused by from_mapping
+
+
+def planned_pdos(cfg: Config) -> list[DrivePdos]:
+    """Per drive of ``cfg`` (config order), the layouts of the PDOs the master maps, with the data
+    types of the drive's EDS: the same objects (:data:`RPDO1_OBJECTS` ...), COB-IDs and struct
+    layouts the master computes from the mapping it writes. KeyError names an object the EDS
+    lacks; ValueError one that cannot be packed (:meth:`PdoLayout.from_mapping`).
+    """
+    import canopen
+
+    out = []
+    for i, d in enumerate(cfg.drives):
+        od = canopen.import_od(str(d.eds_path), d.node_id)
+        n = d.node_id
+
+        def layout(cob: int, objects: tuple[tuple[int, int], ...], od: object = od) -> PdoLayout:
+            return PdoLayout.from_mapping(cob, [_od_entry(od, x, s) for x, s in objects])
+
+        tpdo2 = layout(TPDO2_BASE + n, TPDO2_OBJECTS) if i == 0 else None
+        out.append(
+            DrivePdos(
+                n, d.name, layout(RPDO1_BASE + n, RPDO1_OBJECTS), layout(TPDO1_BASE + n, TPDO1_OBJECTS), tpdo2
+            )
+        )
+    return out
 
 
 # --- codes -------------------------------------------------------------------------------------
@@ -228,6 +302,11 @@ _EMCY: Final = {
     0x9000: "external error",
     0xFF00: "device specific",
 }
+
+
+def emcy_codes() -> dict[int, str]:
+    """The EMCY error codes this module names, code -> meaning (a DBC value table)."""
+    return dict(_EMCY)
 
 
 def emcy_text(code: int) -> str:

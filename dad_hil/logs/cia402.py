@@ -1,0 +1,516 @@
+"""Reading a CiA 402 recording: CANopen frames -> the cycle events of :mod:`dad_hil.logs.cycles`.
+
+:class:`Cia402Decoder` stands where :class:`~dad_hil.logs.decode.VectorDecoder` stands for the
+native protocol (same interface: ``decode``, ``layout``, ``stats``, ``proto``), so
+:func:`dad_hil.logs.analysis.reconstruct`, ``analyze`` and ``replay --controller`` work on a
+recording of ``profile: cia402`` unchanged. Its frame layouts are those of the exported DBC
+(:func:`dad_hil.wire.dbc_export.cia402_database`, itself built from the master's PDO layouts),
+read through the protocol's own :class:`~dad_hil.wire.layout.SignalLayout`, so a PDO signal is
+spelled once.
+
+Per chunk: one numpy pass gives every row a code (from a table indexed by CAN id: SYNC, NMT,
+the master's heartbeat, per drive its TPDO1 / TPDO2 / RPDO1 / EMCY / heartbeat / SDO) and its
+signal values; a jitted kernel (:func:`_translate`) then walks the rows in log order and turns
+them into the events of the native cycle kernel, following the master's own rules
+(:mod:`dad_hil.loop.cia402`):
+
+* SYNC opens a cycle. A CiA 402 SYNC carries no counter, so the cycle index comes from the SYNC
+  timestamps: the next cycle, or, once the recording shows a real-time run (at least half of
+  the SYNC intervals so far, and 16 or more, within a quarter period of the period), as many
+  periods as passed (the real-time loop's skipped slots: it sends each SYNC on the grid
+  start + k·T). A lockstep recording's intervals are spread (about 10 % on period here), so it
+  never skips, as the lockstep loop never does. The virtual SYNC carries k mod 256, as the
+  native SYNC does. (A recording cannot tell more: a run skipping cycles within its first 16
+  intervals, or a lockstep run that ran at the period, is read with the wrong k.)
+* a drive's feedback is complete when its TPDO1 (and, for the first drive, TPDO2: the load
+  angle) of the cycle are there -- one FEEDBACK event at the later frame; its statusword gives
+  the drive state as the master reads it; the torque actual (per mille) is the current's raw
+  value.
+* RPDO1 with controlword 0x000F (enable operation) is the cycle's SETPOINT (target torque, per
+  mille). The shutdown is: target torque 0 (a second RPDO in the last cycle), SYNC, disable
+  voltage, SYNC. So a SYNC whose first following RPDO is not "enable operation" is the
+  shutdown's: it becomes the native DRIVE_COMMAND DISABLE (the zero setpoints before it belong to
+  the shutdown, as for native) and every frame after it is ignored. To know that, a chunk is
+  translated up to its last SYNC; the rows from there wait for the next chunk (a few frames).
+
+Currents: raw per mille times the drive's :func:`~dad_hil.wire.cia402.amps_per_permille` of its
+rated torque 0x6076 -- the value the recording's own SDO upload answer holds (the master reads it
+at start-up), or else the emulated drive's (:func:`~dad_hil.wire.cia402.current_lsb_a`): the same
+expression the master uses, so the rebuilt series equal the run's value for value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dad_hil.config import Config, DriveProfile
+from dad_hil.errors import LogError
+from dad_hil.jit import njit
+from dad_hil.logs.chunk import FrameChunk
+from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
+from dad_hil.logs.decode import (
+    CODE_ERROR_FRAME,
+    CODE_FOREIGN,
+    CODE_MALFORMED,
+    MALFORMED_REASONS,
+    DecodedChunk,
+    DecodedMessage,
+    DecodeStats,
+    MessageLayout,
+)
+from dad_hil.wire import cia402 as w
+from dad_hil.wire.dbc_export import cia402_database, signal_name
+from dad_hil.wire.layout import WORD_BYTES, SignalLayout
+from dad_hil.wire.layout import MessageLayout as WireMessageLayout
+from dad_hil.wire.protocol import SYNC_NODE, Command, DriveState, MessageKind
+
+__all__ = ["Cia402Decoder", "Cia402Wire", "as_cia402", "sniff_profile"]
+
+_STD_ID_SPACE: Final = 1 << 11
+# Row codes beyond the decoder's three shared ones (foreign, error frame, malformed).
+C_SYNC, C_NMT, C_MASTER_HB = 3, 4, 5
+_PER_DRIVE: Final = 6
+T1, T2, RP, EMCY, HB, SDO = range(_PER_DRIVE)
+_FIRST_DRIVE_CODE: Final = 6
+_SDO_RX_BASE: Final = 0x600
+_SDO_UPLOAD_EXPEDITED_MASK: Final = 0xE3
+_SDO_UPLOAD_EXPEDITED: Final = 0x43
+"""Byte 0 of an expedited SDO upload answer (ccs 2, e and s set; n in bits 2-3)."""
+_VIRTUAL_DLC: Final = 8
+
+
+@dataclass
+class Cia402Wire:
+    """What the log layer asks of a protocol (``decoder.proto``), for a CiA 402 recording."""
+
+    node_ids: tuple[int, ...]
+    amps_per_permille: list[float]
+    """Per drive: one per mille of its rated torque in A of motor current."""
+    load_position_bits: int = 32
+    motor_position_bits: int = 32
+    dbc_path: Path = Path("CiA 402 PDO mapping (dad-hil export-dbc)")
+
+    @property
+    def current_lsb_a(self) -> float:
+        """The law's setpoint resolution: drive 1's per mille (as the master's)."""
+        return self.amps_per_permille[0]
+
+
+def as_cia402(cfg: Config) -> Config:
+    """``cfg`` with every drive on the cia402 profile (shipped EDS): a recording recognised as CiA 402."""
+    drives = tuple(dataclasses.replace(d, profile=DriveProfile.CIA402) for d in cfg.drives)
+    return dataclasses.replace(cfg, drives=drives)
+
+
+def sniff_profile(chunk: FrameChunk) -> DriveProfile | None:
+    """The profile a chunk's SYNC frames (id 0x080) show: 0 bytes = cia402, 1 byte (a counter) =
+    native; None when the chunk has no SYNC."""
+    sync = (chunk.arbitration_id == w.SYNC_COB_ID) & ~chunk.is_error & ~chunk.is_remote & ~chunk.is_extended
+    if not sync.any():
+        return None
+    lengths = chunk.length[sync]
+    return (
+        DriveProfile.CIA402
+        if int(np.count_nonzero(lengths == 0)) > len(lengths) // 2
+        else DriveProfile.NATIVE
+    )
+
+
+def _virtual(
+    name: str, kind: MessageKind, node: int, code: int, signals: Iterable[tuple[str, float]]
+) -> MessageLayout:
+    """A message of the native cycle kernel's vocabulary (never on the wire): raw int64 values."""
+    sigs = tuple(
+        SignalLayout(
+            name=s, start=0, length=32, byte_order="little_endian", signed=True, scale=scale, offset=0,
+            raw_lo=-(1 << 31), raw_hi=(1 << 31) - 1, phys_lo=-np.inf, phys_hi=np.inf, choices=None,
+            pieces=((0, (1 << 32) - 1, 0),),
+        )
+        for s, scale in signals
+    )  # fmt: skip
+    return MessageLayout(name, -1, _VIRTUAL_DLC, sigs, kind=kind, node=node, code=code)
+
+
+class Cia402Decoder:
+    """Decodes the chunks of a CiA 402 recording into the native cycle events (module docstring)."""
+
+    def __init__(self, cfg: Config) -> None:
+        if len(cfg.drives) != 2:
+            raise LogError(f"log reconstruction needs exactly 2 drives, the config has {len(cfg.drives)}")
+        try:
+            db = cia402_database(cfg)
+        except (KeyError, ValueError) as exc:
+            raise LogError(f"{cfg.source}: drives: cannot build the CiA 402 PDO mapping: {exc}") from exc
+        self.cfg = cfg
+        self.period = float(cfg.control.period_s)
+        nodes = tuple(d.node_id for d in cfg.drives)
+        lsb = w.current_lsb_a(cfg)
+        self.proto = Cia402Wire(nodes, [lsb, lsb])
+        self._rated_seen: list[int | None] = [None, None]
+        self.stats = DecodeStats()
+        # The wire messages (stats, length checks) from the exported DBC.
+        self.wire: dict[int, MessageLayout] = {}
+        self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int16)
+        self._dlc = np.full(_FIRST_DRIVE_CODE + _PER_DRIVE * 2, -1, np.int16)  # -1: any length
+        self._names = ["foreign", "error frame", "malformed", "SYNC", "NMT", "MASTER_HEARTBEAT"]
+        self._names += [""] * (_PER_DRIVE * 2)
+
+        def add(name: str, code: int) -> None:
+            m = db.get_message_by_name(name)
+            layout = WireMessageLayout.from_message(m)
+            self.wire[code] = MessageLayout(
+                layout.name,
+                layout.frame_id,
+                layout.dlc,
+                layout.signals,
+                kind=MessageKind.SYNC,
+                node=0,
+                code=code,
+            )
+            self._lut[m.frame_id] = code
+            self._dlc[code] = m.length
+            self._names[code] = name
+
+        add("SYNC", C_SYNC)
+        add("NMT", C_NMT)
+        add("MASTER_HEARTBEAT", C_MASTER_HB)
+        self._sig: dict[int, tuple[SignalLayout, ...]] = {}
+        for j, d in enumerate(cfg.drives):
+            base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
+            for suffix, off in (("TPDO1", T1), ("RPDO1", RP), ("EMCY", EMCY), ("HEARTBEAT", HB)):
+                add(f"{d.name}_{suffix}", base + off)
+            if j == 0:
+                add(f"{d.name}_TPDO2", base + T2)
+            self._names[base + SDO] = f"{d.name}_SDO"
+            for sdo in (w.SDO_TX_BASE + d.node_id, _SDO_RX_BASE + d.node_id):
+                self._lut[sdo] = base + SDO
+            self._sig[base + T1] = self._signals(base + T1, d.name, w.TPDO1_OBJECTS)
+            self._sig[base + RP] = self._signals(base + RP, d.name, w.RPDO1_OBJECTS)
+            if j == 0:
+                self._sig[base + T2] = self._signals(base + T2, d.name, w.TPDO2_OBJECTS)
+        self._virtual_layouts()
+        self._ist = np.zeros(_N_ISTATE, np.int64)
+        self._fst = np.full(_N_FSTATE, np.nan)
+        self._carry: tuple[NDArray[np.int16], NDArray[np.float64], NDArray[np.int64]] | None = None
+
+    def _signals(
+        self, code: int, drive: str, objects: tuple[tuple[int, int], ...]
+    ) -> tuple[SignalLayout, ...]:
+        m = self.wire[code]
+        return tuple(m.signal(signal_name(drive, i, s)) for i, s in objects)
+
+    def _virtual_layouts(self) -> None:
+        """The native kernel's messages, with each drive's current scale (A per per mille)."""
+        code = 100
+        self.layouts: list[MessageLayout] = [
+            _virtual("SYNC", MessageKind.SYNC, SYNC_NODE, code, [("counter", 1)])
+        ]
+        for j, d in enumerate(self.cfg.drives):
+            lsb = self.proto.amps_per_permille[j]
+            n = d.node_id
+            fb = [
+                ("load_position", 1),
+                ("motor_position", 1),
+                ("current_measured", lsb),
+                ("cycle", 1),
+                ("state", 1),
+            ]
+            self.layouts += [
+                _virtual(f"{d.name}_feedback", MessageKind.FEEDBACK, n, code + 1 + 4 * j, fb),
+                _virtual(f"{d.name}_setpoint", MessageKind.SETPOINT, n, code + 2 + 4 * j,
+                         [("current_setpoint", lsb), ("cycle", 1)]),
+                _virtual(f"{d.name}_command", MessageKind.COMMAND, n, code + 3 + 4 * j, [("command", 1)]),
+                _virtual(f"{d.name}_status", MessageKind.STATUS, n, code + 4 + 4 * j, []),
+            ]  # fmt: skip
+        self.by_name: dict[str, MessageLayout] = {m.name: m for m in self.layouts}
+        self.by_name.update({m.name: m for m in self.wire.values()})
+
+    def layout(self, kind: MessageKind, node: int = SYNC_NODE) -> MessageLayout:
+        """The (virtual) message of ``kind`` for drive ``node``; SYNC's frame id is the wire's."""
+        if kind is MessageKind.SYNC:
+            return dataclasses.replace(self.layouts[0], frame_id=w.SYNC_COB_ID)
+        return next(m for m in self.layouts if m.kind is kind and m.node == node)
+
+    # --- decoding ---------------------------------------------------------------------------------
+
+    def decode(self, chunk: FrameChunk, *, count: bool = True) -> DecodedChunk:
+        """Classify and count ``chunk``'s frames, then translate the rows up to its last SYNC (the
+        rest waits for the next chunk, or :meth:`flush`)."""
+        codes, values = self._rows(chunk, count)
+        ts = chunk.timestamp
+        if self._carry is not None:
+            c0, t0, v0 = self._carry
+            codes, ts, values = (
+                np.concatenate((c0, codes)),
+                np.concatenate((t0, ts)),
+                np.concatenate((v0, values)),
+            )
+        syncs = np.flatnonzero(codes == C_SYNC)
+        cut = int(syncs[-1]) if len(syncs) else 0
+        self._carry = (codes[cut:], ts[cut:], values[cut:])
+        return self._translate(codes[:cut], ts[:cut], values[:cut])
+
+    def flush(self) -> DecodedChunk | None:
+        """The rows still waiting at the end of the log."""
+        if self._carry is None:
+            return None
+        codes, ts, values = self._carry
+        self._carry = None
+        return self._translate(codes, ts, values)
+
+    def _rows(self, chunk: FrameChunk, count: bool) -> tuple[NDArray[np.int16], NDArray[np.int64]]:
+        """Row codes and up to three signal values per row (the PDO's objects in mapping order)."""
+        aid = chunk.arbitration_id
+        codes = self._lut[np.minimum(aid, _STD_ID_SPACE)]
+        ours = (codes != CODE_FOREIGN) & ~chunk.is_error
+        want = self._dlc[codes]
+        reasons = [
+            ours & chunk.is_extended,
+            ours & chunk.is_remote,
+            ours & (want >= 0) & (chunk.length != want),
+        ]
+        bad = reasons[0] | reasons[1] | reasons[2]
+        codes = np.where(bad, np.int16(CODE_MALFORMED), codes)
+        codes = np.where(chunk.is_error, np.int16(CODE_ERROR_FRAME), codes)
+        head = (
+            chunk.data
+            if chunk.data.shape[1] == WORD_BYTES
+            else np.ascontiguousarray(chunk.data[:, :WORD_BYTES])
+        )
+        words = head.view("<u8").reshape(len(head))
+        values = np.zeros((len(codes), 3), np.int64)
+        for code, sigs in self._sig.items():
+            rows = np.flatnonzero(codes == code)
+            for i, s in enumerate(sigs):
+                values[rows, i] = s.raw(words[rows])
+        self._rated_torque(codes, head)
+        if count:
+            self._count(chunk, codes, reasons)
+        return codes, values
+
+    def _rated_torque(self, codes: NDArray[np.int16], data: NDArray[np.uint8]) -> None:
+        """The SDO upload answers of 0x6076 in the log: each drive's rated torque, as the master read it."""
+        for j, _n in enumerate(self.proto.node_ids):
+            rows = np.flatnonzero(codes == _FIRST_DRIVE_CODE + _PER_DRIVE * j + SDO)
+            if not len(rows):
+                continue
+            d = data[rows]
+            hit = (
+                ((d[:, 0] & _SDO_UPLOAD_EXPEDITED_MASK) == _SDO_UPLOAD_EXPEDITED)
+                & (d[:, 1] == (w.MOTOR_RATED_TORQUE & 0xFF))
+                & (d[:, 2] == (w.MOTOR_RATED_TORQUE >> 8))
+                & (d[:, 3] == 0)
+            )
+            if hit.any() and self._rated_seen[j] is None:
+                b = d[np.flatnonzero(hit)[0]]
+                unused = (int(b[0]) >> 2) & 3
+                rated = int.from_bytes(bytes(b[4 : 8 - unused]), "little")
+                if rated > 0:
+                    self._rated_seen[j] = rated
+                    kt = self.cfg.rig.motor.torque_constant_nm_per_a
+                    self.proto.amps_per_permille[j] = w.amps_per_permille(rated, kt)
+                    self._virtual_layouts()
+
+    def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
+        st = self.stats
+        if not len(codes):
+            return
+        st.frames += len(codes)
+        per = np.bincount(codes, minlength=len(self._names))
+        for code in np.flatnonzero(per[C_SYNC:]) + C_SYNC:
+            name = self._names[int(code)]
+            st.messages[name] = st.messages.get(name, 0) + int(per[code])
+        st.error_frames += int(per[CODE_ERROR_FRAME])
+        st.malformed_frames += int(per[CODE_MALFORMED])
+        raw_codes = self._lut[np.minimum(chunk.arbitration_id, _STD_ID_SPACE)]
+        taken = np.zeros(len(codes), bool)
+        for r, mask in enumerate(reasons):
+            mask = mask & ~taken
+            taken |= mask
+            for code in np.flatnonzero(np.bincount(raw_codes[mask], minlength=len(self._names))):
+                name = self._names[int(code)]
+                entry = st.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
+                entry[MALFORMED_REASONS[r]] += int(np.count_nonzero(raw_codes[mask] == code))
+                if MALFORMED_REASONS[r] == "length":
+                    lens, cnt = np.unique(chunk.length[mask & (raw_codes == code)], return_counts=True)
+                    seen = st.lengths_seen.setdefault(name, {})
+                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
+                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
+        foreign = codes == CODE_FOREIGN
+        if foreign.any():
+            st.foreign_frames += int(np.count_nonzero(foreign))
+            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
+            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
+                st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
+        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
+        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
+        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
+
+    def _translate(
+        self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]
+    ) -> DecodedChunk:
+        """The native cycle kernel's messages of these rows (see the module docstring)."""
+        n = len(codes)
+        ev = np.full(n, EV_NONE, np.int8)
+        out = np.zeros((n, 5), np.int64)
+        _translate_kernel(
+            codes, ts, values, self.period, int(Command.DISABLE), _FIRST_DRIVE_CODE, _PER_DRIVE,
+            self._ist, self._fst, ev, out,
+        )  # fmt: skip
+        messages: dict[str, DecodedMessage] = {}
+        plan = [(self.layouts[0], EV_SYNC, 1)]
+        for j in range(2):
+            fb, sp, cmd, _status = self.layouts[1 + 4 * j : 5 + 4 * j]
+            plan += [(fb, EV_FB0 + j, 5), (sp, EV_SP0 + j, 2), (cmd, EV_CMD0 + j, 1)]
+        for layout, event, width in plan:
+            rows = np.flatnonzero(ev == event)
+            if len(rows):
+                raw = {s.name: out[rows, i] for i, s in enumerate(layout.signals[:width])}
+                messages[layout.name] = DecodedMessage(layout, rows, ts[rows], raw)
+        return DecodedChunk(codes.astype(np.int8), ts, messages)
+
+
+# Kernel state (carried from chunk to chunk).
+(
+    S_STARTED,
+    S_SHUT,
+    S_K,
+    S_HAVE1_0,
+    S_HAVE1_1,
+    S_HAVE2_0,
+    S_SW0,
+    S_SW1,
+    S_MOT0,
+    S_MOT1,
+    S_TQ0,
+    S_TQ1,
+    S_LOAD0,
+    S_INTERVALS,
+    S_ON_PERIOD,
+    _N_ISTATE,
+) = range(16)
+F_LAST_SYNC, _N_FSTATE = range(2)
+_MIN_INTERVALS: Final = 16
+"""SYNC intervals seen before skipped cycles are counted from the timestamps at all."""
+_ON_PERIOD_FRACTION: Final = 0.25
+"""An interval within this fraction of the period of it is 'on period' (a real-time run's are,
+mostly; a lockstep run's are spread: ~10 % on this machine)."""
+# The wire constants the kernels read (module globals: numba freezes them at compile time).
+_SW_FAULT: Final = w.SW_FAULT
+_SW_WARNING: Final = w.SW_WARNING
+_SW_STATE_MASK: Final = w.SW_STATE_MASK
+_SW_OPERATION_ENABLED: Final = w.SW_OPERATION_ENABLED
+_CW_ENABLE_OPERATION: Final = w.CW_ENABLE_OPERATION
+_FAULT, _ENABLED, _DISABLED = int(DriveState.FAULT), int(DriveState.ENABLED), int(DriveState.DISABLED)
+
+
+@njit(cache=True)
+def _drive_state(sw: int) -> int:
+    """The FEEDBACK state of a statusword, as the master reads it (loop/cia402.py ``_tpdo``)."""
+    state = _FAULT if sw & _SW_FAULT else _ENABLED
+    if (sw & _SW_STATE_MASK) != _SW_OPERATION_ENABLED or sw & _SW_WARNING:
+        state = _FAULT if sw & _SW_FAULT else _DISABLED
+    return state
+
+
+@njit(cache=True)
+def _translate_kernel(
+    codes: NDArray[np.int16],
+    ts: NDArray[np.float64],
+    values: NDArray[np.int64],
+    period: float,
+    cmd_disable: int,
+    first: int,
+    per: int,
+    ist: NDArray[np.int64],
+    fst: NDArray[np.float64],
+    ev: NDArray[np.int8],
+    out: NDArray[np.int64],
+) -> None:
+    """Rows in log order -> native cycle events in ``ev`` / ``out`` (a, b, c, cyc, st)."""
+    n = len(codes)
+    # Backward pass: a SYNC whose first following RPDO is not "enable operation" is the shutdown's.
+    shutdown = np.zeros(n, np.bool_)
+    next_cw = -1
+    for row in range(n - 1, -1, -1):
+        c = codes[row]
+        if c >= first and (c - first) % per == RP:
+            next_cw = values[row, 0]
+        elif c == C_SYNC:
+            shutdown[row] = next_cw != -1 and next_cw != _CW_ENABLE_OPERATION
+            next_cw = -1
+    for row in range(n):
+        c = codes[row]
+        if ist[S_SHUT] != 0:
+            continue  # after the shutdown's SYNC: nothing belongs to a cycle
+        if c == C_SYNC:
+            if shutdown[row]:
+                ist[S_SHUT] = 1
+                ev[row] = EV_CMD0
+                out[row, 0] = cmd_disable
+                continue
+            if ist[S_STARTED] == 0:
+                ist[S_STARTED] = 1
+                ist[S_K] = 0
+            else:
+                dt = ts[row] - fst[F_LAST_SYNC]
+                dk = 1
+                n_int, n_on = ist[S_INTERVALS], ist[S_ON_PERIOD]
+                if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int:  # a real-time run: count skips
+                    dk = max(1, int(np.floor(dt / period + 0.5)))
+                ist[S_INTERVALS] += 1
+                if abs(dt - period) < _ON_PERIOD_FRACTION * period:
+                    ist[S_ON_PERIOD] += 1
+                ist[S_K] += dk
+            fst[F_LAST_SYNC] = ts[row]
+            ist[S_HAVE1_0] = 0
+            ist[S_HAVE1_1] = 0
+            ist[S_HAVE2_0] = 0
+            ev[row] = EV_SYNC
+            out[row, 0] = ist[S_K] & 255
+            continue
+        if c < first:
+            continue
+        j = (c - first) // per
+        kind = (c - first) % per
+        if j > 1:
+            continue
+        cyc = ist[S_K] & 15
+        if kind == T1:
+            ist[S_HAVE1_0 + j] = 1
+            ist[S_SW0 + j] = values[row, 0]
+            ist[S_MOT0 + j] = values[row, 1]
+            ist[S_TQ0 + j] = values[row, 2]
+        elif kind == T2 and j == 0:
+            ist[S_HAVE2_0] = 1
+            ist[S_LOAD0] = values[row, 0]
+        elif kind == RP:
+            if values[row, 0] == _CW_ENABLE_OPERATION:
+                ev[row] = EV_SP0 + j
+                out[row, 0] = values[row, 1]
+                out[row, 1] = cyc  # the setpoint message's second signal
+            else:
+                ev[row] = EV_CMD0 + j
+                out[row, 0] = cmd_disable
+            continue
+        else:
+            continue
+        if ist[S_HAVE1_0 + j] != 0 and (j == 1 or ist[S_HAVE2_0] != 0):
+            ev[row] = EV_FB0 + j
+            out[row, 0] = (
+                ist[S_LOAD0] if j == 0 else 0
+            )  # a drive without TPDO2: load 0 (the law reads drive 1's)
+            out[row, 1] = ist[S_MOT0 + j]
+            out[row, 2] = ist[S_TQ0 + j]
+            out[row, 3] = cyc
+            out[row, 4] = _drive_state(ist[S_SW0 + j])
+            ist[S_HAVE1_0 + j] = 0
+            if j == 0:
+                ist[S_HAVE2_0] = 0
