@@ -36,9 +36,12 @@ def check_runnable(cfg: Config) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``check-config``."""
+    from dad_hil.wire.busload import schedule_load_from_config
+
     cfg = _shared.read_config(args.file)
     check_runnable(cfg)
     info = rig_summary(cfg)
+    info["bus_load"] = schedule_load_from_config(cfg).describe()  # worst case: bit stuffing
     if args.json:
         _shared.print_json({"ok": True, **info})
         return 0

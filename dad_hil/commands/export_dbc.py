@@ -33,7 +33,7 @@ def add_subparser(sub: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``export-dbc``."""
-    from dad_hil.wire.dbc_export import export_dbc  # cantools and canopen: only when it runs
+    from dad_hil.wire.dbc_export import dbc_text  # cantools and canopen: only when it runs
 
     cfg = _shared.load(args)
     out = Path(args.out)
@@ -42,13 +42,14 @@ def main(args: argparse.Namespace) -> int:
     if out.exists() and not args.force:
         raise UsageError(f"--out {out}: file exists (pass --force to overwrite it)")
     try:
-        with writing(out):
-            export_dbc(cfg, out, force=True)
+        text = dbc_text(cfg)
     except KeyError as exc:  # an object the EDS lacks
-        raise DadHilError(
-            f"{cfg.source}: drives: an EDS has no object {exc}; cannot export the PDO mapping"
-        ) from exc
+        raise DadHilError(f"{cfg.source}: drives: {exc.args[0]}; cannot export the PDO mapping") from exc
     except ValueError as exc:  # an object the master cannot pack either
         raise DadHilError(f"{cfg.source}: drives: {exc}; cannot export the PDO mapping") from exc
+    except OSError as exc:  # an EDS that cannot be read
+        raise DadHilError(f"{cfg.source}: drives: cannot read an EDS: {exc}") from exc
+    with writing(out), open(out, "w" if args.force else "x", encoding="utf-8") as f:
+        f.write(text)
     print(f"wrote {out} ({cfg.profile} profile, {len(cfg.drives)} drives, from {cfg.source})")
     return 0

@@ -390,6 +390,15 @@ class Reconstruction:
     """``config`` (the config's drive profile), or how the log itself showed it."""
 
 
+def _read_as(cfg: Config, rec: Reconstruction) -> Config:
+    """``cfg`` on the profile the log was read as (a native config's CiA 402 log: cia402)."""
+    if rec.profile == str(cfg.profile):
+        return cfg
+    from dad_hil.logs.cia402 import as_cia402
+
+    return as_cia402(cfg)
+
+
 def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, str, str]:
     """The decoder of ``cfg``'s drive profile, or of the profile the log's first chunk shows when
     the config says native and the SYNC frames are CiA 402's (0 bytes: no counter)."""
@@ -661,7 +670,7 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
         "frames_before_first_sync": counters["frames_before_first_sync"],
         "unanswered_cycles_dropped": counters["unanswered_cycles_dropped"],
     }
-    sched_load = schedule_load_from_config(cfg)
+    sched_load = schedule_load_from_config(_read_as(cfg, rec))
     bus_load = rec.bus.summary()
     bus_load["schedule_nominal"] = sched_load.nominal_load
     bus_load["schedule_worst_case"] = sched_load.worst_load

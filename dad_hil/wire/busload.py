@@ -202,6 +202,8 @@ class ScheduleLoad:
     """Fraction of bus time used, no stuffing."""
     heartbeat_load: float
     """The part of ``worst_load`` due to STATUS heartbeats."""
+    heartbeats: int = -1
+    """Heartbeat frames per ``heartbeat_s``: one per drive, plus the master's for CiA 402 (-1: n_drives)."""
 
     @property
     def rate_hz(self) -> float:
@@ -215,8 +217,10 @@ class ScheduleLoad:
 
     def describe(self) -> str:
         """One line for the user, e.g. for the run report."""
+        beats = self.n_drives if self.heartbeats < 0 else self.heartbeats
         return (
-            f"{self.rate_hz:g} Hz schedule ({self.frames_per_cycle} frames/cycle, {self.n_drives} drives)"
+            f"{self.rate_hz:g} Hz schedule ({self.frames_per_cycle} frames/cycle, {self.n_drives} drives,"
+            f" {beats} heartbeats per {self.heartbeat_s * 1e3:g} ms)"
             f" needs {_bits_text(self)} worst case = {100 * self.worst_load:.1f} %"
             f" of {_rate_text(self)} ({100 * self.nominal_load:.1f} % unstuffed)"
         )
@@ -276,9 +280,10 @@ def _frames_load(
     data_bitrate: float | None,
     cycle_dlcs: list[int],
     heartbeat_dlc: int,
+    extra_heartbeats: int = 0,
 ) -> ScheduleLoad:
     """The load of one cycle of frames of ``cycle_dlcs`` bytes per ``period_s``, plus one
-    heartbeat of ``heartbeat_dlc`` bytes per drive per ``heartbeat_s``."""
+    heartbeat of ``heartbeat_dlc`` bytes per drive (and ``extra_heartbeats`` more) per ``heartbeat_s``."""
     if period_s <= 0:
         raise ValueError(f"period must be > 0, got {period_s}")
     if bitrate <= 0:
@@ -296,7 +301,7 @@ def _frames_load(
         return sum(t(n, worst) for n in cycle_dlcs)
 
     rate = 1.0 / period_s
-    hb_rate = n_drives / heartbeat_s
+    hb_rate = (n_drives + extra_heartbeats) / heartbeat_s
     worst_load = rate * cycle(True) + hb_rate * t(heartbeat_dlc, True)
     nominal_load = rate * cycle(False) + hb_rate * t(heartbeat_dlc, False)
     return ScheduleLoad(
@@ -314,6 +319,7 @@ def _frames_load(
         worst_load=worst_load,
         nominal_load=nominal_load,
         heartbeat_load=hb_rate * t(heartbeat_dlc, True),
+        heartbeats=n_drives + extra_heartbeats,
     )
 
 
@@ -324,16 +330,22 @@ def cia402_schedule_load(
     heartbeat_s: float = DEFAULT_HEARTBEAT_S,
     fd: bool = False,
     data_bitrate: float | None = None,
+    master_heartbeat: bool = True,
 ) -> ScheduleLoad:
     """Bus load of the CiA 402 schedule (:mod:`dad_hil.loop.cia402`) per ``period_s``.
 
     Per cycle: one SYNC (0 bytes), per drive one RPDO1 (controlword + target torque, 4 bytes)
     and one TPDO1 (statusword + position actual + torque actual, 8 bytes), and the first drive's
-    TPDO2 (the load encoder, 4 bytes); each drive's NMT heartbeat (1 byte) every ``heartbeat_s``.
-    At 1 kHz and 1 Mbit/s that is 610 bits per cycle worst case: 61.1 % with the heartbeats.
+    TPDO2 (the load encoder, 4 bytes) -- the sizes of :func:`dad_hil.wire.cia402.planned_pdos`
+    with the shipped EDS (a test holds them equal); each drive's NMT heartbeat (1 byte) every
+    ``heartbeat_s`` and, with ``master_heartbeat``, the master's own (0x77F, 1 byte: the drives'
+    heartbeat consumer watches it; the master sends it every ``heartbeat_s`` rounded to whole
+    cycles). At 1 kHz and 1 Mbit/s that is 610 bits per cycle worst case, 61.2 % of the bus with
+    the three 1-byte heartbeats per 100 ms (``dad-hil check-config config/cia402.yaml`` prints it).
     """
     frames = [0] + n_drives * [4, 8] + ([4] if n_drives else [])
-    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 1)
+    extra = 1 if master_heartbeat else 0
+    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 1, extra)
 
 
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:

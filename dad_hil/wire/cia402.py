@@ -24,7 +24,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final
+from typing import TYPE_CHECKING, Any, Final
 
 if TYPE_CHECKING:
     from dad_hil.config import Config
@@ -243,8 +243,11 @@ def _od_entry(od: object, index: int, sub: int) -> tuple[int, int, int, int]:
     """(index, sub, bits, data type) of object ``index:sub`` in a canopen object dictionary."""
     import canopen
 
-    entry = od[index]  # type: ignore[index]  # KeyError: not in the EDS
-    var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[sub]
+    try:
+        entry = od[index]  # type: ignore[index]
+        var = entry if isinstance(entry, canopen.objectdictionary.ODVariable) else entry[sub]
+    except KeyError:
+        raise KeyError(f"0x{index:04X}:{sub}") from None
     return (index, sub, len(var), int(var.data_type or 0))  # 0: no type, refused by from_mapping
 
 
@@ -261,8 +264,13 @@ def planned_pdos(cfg: Config) -> list[DrivePdos]:
         od = canopen.import_od(str(d.eds_path), d.node_id)
         n = d.node_id
 
-        def layout(cob: int, objects: tuple[tuple[int, int], ...], od: object = od) -> PdoLayout:
-            return PdoLayout.from_mapping(cob, [_od_entry(od, x, s) for x, s in objects])
+        def layout(cob: int, objects: tuple[tuple[int, int], ...], od: object = od, d: Any = d) -> PdoLayout:
+            try:
+                return PdoLayout.from_mapping(cob, [_od_entry(od, x, s) for x, s in objects])
+            except KeyError as exc:
+                raise KeyError(f"{d.name}: its EDS {d.eds_path} has no object {exc.args[0]}") from None
+            except ValueError as exc:
+                raise ValueError(f"{d.name}: its EDS {d.eds_path}: {exc}") from None
 
         tpdo2 = layout(TPDO2_BASE + n, TPDO2_OBJECTS) if i == 0 else None
         out.append(
