@@ -421,6 +421,47 @@ def _drive_state(sw: int) -> int:
 
 
 @njit(cache=True)
+def _shutdown_syncs(
+    codes: NDArray[np.int16], values: NDArray[np.int64], first: int, per: int
+) -> NDArray[np.bool_]:
+    """Which SYNC rows are the shutdown's: the first RPDO after them is not "enable operation"."""
+    n = len(codes)
+    shutdown = np.zeros(n, np.bool_)
+    next_cw = -1
+    for row in range(n - 1, -1, -1):
+        c = codes[row]
+        if c >= first and (c - first) % per == RP:
+            next_cw = values[row, 0]
+        elif c == C_SYNC:
+            shutdown[row] = next_cw != -1 and next_cw != _CW_ENABLE_OPERATION
+            next_cw = -1
+    return shutdown
+
+
+@njit(cache=True)
+def _next_k(t: float, period: float, ist: NDArray[np.int64], fst: NDArray[np.float64]) -> int:
+    """The cycle index of a SYNC at ``t`` (see the module docstring: skips only in real time)."""
+    if ist[S_STARTED] == 0:
+        ist[S_STARTED] = 1
+        ist[S_K] = 0
+    else:
+        dt = t - fst[F_LAST_SYNC]
+        dk = 1
+        n_int, n_on = ist[S_INTERVALS], ist[S_ON_PERIOD]
+        if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int:  # a real-time run: count skips
+            dk = max(1, int(np.floor(dt / period + 0.5)))
+        ist[S_INTERVALS] += 1
+        if abs(dt - period) < _ON_PERIOD_FRACTION * period:
+            ist[S_ON_PERIOD] += 1
+        ist[S_K] += dk
+    fst[F_LAST_SYNC] = t
+    ist[S_HAVE1_0] = 0
+    ist[S_HAVE1_1] = 0
+    ist[S_HAVE2_0] = 0
+    return int(ist[S_K])
+
+
+@njit(cache=True)
 def _translate_kernel(
     codes: NDArray[np.int16],
     ts: NDArray[np.float64],
@@ -435,52 +476,23 @@ def _translate_kernel(
     out: NDArray[np.int64],
 ) -> None:
     """Rows in log order -> native cycle events in ``ev`` / ``out`` (a, b, c, cyc, st)."""
-    n = len(codes)
-    # Backward pass: a SYNC whose first following RPDO is not "enable operation" is the shutdown's.
-    shutdown = np.zeros(n, np.bool_)
-    next_cw = -1
-    for row in range(n - 1, -1, -1):
-        c = codes[row]
-        if c >= first and (c - first) % per == RP:
-            next_cw = values[row, 0]
-        elif c == C_SYNC:
-            shutdown[row] = next_cw != -1 and next_cw != _CW_ENABLE_OPERATION
-            next_cw = -1
-    for row in range(n):
+    shutdown = _shutdown_syncs(codes, values, first, per)
+    for row in range(len(codes)):
         c = codes[row]
         if ist[S_SHUT] != 0:
-            continue  # after the shutdown's SYNC: nothing belongs to a cycle
+            return  # after the shutdown's SYNC: nothing belongs to a cycle
         if c == C_SYNC:
             if shutdown[row]:
                 ist[S_SHUT] = 1
                 ev[row] = EV_CMD0
                 out[row, 0] = cmd_disable
-                continue
-            if ist[S_STARTED] == 0:
-                ist[S_STARTED] = 1
-                ist[S_K] = 0
             else:
-                dt = ts[row] - fst[F_LAST_SYNC]
-                dk = 1
-                n_int, n_on = ist[S_INTERVALS], ist[S_ON_PERIOD]
-                if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int:  # a real-time run: count skips
-                    dk = max(1, int(np.floor(dt / period + 0.5)))
-                ist[S_INTERVALS] += 1
-                if abs(dt - period) < _ON_PERIOD_FRACTION * period:
-                    ist[S_ON_PERIOD] += 1
-                ist[S_K] += dk
-            fst[F_LAST_SYNC] = ts[row]
-            ist[S_HAVE1_0] = 0
-            ist[S_HAVE1_1] = 0
-            ist[S_HAVE2_0] = 0
-            ev[row] = EV_SYNC
-            out[row, 0] = ist[S_K] & 255
-            continue
-        if c < first:
+                ev[row] = EV_SYNC
+                out[row, 0] = _next_k(ts[row], period, ist, fst) & 255
             continue
         j = (c - first) // per
         kind = (c - first) % per
-        if j > 1:
+        if c < first or j > 1:
             continue
         cyc = ist[S_K] & 15
         if kind == T1:
