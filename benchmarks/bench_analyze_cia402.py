@@ -102,7 +102,9 @@ def main() -> None:
         f"{'profile':<8} {'format':<6} {'frames':>9} {'cycles':>8} {'wall s':>7} {'cpu s':>7} {'Mframes/s':>10}"
     )
     for name, suffix, n, cycles, wall, cpu in rows:
-        print(f"{name:<8} {suffix:<6} {n:>9} {cycles:>8} {wall:>7.2f} {cpu:>7.2f} {n / wall / 1e6:>10.2f}")
+        print(
+            f"{name:<8} {suffix:<6} {n:>9} {cycles:>8} {wall:>7.2f} {cpu:>7.2f} {n / wall / 1e6:>15.2f} {n / cpu / 1e6:>10.2f}"
+        )
 
 
 if __name__ == "__main__":

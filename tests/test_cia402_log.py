@@ -328,3 +328,35 @@ def test_the_schedule_counts_the_master_heartbeat_and_the_planned_pdo_sizes(cfg:
     sizes = [d.rpdo1.size for d in w.planned_pdos(cfg)] + [d.tpdo1.size for d in w.planned_pdos(cfg)]
     tpdo2 = [d.tpdo2.size for d in w.planned_pdos(cfg) if d.tpdo2 is not None]
     assert sizes == [4, 4, 8, 8] and tpdo2 == [4]  # what cia402_schedule_load counts
+
+
+def test_a_real_time_recording_counts_skipped_slots_from_the_sync_timestamps(
+    cfg: Config, runs: Callable[[str], Recording], tmp_path: Path
+) -> None:
+    """The same frames re-timed as the real-time loop sends them (SYNC k on the grid t0 + k·T, small
+    jitter) with two slots skipped after cycle 500: the cycle indices follow the grid."""
+    path, result, _ = runs(".blf")
+    period = cfg.control.period_s
+    rng = np.random.default_rng(7)
+    msgs = read_all(path)
+    first = next(i for i, m in enumerate(msgs) if m.arbitration_id == w.SYNC_COB_ID)
+    t0 = msgs[first].timestamp
+    cycle, slot_offset = -1, 0.0
+    for m in msgs[first:]:
+        if m.arbitration_id == w.SYNC_COB_ID:
+            cycle += 1
+            slot = cycle + (2 if cycle > 500 else 0)
+            base = t0 + slot * period + rng.uniform(0, 20e-6)
+            slot_offset = 0.0
+        slot_offset += 10e-6  # the frames of a cycle follow its SYNC within the period
+        m.timestamp = base + slot_offset
+    timed = tmp_path / "real-time.blf"
+    with can.Logger(str(timed)) as writer:
+        for m in msgs:
+            writer.on_message_received(m)
+    a = analyze_log(timed, cfg)
+    n = len(result.series["t"])
+    want_k = np.arange(n) + np.where(np.arange(n) > 500, 2, 0)
+    np.testing.assert_array_equal(a.rows.k, want_k)
+    assert a.report["cycle_stats"]["skipped_cycles"] == 2 and a.report["timing"]["gaps"] == 1
+    np.testing.assert_array_equal(a.series["i1_cmd"], result.series["i1_cmd"])  # the same frames

@@ -970,8 +970,11 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
         f"  longest SYNC interval (gaps included) {ms(tim['sync_interval_max_s'])}"
         f" ({tim['sync_interval_max_counter_steps'] or '—'} counter steps)",
         f"  bus load (nominal) mean {pc(bus['nominal']['mean'])}, max {pc(bus['nominal']['max'])}"
-        f" per {bus['bin_s']:g} s; schedule {pc(bus['schedule_nominal'])}",
+        f" per {bus['bin_s']:g} s; schedule {pc(bus['schedule_nominal'])}"
+        f" ({pc(bus['schedule_worst_case'])} worst case, heartbeats included)",
     ]
+    if log.get("profile", "native") != "native":
+        lines.insert(1, f"  read as {log['profile']} (profile from the {log['profile_from']})")
     for name, d in report["drives"].items():
         if d["faults_total"]:
             first = d["faults"][0]
