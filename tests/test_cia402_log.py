@@ -360,3 +360,52 @@ def test_a_real_time_recording_counts_skipped_slots_from_the_sync_timestamps(
     np.testing.assert_array_equal(a.rows.k, want_k)
     assert a.report["cycle_stats"]["skipped_cycles"] == 2 and a.report["timing"]["gaps"] == 1
     np.testing.assert_array_equal(a.series["i1_cmd"], result.series["i1_cmd"])  # the same frames
+
+
+def test_a_run_stopped_by_an_emcy_analyzes_to_its_own_series_and_names_the_emcy(
+    cfg: Config, channel: str, tmp_path: Path
+) -> None:
+    """An EMCY mid-run: the master stops with an unanswered cycle and shuts down; the log's cycles
+    are the run's (the stopped one left out, as the run leaves it out) and the report names the EMCY."""
+    import threading
+
+    from dad_hil.loop.controller import Controller, loop_link
+    from dad_hil.loop.recording import Recorder
+    from firmware_model.cia402 import Cia402Rig
+
+    path = tmp_path / "emcy.blf"
+    with Recorder(path) as recorder:
+        rig = Cia402Rig(cfg, can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            ctl = Controller(
+                cfg,
+                loop_link(bus, cfg, name="test bus", recorder=recorder, peer_in_process=True),
+                lockstep=True,
+            )
+
+            def trip() -> None:
+                if rig.wait_for_syncs(400, timeout=60.0):
+                    with rig.lock:
+                        rig.slaves[1].drive.trip(0x2310)
+
+            t = threading.Thread(target=trip, daemon=True)
+            t.start()
+            result = ctl.run(5.0)
+            t.join()
+        finally:
+            bus.shutdown()
+            rig.close()
+    assert result.stop_reason == "safety stop" and "EMCY 0x2310" in str(result.error)
+    a = analyze_log(path, cfg)
+    n = len(result.series["t"])
+    assert a.report["cycles"] == n > 0
+    for key in SERIES:
+        np.testing.assert_array_equal(a.series[key], result.series[key], err_msg=key)
+    emcy = a.report["log"]["cia402"]["drive2"]
+    assert emcy["emcy_total"] >= 1 and emcy["emcy"][0]["code"] == "0x2310"
+    assert emcy["emcy"][0]["meaning"] == "continuous over-current"
+    assert any("drive2: " in line and "0x2310" in line for line in a.report["warnings"])
+    assert a.report["log"]["cia402"]["drive1"]["rated_torque_from"].startswith("the recording's SDO answer")
+    check = check_controller(path, cfg)
+    assert check.passed and check.equal == check.setpoints_compared

@@ -224,11 +224,12 @@ def test_a_drive_in_fault_is_refused_unless_clear_faults(cia402_cfg: Config, cha
 
 def test_bus_load_of_the_cia402_schedule(cfg_with: Callable[..., Config]) -> None:
     """1 kHz at 1 Mbit/s: SYNC 55 + 2 x (RPDO 95 + TPDO1 135) + TPDO2 95 = 610 bits worst case
-    per cycle, plus two 65-bit heartbeats every 100 ms: 61.13 %; 500 kbit/s cannot carry it."""
+    per cycle, plus three 65-bit heartbeats (both drives' and the master's) every 100 ms: 61.195 %;
+    500 kbit/s cannot carry it."""
     load = schedule_load_from_config(load_config(CIA402_YAML))
     assert load.frames_per_cycle == 6
     assert load.cycle_time_worst_s == pytest.approx(610e-6)
-    assert load.worst_load == pytest.approx(0.6113)
+    assert load.worst_load == pytest.approx(0.61195)
     slow = load_config(CIA402_YAML).with_changes(**{"bus.bitrate": 500_000})
-    with pytest.raises(ValueError, match=r"122\.3 % of 500 kbit/s"):
+    with pytest.raises(ValueError, match=r"122\.4 % of 500 kbit/s"):
         run_rig(slow, lockstep=True, duration=0.1)

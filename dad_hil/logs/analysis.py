@@ -684,6 +684,15 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
         "damage": rec.damage.as_dict() if rec.damage else None,
     }
     t0 = float(ts[0]) if len(ts) else None
+    extra = getattr(decoder, "report", None)  # a CiA 402 decoder: rated torques, EMCY, NMT states
+    if extra is not None:
+        log["cia402"] = extra()
+        for name, d in log["cia402"].items():
+            if d["emcy_total"]:
+                first = d["emcy"][0]
+                warnings.append(
+                    f"{name}: {d['emcy_total']} EMCY error(s), first {first['code']} ({first['meaning']})"
+                )
     return {
         "log": log,
         "cycle_stats": cycles,

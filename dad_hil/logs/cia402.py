@@ -45,7 +45,7 @@ import dataclasses
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -84,6 +84,9 @@ _SDO_UPLOAD_EXPEDITED_MASK: Final = 0xE3
 _SDO_UPLOAD_EXPEDITED: Final = 0x43
 """Byte 0 of an expedited SDO upload answer (ccs 2, e and s set; n in bits 2-3)."""
 _VIRTUAL_DLC: Final = 8
+_MAX_EMCY: Final = 200
+"""EMCY errors listed per drive in a report (the rest are only counted)."""
+_NMT_NAMES: Final = {0x00: "boot-up", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 
 
 @dataclass
@@ -195,6 +198,15 @@ class Cia402Decoder:
             self._sig[base + RP] = self._signals(base + RP, d.name, w.RPDO1_OBJECTS)
             if j == 0:
                 self._sig[base + T2] = self._signals(base + T2, d.name, w.TPDO2_OBJECTS)
+            emcy = self.wire[base + EMCY]
+            self._sig[base + EMCY] = (
+                emcy.signal(f"{d.name}_emcy_error_code"),
+                emcy.signal(f"{d.name}_emcy_error_register"),
+            )
+            self._sig[base + HB] = (self.wire[base + HB].signal(f"{d.name}_nmt_state"),)
+        self._emcy: list[list[dict[str, Any]]] = [[], []]
+        self._emcy_total = [0, 0]
+        self._nmt_last: list[int | None] = [None, None]
         self._virtual_layouts()
         self._ist = np.zeros(_N_ISTATE, np.int64)
         self._fst = np.full(_N_FSTATE, np.nan)
@@ -291,9 +303,53 @@ class Cia402Decoder:
             for i, s in enumerate(sigs):
                 values[rows, i] = s.raw(words[rows])
         self._rated_torque(codes, head)
+        self._services(codes, chunk.timestamp, values)
         if count:
             self._count(chunk, codes, reasons)
         return codes, values
+
+    def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
+        """EMCY frames (code not 0: an error) and the last heartbeat state, per drive."""
+        for j in range(2):
+            base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
+            rows = np.flatnonzero((codes == base + EMCY) & (values[:, 0] != 0))
+            self._emcy_total[j] += len(rows)
+            for r in rows[: max(0, _MAX_EMCY - len(self._emcy[j]))].tolist():
+                code = int(values[r, 0])
+                self._emcy[j].append(
+                    {
+                        "timestamp": float(ts[r]),
+                        "code": f"0x{code:04X}",
+                        "meaning": w.emcy_text(code),
+                        "error_register": f"0x{int(values[r, 1]):02X}",
+                    }
+                )
+            beats = np.flatnonzero(codes == base + HB)
+            if len(beats):
+                self._nmt_last[j] = int(values[beats[-1], 0])
+
+    def report(self) -> dict[str, Any]:
+        """What only a CiA 402 recording shows, per drive: the rated torque the currents are scaled
+        with (and where it came from), EMCY errors, the last heartbeat's NMT state."""
+        out: dict[str, Any] = {}
+        for j, d in enumerate(self.cfg.drives):
+            rated = self._rated_seen[j]
+            motor = self.cfg.rig.motor
+            emulated = w.emulated_rated_torque_mnm(
+                motor.torque_constant_nm_per_a, self.cfg.rig.drive.current_limit_a
+            )
+            nmt = self._nmt_last[j]
+            out[d.name] = {
+                "rated_torque_mnm": rated if rated is not None else emulated,
+                "rated_torque_from": "the recording's SDO answer (0x6076)"
+                if rated is not None
+                else "the emulated drive's (no SDO answer in the log)",
+                "amps_per_permille": self.proto.amps_per_permille[j],
+                "emcy": self._emcy[j],
+                "emcy_total": self._emcy_total[j],
+                "last_nmt_state": None if nmt is None else _NMT_NAMES.get(nmt, f"0x{nmt:02X}"),
+            }
+        return out
 
     def _rated_torque(self, codes: NDArray[np.int16], data: NDArray[np.uint8]) -> None:
         """The SDO upload answers of 0x6076 in the log: each drive's rated torque, as the master read it."""
