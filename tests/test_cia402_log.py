@@ -409,3 +409,17 @@ def test_a_run_stopped_by_an_emcy_analyzes_to_its_own_series_and_names_the_emcy(
     assert a.report["log"]["cia402"]["drive1"]["rated_torque_from"].startswith("the recording's SDO answer")
     check = check_controller(path, cfg)
     assert check.passed and check.equal == check.setpoints_compared
+
+
+@pytest.mark.parametrize("chunk_frames", [1, 5, 64])
+def test_chunk_boundaries_anywhere_give_the_same_cycles(
+    cfg: Config, runs: Callable[[str], Recording], chunk_frames: int
+) -> None:
+    """Rows held back across chunks (a SYNC whose first RPDO is in the next chunk): any chunking
+    rebuilds the same cycles, the shutdown's included."""
+    path, result, report = runs(".log")
+    a = analyze_log(path, cfg, chunk_frames=chunk_frames)
+    assert a.report["cycles"] == report["cycles"] and a.report["warnings"] == []
+    for key in SERIES:
+        np.testing.assert_array_equal(a.series[key], result.series[key], err_msg=key)
+    assert a.report["drives"]["drive1"]["commands"] == {"DISABLE": 1}

@@ -41,7 +41,6 @@ def main(args: argparse.Namespace) -> int:
     cfg = _shared.read_config(args.file)
     check_runnable(cfg)
     info = rig_summary(cfg)
-    info["bus_load"] = schedule_load_from_config(cfg).describe()  # worst case: bit stuffing
     if args.json:
         _shared.print_json({"ok": True, **info})
         return 0
@@ -49,6 +48,7 @@ def main(args: argparse.Namespace) -> int:
     for k, v in info.items():
         if k != "file":
             print(f"  {k:<30} {_shared.fmt_value(v)}")
+    print(f"  {'bus_load':<30} {schedule_load_from_config(cfg).describe()}")  # worst case: bit stuffing
     if info["omega_dt"] > OMEGA_DT_ADVICE:
         print(
             f"  warning: omega*dt = {info['omega_dt']:.3f} > {OMEGA_DT_ADVICE}; consider a smaller rig.substep_s"

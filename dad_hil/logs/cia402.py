@@ -30,8 +30,9 @@ them into the events of the native cycle kernel, following the master's own rule
   mille). The shutdown is: target torque 0 (a second RPDO in the last cycle), SYNC, disable
   voltage, SYNC. So a SYNC whose first following RPDO is not "enable operation" is the
   shutdown's: it becomes the native DRIVE_COMMAND DISABLE (the zero setpoints before it belong to
-  the shutdown, as for native) and every frame after it is ignored. To know that, a chunk is
-  translated up to its last SYNC; the rows from there wait for the next chunk (a few frames).
+  the shutdown, as for native) and every frame after it is ignored. To know that, the rows from
+  a chunk's last SYNC wait for the next chunk while no RPDO has followed it yet (a few frames;
+  at most :data:`_MAX_CARRY`).
 
 Currents: raw per mille times the drive's :func:`~dad_hil.wire.cia402.amps_per_permille` of its
 rated torque 0x6076 -- the value the recording's own SDO upload answer holds (the master reads it
@@ -84,6 +85,8 @@ _SDO_UPLOAD_EXPEDITED_MASK: Final = 0xE3
 _SDO_UPLOAD_EXPEDITED: Final = 0x43
 """Byte 0 of an expedited SDO upload answer (ccs 2, e and s set; n in bits 2-3)."""
 _VIRTUAL_DLC: Final = 8
+_MAX_CARRY: Final = 1 << 16
+"""Rows held back after an undecided SYNC at most (then it is taken for a cycle's)."""
 _MAX_EMCY: Final = 200
 """EMCY errors listed per drive in a report (the rest are only counted)."""
 _NMT_NAMES: Final = {0x00: "boot-up", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
@@ -141,7 +144,88 @@ def _virtual(
     return MessageLayout(name, -1, _VIRTUAL_DLC, sigs, kind=kind, node=node, code=code)
 
 
-class Cia402Decoder:
+class _ServiceFrames:
+    """What a CiA 402 recording shows besides the cycles: each drive's rated torque 0x6076 (from
+    the SDO answers), EMCY errors, the last heartbeat state (a part of :class:`Cia402Decoder`)."""
+
+    cfg: Config
+    proto: Cia402Wire
+    _rated_seen: list[int | None]
+    _emcy: list[list[dict[str, Any]]]
+    _emcy_total: list[int]
+    _nmt_last: list[int | None]
+
+    def _virtual_layouts(self) -> None:
+        raise NotImplementedError
+
+    def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
+        """EMCY frames (code not 0: an error) and the last heartbeat state, per drive."""
+        for j in range(2):
+            base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
+            rows = np.flatnonzero((codes == base + EMCY) & (values[:, 0] != 0))
+            self._emcy_total[j] += len(rows)
+            for r in rows[: max(0, _MAX_EMCY - len(self._emcy[j]))].tolist():
+                code = int(values[r, 0])
+                self._emcy[j].append(
+                    {
+                        "timestamp": float(ts[r]),
+                        "code": f"0x{code:04X}",
+                        "meaning": w.emcy_text(code),
+                        "error_register": f"0x{int(values[r, 1]):02X}",
+                    }
+                )
+            beats = np.flatnonzero(codes == base + HB)
+            if len(beats):
+                self._nmt_last[j] = int(values[beats[-1], 0])
+
+    def report(self) -> dict[str, Any]:
+        """What only a CiA 402 recording shows, per drive: the rated torque the currents are scaled
+        with (and where it came from), EMCY errors, the last heartbeat's NMT state."""
+        out: dict[str, Any] = {}
+        for j, d in enumerate(self.cfg.drives):
+            rated = self._rated_seen[j]
+            motor = self.cfg.rig.motor
+            emulated = w.emulated_rated_torque_mnm(
+                motor.torque_constant_nm_per_a, self.cfg.rig.drive.current_limit_a
+            )
+            nmt = self._nmt_last[j]
+            out[d.name] = {
+                "rated_torque_mnm": rated if rated is not None else emulated,
+                "rated_torque_from": "the recording's SDO answer (0x6076)"
+                if rated is not None
+                else "the emulated drive's (no SDO answer in the log)",
+                "amps_per_permille": self.proto.amps_per_permille[j],
+                "emcy": self._emcy[j],
+                "emcy_total": self._emcy_total[j],
+                "last_nmt_state": None if nmt is None else _NMT_NAMES.get(nmt, f"0x{nmt:02X}"),
+            }
+        return out
+
+    def _rated_torque(self, codes: NDArray[np.int16], data: NDArray[np.uint8]) -> None:
+        """The SDO upload answers of 0x6076 in the log: each drive's rated torque, as the master read it."""
+        for j, _n in enumerate(self.proto.node_ids):
+            rows = np.flatnonzero(codes == _FIRST_DRIVE_CODE + _PER_DRIVE * j + SDO)
+            if not len(rows):
+                continue
+            d = data[rows]
+            hit = (
+                ((d[:, 0] & _SDO_UPLOAD_EXPEDITED_MASK) == _SDO_UPLOAD_EXPEDITED)
+                & (d[:, 1] == (w.MOTOR_RATED_TORQUE & 0xFF))
+                & (d[:, 2] == (w.MOTOR_RATED_TORQUE >> 8))
+                & (d[:, 3] == 0)
+            )
+            if hit.any() and self._rated_seen[j] is None:
+                b = d[np.flatnonzero(hit)[0]]
+                unused = (int(b[0]) >> 2) & 3
+                rated = int.from_bytes(bytes(b[4 : 8 - unused]), "little")
+                if rated > 0:
+                    self._rated_seen[j] = rated
+                    kt = self.cfg.rig.motor.torque_constant_nm_per_a
+                    self.proto.amps_per_permille[j] = w.amps_per_permille(rated, kt)
+                    self._virtual_layouts()
+
+
+class Cia402Decoder(_ServiceFrames):
     """Decodes the chunks of a CiA 402 recording into the native cycle events (module docstring)."""
 
     def __init__(self, cfg: Config) -> None:
@@ -264,9 +348,17 @@ class Cia402Decoder:
                 np.concatenate((t0, ts)),
                 np.concatenate((v0, values)),
             )
+        # Only a SYNC whose first RPDO has not come yet is undecided (shutdown or not): hold the
+        # rows from it back; the rest can be translated (the kernel's state carries over).
         syncs = np.flatnonzero(codes == C_SYNC)
-        cut = int(syncs[-1]) if len(syncs) else 0
-        self._carry = (codes[cut:], ts[cut:], values[cut:])
+        cut = len(codes)
+        if len(syncs):
+            last = int(syncs[-1])
+            tail = codes[last:]
+            rpdo = (tail >= _FIRST_DRIVE_CODE) & ((tail - _FIRST_DRIVE_CODE) % _PER_DRIVE == RP)
+            if not rpdo.any() and len(tail) < _MAX_CARRY:  # bounded: a SYNC never answered is no shutdown
+                cut = last
+        self._carry = (codes[cut:], ts[cut:], values[cut:]) if cut < len(codes) else None
         return self._translate(codes[:cut], ts[:cut], values[:cut])
 
     def flush(self) -> DecodedChunk | None:
@@ -307,72 +399,6 @@ class Cia402Decoder:
         if count:
             self._count(chunk, codes, reasons)
         return codes, values
-
-    def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
-        """EMCY frames (code not 0: an error) and the last heartbeat state, per drive."""
-        for j in range(2):
-            base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
-            rows = np.flatnonzero((codes == base + EMCY) & (values[:, 0] != 0))
-            self._emcy_total[j] += len(rows)
-            for r in rows[: max(0, _MAX_EMCY - len(self._emcy[j]))].tolist():
-                code = int(values[r, 0])
-                self._emcy[j].append(
-                    {
-                        "timestamp": float(ts[r]),
-                        "code": f"0x{code:04X}",
-                        "meaning": w.emcy_text(code),
-                        "error_register": f"0x{int(values[r, 1]):02X}",
-                    }
-                )
-            beats = np.flatnonzero(codes == base + HB)
-            if len(beats):
-                self._nmt_last[j] = int(values[beats[-1], 0])
-
-    def report(self) -> dict[str, Any]:
-        """What only a CiA 402 recording shows, per drive: the rated torque the currents are scaled
-        with (and where it came from), EMCY errors, the last heartbeat's NMT state."""
-        out: dict[str, Any] = {}
-        for j, d in enumerate(self.cfg.drives):
-            rated = self._rated_seen[j]
-            motor = self.cfg.rig.motor
-            emulated = w.emulated_rated_torque_mnm(
-                motor.torque_constant_nm_per_a, self.cfg.rig.drive.current_limit_a
-            )
-            nmt = self._nmt_last[j]
-            out[d.name] = {
-                "rated_torque_mnm": rated if rated is not None else emulated,
-                "rated_torque_from": "the recording's SDO answer (0x6076)"
-                if rated is not None
-                else "the emulated drive's (no SDO answer in the log)",
-                "amps_per_permille": self.proto.amps_per_permille[j],
-                "emcy": self._emcy[j],
-                "emcy_total": self._emcy_total[j],
-                "last_nmt_state": None if nmt is None else _NMT_NAMES.get(nmt, f"0x{nmt:02X}"),
-            }
-        return out
-
-    def _rated_torque(self, codes: NDArray[np.int16], data: NDArray[np.uint8]) -> None:
-        """The SDO upload answers of 0x6076 in the log: each drive's rated torque, as the master read it."""
-        for j, _n in enumerate(self.proto.node_ids):
-            rows = np.flatnonzero(codes == _FIRST_DRIVE_CODE + _PER_DRIVE * j + SDO)
-            if not len(rows):
-                continue
-            d = data[rows]
-            hit = (
-                ((d[:, 0] & _SDO_UPLOAD_EXPEDITED_MASK) == _SDO_UPLOAD_EXPEDITED)
-                & (d[:, 1] == (w.MOTOR_RATED_TORQUE & 0xFF))
-                & (d[:, 2] == (w.MOTOR_RATED_TORQUE >> 8))
-                & (d[:, 3] == 0)
-            )
-            if hit.any() and self._rated_seen[j] is None:
-                b = d[np.flatnonzero(hit)[0]]
-                unused = (int(b[0]) >> 2) & 3
-                rated = int.from_bytes(bytes(b[4 : 8 - unused]), "little")
-                if rated > 0:
-                    self._rated_seen[j] = rated
-                    kt = self.cfg.rig.motor.torque_constant_nm_per_a
-                    self.proto.amps_per_permille[j] = w.amps_per_permille(rated, kt)
-                    self._virtual_layouts()
 
     def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
         st = self.stats
