@@ -99,7 +99,7 @@ def main() -> None:
                 wall, cpu = time.perf_counter() - t, time.process_time() - c
                 rows.append((name, suffix, len(big), a.report["cycles"], wall, cpu))
     print(
-        f"{'profile':<8} {'format':<6} {'frames':>9} {'cycles':>8} {'wall s':>7} {'cpu s':>7} {'Mframes/s':>10}"
+        f"{'profile':<8} {'format':<6} {'frames':>9} {'cycles':>8} {'wall s':>7} {'cpu s':>7} {'Mframes/s wall':>15} {'per cpu s':>10}"
     )
     for name, suffix, n, cycles, wall, cpu in rows:
         print(
