@@ -9,6 +9,7 @@ master sent and received) and its own metrics.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -176,9 +177,8 @@ def test_export_dbc_bad_inputs_are_one_line(tmp_path: Path, capsys: pytest.Captu
         (["--config", cia, "--out", str(exists)], "file exists"),
         (["--config", cia, "--out", str(tmp_path)], "is a directory"),
         (["--config", cia, "--out", str(tmp_path / "no" / "such" / "dir.dbc")], "cannot write"),
+        (["--config", cia, "--out", str(exists / "under-a-file.dbc")], "cannot write"),
     ]
-    import os
-
     if os.geteuid() != 0:  # root writes anywhere
         cases.append((["--config", cia, "--out", str(locked / "z.dbc")], "cannot write"))
     try:
