@@ -25,7 +25,7 @@ import yaml
 if TYPE_CHECKING:
     from dad_hil.config import Config
 
-__all__ = ["CorruptMode", "FaultKind", "FaultSpec", "fault_problems", "parse_fault_arg"]
+__all__ = ["CorruptMode", "Encoder", "FaultKind", "FaultSpec", "fault_problems", "parse_fault_arg"]
 
 
 class FaultKind(enum.StrEnum):
@@ -42,7 +42,7 @@ class FaultKind(enum.StrEnum):
     FROZEN_FEEDBACK = "frozen-feedback"
     """The drive's FEEDBACK cycle counter stops advancing (its data is frozen with it)."""
     ENCODER_GLITCH = "encoder-glitch"
-    """The load encoder the drive reports jumps by ``counts`` for the duration."""
+    """The encoder the drive reports (``encoder``: load or motor) jumps by ``counts`` for the duration."""
     OVERCURRENT = "overcurrent"
     """The measured current is off by ``current_a``: the drive's protection trips OVERCURRENT."""
     SUPPLY_SAG = "supply-sag"
@@ -62,6 +62,20 @@ class FaultKind(enum.StrEnum):
     FLIP_BIT = "flip-bit"
     """One random bit (drawn from ``seed``) of the drive's FEEDBACK payload is flipped: a
     corrupted sender (CAN's CRC would catch a bit error on the wire)."""
+    REORDER_DRIVES = "reorder-drives"
+    """The drive's FEEDBACK goes out after the other drive's of the same cycle (the bus
+    arbitrates by id, so the order within a cycle is not the drives' to choose)."""
+    BUS_OFF = "bus-off"
+    """The drive's CAN controller goes bus-off: it sends and hears nothing for the duration and
+    its firmware trips BUS_OFF (zero current at once); it rejoins after the duration with
+    ``recover`` (its STATUS then reports the fault), never without."""
+
+
+class Encoder(enum.StrEnum):
+    """Which encoder ``encoder-glitch`` hits."""
+
+    LOAD = "load"
+    MOTOR = "motor"
 
 
 class CorruptMode(enum.StrEnum):
@@ -110,7 +124,11 @@ class FaultSpec:
     """Per frame, for the frame faults (1: every frame of the window, a burst)."""
     seed: int = 0
     counts: int = 500
-    """``encoder-glitch``: the jump in load-encoder counts."""
+    """``encoder-glitch``: the jump in counts of the encoder hit."""
+    encoder: Encoder = Encoder.LOAD
+    """``encoder-glitch``: the load encoder or the drive's motor encoder."""
+    recover: bool = True
+    """``bus-off``: the drive rejoins the bus after the duration (False: it stays off)."""
     current_a: float = field(default=0.0, metadata={"check": _nonneg})
     """``overcurrent``: the error of the measured current (0: twice the current limit)."""
     voltage_v: float = field(default=0.0, metadata={"check": _nonneg})

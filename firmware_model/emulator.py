@@ -289,9 +289,9 @@ class Emulator:
             return
         if isinstance(frame, SyncFrame):
             self._on_sync(frame, now)
+        elif self._faults is not None and self._faults.loses(self._session_k, frame):
+            return  # lost on its way to the drive (an injected fault)
         elif isinstance(frame, SetpointFrame):
-            if self._faults is not None and self._faults.drops_setpoint(self._session_k, frame.node):
-                return  # lost on its way to the drive (an injected fault)
             last = self._last_counter  # a setpoint of an older cycle than the last SYNC is late
             self._drives.on_setpoint(
                 frame, now, late=last is not None and frame.cycle != last % self._cycle_modulus

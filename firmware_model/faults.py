@@ -28,7 +28,13 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
 * a stall: the emulator sends nothing for the duration (:class:`MutableLink` mutes its
   transmit side; it still takes frames, so its drives obey a DISABLE);
 * a babbling node and error-frame bursts: extra frames at every SYNC of the window (on a
-  python-can virtual bus there is no arbitration: they load the controller's receive path).
+  python-can virtual bus there is no arbitration: they load the controller's receive path);
+* reordered drives: the drive's FEEDBACK goes out after the other drive's of the same cycle;
+* bus-off: the drive's CAN controller leaves the bus -- its frames (FEEDBACK, STATUS) are lost
+  (:attr:`MutableLink.muted_ids`) and it hears nothing (:meth:`FaultInjector.deaf`), and its
+  firmware trips BUS_OFF at once (zero current: a drive cut off from its master must not hold a
+  setpoint it can no longer be told to drop); with ``recover`` it rejoins after the duration,
+  still in FAULT, and its STATUS says so; without, it stays off for the rest of the session.
 """
 
 from __future__ import annotations
@@ -41,8 +47,16 @@ import can
 import numpy as np
 
 from dad_hil.config import Config, CorruptMode, FaultKind, FaultSpec
+from dad_hil.fault_spec import Encoder
 from dad_hil.transport.link import Link
-from dad_hil.wire.protocol import DriveState, FaultCode, Protocol
+from dad_hil.wire.protocol import (
+    CommandFrame,
+    DriveState,
+    FaultCode,
+    MessageKind,
+    Protocol,
+    SetpointFrame,
+)
 from firmware_model import physics
 from firmware_model.drive import DriveFirmware
 
@@ -79,14 +93,16 @@ _FRAME_KINDS: Final = frozenset(
 
 class MutableLink(Link):
     """The emulator's :class:`Link` when faults are configured: :attr:`muted` swallows every send
-    (a stalled transmit side), counted in :attr:`muted_frames`."""
+    (a stalled transmit side), :attr:`muted_ids` the frames of those ids (a drive off the bus),
+    counted in :attr:`muted_frames`."""
 
     muted: bool = False
+    muted_ids: frozenset[int] = frozenset()
     muted_frames: int = 0
 
     def send(self, msg: can.Message, deadline: float | None = None) -> bool:
         """As :meth:`Link.send`, unless muted (then the frame is lost, and said to be sent)."""
-        if self.muted:
+        if self.muted or msg.arbitration_id in self.muted_ids:
             self.muted_frames += 1
             return True
         return super().send(msg, deadline)
@@ -177,15 +193,29 @@ class FaultInjector:
         link, stats = self._link, self._stats
         for extra in self._begin(k):
             link.send(extra)
-        for i, (d, motor, current) in enumerate(zip(self._drives, motors, currents, strict=True)):
-            for msg in self.feedback(k, i, d, (load, motor, current), cycle):
+        frames = [
+            self.feedback(k, i, d, (load, motor, current), cycle)
+            for i, (d, motor, current) in enumerate(zip(self._drives, motors, currents, strict=True))
+        ]
+        for i in self._send_order(k):
+            for msg in frames[i]:
                 if link.send(msg):
                     stats.feedback_frames += 1
+
+    def _send_order(self, k: int) -> list[int]:
+        """The drives' FEEDBACK order this cycle: a ``reorder-drives`` drive goes last."""
+        order = list(range(len(self._drives)))
+        for f in self._faults:
+            if f.spec.kind == FaultKind.REORDER_DRIVES and f.hits(k):
+                order.remove(f.drive)
+                order.append(f.drive)
+                self.injected += 1
+        return order
 
     def reset(self) -> None:
         """A new session: every fault armed again, every generator re-seeded."""
         period = self._cfg.control.period_s
-        self._faults = [_Active(s, i, *s.window(period)) for s, i in self._specs]
+        self._faults = [_Active(s, i, *_window(s, period)) for s, i in self._specs]
         self._oc_run = [0] * len(self._drives)
         self._params[physics.P_VS] = self._supply_v
         self._link.muted = False
@@ -195,6 +225,7 @@ class FaultInjector:
         frames) to send first."""
         supply, muted = self._supply_v, False
         extra: list[can.Message] = []
+        off: set[int] = set()
         for f in self._faults:
             kind = f.spec.kind
             if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
@@ -203,6 +234,8 @@ class FaultInjector:
                 self.injected += 1
             elif not f.on(k):
                 continue
+            elif kind == FaultKind.BUS_OFF:
+                off |= self._bus_off(f)
             elif kind == FaultKind.SUPPLY_SAG:
                 supply = min(supply, f.spec.voltage_v or 0.5 * self._supply_v)
             elif kind == FaultKind.STALL:
@@ -216,8 +249,26 @@ class FaultInjector:
                     d.trip(FaultCode.UNDERVOLTAGE)
                     self.injected += 1
         self._link.muted = muted
+        self._link.muted_ids = frozenset(off)
         self.injected += len(extra)
         return extra
+
+    def _bus_off(self, f: _Active) -> set[int]:
+        """A bus-off cycle of ``f``'s drive: the trip on its first, and the ids it cannot send."""
+        drive = self._drives[f.drive]
+        if not f.fired:
+            f.fired = True
+            drive.trip(FaultCode.BUS_OFF)
+            self.injected += 1
+        node = drive.node_id
+        return {self._protocol.frame_id(kind, node) for kind in (MessageKind.FEEDBACK, MessageKind.STATUS)}
+
+    def deaf(self, k: int, node: int) -> bool:
+        """Whether drive ``node`` is off the bus in session cycle ``k`` (it hears nothing)."""
+        return any(
+            f.spec.kind == FaultKind.BUS_OFF and f.on(k) and self._drives[f.drive].node_id == node
+            for f in self._faults
+        )
 
     def feedback(
         self, k: int, i: int, drive: DriveFirmware, sample: tuple[int, int, float], cycle: int
@@ -229,7 +280,10 @@ class FaultInjector:
             if f.drive != i or not f.on(k):
                 continue
             if f.spec.kind == FaultKind.ENCODER_GLITCH:
-                load += f.spec.counts
+                if f.spec.encoder == Encoder.MOTOR:
+                    motor += f.spec.counts
+                else:
+                    load += f.spec.counts
                 self.injected += 1
             elif f.spec.kind == FaultKind.OVERCURRENT:
                 current += f.spec.current_a or 2.0 * drive.current_limit_a
@@ -241,8 +295,17 @@ class FaultInjector:
                 frames = self._frame_fault(f, k, frames)
         return frames
 
+    def loses(self, k: int, frame: object) -> bool:
+        """Whether ``frame`` (a parsed frame to a drive, arriving in session cycle ``k``) never
+        reaches its drive: a dropped SETPOINT, or anything to a drive that is off the bus."""
+        if isinstance(frame, SetpointFrame):
+            return self.drops_setpoint(k, frame.node)
+        return isinstance(frame, CommandFrame) and self.deaf(k, frame.node)
+
     def drops_setpoint(self, k: int, node: int) -> bool:
         """Whether the SETPOINT to drive ``node`` arriving in session cycle ``k`` is lost."""
+        if self.deaf(k, node):
+            return True
         i = next(j for j, d in enumerate(self._drives) if d.node_id == node)
         for f in self._faults:
             if f.spec.kind == FaultKind.DROP_SETPOINT and f.drive == i and f.hits(k):
@@ -296,6 +359,14 @@ class FaultInjector:
             self.injected += 1
             return frames[:-1]
         return frames
+
+
+def _window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
+    """The fault's cycles; a bus-off without recovery lasts to the end of the session."""
+    first, end = spec.window(period_s)
+    if spec.kind == FaultKind.BUS_OFF and not spec.recover:
+        end = 1 << 62
+    return first, end
 
 
 def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:

@@ -22,7 +22,7 @@ from dad_hil import cli
 from dad_hil.config import Config, ConfigError, load_config
 from dad_hil.fault_spec import FaultKind, parse_fault_arg
 from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
-from dad_hil.loop.plausibility import load_step_bound_counts
+from dad_hil.loop.plausibility import load_step_bound_counts, motor_step_bound_counts
 from dad_hil.loop.run import RunOutcome, run_rig
 
 START = 100
@@ -203,7 +203,8 @@ FLIPS = [
     (57, "stale_feedback"),  # the cycle field no longer this cycle's
     (62, "malformed_frames"),  # the state field undefined
     (2, None),  # a load error of 4 counts: plausible, used, cannot be told apart
-    (30, None),  # motor counts: no plausibility bound on them, used
+    (30, "implausible_feedback"),  # a motor jump of 16384 counts: beyond the motor bound
+    (20, None),  # a motor error of 16 counts: within the motor bound, used
     (54, None),  # the current's high bits: within the signal range, used
 ]
 
@@ -271,6 +272,66 @@ def test_an_encoder_offset_that_stays_stops_the_rig(cfg: Config, tmp_path: Path)
     outcome, frames = _run(cfg, tmp_path, {"kind": "encoder-glitch", "counts": -800, "duration_cycles": 200})
     stop = _stopped(outcome, frames, limit - 1, "implausible load encoder", "drive1 (node 1)")
     _not_used(outcome, START, stop)
+
+
+def test_the_motor_bound_comes_from_the_rig(cfg: Config) -> None:
+    # Default rig: N x the load's ~27 rad/s plus the bare rotor's gain in one period at the
+    # current limit, x 1 ms, plus the gap at the motor (66°): ~3 rad, at 4096 counts/rev.
+    bound = motor_step_bound_counts(cfg)
+    assert 1500 < bound < 2500
+    assert motor_step_bound_counts(cfg, periods=10) > bound
+    heavier_rotor = cfg.with_changes(**{"rig.motor.rotor_inertia_kgm2": 1e-4})
+    assert motor_step_bound_counts(heavier_rotor) < bound
+
+
+def test_a_motor_encoder_glitch_is_rejected_as_implausible(cfg: Config, tmp_path: Path) -> None:
+    # The fused estimator takes the load angle from the motor encoders: a motor glitch would
+    # be acted on as surely as a load one.
+    glitch = {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000, "drive": "drive2"}
+    outcome, frames = _run(cfg, tmp_path, glitch)
+    loop = _rode_through(outcome, frames)
+    assert loop["implausible_feedback"] == 1
+    assert loop["missed_feedback"] == {"drive1": 0, "drive2": 1}
+    _not_used(outcome, START, START + 1)
+    assert np.nanmax(np.abs(np.diff(outcome.result.series["motor2_counts"]))) < motor_step_bound_counts(cfg)
+
+
+def test_a_motor_encoder_offset_that_stays_stops_the_rig(cfg: Config, tmp_path: Path) -> None:
+    limit = cfg.realtime.stale_feedback_cycles
+    glitch = {"kind": "encoder-glitch", "encoder": "motor", "counts": -30_000, "duration_cycles": 200}
+    outcome, frames = _run(cfg, tmp_path, glitch)
+    stop = _stopped(outcome, frames, limit - 1, "implausible motor encoder", "drive1 (node 1)")
+    _not_used(outcome, START, stop)
+
+
+def test_the_order_of_the_drives_within_a_cycle_changes_nothing(cfg: Config, tmp_path: Path) -> None:
+    # The bus arbitrates by id: the order of the two FEEDBACK frames of one cycle is not the
+    # drives' choice, and the controller takes a cycle's feedback by node. Bit for bit the same.
+    (tmp_path / "clean").mkdir()
+    (tmp_path / "swapped").mkdir()
+    clean, _ = _run(cfg, tmp_path / "clean")
+    swapped, frames = _run(cfg, tmp_path / "swapped", {"kind": "reorder-drives", "duration_cycles": 100})
+    _rode_through(swapped, frames)
+    assert swapped.report["emulator"]["faults_injected"] == 100
+    for key in ("i1_cmd", "i2_cmd", "load_counts", "true_theta"):
+        np.testing.assert_array_equal(swapped.result.series[key], clean.result.series[key])
+
+
+def test_a_drive_that_goes_bus_off_zeroes_itself_and_the_rig_stops(cfg: Config, tmp_path: Path) -> None:
+    limit = cfg.realtime.stale_feedback_cycles
+    outcome, frames = _run(cfg, tmp_path, {"kind": "bus-off", "drive": "drive2", "recover": False})
+    _stopped(outcome, frames, limit - 1, "no fresh feedback from drive2 (node 2)")
+    drive2 = outcome.report["emulator"]["drives"][1]
+    assert drive2["state"] == "FAULT" and drive2["fault"] == "BUS_OFF"
+    # It heard nothing after going off: neither the zero setpoints nor the DISABLE of the stop.
+    assert outcome.report["emulator"]["drives"][0]["state"] == "DISABLED"
+
+
+def test_a_drive_that_rejoins_after_bus_off_reports_it(cfg: Config, tmp_path: Path) -> None:
+    outcome, frames = _run(cfg, tmp_path, {"kind": "bus-off", "drive": "drive2", "duration_cycles": 3})
+    # Off for 3 cycles (held), back at START + 3 in FAULT: its FEEDBACK says so.
+    stop = _stopped(outcome, frames, 3, "drive2 (node 2)", "BUS_OFF")
+    assert stop == START + 3
 
 
 def test_overcurrent_trips_the_drive_and_stops_the_rig(cfg: Config, tmp_path: Path) -> None:

@@ -430,7 +430,7 @@ def test_malformed_frames_of_our_ids_are_rejected(proto: Protocol) -> None:
     _assert_rejected(proto, _data_frame(0x012, b"\x04"), "command 4 is not defined")
     _assert_rejected(proto, _data_frame(0x181, bytes(7) + b"\x30"), "state 3 is not defined")
     _assert_rejected(proto, _data_frame(0x701, b"\x03\x00\x00\x00"), "state 3 is not defined")
-    _assert_rejected(proto, _data_frame(0x702, b"\x00\x05\x00\x00"), "fault_code 5 is not defined")
+    _assert_rejected(proto, _data_frame(0x702, b"\x00\x06\x00\x00"), "fault_code 6 is not defined")
     for raw in (10001, -10001, 32767, -32768):
         data = raw.to_bytes(2, "little", signed=True) + b"\x00"
         _assert_rejected(proto, _data_frame(0x202, data), "out of range")

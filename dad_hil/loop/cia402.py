@@ -40,7 +40,7 @@ import can
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.loop.cia402_master import Cia402Master, DriveSetup
-from dad_hil.loop.plausibility import EncoderGate
+from dad_hil.loop.plausibility import FeedbackGate
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.cia402 import current_lsb_a, emcy_text, state_name
@@ -73,8 +73,7 @@ class Cia402Drives:
         self.setups: dict[int, DriveSetup] = {}
         self._missing_run = dict.fromkeys(self.nodes, 0)
         # Encoder glitches beyond what the rig can move are rejected, as native (INTEGER32 wire).
-        self._gate = EncoderGate(cfg, self.nodes, 32)
-        self._implausible: dict[int, str] = {}
+        self._gate = FeedbackGate(cfg, self.nodes, 32, 32)
         self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
         self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
         self._routes: dict[int, tuple[int, int]] = {}
@@ -249,14 +248,14 @@ class Cia402Drives:
                 raise SafetyStop(
                     f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
                 )
-            elif not self._plausible(n, f):
+            elif not self._gate.plausible(n, f, self.stats):
                 f = None  # an impossible position: as good as no feedback, never acted on
             if f is None:
                 self._missing_run[n] += 1
                 self.stats.missed_feedback[self.names[n]] += 1
                 ok = False
                 if self._missing_run[n] >= self.stale_limit:
-                    why = self._implausible.get(n) or "no fresh TPDOs"
+                    why = self._gate.why.get(n) or "no fresh TPDOs"
                     raise SafetyStop(
                         f"{why} from {self._who(n)} for {self._missing_run[n]} cycles"
                         f" (limit {self.stale_limit}); stopped the rig"
@@ -268,16 +267,6 @@ class Cia402Drives:
                 self._motor_unwrap[n].update(f.motor_counts),
             )
         return ok
-
-    def _plausible(self, n: int, f: FeedbackFrame) -> bool:
-        """Whether ``f``'s load position is one the rig can have reached (counted when not)."""
-        if self._gate.check(n, f.load_counts):
-            self._implausible.pop(n, None)
-            return True
-        self.stats.implausible_feedback += 1
-        jump, bound = self._gate.last_jump, self._gate.last_bound
-        self._implausible[n] = f"implausible load encoder (jump of {jump} counts > {bound})"
-        return False
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (node {n})"

@@ -6,8 +6,8 @@ whatever happened (:meth:`Drives.shutdown`), classifies every received frame (er
 and foreign frames are counted and never used as data; a STATUS that leaves ENABLED stops the
 run) and checks each cycle's feedback (:meth:`Drives.take_feedback`: feedback missing for
 ``realtime.stale_feedback_cycles`` cycles, or a drive reporting FAULT or leaving ENABLED, raises
-:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason). A load position that moved
-more than the rig can (:mod:`dad_hil.loop.plausibility`) is rejected like missing feedback:
+:class:`~dad_hil.errors.SafetyStop` naming the drive and the reason). A load or motor position
+that moved more than the rig can (:mod:`dad_hil.loop.plausibility`) is rejected like missing feedback:
 counted, never acted on, and a stop when it lasts as long.
 """
 
@@ -20,7 +20,7 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.loop.plausibility import EncoderGate
+from dad_hil.loop.plausibility import FeedbackGate
 from dad_hil.transport.link import Link
 from dad_hil.wire.protocol import (
     Command,
@@ -61,8 +61,7 @@ class Drives:
         self._load_unwrap = {n: proto.load_unwrapper() for n in self.nodes}
         self._motor_unwrap = {n: proto.motor_unwrapper() for n in self.nodes}
         # Encoder glitches beyond what the rig can move are rejected, never acted on.
-        self._gate = EncoderGate(cfg, self.nodes, proto.load_position_bits)
-        self._implausible: dict[int, str] = {}
+        self._gate = FeedbackGate(cfg, self.nodes, proto.load_position_bits, proto.motor_position_bits)
         self._last_status: dict[int, StatusFrame] = {}
         self._enabled = False
         self._fault_code_pending: int | None = None
@@ -100,14 +99,14 @@ class Drives:
                 self._gate.missed(n)
             elif f.state != DriveState.ENABLED:
                 raise SafetyStop(self._drive_problem(n, f.state))
-            elif not self._plausible(n, f):
+            elif not self._gate.plausible(n, f, self.stats):
                 f = None  # an impossible position: as good as no feedback, never acted on
             if f is None:
                 missing[n] += 1
                 self.stats.missed_feedback[self.names[n]] += 1
                 ok = False
                 if missing[n] >= limit:
-                    why = self._implausible.get(n) or "no fresh feedback"
+                    why = self._gate.why.get(n) or "no fresh feedback"
                     raise SafetyStop(
                         f"{why} from {self.names[n]} (node {n}) for {missing[n]} cycles"
                         f" (limit {limit}); stopped the rig"
@@ -119,18 +118,6 @@ class Drives:
                 self._motor_unwrap[n].update(f.motor_counts),
             )
         return ok
-
-    def _plausible(self, n: int, f: FeedbackFrame) -> bool:
-        """Whether ``f``'s load position is one the rig can have reached (counted when not)."""
-        gate = self._gate
-        if gate.check(n, f.load_counts):
-            self._implausible.pop(n, None)
-            return True
-        self.stats.implausible_feedback += 1
-        self._implausible[n] = (
-            f"implausible load encoder (jump of {gate.last_jump} counts > {gate.last_bound})"
-        )
-        return False
 
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error, with the fault code when a drive reported FAULT before its STATUS came,

@@ -95,6 +95,13 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
         MatrixRow("flip bit (state)", {"kind": "flip-bit", "bit": 62}, False, 0, True),
         MatrixRow("encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
         MatrixRow(
+            "motor encoder glitch",
+            {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000},
+            False,
+            0,
+            True,
+        ),
+        MatrixRow(
             "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
         ),
         MatrixRow(
@@ -104,6 +111,11 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
         MatrixRow("reboot", {"kind": "reboot"}, True, 0),
         MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
         MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow(
+            "reorder drives", {"kind": "reorder-drives", "duration_cycles": 50}, False, 0, visible=False
+        ),
+        MatrixRow("bus-off, rejoins", {"kind": "bus-off", "duration_cycles": 5}, True, 5),
+        MatrixRow("bus-off, stays off", {"kind": "bus-off", "recover": False}, True, stale - 1),
         MatrixRow("babble", {"kind": "babble", "duration_cycles": 50}, False, 0),
         MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
     ]

@@ -154,6 +154,8 @@ class FaultCode(IntEnum):
     OVERCURRENT = 2
     UNDERVOLTAGE = 3
     INTERNAL = 4
+    BUS_OFF = 5
+    """The drive's CAN controller went bus-off: it zeroed its current at once."""
 
 
 class Command(IntEnum):
