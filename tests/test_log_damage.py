@@ -9,6 +9,8 @@ are read too). The frames must be exactly python-can's frames of the undamaged l
 
 from __future__ import annotations
 
+import importlib.util
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -241,3 +243,40 @@ def test_a_blf_object_size_field_of_4_gib_inside_a_container_is_damage(tmp_path:
     assert error is None and damage.count == 1
     after = _assert_around(tolerant, reference, sum(map(len, strict)))
     assert sum(map(len, strict)) + after == len(reference) - 1  # exactly the damaged object lost
+
+
+# ---------------------------------------------------------------------------------------------- MF4
+
+
+@pytest.mark.skipif(importlib.util.find_spec("asammdf") is None, reason="python-can's .mf4 needs asammdf")
+def test_non_finite_and_absurd_timestamps_in_an_mf4_are_damage_named_by_frame(tmp_path: Path) -> None:
+    """A real recording rewritten to ``.mf4`` (python-can's writer, asammdf) with a NaN, an
+    infinite and an absurd timestamp: each is damage named with the file and the frame's index,
+    the rest is analysed; ``--strict`` stops at the first."""
+    from dad_hil import cli
+    from dad_hil.config import load_config
+    from dad_hil.logs.analysis import analyze
+
+    log = tmp_path / "run.log"
+    assert cli.main(["run", "--lockstep", "--duration", "0.5", "--log", str(log)]) == 0
+    with can.LogReader(str(log)) as reader:
+        frames = list(reader)
+    bad_at = {len(frames) // 4: math.nan, len(frames) // 2: math.inf, 3 * len(frames) // 4: 1e300}
+    bad = tmp_path / "bad.mf4"
+    with can.Logger(str(bad)) as writer:
+        for i, msg in enumerate(frames):
+            msg.timestamp = bad_at.get(i, msg.timestamp)
+            writer.on_message_received(msg)
+    cfg = load_config()
+    whole = analyze([log], cfg).reports[0]
+    tolerant = analyze([bad], cfg).reports[0]
+    strict = analyze([bad], cfg, strict=True).reports[0]
+    assert tolerant["log"]["damage"]["damaged_units"] == len(bad_at)
+    assert tolerant["log"]["damage"]["read_ended_early"] is False
+    first = min(bad_at)
+    assert f"{bad}: frame {first}: bad timestamp nan" in tolerant["error"]
+    assert "the metrics are of the readable part around the damage" in tolerant["error"]
+    recorded = whole["cycle_stats"]["recorded"]
+    assert recorded - len(bad_at) <= tolerant["cycle_stats"]["recorded"] <= recorded
+    assert strict["error"].startswith(f"{bad}: frame {first}: bad timestamp nan")
+    assert strict["cycle_stats"]["recorded"] < 0.3 * recorded

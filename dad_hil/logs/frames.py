@@ -267,13 +267,14 @@ def _iter_python_can(
     total = 0
     failed: list[Exception] = []
     try:
-        for msg in messages_until_failure(reader, failed):
+        # ``position``: the frame's 0-based index in the file (damaged frames counted too).
+        for position, msg in enumerate(messages_until_failure(reader, failed)):
             try:
                 if not abs(msg.timestamp) < MAX_TIMESTAMP_S:
                     raise ValueError(f"bad timestamp {msg.timestamp!r}")
                 arrays.put_message(msg, code_for(index, table, channel_of(msg)))
             except ValueError as exc:
-                error = LogFormatError(path, total, f"frame {total}: {exc}", unit="frame")
+                error = LogFormatError(path, position, str(exc), unit="frame")
                 if damage is None:
                     failed.append(error)
                     break
