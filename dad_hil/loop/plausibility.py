@@ -116,10 +116,15 @@ class EncoderGate:
         self._half = self._modulus >> 1
         self._last: dict[int, int | None] = dict.fromkeys(nodes)
         self._age = dict.fromkeys(nodes, 1)
+        # The bound at each node's age, kept up to date (the check is on the hot path).
+        self._bound = {n: self._bound_at(1) for n in nodes}
         self.last_jump = 0
         """The rejected jump of the latest :meth:`check` that failed (counts)."""
         self.last_bound = 0
         """The bound it was judged by (counts)."""
+
+    def _bound_at(self, age: int) -> int:
+        return math.ceil(self._fixed + self._per_period * age)
 
     def fits(self, node: int, raw: int) -> bool:
         """Whether ``raw`` is a possible position for ``node`` now (remembers nothing but the
@@ -128,16 +133,17 @@ class EncoderGate:
         if last is None:
             return True
         jump = abs((raw - last + self._half) % self._modulus - self._half)
-        bound = math.ceil(self._fixed + self._per_period * self._age[node])
-        if jump > bound:
-            self.last_jump, self.last_bound = jump, bound
+        if jump > self._bound[node]:
+            self.last_jump, self.last_bound = jump, self._bound[node]
             return False
         return True
 
     def accept(self, node: int, raw: int) -> None:
         """``raw`` is ``node``'s position now: the next reading is judged from it."""
         self._last[node] = raw
-        self._age[node] = 1
+        if self._age[node] != 1:
+            self._age[node] = 1
+            self._bound[node] = self._bound_at(1)
 
     def check(self, node: int, raw: int) -> bool:
         """True (and remembered) when ``raw`` is a possible position for ``node`` now."""
@@ -150,6 +156,7 @@ class EncoderGate:
     def missed(self, node: int) -> None:
         """No reading from ``node`` this cycle: the next one is judged over one more period."""
         self._age[node] += 1
+        self._bound[node] = self._bound_at(self._age[node])
 
 
 class FeedbackGate:
@@ -176,13 +183,14 @@ class FeedbackGate:
     def check(self, node: int, load: int, motor: int) -> str | None:
         """None when both positions are possible (both remembered); else why not, in a few words
         (neither remembered: the next frame is judged over one more period)."""
-        for gate, raw in ((self.load, load), (self.motor, motor)):
-            if not gate.fits(node, raw):
-                self.missed(node)
-                return f"implausible {gate.encoder} encoder (jump of {gate.last_jump} counts > {gate.last_bound})"
-        self.load.accept(node, load)
-        self.motor.accept(node, motor)
-        return None
+        lg, mg = self.load, self.motor
+        if lg.fits(node, load) and mg.fits(node, motor):  # the hot path: both plausible
+            lg.accept(node, load)
+            mg.accept(node, motor)
+            return None
+        gate = mg if lg.fits(node, load) else lg
+        self.missed(node)
+        return f"implausible {gate.encoder} encoder (jump of {gate.last_jump} counts > {gate.last_bound})"
 
     def missed(self, node: int) -> None:
         """No frame from ``node`` this cycle."""
