@@ -61,6 +61,8 @@ class DriveCounters:
     """Times the communication watchdog tripped the drive into FAULT."""
     late_setpoints: int = 0
     """Accepted setpoints whose cycle field did not answer the latest SYNC (the caller decides)."""
+    stale_setpoints: int = 0
+    """Setpoints ignored because one of a newer cycle had already been taken (reordered frames)."""
     setpoints: int = 0
     """Setpoints accepted."""
     commands: int = 0
@@ -182,12 +184,17 @@ class DriveFirmware:
             self._set_state(DriveState.DISABLED)
         return True
 
-    def on_setpoint(self, current_a: float, now: float, *, late: bool = False) -> bool:
-        """Handle a well-formed SETPOINT; return True if accepted (drive ENABLED).
+    def on_setpoint(self, current_a: float, now: float, *, late: bool = False, stale: bool = False) -> bool:
+        """Handle a well-formed SETPOINT; return True if accepted (drive ENABLED, not stale).
 
         The accepted value is clamped to ``current_limit_a`` and applied at the next SYNC.
-        ``late`` marks a setpoint that does not answer the latest SYNC (only counted).
+        ``late`` marks a setpoint that does not answer the latest SYNC (only counted); ``stale``
+        one older than a setpoint already taken (ignored and counted: it neither replaces the
+        newer value nor feeds the watchdog).
         """
+        if stale:
+            self.counters.stale_setpoints += 1
+            return False
         if self._state != DriveState.ENABLED:
             self.counters.ignored_setpoints += 1
             return False

@@ -40,9 +40,17 @@ class DrivePair:
     """
 
     def __init__(
-        self, cfg: Config, protocol: Protocol, link: Link, stats: EmulatorStats, *, lockstep: bool
+        self,
+        cfg: Config,
+        protocol: Protocol,
+        link: Link,
+        stats: EmulatorStats,
+        lockstep: bool,
+        cycle_modulus: int,
     ) -> None:
         self.protocol, self.lockstep, self._link, self._stats = protocol, lockstep, link, stats
+        self._modulus = cycle_modulus
+        """Of the SETPOINT's cycle field (the SYNC counter modulo it)."""
         self._period = cfg.control.period_s
         heartbeat = cfg.firmware.heartbeat_s
         if lockstep:
@@ -56,6 +64,8 @@ class DrivePair:
         """Periods of SYNC time (Δcounter per SYNC): the lockstep clock."""
         self._wall_watchdog_s = max(cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
         self._wall_ref = {d.node_id: -math.inf for d in self.drives}
+        self._newest: dict[int, tuple[int, int]] = {d.node_id: (0, -1) for d in self.drives}
+        """Per drive: (cycle field, :attr:`ticks`) of the newest setpoint it took."""
 
     def time(self, now: float) -> float:
         """The drives' clock at wall time ``now``: ``now`` in real time, SYNC count x period in lockstep."""
@@ -75,12 +85,23 @@ class DrivePair:
             d.check_watchdog(t)
         return t
 
-    def on_setpoint(self, frame: SetpointFrame, now: float, late: bool) -> None:
-        """A SETPOINT arrived at wall time ``now`` (``late``: for an older cycle than the last SYNC)."""
+    def on_setpoint(self, frame: SetpointFrame, now: float, last_sync: int | None) -> None:
+        """A SETPOINT arrived at wall time ``now``, after the SYNC of counter ``last_sync``.
+
+        It is *late* when it does not answer that SYNC (counted, applied: a slow controller's
+        setpoint is still its newest), and *stale* when the drive already took a setpoint of a
+        newer cycle since that SYNC (reordered frames: ignored, counted, never applied over the
+        newer one). Only since the SYNC: the cycle field wraps, so after a stalled controller's
+        gap an older-looking cycle may be the newer one.
+        """
         self._stats.setpoints += 1
-        drive = self.by_node[frame.node]
-        if drive.on_setpoint(frame.current_a, self.time(now), late=late):
+        drive, mod = self.by_node[frame.node], self._modulus
+        cycle, ticks = self._newest[frame.node]
+        stale = ticks == self.ticks and 0 < (cycle - frame.cycle) % mod < mod // 2
+        late = last_sync is not None and frame.cycle != last_sync % mod
+        if drive.on_setpoint(frame.current_a, self.time(now), late=late, stale=stale):
             self._wall_ref[drive.node_id] = now
+            self._newest[frame.node] = (frame.cycle, self.ticks)
 
     def on_command(self, frame: CommandFrame, now: float) -> tuple[bool, bool]:
         """A COMMAND arrived at wall time ``now``: (the drive left ENABLED, a new session began).

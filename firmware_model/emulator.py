@@ -199,10 +199,10 @@ class Emulator:
         if missing:
             raise ValueError(f"protocol has no frames for drive node ids {missing}")
         self._stats = EmulatorStats(lockstep=lockstep)
-        self._drives = DrivePair(cfg, self.protocol, self._link, self._stats, lockstep=lockstep)
-        self.drives: tuple[DriveFirmware, ...] = self._drives.drives
         # The field widths come from the DBC (FEEDBACK's cycle: 4 bits, the SYNC counter mod 16).
         self._cycle_modulus = _modulus(self.protocol, MessageKind.FEEDBACK, "cycle", cfg.drives[0].node_id)
+        self._drives = DrivePair(cfg, self.protocol, self._link, self._stats, lockstep, self._cycle_modulus)
+        self.drives: tuple[DriveFirmware, ...] = self._drives.drives
         self._sync_modulus = _modulus(self.protocol, MessageKind.SYNC, "counter")
         self._plant = Plant(cfg)
         self._faults = FaultInjector.build(
@@ -289,13 +289,11 @@ class Emulator:
             return
         if isinstance(frame, SyncFrame):
             self._on_sync(frame, now)
+        elif isinstance(frame, SetpointFrame):  # injected faults may lose, hold or repeat it
+            for f in [frame] if self._faults is None else self._faults.setpoints(self._session_k, frame):
+                self._drives.on_setpoint(f, now, self._last_counter)
         elif self._faults is not None and self._faults.loses(self._session_k, frame):
-            return  # lost on its way to the drive (an injected fault)
-        elif isinstance(frame, SetpointFrame):
-            last = self._last_counter  # a setpoint of an older cycle than the last SYNC is late
-            self._drives.on_setpoint(
-                frame, now, late=last is not None and frame.cycle != last % self._cycle_modulus
-            )
+            return  # a command lost on its way to the drive (an injected bus-off)
         elif isinstance(frame, CommandFrame):
             self._on_command(frame, now)
         elif isinstance(frame, FeedbackFrame | StatusFrame):

@@ -22,8 +22,11 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
 * reordered FEEDBACK (two cycles swapped: the frame of a hit cycle goes out after the next
   cycle's own) and a flipped bit (one payload bit, drawn from the seeded generator, inverted:
   a corrupted sender, since CAN's CRC catches bit errors on the wire);
-* dropped SETPOINTs (:meth:`FaultInjector.drops_setpoint`): the drive never receives them, so
-  it holds its pending setpoint, and its watchdog trips WATCHDOG when the loss lasts longer;
+* SETPOINT faults, controller to drive (:meth:`FaultInjector.setpoints`): dropped (the drive
+  never receives it, so it holds its pending setpoint, and its watchdog trips WATCHDOG when the
+  loss lasts longer), delayed (it arrives just before the next cycle's own, late, and is
+  replaced by it), duplicated, reordered (it arrives just after the next cycle's own: the drive
+  ignores a setpoint older than one it took since the SYNC, so it never applies the older value);
 * a reboot: the drive's firmware restarts (DISABLED, boot-up STATUS);
 * a stall: the emulator sends nothing for the duration (:class:`MutableLink` mutes its
   transmit side; it still takes frames, so its drives obey a DISABLE);
@@ -78,6 +81,14 @@ OVERCURRENT_SAMPLES: Final = 3
 """SYNC samples in a row above the level before the drive trips (a filter against one bad sample)."""
 UNDERVOLTAGE_FRACTION: Final = 0.75
 """The under-voltage threshold, times the nominal supply."""
+_SETPOINT_KINDS: Final = frozenset(
+    {
+        FaultKind.DROP_SETPOINT,
+        FaultKind.DELAY_SETPOINT,
+        FaultKind.DUPLICATE_SETPOINT,
+        FaultKind.REORDER_SETPOINT,
+    }
+)
 _FRAME_KINDS: Final = frozenset(
     {
         FaultKind.DROP_FEEDBACK,
@@ -121,6 +132,8 @@ class _Active:
     fired: bool = False
     held: can.Message | None = None
     """Delayed: the frame to send next cycle; frozen: the frame sent again and again."""
+    held_setpoint: SetpointFrame | None = None
+    """Delayed or reordered SETPOINT: the one the drive receives with the next."""
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.spec.seed)
@@ -296,22 +309,34 @@ class FaultInjector:
         return frames
 
     def loses(self, k: int, frame: object) -> bool:
-        """Whether ``frame`` (a parsed frame to a drive, arriving in session cycle ``k``) never
-        reaches its drive: a dropped SETPOINT, or anything to a drive that is off the bus."""
-        if isinstance(frame, SetpointFrame):
-            return self.drops_setpoint(k, frame.node)
+        """Whether a COMMAND ``frame`` arriving in session cycle ``k`` never reaches its drive
+        (the drive is off the bus)."""
         return isinstance(frame, CommandFrame) and self.deaf(k, frame.node)
 
-    def drops_setpoint(self, k: int, node: int) -> bool:
-        """Whether the SETPOINT to drive ``node`` arriving in session cycle ``k`` is lost."""
-        if self.deaf(k, node):
-            return True
-        i = next(j for j, d in enumerate(self._drives) if d.node_id == node)
+    def setpoints(self, k: int, frame: SetpointFrame) -> list[SetpointFrame]:
+        """The SETPOINTs drive ``frame.node`` receives now, in order, as ``frame`` arrives in
+        session cycle ``k``: none (lost, or held for later), ``frame``, or with a held one."""
+        if self.deaf(k, frame.node):
+            return []
+        i = next(j for j, d in enumerate(self._drives) if d.node_id == frame.node)
+        frames = [frame]
         for f in self._faults:
-            if f.spec.kind == FaultKind.DROP_SETPOINT and f.drive == i and f.hits(k):
+            if f.drive != i or f.spec.kind not in _SETPOINT_KINDS:
+                continue
+            kind, late = f.spec.kind, f.held_setpoint
+            f.held_setpoint = None
+            if f.hits(k):
                 self.injected += 1
-                return True
-        return False
+                if kind == FaultKind.DROP_SETPOINT:
+                    return []
+                if kind == FaultKind.DUPLICATE_SETPOINT:
+                    frames = [*frames, frame]
+                    continue
+                f.held_setpoint, frames = frame, []  # delayed or reordered: it comes with the next
+            if late is not None:
+                # Delayed: before the next cycle's own (late, then replaced); reordered: after it.
+                frames = [late, *frames] if kind == FaultKind.DELAY_SETPOINT else [*frames, late]
+        return frames
 
     def _protect(self, i: int, drive: DriveFirmware, measured: float) -> None:
         """The over-current protection on the measured current of this SYNC's sample."""

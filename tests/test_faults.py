@@ -38,7 +38,7 @@ def _run(cfg: Config, tmp_path: Path, *faults: dict[str, Any], cycles: int = 250
     """A lockstep run with ``faults`` (each starting at START unless it says), recorded; the
     outcome and the number of frames the log reads back."""
     run_cfg = cfg.with_changes(faults=[{"start_cycle": START, **f} for f in faults])
-    log = tmp_path / "run.log"
+    log = tmp_path / f"run{len(list(tmp_path.glob('run*.log')))}.log"  # one test may run several
     outcome = run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True, log=str(log))
     with can.LogReader(str(log)) as reader:
         frames = sum(1 for _ in reader)
@@ -172,10 +172,69 @@ def test_a_burst_of_dropped_setpoints_trips_the_watchdog_and_stops_the_rig(
     assert _stopped(outcome, frames, watchdog, "drive2 (node 2) reported fault WATCHDOG") == START + watchdog
 
 
+def _drive_counters(outcome: RunOutcome, index: int) -> dict[str, int]:
+    return dict(outcome.report["emulator"]["drives"][index]["counters"])
+
+
+def test_a_delayed_setpoint_arrives_late_and_is_replaced_by_the_next(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "delay-setpoint", "drive": "drive2"})
+    _rode_through(outcome, frames)
+    late = [_drive_counters(clean, i)["late_setpoints"] for i in (0, 1)]
+    assert [_drive_counters(outcome, i)["late_setpoints"] for i in (0, 1)] == [late[0], late[1] + 1]
+    assert _drive_counters(outcome, 1)["stale_setpoints"] == 0
+
+
+def test_duplicated_setpoints_are_taken_twice_harmlessly(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "duplicate-setpoint", "duration_cycles": 20})
+    _rode_through(outcome, frames)
+    assert _drive_counters(outcome, 0)["setpoints"] == _drive_counters(clean, 0)["setpoints"] + 20
+    np.testing.assert_array_equal(outcome.result.series["true_theta"], clean.result.series["true_theta"])
+
+
+def test_reordered_setpoints_never_apply_the_older_value(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "reorder-setpoint", "drive": "drive1"})
+    _rode_through(outcome, frames)
+    counters = _drive_counters(outcome, 0)
+    assert counters["stale_setpoints"] == 1
+    assert counters["late_setpoints"] == _drive_counters(clean, 0)["late_setpoints"]
+
+
+def test_the_drive_ignores_a_setpoint_older_than_one_it_took_since_the_sync() -> None:
+    """Frame by frame on the emulator: after cycle 1's setpoint, cycle 0's (reordered) is ignored;
+    after a stalled controller's gap the wrapped cycle field is not mistaken for an older one."""
+    from dad_hil.wire.protocol import Command, Protocol
+    from firmware_model.emulator import Emulator
+
+    cfg = load_config()
+    proto = Protocol.from_config(cfg)
+    with can.Bus(interface="virtual", channel="stale-setpoint-bus") as bus:
+        emu = Emulator(cfg, bus, lockstep=True)
+        drive = emu.drives[0]
+        emu.handle(proto.command(1, Command.ENABLE), 0.0)
+        emu.handle(proto.sync(0), 0.0)
+        emu.handle(proto.setpoint(1, 0.25, 0), 0.0)
+        emu.handle(proto.sync(1), 0.0)
+        assert drive.applied_current_a == 0.25
+        emu.handle(proto.setpoint(1, 0.5, 1), 0.0)
+        emu.handle(proto.setpoint(1, 0.125, 0), 0.0)  # cycle 0's again, after cycle 1's
+        emu.handle(proto.sync(2), 0.0)
+        assert drive.applied_current_a == 0.5
+        assert drive.counters.stale_setpoints == 1
+        emu.handle(proto.sync(11), 0.0)  # nine slots skipped: the next setpoint's cycle is 11
+        emu.handle(
+            proto.setpoint(1, 0.75, 11), 0.0
+        )  # (1 - 11) mod 16 = 6: "older" if judged by the field alone
+        emu.handle(proto.sync(12), 0.0)
+        assert drive.applied_current_a == 0.75
+        assert drive.counters.stale_setpoints == 1
+
+
 def test_random_drops_are_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
     fault = {"kind": "drop-feedback", "duration_cycles": 100, "probability": 0.05, "seed": 7}
     first = _rode_through(*_run(cfg, tmp_path, fault))
-    (tmp_path / "run.log").unlink()
     second = _rode_through(*_run(cfg, tmp_path, fault))
     assert first["missed_feedback"] == second["missed_feedback"]
     assert 0 < first["missed_feedback"]["drive1"] < 20
@@ -232,7 +291,6 @@ def test_a_flipped_state_bit_that_reads_disabled_stops_the_rig(cfg: Config, tmp_
 def test_a_random_flipped_bit_is_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
     fault = {"kind": "flip-bit", "seed": 3, "duration_cycles": 5}
     first = _rode_through(*_run(cfg, tmp_path, fault))
-    (tmp_path / "run.log").unlink()
     second = _rode_through(*_run(cfg, tmp_path, fault))
     keys = ("implausible_feedback", "stale_feedback", "malformed_frames", "missed_feedback")
     assert [first[c] for c in keys] == [second[c] for c in keys]
@@ -307,10 +365,8 @@ def test_a_motor_encoder_offset_that_stays_stops_the_rig(cfg: Config, tmp_path: 
 def test_the_order_of_the_drives_within_a_cycle_changes_nothing(cfg: Config, tmp_path: Path) -> None:
     # The bus arbitrates by id: the order of the two FEEDBACK frames of one cycle is not the
     # drives' choice, and the controller takes a cycle's feedback by node. Bit for bit the same.
-    (tmp_path / "clean").mkdir()
-    (tmp_path / "swapped").mkdir()
-    clean, _ = _run(cfg, tmp_path / "clean")
-    swapped, frames = _run(cfg, tmp_path / "swapped", {"kind": "reorder-drives", "duration_cycles": 100})
+    clean, _ = _run(cfg, tmp_path)
+    swapped, frames = _run(cfg, tmp_path, {"kind": "reorder-drives", "duration_cycles": 100})
     _rode_through(swapped, frames)
     assert swapped.report["emulator"]["faults_injected"] == 100
     for key in ("i1_cmd", "i2_cmd", "load_counts", "true_theta"):
