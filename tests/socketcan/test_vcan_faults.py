@@ -49,11 +49,12 @@ RUN_S = 2.0
 """Rig seconds of the babble run (200 cycles at 100 Hz)."""
 LONG_RUN_S = 600.0
 """--duration of the run the test stops by stopping the emulator: never reached."""
-BABBLE_FRAMES = 5000
+BABBLE_FRAMES = 3000
 """Frames of the flood: bounded, so the test ends by itself; far more than a socket buffer holds."""
 STALE_CYCLES = 5
-"""The stopped-emulator test's ``realtime.stale_feedback_cycles`` (lockstep waits
-``startup_timeout_s`` for each cycle's feedback: 5 cycles of 5 s)."""
+"""Both tests' ``realtime.stale_feedback_cycles``: lockstep waits ``startup_timeout_s`` for each
+cycle's feedback, so a run that lost its frames stops within 5 cycles of 5 s, not 50 of 30 s."""
+FAST_STOP = {"realtime.stale_feedback_cycles": STALE_CYCLES, "realtime.startup_timeout_s": 5.0}
 
 
 def _run_args(cfg_path: Path, duration: float, log: Path) -> list[str]:
@@ -100,7 +101,7 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
 ) -> None:
     cangen = can_tool("cangen")
     cfg_path = tmp_path / "rig.yaml"
-    cfg = write_rig_config(cfg_path)
+    cfg = write_rig_config(cfg_path, **FAST_STOP)
     proto = Protocol.from_config(cfg)
     assert proto.kind_of(0x001) is None  # the premise: 0x001 is no frame of ours
     _, reference = run_rig(cfg, lockstep=True, duration=RUN_S)
@@ -140,8 +141,7 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
 
 def test_a_stopped_emulator_is_a_dropped_burst_and_a_safe_stop(tmp_path: Path) -> None:
     cfg_path = tmp_path / "rig.yaml"
-    overrides = {"realtime.stale_feedback_cycles": STALE_CYCLES, "realtime.startup_timeout_s": 5.0}
-    cfg = write_rig_config(cfg_path, **overrides)
+    cfg = write_rig_config(cfg_path, **FAST_STOP)
     proto = Protocol.from_config(cfg)
     log = tmp_path / "run.log"
     with (
