@@ -22,7 +22,7 @@ from dad_hil import cli
 from dad_hil.config import Config, ConfigError, load_config
 from dad_hil.fault_spec import FaultKind, parse_fault_arg
 from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
-from dad_hil.loop.plausibility import load_step_bound_counts
+from dad_hil.loop.plausibility import load_step_bound_counts, motor_step_bound_counts
 from dad_hil.loop.run import RunOutcome, run_rig
 
 START = 100
@@ -38,7 +38,7 @@ def _run(cfg: Config, tmp_path: Path, *faults: dict[str, Any], cycles: int = 250
     """A lockstep run with ``faults`` (each starting at START unless it says), recorded; the
     outcome and the number of frames the log reads back."""
     run_cfg = cfg.with_changes(faults=[{"start_cycle": START, **f} for f in faults])
-    log = tmp_path / "run.log"
+    log = tmp_path / f"run{len(list(tmp_path.glob('run*.log')))}.log"  # one test may run several
     outcome = run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True, log=str(log))
     with can.LogReader(str(log)) as reader:
         frames = sum(1 for _ in reader)
@@ -172,10 +172,69 @@ def test_a_burst_of_dropped_setpoints_trips_the_watchdog_and_stops_the_rig(
     assert _stopped(outcome, frames, watchdog, "drive2 (node 2) reported fault WATCHDOG") == START + watchdog
 
 
+def _drive_counters(outcome: RunOutcome, index: int) -> dict[str, int]:
+    return dict(outcome.report["emulator"]["drives"][index]["counters"])
+
+
+def test_a_delayed_setpoint_arrives_late_and_is_replaced_by_the_next(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "delay-setpoint", "drive": "drive2"})
+    _rode_through(outcome, frames)
+    late = [_drive_counters(clean, i)["late_setpoints"] for i in (0, 1)]
+    assert [_drive_counters(outcome, i)["late_setpoints"] for i in (0, 1)] == [late[0], late[1] + 1]
+    assert _drive_counters(outcome, 1)["stale_setpoints"] == 0
+
+
+def test_duplicated_setpoints_are_taken_twice_harmlessly(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "duplicate-setpoint", "duration_cycles": 20})
+    _rode_through(outcome, frames)
+    assert _drive_counters(outcome, 0)["setpoints"] == _drive_counters(clean, 0)["setpoints"] + 20
+    np.testing.assert_array_equal(outcome.result.series["true_theta"], clean.result.series["true_theta"])
+
+
+def test_reordered_setpoints_never_apply_the_older_value(cfg: Config, tmp_path: Path) -> None:
+    clean, _ = _run(cfg, tmp_path)
+    outcome, frames = _run(cfg, tmp_path, {"kind": "reorder-setpoint", "drive": "drive1"})
+    _rode_through(outcome, frames)
+    counters = _drive_counters(outcome, 0)
+    assert counters["stale_setpoints"] == 1
+    assert counters["late_setpoints"] == _drive_counters(clean, 0)["late_setpoints"]
+
+
+def test_the_drive_ignores_a_setpoint_older_than_one_it_took_since_the_sync() -> None:
+    """Frame by frame on the emulator: after cycle 1's setpoint, cycle 0's (reordered) is ignored;
+    after a stalled controller's gap the wrapped cycle field is not mistaken for an older one."""
+    from dad_hil.wire.protocol import Command, Protocol
+    from firmware_model.emulator import Emulator
+
+    cfg = load_config()
+    proto = Protocol.from_config(cfg)
+    with can.Bus(interface="virtual", channel="stale-setpoint-bus") as bus:
+        emu = Emulator(cfg, bus, lockstep=True)
+        drive = emu.drives[0]
+        emu.handle(proto.command(1, Command.ENABLE), 0.0)
+        emu.handle(proto.sync(0), 0.0)
+        emu.handle(proto.setpoint(1, 0.25, 0), 0.0)
+        emu.handle(proto.sync(1), 0.0)
+        assert drive.applied_current_a == 0.25
+        emu.handle(proto.setpoint(1, 0.5, 1), 0.0)
+        emu.handle(proto.setpoint(1, 0.125, 0), 0.0)  # cycle 0's again, after cycle 1's
+        emu.handle(proto.sync(2), 0.0)
+        assert drive.applied_current_a == 0.5
+        assert drive.counters.stale_setpoints == 1
+        emu.handle(proto.sync(11), 0.0)  # nine slots skipped: the next setpoint's cycle is 11
+        emu.handle(
+            proto.setpoint(1, 0.75, 11), 0.0
+        )  # (1 - 11) mod 16 = 6: "older" if judged by the field alone
+        emu.handle(proto.sync(12), 0.0)
+        assert drive.applied_current_a == 0.75
+        assert drive.counters.stale_setpoints == 1
+
+
 def test_random_drops_are_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
     fault = {"kind": "drop-feedback", "duration_cycles": 100, "probability": 0.05, "seed": 7}
     first = _rode_through(*_run(cfg, tmp_path, fault))
-    (tmp_path / "run.log").unlink()
     second = _rode_through(*_run(cfg, tmp_path, fault))
     assert first["missed_feedback"] == second["missed_feedback"]
     assert 0 < first["missed_feedback"]["drive1"] < 20
@@ -203,7 +262,8 @@ FLIPS = [
     (57, "stale_feedback"),  # the cycle field no longer this cycle's
     (62, "malformed_frames"),  # the state field undefined
     (2, None),  # a load error of 4 counts: plausible, used, cannot be told apart
-    (30, None),  # motor counts: no plausibility bound on them, used
+    (30, "implausible_feedback"),  # a motor jump of 16384 counts: beyond the motor bound
+    (20, None),  # a motor error of 16 counts: within the motor bound, used
     (54, None),  # the current's high bits: within the signal range, used
 ]
 
@@ -231,7 +291,6 @@ def test_a_flipped_state_bit_that_reads_disabled_stops_the_rig(cfg: Config, tmp_
 def test_a_random_flipped_bit_is_deterministic_in_lockstep(cfg: Config, tmp_path: Path) -> None:
     fault = {"kind": "flip-bit", "seed": 3, "duration_cycles": 5}
     first = _rode_through(*_run(cfg, tmp_path, fault))
-    (tmp_path / "run.log").unlink()
     second = _rode_through(*_run(cfg, tmp_path, fault))
     keys = ("implausible_feedback", "stale_feedback", "malformed_frames", "missed_feedback")
     assert [first[c] for c in keys] == [second[c] for c in keys]
@@ -271,6 +330,64 @@ def test_an_encoder_offset_that_stays_stops_the_rig(cfg: Config, tmp_path: Path)
     outcome, frames = _run(cfg, tmp_path, {"kind": "encoder-glitch", "counts": -800, "duration_cycles": 200})
     stop = _stopped(outcome, frames, limit - 1, "implausible load encoder", "drive1 (node 1)")
     _not_used(outcome, START, stop)
+
+
+def test_the_motor_bound_comes_from_the_rig(cfg: Config) -> None:
+    # Default rig: N x the load's ~27 rad/s plus the bare rotor's gain in one period at the
+    # current limit, x 1 ms, plus the gap at the motor (66°): ~3 rad, at 4096 counts/rev.
+    bound = motor_step_bound_counts(cfg)
+    assert 1500 < bound < 2500
+    assert motor_step_bound_counts(cfg, periods=10) > bound
+    heavier_rotor = cfg.with_changes(**{"rig.motor.rotor_inertia_kgm2": 1e-4})
+    assert motor_step_bound_counts(heavier_rotor) < bound
+
+
+def test_a_motor_encoder_glitch_is_rejected_as_implausible(cfg: Config, tmp_path: Path) -> None:
+    # The fused estimator takes the load angle from the motor encoders: a motor glitch would
+    # be acted on as surely as a load one.
+    glitch = {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000, "drive": "drive2"}
+    outcome, frames = _run(cfg, tmp_path, glitch)
+    loop = _rode_through(outcome, frames)
+    assert loop["implausible_feedback"] == 1
+    assert loop["missed_feedback"] == {"drive1": 0, "drive2": 1}
+    _not_used(outcome, START, START + 1)
+    assert np.nanmax(np.abs(np.diff(outcome.result.series["motor2_counts"]))) < motor_step_bound_counts(cfg)
+
+
+def test_a_motor_encoder_offset_that_stays_stops_the_rig(cfg: Config, tmp_path: Path) -> None:
+    limit = cfg.realtime.stale_feedback_cycles
+    glitch = {"kind": "encoder-glitch", "encoder": "motor", "counts": -30_000, "duration_cycles": 200}
+    outcome, frames = _run(cfg, tmp_path, glitch)
+    stop = _stopped(outcome, frames, limit - 1, "implausible motor encoder", "drive1 (node 1)")
+    _not_used(outcome, START, stop)
+
+
+def test_the_order_of_the_drives_within_a_cycle_changes_nothing(cfg: Config, tmp_path: Path) -> None:
+    # The bus arbitrates by id: the order of the two FEEDBACK frames of one cycle is not the
+    # drives' choice, and the controller takes a cycle's feedback by node. Bit for bit the same.
+    clean, _ = _run(cfg, tmp_path)
+    swapped, frames = _run(cfg, tmp_path, {"kind": "reorder-drives", "duration_cycles": 100})
+    _rode_through(swapped, frames)
+    assert swapped.report["emulator"]["faults_injected"] == 100
+    for key in ("i1_cmd", "i2_cmd", "load_counts", "true_theta"):
+        np.testing.assert_array_equal(swapped.result.series[key], clean.result.series[key])
+
+
+def test_a_drive_that_goes_bus_off_zeroes_itself_and_the_rig_stops(cfg: Config, tmp_path: Path) -> None:
+    limit = cfg.realtime.stale_feedback_cycles
+    outcome, frames = _run(cfg, tmp_path, {"kind": "bus-off", "drive": "drive2", "recover": False})
+    _stopped(outcome, frames, limit - 1, "no fresh feedback from drive2 (node 2)")
+    drive2 = outcome.report["emulator"]["drives"][1]
+    assert drive2["state"] == "FAULT" and drive2["fault"] == "BUS_OFF"
+    # It heard nothing after going off: neither the zero setpoints nor the DISABLE of the stop.
+    assert outcome.report["emulator"]["drives"][0]["state"] == "DISABLED"
+
+
+def test_a_drive_that_rejoins_after_bus_off_reports_it(cfg: Config, tmp_path: Path) -> None:
+    outcome, frames = _run(cfg, tmp_path, {"kind": "bus-off", "drive": "drive2", "duration_cycles": 3})
+    # Off for 3 cycles (held), back at START + 3 in FAULT: its FEEDBACK says so.
+    stop = _stopped(outcome, frames, 3, "drive2 (node 2)", "BUS_OFF")
+    assert stop == START + 3
 
 
 def test_overcurrent_trips_the_drive_and_stops_the_rig(cfg: Config, tmp_path: Path) -> None:
