@@ -20,8 +20,10 @@ from dad_hil.errors import writing
 
 __all__ = [
     "allocation_style",
+    "key_label",
     "plot_error_comparison",
     "plot_position",
+    "plot_sweep_distributions",
     "plot_sweep_lines",
     "plot_sweep_ratios",
     "plot_torques",
@@ -208,15 +210,16 @@ def plot_sweep_lines(result: Mapping[str, Any], metrics: Sequence[str], path: Pa
             style = allocation_style(a)
             color = style.get("color")
             label = Allocation(a).label
-            truth = [_nan(r[a]["truth"][metric]) for r in rows]
-            meas = [_nan(r[a][metric]) for r in rows]
+            truth = [_nan(r.get(a, {}).get("truth", {}).get(metric)) for r in rows]
+            meas = [_nan(r.get(a, {}).get(metric)) for r in rows]
             ax.plot(xs, truth, marker="o", color=color, ls=style.get("ls", "-"), label=f"{label}, truth")
             ax.plot(xs, meas, marker="x", color=color, ls=":", alpha=0.6, label=f"{label}, measured")
-        ax.set_ylabel(metric, fontsize=8)
+        ax.set_ylabel(metric_label(metric), fontsize=8)
         ax.grid(True, alpha=0.3)
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=7)
-    axes[0].set_title("sweep (missing points: never settled)", fontsize=9)
-    axes[-1].set_xlabel(key)
+    fig.suptitle(f"dad-hil sweep over {key_label(key)}", fontsize=10)
+    axes[0].set_title("missing points: never settled, or the run failed", fontsize=8)
+    axes[-1].set_xlabel(key_label(key))
     save_figure(fig, path, dpi=100)
     return path
 
@@ -258,6 +261,8 @@ def plot_sweep_ratios(result: Mapping[str, Any], path: Path) -> Path:
         layout="constrained",
     )
     im = None
+    # a cell with no ratio (both never settle, a failed run) is grey and says why, never blank
+    cmap = plt.get_cmap("RdYlGn_r").with_extremes(bad="0.82")
     for i, a in enumerate(dads):
         for j, (metric, what) in enumerate(metrics):
             ax = axes[i][j]
@@ -265,19 +270,119 @@ def plot_sweep_ratios(result: Mapping[str, Any], path: Path) -> Path:
             texts = [[""] * len(v2) for _ in v1]
             for r in rows:
                 y, x = v1.index(r["point"][k1]), v2.index(r["point"][k2])
-                values[y][x], texts[y][x] = _ratio_cell(
-                    r[a]["truth"][metric], r[Allocation.SINGLE.value]["truth"][metric]
-                )
-            im = ax.imshow(values, cmap="RdYlGn_r", vmin=0.0, vmax=2.0, origin="lower", aspect="auto")
+                dad, single = r.get(a, {}), r.get(Allocation.SINGLE.value, {})
+                if "truth" not in dad or "truth" not in single:
+                    values[y][x], texts[y][x] = math.nan, "error"
+                    continue
+                values[y][x], texts[y][x] = _ratio_cell(dad["truth"][metric], single["truth"][metric])
+            im = ax.imshow(values, cmap=cmap, vmin=0.0, vmax=2.0, origin="lower", aspect="auto")
             for y, row_texts in enumerate(texts):
                 for x, text in enumerate(row_texts):
                     ax.text(x, y, text, ha="center", va="center", fontsize=7)
-            ax.set_xticks(range(len(v2)), [str(v) for v in v2])
-            ax.set_yticks(range(len(v1)), [str(v) for v in v1])
-            ax.set_xlabel(k2, fontsize=8)
-            ax.set_ylabel(k1, fontsize=8)
+            ax.set_xticks(range(len(v2)), [f"{v:.4g}" if isinstance(v, float) else str(v) for v in v2])
+            ax.set_yticks(range(len(v1)), [f"{v:.4g}" if isinstance(v, float) else str(v) for v in v1])
+            ax.set_xlabel(key_label(k2), fontsize=8)
+            ax.set_ylabel(key_label(k1), fontsize=8)
             ax.set_title(f"{what}: {Allocation(a).label} / single", fontsize=8)
     if im is not None:
         fig.colorbar(im, ax=axes, shrink=0.8, label="plant truth, D-AD / single (< 1: D-AD better)")
+    fig.suptitle(
+        f"D-AD against one drive over {key_label(k1)} and {key_label(k2)} (plant truth)", fontsize=10
+    )
+    save_figure(fig, path, dpi=100)
+    return path
+
+
+_UNITS = {
+    "deg": "deg",
+    "rad": "rad",
+    "kg": "kg",
+    "m": "m",
+    "nm": "N·m",
+    "nms": "N·m·s",
+    "kgm2": "kg·m²",
+    "ohm": "Ω",
+    "h": "H",
+    "a": "A",
+    "v": "V",
+    "s": "s",
+    "hz": "Hz",
+    "j": "J",
+    "pct": "%",
+    "rad_s": "rad/s",
+    "nm_per_rad": "N·m/rad",
+    "nm_per_a": "N·m/A",
+    "per_nm": "1/(N·m)",
+}
+
+
+def key_label(key: str) -> str:
+    """Readable axis text of a dotted config key: ``rig.gear.backlash_deg`` → "gear backlash [deg]"."""
+    parts = key.split(".")
+    leaf = parts[-1]
+    unit = ""
+    for suffix in sorted(_UNITS, key=len, reverse=True):
+        if leaf.endswith("_" + suffix):
+            leaf, unit = leaf[: -len(suffix) - 1], _UNITS[suffix]
+            break
+    section = parts[-2] if len(parts) > 1 and parts[-2] not in ("rig",) else ""
+    text = " ".join(w for w in (section, leaf.replace("_", " ")) if w)
+    return f"{text} [{unit}]" if unit else text
+
+
+_METRIC_LABELS = {
+    "settling_time_2pct_s": "2 % settling [s]",
+    "settling_time_5pct_s": "5 % settling [s]",
+    "rms_error_steady_rad": "steady RMS error [rad]",
+    "limit_cycle_amplitude_rad": "limit-cycle amplitude [rad]",
+    "gap_open_time_s": "time free in the gap [s]",
+    "copper_loss_j": "copper loss [J]",
+}
+
+
+def metric_label(metric: str) -> str:
+    """Readable axis text of a metric key."""
+    return _METRIC_LABELS.get(metric, metric.replace("_", " "))
+
+
+def _ecdf(ax: Any, values: Sequence[Any], n_all: int, style: dict[str, Any], label: str) -> None:
+    """One ECDF over all ``n_all`` runs: a run with no value (never settled) keeps the curve below
+    1, and the legend says how many."""
+    finite = sorted(float(v) for v in values if v is not None)
+    missing = n_all - len(finite)
+    if finite:
+        ys = [(i + 1) / n_all for i in range(len(finite))]
+        ax.step(
+            finite,
+            ys,
+            where="post",
+            color=style.get("color"),
+            ls=style.get("ls", "-"),
+            label=f"{label}" + (f" ({missing} of {n_all} never)" if missing else ""),
+        )
+    else:
+        ax.plot([], [], color=style.get("color"), label=f"{label} (none of {n_all})")
+
+
+def plot_sweep_distributions(rows: Sequence[Mapping[str, Any]], plan: Any, path: Path) -> Path:
+    """A Monte-Carlo ``sweep``: per allocation, the distribution (ECDF over all runs) of the
+    plant-truth 5 % settling, steady RMS error and copper loss. Runs that never settle (or
+    failed) hold the curve below 1, and the legend counts them."""
+    plt = _plt()
+    metrics = ("settling_time_5pct_s", "rms_error_steady_rad", "copper_loss_j")
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.0 * len(metrics), 3.6), squeeze=False, layout="constrained"
+    )
+    for ax, metric in zip(axes[0], metrics, strict=True):
+        for a in plan.allocations:
+            mine = [r for r in rows if r["allocation"] == a.value]
+            _ecdf(ax, [r[f"truth.{metric}"] for r in mine], len(mine), allocation_style(a.value), a.label)
+        ax.set_xlabel(f"{metric_label(metric)}, plant truth", fontsize=8)
+        ax.set_ylabel("fraction of runs ≤ x", fontsize=8)
+        ax.set_ylim(0, 1.02)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    varied = ", ".join(key_label(k) for k in plan.sample_keys)
+    fig.suptitle(f"Monte-Carlo over {varied}: {len(plan.points)} points (seed {plan.seed})", fontsize=10)
     save_figure(fig, path, dpi=100)
     return path
