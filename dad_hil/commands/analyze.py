@@ -62,6 +62,9 @@ def add_subparser(sub: Any) -> None:
         metavar="N",
         help="logs analysed in parallel (default: one per core, at most one per log)",
     )
+    # On Dask (the `sweep` extra): each log is one task; --out also gets analyze.parquet|csv.
+    p.add_argument("--scheduler", metavar="ADDRESS", help="analyse on this Dask scheduler (tcp://host:8786)")
+    p.add_argument("--workers", type=_jobs, metavar="N", help="analyse on a Dask LocalCluster of N workers")
     p.set_defaults(func=main)
 
 
@@ -71,6 +74,8 @@ def main(args: argparse.Namespace) -> int:
     plot_dir = _shared.optional_dir(args.plot)
     out_dir = _shared.optional_dir(args.out)
     label = "analyze" if len(args.logs) > 1 else f"analyze {Path(args.logs[0]).name}"
+    if args.scheduler is not None or args.workers is not None:
+        return _print(args, _on_cluster(args, cfg, plot_dir, out_dir))
     result = analyze(
         args.logs,
         cfg,
@@ -82,6 +87,42 @@ def main(args: argparse.Namespace) -> int:
         progress=stderr_progress(label),
         strict=args.strict,
     )
+    return _print(args, result)
+
+
+def _on_cluster(args: argparse.Namespace, cfg: Any, plot_dir: Path | None, out_dir: Path | None) -> Any:
+    """The logs analysed on Dask, one task each (docs/design.md §8); the table in ``out_dir``."""
+    from dad_hil.errors import UsageError
+    from dad_hil.logs.analysis import AnalyzeResult
+    from dad_hil.results.table import write_table
+    from dad_hil.sim.cluster import ProgressLine, analyze_task, analyze_tasks, log_row, run_tasks
+
+    if args.jobs is not None:
+        raise UsageError("--jobs: not with --scheduler/--workers (the cluster's workers run the logs)")
+    if args.scheduler is not None and args.workers is not None:
+        raise UsageError("--workers: not with --scheduler (the cluster has its workers)")
+    tasks = analyze_tasks(
+        args.logs,
+        cfg,
+        allocation=args.allocation,
+        plot_dir=plot_dir,
+        out_dir=out_dir,
+        series_format=args.series,
+        strict=args.strict,
+    )
+    progress = ProgressLine("analyze", len(tasks))
+    done = dict(
+        run_tasks(analyze_task, tasks, scheduler=args.scheduler, workers=args.workers, progress=progress)
+    )
+    result = AnalyzeResult([done[i] for i in range(len(tasks))])
+    if out_dir is not None:
+        rows = [log_row(r) for r in result.reports]
+        path = write_table(rows, list(rows[0]), out_dir / "analyze")
+        print(f"wrote {path}", file=sys.stderr)
+    return result
+
+
+def _print(args: argparse.Namespace, result: Any) -> int:
     if args.json:
         _shared.print_json(result.report())
     elif result.usable:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from typing import Any
 
 from dad_hil.errors import DadHilError, UsageError
@@ -32,7 +32,10 @@ from dad_hil.errors import DadHilError, UsageError
 __all__ = [
     "INSTALL_HINT",
     "ProgressLine",
+    "analyze_task",
+    "analyze_tasks",
     "dask_available",
+    "log_row",
     "run_tasks",
     "warm_up",
 ]
@@ -203,3 +206,68 @@ def _run_on_dask(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+# --- analyze on a cluster ------------------------------------------------------------------------
+
+
+def analyze_task(task: Task) -> dict[str, Any]:
+    """Analyse one log (a dictionary of :func:`analyze_tasks`) on a worker; its report.
+
+    Output folders are the worker's: on a remote cluster they must be a filesystem the workers
+    share with the client.
+    """
+    from pathlib import Path
+
+    from dad_hil.config import parse_config
+    from dad_hil.logs.analysis import OutputOptions, analyze_one
+
+    cfg = parse_config(task["config"], source=task["source"])
+    outputs = OutputOptions(
+        Path(task["plot_dir"]) if task["plot_dir"] else None,
+        Path(task["out_dir"]) if task["out_dir"] else None,
+        task["series_format"],
+        task["prefix"],
+    )
+    return analyze_one(task["path"], cfg, task["allocation"], outputs, None, task["strict"])
+
+
+def analyze_tasks(
+    paths: Sequence[str],
+    cfg: Any,
+    *,
+    allocation: str | None,
+    plot_dir: Any,
+    out_dir: Any,
+    series_format: str,
+    strict: bool,
+) -> list[Task]:
+    """One plain dictionary per log (the config as a plain dict, the folders as strings)."""
+    from dad_hil.config import to_dict
+    from dad_hil.logs.analysis import _prefixes
+
+    raw = to_dict(cfg)
+    return [
+        {
+            "path": path,
+            "config": raw,
+            "source": cfg.source,
+            "allocation": allocation,
+            "plot_dir": str(plot_dir) if plot_dir is not None else None,
+            "out_dir": str(out_dir) if out_dir is not None else None,
+            "series_format": series_format,
+            "prefix": prefix,
+            "strict": strict,
+        }
+        for path, prefix in zip(paths, _prefixes(paths), strict=True)
+    ]
+
+
+def log_row(report: Mapping[str, Any]) -> dict[str, Any]:
+    """One analysed log as a table row: ``log``, ``error``, then the measured metric columns of a
+    sweep's row (a log holds no plant truth)."""
+    from dad_hil.sim.sweeps import row_of_metrics
+
+    metrics = row_of_metrics({k: v for k, v in report.items() if k != "truth"})
+    measured = {k: v for k, v in metrics.items() if not k.startswith("truth.")}
+    return {"log": report["log"]["path"], "error": report.get("error"), **measured}
