@@ -252,7 +252,11 @@ def test_analyze_of_several_logs_on_a_local_cluster_equals_one_by_one(
         timeout=600,
     )
     assert res.returncode == 0, res.stderr
-    assert json_safe(json.loads(res.stdout)) == json_safe(one_by_one)
+    got = json.loads(res.stdout)
+    for r in got:  # --out: each log's series and metrics, written by the worker
+        written = [Path(w) for w in r.pop("written")]
+        assert written and all(w.parent == out and w.stat().st_size > 0 for w in written)
+    assert json_safe(got) == json_safe(one_by_one)
     rows = read_table(next(out.glob("analyze.*[tv]")))
     assert [r["log"] for r in rows] == logs
     for r, want in zip(rows, one_by_one, strict=True):
