@@ -55,7 +55,12 @@ def _on_cluster(tasks: list[dict], workers: int, repeat: int) -> tuple[float, fl
     """(best wall of the tasks, wall of starting and warming the cluster)."""
     t0 = time.perf_counter()
     with LocalCluster(
-        n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
     ) as cluster:
         # one round of tiny tasks: the workers have joined and run the warm-up plugin
         list(

@@ -40,7 +40,12 @@ DURATION_S = 1.5
 def local_cluster() -> Iterator[Any]:
     """A LocalCluster of 2 worker processes (1 thread each) on 127.0.0.1, shared by the module."""
     with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
     ) as c:
         yield c
 

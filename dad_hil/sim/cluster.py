@@ -115,6 +115,8 @@ def _local_cluster(workers: int | None) -> Any:
         processes=True,
         host="127.0.0.1",
         dashboard_address=None,
+        # the scheduler's HTTP server (health, metrics) on a free port of 127.0.0.1, not :8787
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
         silence_logs=logging.ERROR,
     )
 
