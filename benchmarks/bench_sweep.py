@@ -34,6 +34,13 @@ from dad_hil.sim.cluster import run_tasks, warm_up
 from dad_hil.sim.sweeps import plan_sweep, run_sweep_task
 
 
+def timed_task(task: dict) -> tuple[dict, float, float]:
+    """:func:`run_sweep_task` with its own wall and CPU time (measured where it runs)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    row = run_sweep_task(task)
+    return row, time.perf_counter() - t0, time.process_time() - c0
+
+
 def _tasks(n: int, duration: float, allocation: str) -> list[dict]:
     cfg = load_config()
     values = [round(0.25 + 1.75 * i / max(n - 1, 1), 4) for i in range(n)]
@@ -41,18 +48,22 @@ def _tasks(n: int, duration: float, allocation: str) -> list[dict]:
     return plan_sweep(cfg, grid, allocations=(Allocation(allocation),), duration_s=duration).tasks()
 
 
-def _bare(tasks: list[dict], repeat: int) -> float:
-    best = float("inf")
+def _bare(tasks: list[dict], repeat: int) -> tuple[float, float]:
+    """(best wall, CPU of that round) of the plain loop."""
+    best, cpu = float("inf"), 0.0
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rows = [run_sweep_task(t) for t in tasks]
-        best = min(best, time.perf_counter() - t0)
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cpu = wall, time.process_time() - c0
         assert all(r["error"] is None for r in rows)
-    return best
+    return best, cpu
 
 
-def _on_cluster(tasks: list[dict], workers: int, repeat: int) -> tuple[float, float]:
-    """(best wall of the tasks, wall of starting and warming the cluster)."""
+def _on_cluster(tasks: list[dict], workers: int, repeat: int) -> tuple[float, float, float, float]:
+    """(best wall of the tasks, the CPU the tasks took on the workers in that round, the wall they
+    took there, the wall of starting and warming the cluster)."""
     t0 = time.perf_counter()
     with LocalCluster(
         n_workers=workers,
@@ -71,13 +82,15 @@ def _on_cluster(tasks: list[dict], workers: int, repeat: int) -> tuple[float, fl
             )
         )
         start = time.perf_counter() - t0
-        best = float("inf")
+        best, cpu, inside = float("inf"), 0.0, 0.0
         for _ in range(repeat):
             t1 = time.perf_counter()
-            rows = [r for _, r in run_tasks(run_sweep_task, tasks, scheduler=cluster.scheduler_address)]
-            best = min(best, time.perf_counter() - t1)
-            assert len(rows) == len(tasks) and all(r["error"] is None for r in rows)
-    return best, start
+            out = [r for _, r in run_tasks(timed_task, tasks, scheduler=cluster.scheduler_address)]
+            wall = time.perf_counter() - t1
+            if wall < best:
+                best, cpu, inside = wall, sum(c for _, _, c in out), sum(w for _, w, _ in out)
+            assert len(out) == len(tasks) and all(r["error"] is None for r, _, _ in out)
+    return best, cpu, inside, start
 
 
 def main() -> None:

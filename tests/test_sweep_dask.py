@@ -343,3 +343,19 @@ def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
     rows = read_table(next(tmp_path.glob("sweep.*[tv]")))
     assert 1 <= kept == len(rows) <= 8
     assert [int(r["point"]) for r in rows] == sorted(int(r["point"]) for r in rows)
+
+
+def test_a_task_the_cluster_cannot_finish_is_its_row_not_a_lost_sweep(local_cluster: Any) -> None:
+    # int({...}) raises on the worker: what a task whose worker died looks like to the client
+    tasks = [{"lead": {"point": 0}}, {"lead": {"point": 1}}]
+    got = dict(
+        cluster.run_tasks(
+            int,
+            tasks,
+            scheduler=local_cluster.scheduler_address,
+            on_error=lambda t, e: (t["lead"], type(e).__name__),
+        )
+    )
+    assert got == {0: ({"point": 0}, "TypeError"), 1: ({"point": 1}, "TypeError")}
+    with pytest.raises(TypeError):
+        list(cluster.run_tasks(int, tasks, scheduler=local_cluster.scheduler_address))

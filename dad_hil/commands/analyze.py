@@ -95,7 +95,13 @@ def _on_cluster(args: argparse.Namespace, cfg: Any, plot_dir: Path | None, out_d
     from dad_hil.errors import UsageError
     from dad_hil.logs.analysis import AnalyzeResult
     from dad_hil.results.table import write_table
-    from dad_hil.sim.cluster import ProgressLine, analyze_task, analyze_tasks, log_row, run_tasks
+    from dad_hil.sim.cluster import (
+        ProgressLine,
+        analyze_task,
+        analyze_tasks,
+        log_row,
+        run_tasks,
+    )
 
     if args.jobs is not None:
         raise UsageError("--jobs: not with --scheduler/--workers (the cluster's workers run the logs)")

@@ -36,6 +36,7 @@ __all__ = [
     "analyze_tasks",
     "dask_available",
     "log_row",
+    "lost_log_report",
     "run_tasks",
     "warm_up",
 ]
@@ -147,6 +148,7 @@ def run_tasks(
     scheduler: str | None = None,
     workers: int | None = None,
     progress: ProgressLine | None = None,
+    on_error: Callable[[Task, BaseException], Any] | None = None,
 ) -> Generator[tuple[int, Any], None, None]:
     """Yield ``(index, fn(tasks[index]))`` as the tasks complete (any order).
 
@@ -154,7 +156,9 @@ def run_tasks(
     ``workers`` on a new LocalCluster of that many processes; neither, on a LocalCluster sized
     to the machine when Dask is installed and there is more than one task and one core, else in
     this process. ``fn`` must be importable on the workers (a module-level function of dad-hil)
-    and must not raise for a task's own failure (return its error in the result instead).
+    and must not raise for a task's own failure (return its error in the result instead);
+    ``on_error(task, exception)`` gives the result of a task the cluster lost (its worker died),
+    so that one lost task is one failed row, not a lost sweep (without it, that raises).
 
     Stopping the generator early (Ctrl-C while it is consumed) cancels what is still pending
     and closes the cluster it started.
@@ -167,7 +171,7 @@ def run_tasks(
         return
     if scheduler is None and workers is None:
         workers = min(len(tasks), os.cpu_count() or 1)
-    yield from _run_on_dask(fn, tasks, scheduler, workers, progress)
+    yield from _run_on_dask(fn, tasks, scheduler, workers, progress, on_error)
 
 
 def _run_here(
@@ -186,6 +190,7 @@ def _run_on_dask(
     scheduler: str | None,
     workers: int | None,
     progress: ProgressLine | None,
+    on_error: Callable[[Task, BaseException], Any] | None,
 ) -> Generator[tuple[int, Any], None, None]:
     from distributed import as_completed
 
@@ -197,7 +202,12 @@ def _run_on_dask(
         futures = client.map(fn, list(tasks), pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         for future in as_completed(futures):
-            result = future.result()
+            try:
+                result = future.result()
+            except Exception as exc:  # the task's worker died (KilledWorker), or it could not run there
+                if on_error is None:
+                    raise
+                result = on_error(tasks[index[future.key]], exc)
             if progress is not None:
                 progress.step()
             yield index[future.key], result
@@ -263,6 +273,16 @@ def analyze_tasks(
         }
         for path, prefix in zip(paths, _prefixes(paths), strict=True)
     ]
+
+
+def lost_log_report(task: Task, exc: BaseException) -> dict[str, Any]:
+    """The report of a log whose task the cluster lost: unusable, with the reason."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return {
+        "log": {"path": task["path"]},
+        "error": f"lost on the cluster: {type(exc).__name__}: {text}",
+        "fatal": True,
+    }
 
 
 def log_row(report: Mapping[str, Any]) -> dict[str, Any]:

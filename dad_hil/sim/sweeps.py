@@ -47,6 +47,7 @@ __all__ = [
     "LEAD_COLUMNS",
     "Sample",
     "SweepPlan",
+    "lost_task_row",
     "metric_columns",
     "parse_sample",
     "plan_sweep",
@@ -345,6 +346,16 @@ def run_sweep_task(task: Mapping[str, Any]) -> dict[str, Any]:
             **dict.fromkeys(metric_columns()),
         }
     return {**row, **row_of_metrics(metrics)}
+
+
+def lost_task_row(task: Mapping[str, Any], exc: BaseException) -> dict[str, Any]:
+    """The row of a task the cluster lost (its worker died): the point's lead and the error."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return {
+        **task["lead"],
+        "error": f"lost on the cluster: {type(exc).__name__}: {text}",
+        **dict.fromkeys(metric_columns()),
+    }
 
 
 # --- the nested report (JSON, Markdown, the figures) ---------------------------------------------
