@@ -107,19 +107,22 @@ def main() -> None:
     print(
         f"{a.tasks} tasks of {a.duration:g} s rig time ({a.allocation}); load average before: {os.getloadavg()}"
     )
-    bare = _bare(tasks, a.repeat)
+    bare, bare_cpu = _bare(tasks, a.repeat)
     print(
-        f"bare loop      : {bare:7.2f} s wall, {rig_s / bare:7.0f} rig-s per wall-s ({bare / a.tasks * 1e3:.0f} ms per task)"
+        f"bare loop      : {bare:7.2f} s wall, {rig_s / bare:7.0f} rig-s per wall-s ({bare / a.tasks * 1e3:.0f} ms"
+        f" per task); CPU {bare_cpu:.2f} s = {rig_s / bare_cpu:.0f} rig-s per CPU-s"
     )
-    one, start1 = _on_cluster(tasks, 1, a.repeat)
+    one, cpu1, in1, start1 = _on_cluster(tasks, 1, a.repeat)
     print(
         f"dask 1 worker  : {one:7.2f} s wall, {rig_s / one:7.0f} rig-s per wall-s; overhead vs bare "
-        f"{(one - bare) / a.tasks * 1e3:+.1f} ms per task ({(one / bare - 1) * 100:+.1f} %); cluster start + warm-up {start1:.1f} s"
+        f"{(one - bare) / a.tasks * 1e3:+.1f} ms per task ({(one / bare - 1) * 100:+.1f} %); in the tasks: "
+        f"{in1:.2f} s wall, CPU {cpu1:.2f} s ({(cpu1 / bare_cpu - 1) * 100:+.1f} % vs bare CPU); outside them "
+        f"{(one - in1) / a.tasks * 1e3:.1f} ms per task; cluster start + warm-up {start1:.1f} s"
     )
-    two, start2 = _on_cluster(tasks, 2, a.repeat)
+    two, cpu2, _, start2 = _on_cluster(tasks, 2, a.repeat)
     print(
         f"dask 2 workers : {two:7.2f} s wall, {rig_s / two:7.0f} rig-s per wall-s; speed-up over 1 worker "
-        f"{one / two:.2f}x; cluster start + warm-up {start2:.1f} s"
+        f"{one / two:.2f}x; in the tasks CPU {cpu2:.2f} s; cluster start + warm-up {start2:.1f} s"
     )
     per_run = two / a.tasks
     grid_s = start2 + 3000 * per_run
