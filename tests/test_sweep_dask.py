@@ -359,3 +359,32 @@ def test_a_task_the_cluster_cannot_finish_is_its_row_not_a_lost_sweep(local_clus
     assert got == {0: ({"point": 0}, "TypeError"), 1: ({"point": 1}, "TypeError")}
     with pytest.raises(TypeError):
         list(cluster.run_tasks(int, tasks, scheduler=local_cluster.scheduler_address))
+
+
+def test_without_pyarrow_the_table_is_csv_with_the_same_cells(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from dad_hil.results import table
+
+    rows = [
+        {"point": 0, "k": 0.5, "allocation": "single", "error": None, "m": 1.25, "flag": True},
+        {
+            "point": 1,
+            "k": 1,
+            "allocation": "single",
+            "error": "sweep point k=1: bad",
+            "m": None,
+            "flag": False,
+        },
+    ]
+    columns = ["point", "k", "allocation", "error", "m", "flag"]
+    monkeypatch.setattr(table, "parquet_available", lambda: False)
+    path = table.write_table(rows, columns, tmp_path / "sweep")
+    assert path.name == "sweep.csv"
+    assert path.read_text().splitlines() == [
+        "point,k,allocation,error,m,flag",
+        "0,0.5,single,,1.25,true",
+        "1,1.0,single,sweep point k=1: bad,,false",  # a column of ints and floats is floats
+    ]
+    back = table.read_table(path)
+    assert back[1]["error"] == "sweep point k=1: bad" and back[1]["m"] is None and back[0]["m"] == "1.25"
