@@ -178,10 +178,9 @@ def _run_here(
     fn: TaskFn, tasks: Sequence[Task], progress: ProgressLine | None
 ) -> Generator[tuple[int, Any], None, None]:
     for i, task in enumerate(tasks):
-        result = fn(task)
-        if progress is not None:
+        yield i, fn(task)
+        if progress is not None:  # after the caller took it, as on the cluster
             progress.step()
-        yield i, result
 
 
 def _run_on_dask(
@@ -208,9 +207,11 @@ def _run_on_dask(
                 if on_error is None:
                     raise
                 result = on_error(tasks[index[future.key]], exc)
+            yield index[future.key], result
+            # After the caller took the result: a progress line is never ahead of what is kept
+            # (a Ctrl-C right after it keeps the row it counted).
             if progress is not None:
                 progress.step()
-            yield index[future.key], result
     finally:
         pending = [f for f in futures if not f.done()]
         if pending:
