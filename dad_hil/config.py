@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+from typing import Any, Final, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
@@ -79,6 +79,17 @@ def _fraction(v: Any) -> str | None:
 
 def _node_id(v: Any) -> str | None:
     return None if 1 <= v <= 0x7F else f"must be a CAN node id 1..127, got {v}"
+
+
+ABORT_CONNECTION_OPTIONS: Final = {0: "no action", 1: "fault", 2: "disable voltage", 3: "quick stop"}
+"""CiA 402 0x6007 abort connection option codes a ``cia402`` drive's config may name."""
+
+
+def _abort_option(v: Any) -> str | None:
+    if v in ABORT_CONNECTION_OPTIONS and not isinstance(v, bool):
+        return None
+    meanings = ", ".join(f"{k} {m}" for k, m in ABORT_CONNECTION_OPTIONS.items())
+    return f"must be a CiA 402 abort connection option code ({meanings}), got {v!r}"
 
 
 def _pos(doc: str = "") -> Any:
@@ -288,6 +299,9 @@ class DriveNodeConfig:
     profile: DriveProfile = DriveProfile.NATIVE
     eds: str = ""
     """cia402: the drive's EDS file (empty: the shipped ``config/cia402_drive.eds``)."""
+    abort_connection_option: int = field(default=1, metadata={"check": _abort_option})
+    """cia402: 0x6007, what the drive does when it loses the master (heartbeat, SYNC or RPDO
+    deadline): 0 no action (torque 0, state kept), 1 fault, 2 disable voltage, 3 quick stop."""
 
     @property
     def eds_path(self) -> Path:

@@ -25,7 +25,7 @@ import yaml
 if TYPE_CHECKING:
     from dad_hil.config import Config
 
-__all__ = ["CorruptMode", "FaultKind", "FaultSpec", "fault_problems", "parse_fault_arg"]
+__all__ = ["CIA402_FAULT_KINDS", "CorruptMode", "FaultKind", "FaultSpec", "fault_problems", "parse_fault_arg"]
 
 
 class FaultKind(enum.StrEnum):
@@ -57,6 +57,8 @@ class FaultKind(enum.StrEnum):
     """A burst of ``frames`` error frames per cycle."""
     DROP_SETPOINT = "drop-setpoint"
     """The drive's SETPOINT frames are lost (controller to drive; each with ``probability``)."""
+    HEARTBEAT_SILENT = "heartbeat-silent"
+    """CiA 402 only: the drive's heartbeat producer (0x1017) falls silent; all else goes on."""
     REORDER_FEEDBACK = "reorder-feedback"
     """Two cycles' FEEDBACK of the drive swapped: a cycle's frame goes out after the next one's."""
     FLIP_BIT = "flip-bit"
@@ -131,6 +133,10 @@ class FaultSpec:
         return start, start + length
 
 
+CIA402_FAULT_KINDS = frozenset({FaultKind.HEARTBEAT_SILENT})
+"""The kinds the emulated CiA 402 rig carries out (:mod:`firmware_model.cia402.rig`)."""
+
+
 def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
     """(dotted key, problem) for every fault entry that does not fit the rest of ``cfg``."""
     names = [d.name for d in cfg.drives]
@@ -144,6 +150,12 @@ def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
             yield f"{key}.duration_s", "give duration_cycles or duration_s, not both"
         if f.kind == FaultKind.SUPPLY_SAG and f.voltage_v >= cfg.rig.drive.supply_voltage_v:
             yield f"{key}.voltage_v", f"must be below the supply ({cfg.rig.drive.supply_voltage_v:g} V)"
+        cia402 = str(getattr(cfg.profile, "value", cfg.profile)) == "cia402"
+        if f.kind == FaultKind.HEARTBEAT_SILENT and not cia402:
+            yield f"{key}.kind", "heartbeat-silent needs profile cia402 (native drives beat with STATUS)"
+        if cia402 and f.kind not in CIA402_FAULT_KINDS:
+            kinds = ", ".join(k.value for k in CIA402_FAULT_KINDS)
+            yield f"{key}.kind", f"profile cia402 injects only {kinds} (the rest is the native emulator's)"
         if f.kind == FaultKind.ENCODER_GLITCH and f.counts == 0:
             yield f"{key}.counts", "must not be 0 (a glitch moves the encoder)"
 

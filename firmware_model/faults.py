@@ -55,6 +55,7 @@ __all__ = [
     "UNDERVOLTAGE_FRACTION",
     "FaultInjector",
     "MutableLink",
+    "heartbeat_silences",
 ]
 
 OVERCURRENT_FACTOR: Final = 1.5
@@ -334,3 +335,19 @@ def _copy(msg: can.Message) -> can.Message:
         is_error_frame=msg.is_error_frame,
         dlc=msg.dlc,
     )
+
+
+def heartbeat_silences(cfg: Config) -> list[tuple[int, int, int]]:
+    """(drive index, first, end) session cycles of each ``heartbeat-silent`` fault of ``cfg``.
+
+    The emulated CiA 402 rig (:mod:`firmware_model.cia402.rig`) carries them out: the drive's
+    heartbeat producer is mute for the window, its TPDOs and everything else go on, so a master
+    that supervises the drives' heartbeats must notice it.
+    """
+    names = [d.name for d in cfg.drives]
+    out = []
+    for f in cfg.faults:
+        if f.kind == FaultKind.HEARTBEAT_SILENT:
+            first, end = f.window(cfg.control.period_s)
+            out.append((names.index(f.drive) if f.drive else 0, first, end))
+    return out

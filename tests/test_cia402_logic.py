@@ -169,7 +169,10 @@ def test_communication_loss_reacts_per_abort_connection_option(
     assert d.state is state
     assert emcys == [(obj.EMCY_RPDO_TIMEOUT, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)]
     assert d.error_code == obj.EMCY_RPDO_TIMEOUT
-    assert (d.current_a == 0.0) == (option != 0)
+    assert d.current_a == 0.0  # whatever 0x6007 says: a lost master's setpoint is stale
+    assert d.target_torque == (400 if option else 0)
+    d.on_sync()  # no new RPDO: still no torque
+    assert d.current_a == 0.0
     d.begin_cycle()
     assert d.state is (S.FAULT if option == 1 else state)
     # The fault reset edge (after disable voltage) clears the error with an EMCY "error reset".

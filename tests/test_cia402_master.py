@@ -192,11 +192,6 @@ def test_an_emcy_during_the_run_is_a_safe_stop_naming_the_drive(cia402_cfg: Conf
             assert slave.drive.current_a == 0.0 and slave.drive.state is not State.OPERATION_ENABLED
 
 
-def test_real_time_against_the_embedded_cia402_rig_is_refused_with_one_line() -> None:
-    with pytest.raises(ValueError, match="runs in lockstep only"):
-        run_rig(load_config(CIA402_YAML), lockstep=False, duration=0.1)
-
-
 def _fault(rig: Cia402Rig) -> None:
     with rig.lock:
         rig.slaves[0].drive.trip(0x2310)

@@ -105,6 +105,9 @@ def bench(hanging_cfg: Config, channel: str) -> Iterator[Bench]:
         master.disconnect()
         raise
     try:
+        # A master waits for the boot-up (step 1 of the drive's protocol): canopen's NMT master
+        # takes its state from it, and BaseNode402 refuses to set up a node still INITIALISING.
+        assert eventually(lambda: all(b"\x00" in b.frames[c] for c in (0x701, 0x702)))
         yield b
     finally:
         master.sync.stop()
@@ -112,17 +115,33 @@ def bench(hanging_cfg: Config, channel: str) -> Iterator[Bench]:
         master.disconnect()
 
 
+def syncs(bench: Bench, count: int) -> None:
+    """Send ``count`` SYNCs and wait until the rig has handled them."""
+    target = bench.rig.syncs + count
+    for _ in range(count):
+        bench.master.sync.transmit()
+    assert bench.rig.wait_for_syncs(target, timeout=30.0)
+
+
 def test_boot_up_heartbeat_and_nmt_states(bench: Bench) -> None:
     n1, n2 = bench.drives
     assert eventually(lambda: bench.frames[0x701][:1] == [b"\x00"] and bench.frames[0x702][:1] == [b"\x00"])
-    n1.sdo[obj.PRODUCER_HEARTBEAT].raw = 10  # LocalNode restarts its heartbeat at once
-    assert n1.nmt.wait_for_heartbeat(1.0) == "PRE-OPERATIONAL"
+    # The heartbeat runs on the rig's clock, in lockstep the SYNC count (1 ms each): a new
+    # 0x1017 beats at the next SYNC, then every 10 SYNCs; no SYNC, no beat.
+    n1.sdo[obj.PRODUCER_HEARTBEAT].raw = 10
+    beats = bench.frames[0x701]
+    before = len(beats)
+    syncs(bench, 25)  # SYNCs 0..24: beats at 0, 10, 20
+    assert eventually(lambda: beats[before:] == [b"\x7f"] * 3), beats
     n1.nmt.state = "OPERATIONAL"
-    assert eventually(lambda: bench.frames[0x701][-1] == b"\x05")
+    syncs(bench, 10)  # 25..34: the beat at 30 says OPERATIONAL
+    assert eventually(lambda: beats[before:] == [b"\x7f"] * 3 + [b"\x05"]), beats
     assert bench.rig.slaves[0].nmt_state == "OPERATIONAL"
     assert bench.rig.slaves[1].nmt_state == "PRE-OPERATIONAL"
     n1.nmt.state = "STOPPED"
-    assert eventually(lambda: bench.frames[0x701][-1] == b"\x04")
+    syncs(bench, 10)
+    assert eventually(lambda: beats[-1] == b"\x04")
+    assert len(bench.frames[0x702]) == 2  # boot-up + its one beat (EDS 100 ms) at SYNC 0
     # Reset node: a new boot-up, PRE-OPERATIONAL, and the objects back at their EDS values.
     n2.sdo[obj.MODES_OF_OPERATION].raw = obj.MODE_CST
     boots = bench.frames[0x702].count(b"\x00")

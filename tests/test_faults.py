@@ -20,7 +20,7 @@ import pytest
 
 from dad_hil import cli
 from dad_hil.config import Config, ConfigError, load_config
-from dad_hil.fault_spec import FaultKind, parse_fault_arg
+from dad_hil.fault_spec import CIA402_FAULT_KINDS, FaultKind, parse_fault_arg
 from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
 from dad_hil.loop.plausibility import load_step_bound_counts
 from dad_hil.loop.run import RunOutcome, run_rig
@@ -348,5 +348,6 @@ def test_the_faults_command_prints_json_and_exits_zero(
     assert cli.main(["faults", "--json", "--allocation", "single"]) == 0
     (matrix,) = json.loads(capsys.readouterr().out)
     assert matrix["allocation"] == "single" and all(r["safe"] for r in matrix["rows"])
-    assert {r["kind"] for r in matrix["rows"]} >= {k.value for k in FaultKind}
+    native = {k.value for k in FaultKind if k not in CIA402_FAULT_KINDS}  # the matrix is native
+    assert {r["kind"] for r in matrix["rows"]} >= native
     assert FAULT_CYCLE > 0

@@ -7,6 +7,10 @@ SYNC (deterministic; the run equals ``dad-hil simulate``); without it the physic
 wall clock. Each controller session (an ENABLE while all drives are disabled) starts the plant
 from the configured initial condition. SIGINT/SIGTERM stop it cleanly: drives off (zero
 current, a last STATUS), bus closed, counters printed (``--json``: only JSON on stdout).
+
+With a ``profile: cia402`` config (``config/cia402.yaml``) it answers as two CANopen CiA 402
+servo drives instead (cyclic synchronous torque; :mod:`firmware_model.cia402`), in lockstep or
+real time, with their heartbeats on the rig's clock and their 0x6007 communication-loss reaction.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from typing import Any
 import can
 
 from dad_hil.commands import _faults, _shared, add_command_parser
+from dad_hil.config import Config, DriveProfile
 from dad_hil.errors import DadHilError
 from dad_hil.transport.bus import (
     DEFAULT_CHANNEL_INTERFACE,
@@ -68,6 +73,8 @@ def main(args: argparse.Namespace) -> int:
         )
     if spec.interface == "virtual":
         _note("python-can 'virtual' buses exist only inside one process: no other program can reach it")
+    if cfg.profile is DriveProfile.CIA402:
+        return _emulate_cia402(cfg, spec, args)
     stop = threading.Event()
     # Signals are caught from here on, so a SIGTERM during start-up also ends cleanly.
     with _stop_on_signals(stop):
@@ -84,6 +91,45 @@ def main(args: argparse.Namespace) -> int:
         finally:
             bus.shutdown()
     report(emulator.stats, spec, as_json=args.json)
+    return 0
+
+
+def _emulate_cia402(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int:
+    """``profile: cia402``: two CiA 402 servo drives (canopen LocalNodes) and the physics.
+
+    The same stop, --duration and --json as native; the counters are the rig's (SYNCs,
+    sessions, per drive: NMT and CiA 402 state, error code, TPDOs, heartbeats, refused RPDOs).
+    --fault takes the kinds the CiA 402 rig carries out (``heartbeat-silent``; the config check
+    refuses the native emulator's others).
+    """
+    from firmware_model.cia402.rig import Cia402Rig  # canopen only for this profile
+
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        rig = Cia402Rig(cfg, open_bus(*spec), lockstep=args.lockstep)  # the rig owns the bus
+        try:
+            clock = "lockstep" if args.lockstep else "real time"
+            names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
+            _note(f"emulating CiA 402 drives {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
+            rig.run(stop, args.duration)
+            stats = rig.stats()
+        finally:
+            rig.close()
+    if args.json:
+        _shared.print_json(
+            {"interface": spec.interface, "channel": spec.channel, "profile": "cia402", **stats}
+        )
+        return 0
+    for key in ("syncs", "sessions"):
+        print(f"{key:<22}{stats.pop(key)}")
+    stats.pop("lockstep")
+    for name, d in stats.items():
+        counters = ", ".join(
+            f"{k} {v}" for k, v in d.items() if k not in ("node_id", "nmt_state", "state") and v
+        )
+        print(
+            f"{name} (node {d['node_id']}): NMT {d['nmt_state']}, {d['state']}{'; ' + counters if counters else ''}"
+        )
     return 0
 
 

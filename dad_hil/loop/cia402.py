@@ -49,13 +49,40 @@ from dad_hil.wire.protocol import DriveState, FeedbackFrame, Unwrapper
 if TYPE_CHECKING:
     from dad_hil.loop.controller import LoopStats
 
-__all__ = ["Cia402Drives"]
+__all__ = ["Cia402Drives", "HeartbeatConsumer"]
 
 SHUTDOWN_DRAIN_S: Final = 0.05
 _TPDO1, _TPDO2, _EMCY, _HEARTBEAT, _SDO = range(5)
 _NMT_PRE_OPERATIONAL: Final = 0x80
 _NMT_STATES: Final = {0x00: "boot-up", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 _INT16: Final = (-32768, 32767)
+
+
+class HeartbeatConsumer:
+    """The master's consumer of the drives' heartbeats, counted in slots of the schedule.
+
+    A drive is watched from the first cycle (its first beat may not have come yet) and is
+    *silent* when more than ``limit`` slots passed since its last beat -- in lockstep a count
+    of SYNCs, so a given silence stops the run at the same cycle on every machine.
+    """
+
+    def __init__(self, nodes: list[int], limit: int) -> None:
+        self.limit: int = limit
+        self._seen: dict[int, int | None] = dict.fromkeys(nodes)
+
+    def heard(self, node: int, slot: int) -> None:
+        """``node``'s heartbeat arrived in ``slot`` (unwatched nodes are ignored)."""
+        if node in self._seen:
+            self._seen[node] = slot
+
+    def silent(self, slot: int) -> tuple[int, int] | None:
+        """(node, slots since its last beat) of the first drive silent too long, else None."""
+        for n, seen in self._seen.items():
+            if seen is None:
+                self._seen[n] = seen = slot
+            if slot - seen > self.limit:
+                return n, slot - seen
+        return None
 
 
 class Cia402Drives:
@@ -90,7 +117,11 @@ class Cia402Drives:
             data=bytes((w.NMT_OPERATIONAL_STATE,)),
             is_extended_id=False,
         )
-        self._cycles = 0
+        self._slot = -1  # the unwrapped slot of the latest SYNC (the controller sends k mod 256)
+        self._next_beat = 0
+        watched = [n for n in self.nodes if w.PRODUCER_HEARTBEAT in self.master.nodes[n].object_dictionary]
+        self.beats = HeartbeatConsumer(watched, w.HEARTBEAT_TIMEOUT_PERIODS * self.heartbeat_cycles)
+        """The master's consumer of the drives' heartbeats (those whose EDS has 0x1017)."""
 
     # --- start-up and shutdown ----------------------------------------------------------------
 
@@ -154,7 +185,14 @@ class Cia402Drives:
     # --- the cycle's frames ---------------------------------------------------------------------
 
     def sync(self, counter: int) -> can.Message:
-        """The SYNC of cycle ``counter`` (0-byte: no SYNC counter); TPDOs after it belong to it."""
+        """The SYNC of cycle ``counter`` (0-byte: no SYNC counter); TPDOs after it belong to it.
+
+        ``counter`` is the slot mod 256 (skipped slots make it jump); it is unwrapped here, so
+        the heartbeats keep to the slot grid, not to the executed cycles."""
+        if self._slot < 0:
+            self._slot = counter
+        else:  # a repeated counter can only be the next slot (the loop never skips 256)
+            self._slot += ((counter - self._slot) & 0xFF) or 1
         self._cyc = counter & 0xF
         for half in self._half.values():
             half[0] = half[1] = None
@@ -188,10 +226,16 @@ class Cia402Drives:
             return self._tpdo(kind, n, msg)
         if kind == _EMCY:
             self._emcy(n, msg.data)
-        elif kind == _HEARTBEAT and self._cyclic and msg.data and msg.data[0] != w.NMT_OPERATIONAL_STATE:
-            state = _NMT_STATES.get(msg.data[0], f"0x{msg.data[0]:02X}")
-            raise SafetyStop(f"{self._who(n)} left NMT OPERATIONAL (heartbeat: {state}); stopped the rig")
+        elif kind == _HEARTBEAT and self._cyclic:
+            self._heartbeat(n, msg.data)
         return None
+
+    def _heartbeat(self, n: int, data: bytes | bytearray) -> None:
+        """A drive's heartbeat: note its slot; one that is not OPERATIONAL stops the run."""
+        self.beats.heard(n, self._slot)
+        if data and data[0] != w.NMT_OPERATIONAL_STATE:
+            state = _NMT_STATES.get(data[0], f"0x{data[0]:02X}")
+            raise SafetyStop(f"{self._who(n)} left NMT OPERATIONAL (heartbeat: {state}); stopped the rig")
 
     def _tpdo(self, kind: int, n: int, msg: can.Message) -> FeedbackFrame | None:
         s = self.setups[n]
@@ -231,13 +275,22 @@ class Cia402Drives:
     def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
         """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
 
-        Every ``heartbeat_cycles`` cycles (from the first) it sends the master's heartbeat first.
-        SafetyStop for feedback missing ``stale_limit`` cycles in a row and for a drive whose
-        statusword is not OPERATION ENABLED or has the fault or warning bit.
+        Every ``heartbeat_cycles`` slots (from the first) it sends the master's heartbeat first.
+        SafetyStop for feedback missing ``stale_limit`` cycles in a row, for a drive whose
+        statusword is not OPERATION ENABLED or has the fault or warning bit, and for a drive
+        whose heartbeat was not heard for :attr:`beat_limit` slots (the master's consumer).
         """
-        if self._cycles % self.heartbeat_cycles == 0:
+        slot = max(self._slot, 0)
+        if slot >= self._next_beat:
             self.link.send(self._beat_msg)  # a refused beat: the drives' consumer will tell
-        self._cycles += 1
+            self._next_beat = (slot // self.heartbeat_cycles + 1) * self.heartbeat_cycles
+        silent = self.beats.silent(slot)
+        if silent is not None:
+            n, cycles = silent
+            raise SafetyStop(
+                f"{self._who(n)} sent no heartbeat for {cycles} cycles (0x1017 = {self.master.heartbeat_ms()}"
+                f" ms; limit {self.beats.limit} cycles, 3 periods); stopped the rig"
+            )
         ok = True
         for n in self.nodes:
             f = fb.get(n)

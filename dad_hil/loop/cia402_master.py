@@ -18,7 +18,8 @@ Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a 
    actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder), on the first drive
    only (both latch the same encoder; the law reads the first's); all transmission type 1 (every
    SYNC); every other PDO invalidated;
-4. 0x6007 abort connection option = 1 (fault on a communication loss); 0x1006 communication
+4. 0x6007 abort connection option = the drive's ``abort_connection_option`` (default 1: fault
+   on a communication loss); 0x1006 communication
    cycle period = the control period (SYNC supervision), where the EDS has it; heartbeats,
    where the EDS has them: 0x1017 producer = ``firmware.heartbeat_s`` in ms, 0x1016:1 consumer =
    the master's (node ``MASTER_NODE_ID`` << 16 | 3 heartbeat periods in ms), so a drive notices
@@ -46,7 +47,7 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from dad_hil.config import Config, DriveNodeConfig
+from dad_hil.config import ABORT_CONNECTION_OPTIONS, Config, DriveNodeConfig
 from dad_hil.errors import DadHilError
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
@@ -56,7 +57,6 @@ __all__ = ["Cia402Master", "DriveSetup"]
 
 NOTIFIER_CYCLE_S: Final = 0.02
 """The start-up notifier's receive timeout (canopen's default, 1 s, would make each stop last 1 s)."""
-ABORT_OPTION_FAULT: Final = 1
 STATE_POLL_S: Final = 0.002
 _PDO_VALID_BIT: Final = 1 << 31
 
@@ -165,7 +165,9 @@ class Cia402Master:
         # Both drives latch the same load encoder: only the first one sends it (the law reads
         # drive 1's), which keeps the 1 kHz schedule at 61 % of 1 Mbit/s instead of 70.5 %.
         rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who, load_angle=d is self.cfg.drives[0])
-        self.write(n, w.ABORT_CONNECTION_OPTION, 0, ABORT_OPTION_FAULT, "abort connection option code")
+        option = d.abort_connection_option  # the config's (validated 0-3)
+        what = f"abort connection option code ({option}: {ABORT_CONNECTION_OPTIONS[option]})"
+        self.write(n, w.ABORT_CONNECTION_OPTION, 0, option, what)
         if w.COMM_CYCLE_PERIOD in node.object_dictionary:
             period_us = round(self.cfg.control.period_s * 1e6)
             self.write(n, w.COMM_CYCLE_PERIOD, 0, period_us, "communication cycle period")

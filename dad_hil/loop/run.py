@@ -27,7 +27,6 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil.config import Config, DriveProfile
-from dad_hil.errors import UsageError
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.ostune import os_switches
 from dad_hil.loop.recording import Recorder, check_log_path
@@ -165,15 +164,8 @@ def _open(
 
 
 def _cia402_rig(cfg: Config, lockstep: bool) -> Any:
-    """The embedded CiA 402 rig's class; it runs in lockstep only, without injected faults
-    (UsageError otherwise: the native emulator is the one that injects them)."""
-    if cfg.faults:
-        raise UsageError("faults: are injected by the native emulator only; not with profile cia402")
-    if not lockstep:
-        raise UsageError(
-            "profile cia402 with bus.interface embedded runs in lockstep only (the emulated CiA 402"
-            " rig advances its physics one period per SYNC); add --lockstep, or run against a bus"
-        )
+    """The embedded CiA 402 rig's class (lockstep or real time; its faults are the
+    ``heartbeat-silent`` kind only, checked with the config)."""
     from firmware_model.cia402.embedded import EmbeddedCia402Rig  # harness, not law
 
     return EmbeddedCia402Rig

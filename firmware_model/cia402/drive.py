@@ -13,7 +13,9 @@ Pure logic with no clock and no bus (the CANopen side is :mod:`firmware_model.ci
   (:meth:`Cia402Drive.communication_lost`) sets 0x603F / 0x1001 and sends one EMCY through the
   injected ``emcy`` callback; the fault reset edge clears them and sends the EMCY "error reset".
 * Communication loss reaction in OPERATION ENABLED, per 0x6007 (abort connection option code):
-  0 no action, 1 fault (the default), 2 disable voltage, 3 quick stop.
+  0 no state change, 1 fault (the default), 2 disable voltage, 3 quick stop (0x605A = 6: torque
+  off). The torque is 0 in every case: with 0 the target torque is zeroed (a lost master's
+  setpoint is stale), the others leave OPERATION ENABLED.
 """
 
 from __future__ import annotations
@@ -174,8 +176,12 @@ class Cia402Drive:
     def communication_lost(self, code: int) -> None:
         """A heartbeat / SYNC / RPDO deadline expired: EMCY, then the 0x6007 reaction."""
         if not self.machine.operation_enabled or self.abort_option == 0:
-            # Not making torque (or told to carry on): report it, change nothing.
+            # Not making torque, or told to carry on: report it and keep the state -- but a
+            # setpoint from a master that is gone is stale, so the torque goes to 0 whatever
+            # 0x6007 says (the next RPDO, if the master comes back, sets it again).
             self._set_error(code, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)
+            self.target_torque = 0
+            self._applied_torque = 0
             return
         if self.abort_option == 1:
             self.trip(code, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)

@@ -27,8 +27,12 @@ clock of its own: :meth:`Cia402Rig.poll` checks the deadlines at a time it is gi
 
 from __future__ import annotations
 
+import math
 import threading
+import time
+from collections.abc import Callable
 from types import TracebackType
+from typing import Any, Final
 
 import can
 import canopen
@@ -37,46 +41,101 @@ import numpy as np
 from dad_hil.config import Config
 from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.slave import Cia402Slave
-from firmware_model.physics import X_I1, X_I2, Rig, advance, sample_counts
+from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
+from firmware_model.faults import heartbeat_silences
+from firmware_model.physics import (
+    X_I1,
+    X_I2,
+    Rig,
+    advance,
+    initial_state,
+    mesh_torques,
+    sample_counts,
+)
+from firmware_model.plant import MAX_CATCHUP_S, SUBSTEP_EPS
+from firmware_model.truth import TruthRecorder
 
-__all__ = ["NOTIFIER_CYCLE_S", "Cia402Rig"]
+__all__ = ["LOCKSTEP_POLL_S", "NOTIFIER_CYCLE_S", "Cia402Rig"]
 
-NOTIFIER_CYCLE_S = 0.05
+NOTIFIER_CYCLE_S: Final = 0.05
 """canopen's default is 1 s, which makes every close() take a second."""
+LOCKSTEP_POLL_S: Final = 0.05
+"""How often :meth:`Cia402Rig.run` polls in lockstep."""
+REALTIME_POLL_S: Final = 0.01
+"""How often it polls in real time. SYNCs do the work while they come (deadlines, heartbeats,
+the physics up to the SYNC); the poll is for when they stop, and a faster one would take the
+GIL from the SYNC handler whose TPDOs the master awaits within 0.8 of a period."""
+_NMT_START: Final = 0x01
 
 
 class Cia402Rig:
-    """Two emulated CiA 402 drives and the rig physics, in lockstep with the master's SYNC.
+    """Two emulated CiA 402 drives and the rig physics behind the master's SYNC.
 
-    The rig takes ownership of ``bus``: :meth:`close` (or leaving a ``with`` block) shuts it down.
+    ``lockstep=True`` (the default): one control period per SYNC, the drives' clock is the SYNC
+    count. ``lockstep=False``: the physics follows ``clock`` (wall seconds), as the native
+    real-time emulator's does, and the drives' deadlines and heartbeats run on it too (someone
+    must call :meth:`poll` between SYNCs: :meth:`run` does). The rig takes ownership of ``bus``:
+    :meth:`close` (or leaving a ``with`` block) shuts it down.
     """
 
-    def __init__(self, cfg: Config, bus: can.BusABC, *, engaged: tuple[bool, bool] = (True, True)) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        *,
+        engaged: tuple[bool, bool] = (True, True),
+        lockstep: bool = True,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         try:
-            self._build(cfg, bus, engaged)
+            self._build(cfg, bus, engaged, lockstep, clock)
         except BaseException:
             bus.shutdown()  # ours from the first line, as promised
             raise
 
-    def _build(self, cfg: Config, bus: can.BusABC, engaged: tuple[bool, bool]) -> None:
+    def _build(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        engaged: tuple[bool, bool],
+        lockstep: bool,
+        clock: Callable[[], float],
+    ) -> None:
         if len(cfg.drives) != 2:
             raise ValueError(f"the rig has two drives, the config names {len(cfg.drives)}")
         self.cfg: Config = cfg
+        self.lockstep: bool = lockstep
+        self.clock: Callable[[], float] = clock
         self.period_s: float = cfg.control.period_s
         self.rig: Rig = Rig.from_config(cfg.rig, self.period_s, engaged=engaged)
         _warm_up(self.rig)
+        self.truth: TruthRecorder | None = None
+        """Set it (before the first SYNC) to record the plant truth at every latch."""
+        self.sessions: int = 0
+        """Controller sessions: NMT start of a drive while none was OPERATIONAL (plant reset)."""
         self.lock: threading.RLock = threading.RLock()
         self._synced = threading.Condition(self.lock)
         self._syncs = 0
+        self._session_syncs = 0
+        self._epoch = clock()
+        self._last_sync_wall = self._epoch
+        self._started: float | None = None  # real time: rig time of the session's first SYNC
+        self._done = 0  # real time: substeps integrated (or skipped) since then
+        self._operational = False
+        self._silence = heartbeat_silences(cfg)
         self.network: canopen.Network = canopen.Network(bus)
         # The notifier's receive timeout, which is also how long disconnect() may wait for it.
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
-        self.slaves: tuple[Cia402Slave, Cia402Slave] = (
-            Cia402Slave.from_config(cfg, cfg.drives[0], clock=self.now, lock=self.lock),
-            Cia402Slave.from_config(cfg, cfg.drives[1], clock=self.now, lock=self.lock),
+        # Real time: a shared VM stalls a Python process for 30-70 ms at times, so the SYNC
+        # deadline is at least the native drive's watchdog (lockstep: exactly 1.5 x 0x1006).
+        floor = 0.0 if lockstep else cfg.firmware.watchdog_s
+        self.slaves: tuple[Cia402Slave, Cia402Slave] = tuple(  # type: ignore[assignment]
+            Cia402Slave.from_config(cfg, d, clock=self.now, lock=self.lock, sync_timeout_floor_s=floor)
+            for d in cfg.drives
         )
         for s in self.slaves:
             s.attach(self.network)
+        self.network.subscribe(obj.NMT_COB_ID, self._on_nmt)  # after the slaves' own handlers
         self.network.subscribe(obj.SYNC_COB_ID, self._on_sync)
         self.network.connect()
         try:
@@ -91,42 +150,136 @@ class Cia402Rig:
 
     @property
     def syncs(self) -> int:
-        """SYNCs handled so far (= control periods the physics has advanced)."""
+        """SYNCs handled so far (lockstep: = control periods the physics has advanced)."""
         with self.lock:
             return self._syncs
 
     def now(self) -> float:
-        """The drives' clock: the time of the latest SYNC, ``(SYNC count) x period``."""
-        return self._syncs * self.period_s
+        """The drives' clock: lockstep, the latest SYNC's time ``(SYNC count) x period``; real
+        time, ``clock()`` seconds since the rig was made."""
+        if self.lockstep:
+            return self._syncs * self.period_s
+        return self.clock() - self._epoch
 
     def wait_for_syncs(self, count: int, timeout: float = 5.0) -> bool:
         """Block until ``count`` SYNCs have been handled; False on timeout."""
         with self._synced:
             return self._synced.wait_for(lambda: self._syncs >= count, timeout)
 
-    def poll(self, now: float) -> None:
-        """Check the drives' deadlines at ``now`` between SYNCs (how a SYNC loss is seen)."""
+    def poll(self, now: float | None = None) -> None:
+        """Between SYNCs: the drives' deadlines and heartbeats at ``now`` (default: :meth:`wall_time`),
+        and in real time the physics up to it. This is how a SYNC loss is seen."""
         with self.lock:
+            t = self.wall_time() if now is None else now
+            self._catch_up(t)
             for s in self.slaves:
-                s.check(now)
+                s.check(t)
+        for s in self.slaves:
+            s.counters.heartbeats += s.node.produce_heartbeat(t)
+
+    def wall_time(self) -> float:
+        """The drives' clock as the wall sees it. Real time: :meth:`now`. Lockstep: the SYNC
+        count's time, run on by the wall clock once no SYNC came for
+        ``LOCKSTEP_WALL_WATCHDOG_MIN_S`` (a lockstep master may be slow, never silent), so
+        deadlines and heartbeats still act when the master is gone (killed, unplugged)."""
+        if not self.lockstep:
+            return self.now()
+        with self.lock:
+            silent = self.clock() - self._last_sync_wall
+            return self.now() + max(0.0, silent - LOCKSTEP_WALL_WATCHDOG_MIN_S)
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Poll until ``stop`` is set or ``duration_s`` wall seconds pass (canopen's notifier
+        thread answers the frames meanwhile): every 50 ms in lockstep, 10 ms in real time."""
+        interval = LOCKSTEP_POLL_S if self.lockstep else REALTIME_POLL_S
+        end = math.inf if duration_s is None else self.clock() + duration_s
+        while not stop.is_set() and self.clock() < end:
+            self.poll()
+            stop.wait(min(interval, max(0.0, end - self.clock())))
+
+    def stats(self) -> dict[str, Any]:
+        """SYNCs, sessions and each slave's counters, NMT and CiA 402 states and error code."""
+        with self.lock:
+            out: dict[str, Any] = {"lockstep": self.lockstep, "syncs": self._syncs, "sessions": self.sessions}
+            for s in self.slaves:
+                out[s.name] = {
+                    "node_id": s.node_id,
+                    "nmt_state": s.nmt_state,
+                    "state": s.drive.state.value,
+                    "error_code": s.drive.error_code,
+                    **vars(s.counters),
+                }
+            return out
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self.lock:
+            before, self._operational = (
+                self._operational,
+                any(s.nmt_state == "OPERATIONAL" for s in self.slaves),
+            )
+            if len(data) >= 1 and data[0] == _NMT_START and not before and self._operational:
+                self._new_session()
+
+    def _new_session(self) -> None:
+        """A master takes the rig: the plant back to its initial condition until the next SYNC."""
+        self.sessions += 1
+        self.rig.state[:] = initial_state(self.cfg.rig)
+        self.rig.diag[:] = 0.0
+        self._session_syncs = 0
+        self._started = None
+        if self.truth is not None:
+            self.truth.reset()
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
             now = self.now()
+            self._last_sync_wall = self.clock()
+            k = self._session_syncs
+            self._catch_up(now)
+            if self._started is None:
+                self._started, self._done = now, 0
             i1, i2 = (s.on_sync(now) for s in self.slaves)
+            if self.truth is not None:
+                self.truth.latch(k, self.rig.state, self.rig.params)
             load, m1, m2 = self.rig.counts()
             x = self.rig.state
-            for s, m, i in zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True):
-                s.latch(position=m, load_position=load, current_a=float(i))
+            for i, (s, m, cur) in enumerate(zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True)):
+                s.latch(position=m, load_position=load, current_a=float(cur))
+                s.node.nmt.silent = any(d == i and a <= k < b for d, a, b in self._silence)
         for s in self.slaves:
+            # The beat first: a master collecting this SYNC's TPDOs has read it by the last one
+            # (so in lockstep it sees the beat in this very cycle, deterministically).
+            s.counters.heartbeats += s.node.produce_heartbeat(now)
             s.send_tpdos()
         with self._synced:
-            self.rig.step(i1, i2)
+            if self.lockstep:
+                self._advance(i1, i2, self.rig.substeps)
             self._syncs += 1
+            self._session_syncs += 1
             self._synced.notify_all()
 
+    def _advance(self, i1: float, i2: float, n: int) -> None:
+        advance(self.rig.state, self.rig.params, i1, i2, n, self.rig.diag)
+        if self.truth is not None:
+            self.truth.add(self.rig.diag, n)
+
+    def _catch_up(self, now: float) -> None:
+        """Real time: whole substeps up to ``now`` under the currents the drives apply now."""
+        if self.lockstep or self._started is None:
+            return
+        dt = self.cfg.rig.substep_s
+        n = math.floor((now - self._started) / dt + SUBSTEP_EPS) - self._done
+        if n <= 0:
+            return
+        limit = max(1, round(MAX_CATCHUP_S / dt))
+        if n > limit:  # the emulator itself stalled: skip, do not replay it in one burst
+            self._done += n - limit
+            n = limit
+        self._advance(self.slaves[0].drive.current_a, self.slaves[1].drive.current_a, n)
+        self._done += n
+
     def close(self) -> None:
-        """Stop the heartbeats, disconnect the network and shut the bus down."""
+        """Stop the drives, disconnect the network and shut the bus down."""
         for s in self.slaves:
             s.close()
         self.network.disconnect()
@@ -145,3 +298,4 @@ def _warm_up(rig: Rig) -> None:
     scratch = rig.state.copy()
     advance(scratch, rig.params, 0.0, 0.0, 0, np.zeros_like(rig.diag))
     sample_counts(scratch, rig.params)
+    mesh_torques(scratch, rig.params)  # the truth recorder's, at the first latch otherwise

@@ -32,6 +32,7 @@ from typing import Any
 
 import canopen
 from canopen import LocalNode
+from canopen.nmt import NmtSlave
 from canopen.sdo import SdoAbortedError
 
 from dad_hil.config import Config, DriveNodeConfig
@@ -57,6 +58,8 @@ class SlaveCounters:
     """RPDOs shorter than their mapping (dropped, EMCY 0x8210)."""
     tpdos: int = 0
     """TPDOs sent."""
+    heartbeats: int = 0
+    """Heartbeats sent (on the rig's clock)."""
 
 
 @dataclass
@@ -85,14 +88,90 @@ def _live_objects(drive: Cia402Drive, sensors: Sensors) -> dict[tuple[int, int],
     }
 
 
+class _ClockedNmt(NmtSlave):
+    """canopen's NMT slave without its heartbeat timer thread: the period is only recorded.
+
+    ``NmtSlave`` sends the 0x1017 heartbeat from a python-can periodic task, on the wall clock
+    of its own thread. The emulated drive beats on the rig's clock instead
+    (:meth:`_DriveNode.produce_heartbeat`: the SYNC count in lockstep, deterministic; the wall
+    clock in real time), so the heartbeat stops when the rig stops, and a fault can silence it.
+    """
+
+    def __init__(self, node_id: int, local_node: LocalNode) -> None:
+        super().__init__(node_id, local_node)
+        self.restarted: bool = False
+        """A period was (re)set since the last beat: the next beat comes at once."""
+        self.last_beat: float | None = None
+        """The rig time of the last beat (None: none since boot-up)."""
+        self.silent: bool = False
+        """An injected fault: the heartbeat producer falls silent, all else goes on."""
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        """Record the producer period (0: off); the next :meth:`_DriveNode.produce_heartbeat` beats."""
+        self._heartbeat_time_ms = heartbeat_time_ms
+        self.restarted = True
+
+    def stop_heartbeat(self) -> None:
+        """No heartbeat until a period is set again."""
+        self._heartbeat_time_ms = 0
+
+    def update_heartbeat(self) -> None:
+        """The state byte is read when a beat is sent: nothing to update."""
+
+    @property
+    def heartbeat_s(self) -> float:
+        """The producer period in seconds (0: not producing)."""
+        return self._heartbeat_time_ms * 1e-3
+
+    def due(self, now: float) -> int | None:
+        """The NMT state byte to beat with if a beat is due at ``now``, else None.
+
+        The first beat after boot-up or after a new period comes at once; then one every
+        period from the last (a beat late by a poll is not followed by a burst).
+        """
+        period = self.heartbeat_s
+        if period <= 0 or self._state == 0:
+            return None
+        if not (self.restarted or self.last_beat is None or now - self.last_beat >= period - 1e-9):
+            return None
+        self.restarted, self.last_beat = False, now
+        return int(self._state)
+
+
 class _DriveNode(LocalNode):
     """A LocalNode that reports each stored write (LocalNode's write callbacks run before the
     value is stored, so they can refuse it but cannot act on it) and serialises access."""
 
     def __init__(self, node_id: int, od: Any, after_write: Callable[[int, int], None], lock: threading.RLock):
         super().__init__(node_id, od)
+        self.node_id: int = node_id
+        # The heartbeat on the rig's clock (not canopen's timer thread); LocalNode registered
+        # its own NMT slave's 0x1017 handler already, so it is swapped for the new one's.
+        self._write_callbacks.remove(self.nmt.on_write)
+        self.nmt: _ClockedNmt = _ClockedNmt(node_id, self)
+        self.add_write_callback(self.nmt.on_write)
         self._after_write = after_write
         self._lock = lock
+
+    def produce_heartbeat(self, now: float) -> bool:
+        """Send the 0x1017 heartbeat if one is due at ``now`` on the rig's clock; True if sent
+        (:meth:`_ClockedNmt.due`; with ``nmt.silent``, an injected fault, it keeps the schedule
+        but stays mute)."""
+        with self._lock:
+            state = self.nmt.due(now) if self.has_network() else None
+        if state is None or self.nmt.silent:
+            return False
+        self.network.send_message(obj.HEARTBEAT_BASE + self.node_id, bytes((state,)))
+        return True
+
+    def send_emcy(self, code: int, register: int) -> None:
+        """An EMCY (code 0: "error reset"), unless off the network or NMT STOPPED (CiA 301)."""
+        if not self.has_network() or self.nmt.state == "STOPPED":
+            return
+        if code:
+            self.emcy.send(code, register)
+        else:
+            self.emcy.reset(register)
 
     def get_data(self, index: int, subindex: int, check_readable: bool = False) -> bytes:
         """LocalNode.get_data under the drive's lock."""
@@ -118,6 +197,7 @@ class Cia402Slave:
         eds: str | Path | None = None,
         lock: threading.RLock | None = None,
         name: str = "",
+        sync_timeout_floor_s: float = 0.0,
     ) -> None:
         self.name: str = name or f"node{node_id}"
         self.node_id: int = node_id
@@ -125,12 +205,13 @@ class Cia402Slave:
         self.lock: threading.RLock = lock if lock is not None else threading.RLock()
         self.clock: Callable[[], float] = clock
         self.drive: Cia402Drive = drive
-        drive.emcy = self._send_emcy
         od = canopen.import_od(str(eds if eds is not None else obj.eds_path()), node_id)
         self.node: _DriveNode = _DriveNode(node_id, od, self._after_write, self.lock)
+        drive.emcy = self.node.send_emcy
         self.supervision: CommSupervisor = CommSupervisor()
         self.counters: SlaveCounters = SlaveCounters()
         self.sensors: Sensors = Sensors()
+        self.sync_timeout_floor_s = sync_timeout_floor_s
         self._pending: dict[int, bytes] = {}
         self._tpdo_syncs: dict[int, int] = {}
         self._subscriptions: list[tuple[int, Callable[[int, bytearray, float], None]]] = []
@@ -149,9 +230,19 @@ class Cia402Slave:
         *,
         clock: Callable[[], float],
         lock: threading.RLock | None = None,
+        sync_timeout_floor_s: float = 0.0,
     ) -> Cia402Slave:
-        """The slave for drive ``node`` of a configuration (motor K_t and current limit from it)."""
-        return cls(node.node_id, Cia402Drive.from_config(cfg), clock=clock, lock=lock, name=node.name)
+        """The slave for drive ``node`` of a configuration (motor K_t and current limit from it);
+        its SYNC deadline is at least ``sync_timeout_floor_s`` (real time: a VM's stalls)."""
+        drive = Cia402Drive.from_config(cfg)
+        return cls(
+            node.node_id,
+            drive,
+            clock=clock,
+            lock=lock,
+            name=node.name,
+            sync_timeout_floor_s=sync_timeout_floor_s,
+        )
 
     @property
     def nmt_state(self) -> str:
@@ -288,7 +379,7 @@ class Cia402Slave:
                 return
             if len(data) < ch.length:
                 self.counters.rpdo_length_errors += 1
-                self._send_emcy(obj.EMCY_RPDO_LENGTH, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)
+                self.node.send_emcy(obj.EMCY_RPDO_LENGTH, obj.ERR_REG_GENERIC | obj.ERR_REG_COMMUNICATION)
                 return
             self.supervision.seen(("rpdo", ch.number), self.clock())
             if ch.synchronous:
@@ -301,8 +392,9 @@ class Cia402Slave:
             self.supervision.seen(("heartbeat", can_id - obj.HEARTBEAT_BASE), self.clock())
 
     def _configure_supervision(self) -> None:
-        for kind, timeouts in _supervision_timeouts(self.node, self.rpdo.channels).items():
-            self.supervision.configure(kind, timeouts)
+        timeouts = _supervision_timeouts(self.node, self.rpdo.channels, self.sync_timeout_floor_s)
+        for kind, by_number in timeouts.items():
+            self.supervision.configure(kind, by_number)
 
     def _resubscribe(self) -> None:
         """Listen to exactly the valid RPDOs' COB-IDs and the consumed heartbeats."""
@@ -311,16 +403,10 @@ class Cia402Slave:
         net = self.node.network
         for cob, cb in self._subscriptions:
             net.unsubscribe(cob, cb)
-        wanted: list[tuple[int, Callable[[int, bytearray, float], None]]] = [
-            (c.cob_id, self._on_rpdo) for c in self.rpdo.channels if c.valid
-        ]
-        wanted += [
-            (obj.HEARTBEAT_BASE + n, self._on_heartbeat) for n in self.supervision.numbers("heartbeat")
-        ]
-        wanted = list(dict.fromkeys(wanted))  # two RPDOs on one COB-ID: one subscription
-        for cob, cb in wanted:
+        beats = [obj.HEARTBEAT_BASE + n for n in self.supervision.numbers("heartbeat")]
+        self._subscriptions = _wanted(self.rpdo.channels, self._on_rpdo, beats, self._on_heartbeat)
+        for cob, cb in self._subscriptions:
             net.subscribe(cob, cb)
-        self._subscriptions = wanted
 
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if len(data) < 2 or data[1] not in (0, self.node_id):
@@ -345,15 +431,20 @@ class Cia402Slave:
         if application:
             self.drive.reset()
         self.supervision.disarm()
+        self.node.nmt.last_beat = None
         self._reload_pdos()
 
-    def _send_emcy(self, code: int, register: int) -> None:
-        if not self.node.has_network() or self.nmt_state == "STOPPED":
-            return  # CiA 301: no EMCY in STOPPED
-        if code:
-            self.node.emcy.send(code, register)
-        else:
-            self.node.emcy.reset(register)
+
+_Handler = Callable[[int, bytearray, float], None]
+
+
+def _wanted(
+    rpdos: list[PdoChannel], on_rpdo: _Handler, beats: list[int], on_beat: _Handler
+) -> list[tuple[int, _Handler]]:
+    """The (COB-ID, handler) subscriptions of the valid RPDOs and consumed heartbeats, each once
+    (two RPDOs on one COB-ID: one subscription)."""
+    wanted = [(c.cob_id, on_rpdo) for c in rpdos if c.valid] + [(cob, on_beat) for cob in beats]
+    return list(dict.fromkeys(wanted))
 
 
 def _stored(node: LocalNode, index: int, subindex: int) -> Any:
@@ -363,8 +454,11 @@ def _stored(node: LocalNode, index: int, subindex: int) -> Any:
     return var.decode_raw(node.get_data(index, subindex))
 
 
-def _supervision_timeouts(node: LocalNode, rpdos: list[PdoChannel]) -> dict[str, dict[int, float]]:
-    """The deadlines the stored 0x1006, 0x1016 and RPDO event timers ask for, in seconds."""
+def _supervision_timeouts(
+    node: LocalNode, rpdos: list[PdoChannel], sync_floor_s: float
+) -> dict[str, dict[int, float]]:
+    """The deadlines the stored 0x1006, 0x1016 and RPDO event timers ask for, in seconds (a
+    SYNC deadline, when there is one, at least ``sync_floor_s``)."""
     heartbeats: dict[int, float] = {}
     for sub in range(1, len(node.object_dictionary[obj.CONSUMER_HEARTBEAT])):
         v = int(_stored(node, obj.CONSUMER_HEARTBEAT, sub))
@@ -374,7 +468,7 @@ def _supervision_timeouts(node: LocalNode, rpdos: list[PdoChannel]) -> dict[str,
     period_us = int(_stored(node, obj.COMM_CYCLE_PERIOD, 0))
     return {
         "heartbeat": heartbeats,
-        "sync": {0: SYNC_TIMEOUT_FACTOR * period_us * 1e-6},
+        "sync": {0: max(SYNC_TIMEOUT_FACTOR * period_us * 1e-6, sync_floor_s) if period_us else 0.0},
         "rpdo": {c.number: c.event_timer_ms * 1e-3 for c in rpdos if c.valid},
     }
 
