@@ -115,7 +115,11 @@ class Cia402Master:
         self.drives: dict[int, DriveNodeConfig] = {d.node_id: d for d in cfg.drives}
         for d in cfg.drives:
             od = canopen.import_od(str(d.eds_path), d.node_id)
-            self.nodes[d.node_id] = self.network.add_node(canopen.RemoteNode(d.node_id, od))
+            node = self.network.add_node(canopen.RemoteNode(d.node_id, od))
+            # canopen's 0.3 s is shorter than a busy emulator process (or a VM) may take; a
+            # drive that does not answer within the start-up timeout is not there.
+            node.sdo.RESPONSE_TIMEOUT = max(node.sdo.RESPONSE_TIMEOUT, cfg.realtime.startup_timeout_s)
+            self.nodes[d.node_id] = node
         self.notifier: can.Notifier | None = None
 
     def who(self, node_id: int) -> str:

@@ -179,14 +179,16 @@ class Cia402Rig:
 
     def wall_time(self) -> float:
         """The drives' clock as the wall sees it. Real time: :meth:`now`. Lockstep: the SYNC
-        count's time, run on by the wall clock once no SYNC came for
-        ``LOCKSTEP_WALL_WATCHDOG_MIN_S`` (a lockstep master may be slow, never silent), so
-        deadlines and heartbeats still act when the master is gone (killed, unplugged)."""
+        count's time, run on by the wall clock once no SYNC came for ``firmware.watchdog_s``
+        (at least ``LOCKSTEP_WALL_WATCHDOG_MIN_S``, as the native lockstep drives' wall-clock
+        watchdog: a lockstep master may be slow, never silent), so deadlines and heartbeats
+        still act when the master is gone (killed, unplugged)."""
         if not self.lockstep:
             return self.now()
+        grace = max(self.cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
         with self.lock:
             silent = self.clock() - self._last_sync_wall
-            return self.now() + max(0.0, silent - LOCKSTEP_WALL_WATCHDOG_MIN_S)
+            return self.now() + max(0.0, silent - grace)
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Poll until ``stop`` is set or ``duration_s`` wall seconds pass (canopen's notifier
