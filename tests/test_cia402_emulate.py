@@ -253,3 +253,16 @@ def test_emulate_serves_cia402_in_lockstep_and_stops_on_sigint(
     for d in ("drive1", "drive2"):
         assert data[d]["error_code"] == 0 and data[d]["heartbeats"] >= 2
         assert data[d]["tpdos"] == data["syncs"] * (2 if d == "drive1" else 1)
+
+
+def test_the_drive_names_its_emcy_codes_from_the_wire_table() -> None:
+    # One table: the drive raises the wire layer's codes, and the master's lines give their meaning.
+    raised = {
+        obj.EMCY_SYNC_TIMEOUT: "communication error (SYNC lost)",
+        obj.EMCY_HEARTBEAT: "life guard or heartbeat error",
+        obj.EMCY_RPDO_LENGTH: "PDO not processed due to length error",
+        obj.EMCY_RPDO_TIMEOUT: "RPDO timeout",
+    }
+    assert set(raised) == {w.EMCY_SYNC_TIMEOUT, w.EMCY_HEARTBEAT, w.EMCY_RPDO_LENGTH, w.EMCY_RPDO_TIMEOUT}
+    for code, meaning in raised.items():
+        assert w.emcy_text(code) == meaning

@@ -201,6 +201,17 @@ class PdoLayout:
 
 # --- codes -------------------------------------------------------------------------------------
 
+# The EMCY codes the emulated drive raises (firmware_model.cia402.objects re-exports these, so
+# the drive and the master's one-line messages name them from this one table).
+EMCY_SYNC_TIMEOUT: Final = 0x8100
+"""Communication, generic: no SYNC within 1.5 x 0x1006 (the code CANopenNode uses for it)."""
+EMCY_HEARTBEAT: Final = 0x8130
+"""Life guard or heartbeat error: a node of 0x1016 fell silent."""
+EMCY_RPDO_LENGTH: Final = 0x8210
+"""PDO not processed due to length error (an RPDO shorter than its mapping)."""
+EMCY_RPDO_TIMEOUT: Final = 0x8250
+"""RPDO timeout: the RPDO's event timer (0x14xx sub 5, deadline monitoring) expired."""
+
 _EMCY: Final = {
     0x0000: "error reset / no error",
     0x1000: "generic error",
@@ -215,14 +226,14 @@ _EMCY: Final = {
     0x7121: "motor blocked",
     0x7300: "sensor error",
     0x7305: "incremental sensor 1 fault",
-    0x8100: "communication error (SYNC lost)",
+    EMCY_SYNC_TIMEOUT: "communication error (SYNC lost)",
     0x8110: "CAN overrun (objects lost)",
     0x8120: "CAN in error passive mode",
-    0x8130: "life guard or heartbeat error",
+    EMCY_HEARTBEAT: "life guard or heartbeat error",
     0x8140: "recovered from bus off",
-    0x8210: "PDO not processed due to length error",
+    EMCY_RPDO_LENGTH: "PDO not processed due to length error",
     0x8220: "PDO length exceeded",
-    0x8250: "RPDO timeout",
+    EMCY_RPDO_TIMEOUT: "RPDO timeout",
     0x8400: "velocity speed controller (following error)",
     0x8611: "following error",
     0x9000: "external error",

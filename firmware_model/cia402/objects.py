@@ -18,6 +18,10 @@ from dad_hil.wire.cia402 import COMM_CYCLE_PERIOD as COMM_CYCLE_PERIOD
 from dad_hil.wire.cia402 import CONTROLWORD as CONTROLWORD
 from dad_hil.wire.cia402 import CST_SUPPORTED_BIT
 from dad_hil.wire.cia402 import DEVICE_TYPE as DEVICE_TYPE
+from dad_hil.wire.cia402 import EMCY_HEARTBEAT as EMCY_HEARTBEAT
+from dad_hil.wire.cia402 import EMCY_RPDO_LENGTH as EMCY_RPDO_LENGTH
+from dad_hil.wire.cia402 import EMCY_RPDO_TIMEOUT as EMCY_RPDO_TIMEOUT
+from dad_hil.wire.cia402 import EMCY_SYNC_TIMEOUT as EMCY_SYNC_TIMEOUT
 from dad_hil.wire.cia402 import ERROR_CODE as ERROR_CODE
 from dad_hil.wire.cia402 import HEARTBEAT_BASE as HEARTBEAT_BASE
 from dad_hil.wire.cia402 import MODE_CST as MODE_CST
@@ -69,15 +73,8 @@ MODE_NONE: Final = 0
 SUPPORTED_DRIVE_MODES: Final = CST_SUPPORTED_BIT
 """0x6502's value: cyclic synchronous torque only (bit n-1 for mode n)."""
 
-# --- EMCY error codes (CiA 301) and error register bits ---------------------------------------
-EMCY_SYNC_TIMEOUT: Final = 0x8100
-"""Communication, generic: no SYNC within 1.5 x 0x1006 (the code CANopenNode uses for it)."""
-EMCY_HEARTBEAT: Final = 0x8130
-"""Life guard or heartbeat error: a node of 0x1016 fell silent."""
-EMCY_RPDO_LENGTH: Final = 0x8210
-"""PDO not processed due to length error (an RPDO shorter than its mapping)."""
-EMCY_RPDO_TIMEOUT: Final = 0x8250
-"""RPDO timeout: the RPDO's event timer (0x14xx sub 5, deadline monitoring) expired."""
+# --- EMCY error codes (CiA 301): dad_hil.wire.cia402's, whose table also gives their meanings --
+# --- and the error register bits ------------------------------------------------------------------
 ERR_REG_GENERIC: Final = 0x01
 ERR_REG_COMMUNICATION: Final = 0x10
 
