@@ -12,7 +12,7 @@ Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|bo
    RPDO per drive), beside native, and the PDO paths alone: canopen's per-message path
    (``PdoMap.on_message`` + ``PdoVariable.raw`` per object, ``.raw =`` setters) against the
    struct path the loop uses, per cycle (two drives: 4 TPDOs decoded, 2 RPDOs encoded).
-2. **Real-time run** (native only: the embedded CiA 402 rig runs in lockstep only): ``seconds`` at 1 kHz against the embedded emulator (same process, its own
+2. **Real-time run** (native only here; the embedded CiA 402 rig also runs in real time now): ``seconds`` at 1 kHz against the embedded emulator (same process, its own
    thread): cycle lateness p50/p99/max, overruns and skipped slots, missed feedback, feedback
    latency, and the schedule's bus load. On a shared VM the tails come from the hypervisor
    (docs/design.md §5), so read p99/max with that in mind.

@@ -22,7 +22,18 @@ torque sent after SYNC k acts on the plant from SYNC k+1 on -- one cycle, as in
 :mod:`firmware_model.emulator`. The physics stays at its initial condition until the first SYNC.
 
 Lockstep time stands still without SYNCs, so a SYNC loss can only be seen by a caller with a
-clock of its own: :meth:`Cia402Rig.poll` checks the deadlines at a time it is given.
+clock of its own: :meth:`Cia402Rig.poll` checks the deadlines at a time it is given (by default
+:meth:`Cia402Rig.wall_time`: the lockstep clock, run on by the wall once no SYNC came for
+``firmware.watchdog_s``, so a master that died is noticed).
+
+Real time (``lockstep=False``): the drives' clock is the wall clock, the physics is integrated
+in whole substeps up to each SYNC and each poll under the currents the drives apply (as
+:mod:`firmware_model.plant` does for the native emulator), and :meth:`Cia402Rig.run` polls.
+
+Heartbeats: each drive's 0x1017 producer beats on the rig's clock (at every SYNC and poll when
+due; the SYNC count in lockstep), never from a timer thread. Sessions: an NMT start while no
+drive was OPERATIONAL is a new master -- the plant goes back to its initial condition, as the
+native emulator's sessions do.
 """
 
 from __future__ import annotations
