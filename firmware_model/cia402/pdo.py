@@ -22,12 +22,15 @@ a PDO is the concatenation of its objects' little-endian encodings.
 
 from __future__ import annotations
 
+import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
 
 from canopen import LocalNode, objectdictionary
 from canopen.sdo import SdoAbortedError
 
+from dad_hil.wire.cia402 import PdoLayout
 from firmware_model.cia402 import objects as obj
 
 __all__ = ["PdoChannel", "PdoEntry", "PdoTable"]
@@ -73,9 +76,14 @@ class PdoChannel:
 class PdoTable:
     """The RPDOs or the TPDOs of one :class:`canopen.LocalNode` (see the module docstring)."""
 
-    def __init__(self, node: LocalNode, *, receive: bool) -> None:
+    def __init__(
+        self, node: LocalNode, *, receive: bool, live: dict[tuple[int, int], Callable[[], int]] | None = None
+    ) -> None:
         self.node: LocalNode = node
         self.receive: bool = receive
+        self.live = live or {}
+        """Objects the node answers from the drive: a TPDO of only these packs with one struct."""
+        self._packers: dict[int, tuple[struct.Struct, list[Callable[[], int]]] | None] = {}
         self.comm_base: int = obj.RPDO_COMM if receive else obj.TPDO_COMM
         self.map_base: int = obj.RPDO_MAP if receive else obj.TPDO_MAP
         self.channels: list[PdoChannel] = []
@@ -88,10 +96,38 @@ class PdoTable:
     def reload(self) -> None:
         """Re-read every channel from the node's stored values."""
         self.channels = [self._read_channel(n) for n in range(1, obj.N_PDO + 1)]
+        self._packers.clear()
 
     def pack(self, ch: PdoChannel) -> bytes:
-        """A TPDO's data: its objects' present values, read through the node (live values)."""
+        """A TPDO's data: its objects' present values, read through the node (live values).
+
+        A TPDO of live objects only (the default and the master's mappings) is packed with one
+        precomputed struct from the drive's values -- the same bytes as through canopen's
+        ``LocalNode.get_data`` per object, at a fraction of the cost in the SYNC handler."""
+        if ch.number not in self._packers:
+            self._packers[ch.number] = self._packer(ch)
+        fast = self._packers[ch.number]
+        if fast is not None:
+            codec, getters = fast
+            return codec.pack(*(g() for g in getters))
         return b"".join(self.node.get_data(e.index, e.subindex) for e in ch.entries)
+
+    def _packer(self, ch: PdoChannel) -> tuple[struct.Struct, list[Callable[[], int]]] | None:
+        keys = [(e.index, e.subindex) for e in ch.entries]
+        if not keys or any(k not in self.live for k in keys):
+            return None
+        od = self.node.object_dictionary
+        types = []
+        for index, sub in keys:
+            var = od[index]
+            var = var if isinstance(var, objectdictionary.ODVariable) else var[sub]
+            types.append(int(var.data_type or 0))
+        mapping = [(e.index, e.subindex, e.bits, t) for e, t in zip(ch.entries, types, strict=True)]
+        try:
+            codec = PdoLayout.from_mapping(ch.cob_id, mapping).codec
+        except ValueError:
+            return None  # not a whole-byte integer: the general path
+        return codec, [self.live[k] for k in keys]
 
     def unpack(self, ch: PdoChannel, data: bytes) -> list[tuple[PdoEntry, bytes]]:
         """An RPDO's data split per mapped object; ValueError if it is shorter than its mapping."""

@@ -219,7 +219,7 @@ class Cia402Slave:
         self.node.add_read_callback(self._read_live)
         self.node.add_write_callback(self._check_write)
         self.rpdo: PdoTable = PdoTable(self.node, receive=True)
-        self.tpdo: PdoTable = PdoTable(self.node, receive=False)
+        self.tpdo: PdoTable = PdoTable(self.node, receive=False, live=self._live)
         self._configure_supervision()
 
     @classmethod
