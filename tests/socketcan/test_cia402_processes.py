@@ -101,7 +101,9 @@ def _session(
         dad_hil_process("emulator", _emulate_args(cfg_path), tmp) as emu,
         dad_hil_process("controller", _run_args(cfg_path, duration), tmp, prestart=True) as ctl,
     ):
-        watcher.wait_for(_booted, "boot-up of both CiA 402 drives", PROCESS_WAIT_S, [emu, ctl])
+        # Twice the usual hang guard: on 2026-12-21 the loaded host's VM took 421 s to boot and
+        # two fresh processes did not reach the boot-up within 240 s (the SIGKILL test's did).
+        watcher.wait_for(_booted, "boot-up of both CiA 402 drives", 2 * PROCESS_WAIT_S, [emu, ctl])
         ctl.go()
         yield emu, ctl
 
