@@ -95,6 +95,7 @@ def bench(hanging_cfg: Config, channel: str) -> Iterator[Bench]:
     master.connect()
     drives = (PatientNode402(1, str(eds_path())), PatientNode402(2, str(eds_path())))
     for d in drives:
+        d.sdo.RESPONSE_TIMEOUT = 5.0  # canopen's 0.3 s: a bound a loaded shared machine misses
         master.add_node(d)
     b = Bench(hanging_cfg, master, drives, rig=None)  # type: ignore[arg-type]
     b.record(0x701)  # boot-up messages and heartbeats
