@@ -52,12 +52,22 @@ __all__ = [
     "default_config_path",
     "load_config",
     "parse_config",
+    "read_yaml",
     "rig_summary",
+    "set_dotted",
 ]
 
 
 class ConfigError(DadHilError, ValueError):
-    """A configuration file or value is invalid; ``str(err)`` is one line for the user."""
+    """A configuration file or value is invalid; ``str(err)`` is one line for the user.
+
+    Raised by the schema check, it also carries the dotted ``key`` and the ``problem`` apart
+    (``None`` otherwise), so that a layered config (:mod:`dad_hil.config_layers`) can name the
+    overlay file or ``--set`` argument that gave the key instead of the merged whole.
+    """
+
+    key: str | None = None
+    problem: str | None = None
 
 
 # --- field constraints --------------------------------------------------------------------
@@ -365,11 +375,7 @@ class Config:
         """
         raw = to_dict(self)
         for dotted, value in sections.items():
-            node = raw
-            *parents, leaf = dotted.split(".")
-            for p in parents:
-                node = node[p]
-            node[leaf] = value
+            set_dotted(raw, dotted, value)
         return parse_config(raw, source=self.source)
 
 
@@ -397,9 +403,27 @@ def default_config_path() -> Path:
     return shipped_file("default.yaml")
 
 
+def set_dotted(raw: dict[str, Any], dotted: str, value: Any) -> None:
+    """Set ``raw[a][b][c] = value`` for ``dotted`` ``"a.b.c"``, making the sections on the way
+    that are not there yet (a key the schema does not know is refused later, by the parser)."""
+    node = raw
+    *parents, leaf = dotted.split(".")
+    for p in parents:
+        child = node.get(p)
+        if not isinstance(child, dict):
+            child = node[p] = {}
+        node = child
+    node[leaf] = value
+
+
 def load_config(path: str | Path | None = None) -> Config:
     """Read and validate a YAML config file (the shipped default when ``path`` is None)."""
     p = Path(path) if path is not None else default_config_path()
+    return parse_config(read_yaml(p), source=str(p))
+
+
+def read_yaml(p: Path) -> Any:
+    """The parsed YAML of config file ``p``; a ``ConfigError`` naming the file when it cannot be read."""
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -418,7 +442,7 @@ def load_config(path: str | Path | None = None) -> Config:
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise ConfigError(f"{p}: invalid YAML{where}: {problem}") from exc
-    return parse_config(raw, source=str(p))
+    return raw
 
 
 def parse_config(raw: Any, source: str = "<memory>") -> Config:
@@ -432,7 +456,9 @@ def parse_config(raw: Any, source: str = "<memory>") -> Config:
 
 
 def _fail(source: str, key: str, msg: str) -> ConfigError:
-    return ConfigError(f"{source}: {key or '<top>'}: {msg}")
+    err = ConfigError(f"{source}: {key or '<top>'}: {msg}")
+    err.key, err.problem = key, msg
+    return err
 
 
 def _build(cls: type, raw: Any, source: str, prefix: str) -> Any:

@@ -205,10 +205,10 @@ def _boom(exc: BaseException) -> object:
 def test_any_other_exception_is_an_internal_error_without_traceback(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import dad_hil.commands._shared as shared
+    import dad_hil.config_layers as shared  # what every command reads its config files with
 
     # A ValueError is no longer taken for the user's mistake: only DadHilError is.
-    monkeypatch.setattr(shared, "load_config", _boom(ValueError("index out of step")))
+    monkeypatch.setattr(shared, "read_yaml", _boom(ValueError("index out of step")))
     assert cli.main(["check-config", "whatever.yaml"]) == cli.EXIT_ERROR
     assert capsys.readouterr().err.splitlines() == [
         "dad-hil: internal error: ValueError: index out of step"
@@ -219,9 +219,9 @@ def test_any_other_exception_is_an_internal_error_without_traceback(
 def test_an_internal_error_with_debug_shows_the_traceback(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import dad_hil.commands._shared as shared
+    import dad_hil.config_layers as shared  # what every command reads its config files with
 
-    monkeypatch.setattr(shared, "load_config", _boom(RuntimeError("boom")))
+    monkeypatch.setattr(shared, "read_yaml", _boom(RuntimeError("boom")))
     assert cli.main(["check-config", "whatever.yaml", "--debug"]) == cli.EXIT_ERROR
     err = capsys.readouterr().err
     assert err.startswith("Traceback (most recent call last):")
@@ -232,21 +232,21 @@ def test_an_internal_error_with_debug_shows_the_traceback(
 def test_ctrl_c_is_still_interrupted_130(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import dad_hil.commands._shared as shared
+    import dad_hil.config_layers as shared  # what every command reads its config files with
 
-    monkeypatch.setattr(shared, "load_config", _boom(KeyboardInterrupt()))
+    monkeypatch.setattr(shared, "read_yaml", _boom(KeyboardInterrupt()))
     assert cli.main(["check-config", "whatever.yaml"]) == 130
     assert capsys.readouterr().err.splitlines() == ["dad-hil: interrupted"]
 
 
 _PATCHED_ENTRY = """\
 import sys
-import dad_hil.commands._shared as shared
+import dad_hil.config_layers as layers
 
 def boom(*args, **kwargs):
     raise RuntimeError("boom")
 
-shared.load_config = boom  # what check-config reads its file with
+layers.read_yaml = boom  # what check-config reads its file with
 from dad_hil.cli import main
 sys.exit(main(sys.argv[1:]))
 """

@@ -133,7 +133,11 @@ def test_rig_summary_is_what_check_config_prints(default_cfg: Config) -> None:
     assert default_cfg.source is not None
     res = _cli("check-config", default_cfg.source, "--json")
     assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout) == {"ok": True, **_json(rig_summary(default_cfg))}
+    assert json.loads(res.stdout) == {
+        "ok": True,
+        **_json(rig_summary(default_cfg)),
+        "sources": [default_cfg.source],
+    }
 
 
 def test_write_run_writes_series_extras_metrics_then_figures(default_cfg: Config, tmp_path: Path) -> None:

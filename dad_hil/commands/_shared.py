@@ -7,11 +7,12 @@ import json
 import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dad_hil.config import Config, ConfigError, default_config_path, load_config
+from dad_hil.config import Config
+from dad_hil.config_layers import LayeredConfig, load_layers
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.results.output import ensure_out_dir, json_safe
@@ -29,24 +30,42 @@ def positive_float(text: str) -> float:
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
-    """``--config FILE`` (default: the shipped emulated rig)."""
+    """``--config FILE`` (repeatable: overlays, later wins) and ``--set KEY=VALUE`` (repeatable).
+
+    The rules are :mod:`dad_hil.config_layers`'; :func:`load` reads what these give.
+    """
     p.add_argument(
-        "--config", "-c", metavar="FILE", help="rig config YAML (default: the shipped emulated rig)"
+        "--config",
+        "-c",
+        metavar="FILE",
+        action="append",
+        help="rig config YAML; repeat it to lay partial overlays over it, later wins"
+        " (default: the shipped emulated rig, config/default.yaml; a file without both rig: and"
+        " control: is an overlay over that default)",
+    )
+    p.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        action="append",
+        dest="set",
+        help="set one dotted config key after the files, value read as YAML, repeatable"
+        " (e.g. --set rig.gear.backlash_deg=0.5)",
     )
 
 
 def load(args: argparse.Namespace) -> Config:
-    """Load the config named by ``--config`` (or the default)."""
-    return read_config(getattr(args, "config", None))
+    """The config of ``--config`` (repeatable) and ``--set`` (repeatable); the default when neither."""
+    return load_layered(args).config
 
 
-def read_config(path: str | None) -> Config:
-    """:func:`~dad_hil.config.load_config`, with a file that is not UTF-8 a ``ConfigError`` too."""
-    try:
-        return load_config(path)
-    except UnicodeDecodeError as exc:
-        where = path if path is not None else default_config_path()
-        raise ConfigError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+def load_layered(args: argparse.Namespace, files: Sequence[str] = ()) -> LayeredConfig:
+    """:func:`load`, with the list of layers it merged (``files`` come before ``--config``'s).
+
+    The one helper behind every command that takes a config: call it (or :func:`load`) with the
+    namespace of a parser that had :func:`add_config_arg`.
+    """
+    paths = [*files, *(getattr(args, "config", None) or ())]
+    return load_layers(paths, getattr(args, "set", None) or ())
 
 
 def add_allocation_arg(p: argparse.ArgumentParser, help_text: str) -> None:

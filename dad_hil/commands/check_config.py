@@ -1,4 +1,8 @@
-"""``dad-hil check-config FILE``: validate a rig config and print a short summary of the rig.
+"""``dad-hil check-config [FILE...] [--set KEY=VALUE]...``: validate a rig config and print a short summary.
+
+The files are layered as ``--config`` layers them everywhere else (the first the base, the rest
+overlays, later wins; ``--config`` and ``--set`` apply after them): what is checked is the merged
+result, and the summary lists the layers it came from.
 
 It checks everything ``run`` checks before it opens a bus: the config itself, the wire protocol
 the drives' node ids give (no two frames on one CAN id) and the schedule's worst-case bus load
@@ -17,7 +21,13 @@ from dad_hil.config import OMEGA_DT_ADVICE, Config, ConfigError, rig_summary
 def add_subparser(sub: Any) -> None:
     """Register ``check-config``."""
     p = add_command_parser(sub, "check-config", __doc__)
-    p.add_argument("file", metavar="FILE", help="config YAML to check")
+    p.add_argument(
+        "files",
+        nargs="*",
+        metavar="FILE",
+        help="config YAML to check; several are layered, later wins (default: the shipped default)",
+    )
+    _shared.add_config_arg(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=main)
 
@@ -36,13 +46,15 @@ def check_runnable(cfg: Config) -> None:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``check-config``."""
-    cfg = _shared.read_config(args.file)
+    layered = _shared.load_layered(args, args.files)
+    cfg = layered.config
     check_runnable(cfg)
     info = rig_summary(cfg)
     if args.json:
-        _shared.print_json({"ok": True, **info})
+        _shared.print_json({"ok": True, **info, "sources": list(layered.sources)})
         return 0
-    print(f"{args.file}: OK")
+    print(f"{cfg.source}: OK")
+    print(f"  {'sources':<30} {', '.join(layered.sources)}")
     for k, v in info.items():
         if k != "file":
             print(f"  {k:<30} {_shared.fmt_value(v)}")
