@@ -176,15 +176,17 @@ def test_cli_analyze_json_has_the_run_keys_and_writes_figures(
 ) -> None:
     path, _, report = blf_run
     rc, out, err = run_cli(
-        ["analyze", str(path), "--json", "--plot", str(tmp_path / "fig"), "--out", str(tmp_path / "out")],
+        ["analyze", str(path), "--json", "--out", str(tmp_path / "out")],
         capsys,
     )
     assert rc == 0, err
     got = json.loads(out)
     assert set(METRIC_KEYS) <= set(got)
     assert_metrics_equal(got, report)
-    for name in ("run.position.png", "run.torques.png", "run.bus.png"):
-        assert (tmp_path / "fig" / name).stat().st_size > 0
+    for name in ("run.position.png", "run.torques.png", "run.bus.png"):  # one --out: figures too
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    # --json keeps stdout JSON: the one line of what was written goes to stderr, with the folder.
+    assert f"dad-hil: wrote 6 files to {tmp_path / 'out'} (" in err
     saved = np.load(tmp_path / "out" / "run.npz")
     assert len(saved["t"]) == report["cycles"]
     assert {"theta", "i1_cmd", "state1", "sync_time_s", "tau_d"} <= set(saved.files)
@@ -193,6 +195,21 @@ def test_cli_analyze_json_has_the_run_keys_and_writes_figures(
     assert json.loads((tmp_path / "out" / "run.metrics.json").read_text())["iae"] == pytest.approx(
         report["iae"]
     )
+
+
+def test_analyze_plot_is_a_deprecated_alias_that_says_so(
+    blf_run: Recording, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, _, _ = blf_run
+    rc, out, err = run_cli(["analyze", str(path), "--plot", str(tmp_path / "fig")], capsys)
+    assert rc == 0, err
+    assert "dad-hil: warning: --plot is deprecated; use --out DIR" in err
+    assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == [
+        "run.bus.png",
+        "run.position.png",
+        "run.torques.png",
+    ]
+    assert out.splitlines()[-1].startswith(f"wrote 3 files to {tmp_path / 'fig'} (")
 
 
 def test_realtime_run_with_whatever_it_skipped_analyzes_to_its_metrics(cfg: Config, tmp_path: Path) -> None:

@@ -114,7 +114,7 @@ def test_analyze_of_a_recorded_log_equals_the_cli_json(
     report = result.report()
     assert isinstance(report, dict) and report["cycles"] == 2000
     cli_out = tmp_path / "cli"
-    res = _cli("analyze", str(recorded_log), "--json", "--out", str(cli_out))
+    res = _cli("analyze", str(recorded_log), "--json", "--out", str(cli_out), "--no-plots")
     assert res.returncode == 0, res.stderr
     cli = json.loads(res.stdout)
     # The same report, but for where each wrote its files.

@@ -186,3 +186,39 @@ def print_measured_truth_table(
     for name, cells in rows:
         pairs = [cells[i : i + 2] for i in range(0, len(cells), 2)]
         print(f"{name:<{width}}" + "".join(f" {a:>{cell}} {b:>{cell}}" for a, b in pairs))
+
+
+def wrote_line(paths: Sequence[Path | str], folder: Path | None = None) -> str:
+    """The one line that says what a command wrote and where: ``wrote 4 files to DIR: a, b, ...``.
+
+    ``folder``: the output folder they are in (named once, the files by name); None: the one
+    folder they share, if they do, else every full path.
+    """
+    if not paths:
+        return "wrote nothing"
+    parents = {Path(p).parent for p in paths}
+    # One folder is named once; files in several (a --log beside an --out) are named in full.
+    folder = parents.pop() if len(parents) == 1 and folder in (None, *parents) else None
+    names = [Path(p).name if folder is not None and Path(p).parent == folder else str(p) for p in paths]
+    if len(names) > 8:  # a whole comparison: the folder and a few names say enough
+        names = [*names[:6], f"... ({len(names) - 6} more)"]
+    where = f" to {folder}" if folder is not None else ""
+    total = sum(Path(p).stat().st_size for p in paths if Path(p).is_file())
+    return (
+        f"wrote {len(paths)} file{'s' if len(paths) != 1 else ''}{where} ({_size(total)}): {', '.join(names)}"
+    )
+
+
+def print_wrote(paths: Sequence[Path | str], folder: Path | None = None, *, json_mode: bool = False) -> None:
+    """Print :func:`wrote_line`: on stdout, or with ``--json`` (stdout is JSON only) on stderr."""
+    if json_mode:
+        print(f"dad-hil: {wrote_line(paths, folder)}", file=sys.stderr)
+    else:
+        print(wrote_line(paths, folder))
+
+
+def _size(n: int) -> str:
+    """Bytes for people: 512 B, 5.6 MB."""
+    if n < 1000:
+        return f"{n} B"
+    return f"{n / 1e3:.1f} kB" if n < 1_000_000 else f"{n / 1e6:.1f} MB"

@@ -47,8 +47,15 @@ def add_subparser(sub: Any) -> None:
         action="store_true",
         help="print only JSON on stdout (one object, or a list for several logs)",
     )
-    p.add_argument("--plot", metavar="DIR", help="write the figures (position, torques, bus) here")
-    p.add_argument("--out", metavar="DIR", help="write the series and the metrics JSON here")
+    p.add_argument(
+        "--out", metavar="DIR", help="write the series, the metrics JSON and the figures here (default: none)"
+    )
+    p.add_argument("--no-plots", action="store_true", help="with --out: skip the PNG figures")
+    p.add_argument(
+        "--plot",
+        metavar="DIR",
+        help="deprecated: the figures alone here; use --out DIR (which writes them too)",
+    )
     _shared.add_series_arg(p, "time-series file format for --out")
     p.add_argument(
         "--strict",
@@ -68,8 +75,14 @@ def add_subparser(sub: Any) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run ``analyze``."""
     cfg = _shared.load(args)
-    plot_dir = _shared.optional_dir(args.plot)
+    if args.plot:
+        print(
+            "dad-hil: warning: --plot is deprecated; use --out DIR (series, metrics and figures)",
+            file=sys.stderr,
+        )
     out_dir = _shared.optional_dir(args.out)
+    # One --out for everything; the deprecated --plot still sends the figures where it says.
+    plot_dir = _shared.optional_dir(args.plot) or (None if args.no_plots else out_dir)
     label = "analyze" if len(args.logs) > 1 else f"analyze {Path(args.logs[0]).name}"
     result = analyze(
         args.logs,
@@ -89,8 +102,9 @@ def main(args: argparse.Namespace) -> int:
         for r in result.usable:
             for line in summary_lines(r):
                 print(line)
-            for path in r.get("written", []):
-                print(f"  wrote {path}")
+    written = [p for r in result.usable for p in r.get("written", [])]
+    if written or out_dir is not None or plot_dir is not None:
+        _shared.print_wrote(written, json_mode=args.json)
     for r in result.failed:
         print(f"dad-hil: error: {r['error']}", file=sys.stderr)
     return 1 if result.failed else 0

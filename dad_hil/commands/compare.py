@@ -54,10 +54,10 @@ def main(args: argparse.Namespace) -> int:
     paths.append(write_metrics(summary, out / "compare.metrics.json"))
     if args.json:
         _shared.print_json(summary)
-        return 0
-    for sc in result.scenarios.values():
-        _print_scenario(sc, summary["ratios"][sc.scenario], cfg.control.preload_nm)
-    print(f"wrote {len(paths)} files to {out}")
+    else:
+        for sc in result.scenarios.values():
+            _print_scenario(sc, summary["ratios"][sc.scenario], cfg.control.preload_nm)
+    _shared.print_wrote(paths, out, json_mode=args.json)
     return 0
 
 

@@ -13,6 +13,11 @@ same keys as the measured ones, :func:`dad_hil.results.metrics.truth_metrics`) b
 emulator or real drives have no truth to give.
 
 This module parses the arguments and prints; the run itself is :func:`dad_hil.loop.run.run_rig`.
+It says at once what it is about to do (one banner line on stderr: bus, drives, profile, rate,
+duration, log, output folder), before the loop's imports and the law's compilation, which take
+seconds; while running, a status line on a terminal or a progress line every few seconds on a
+pipe or a log (none with ``--quiet``); at the end the metrics, the scheduled vs executed
+cycles and skipped slots, what became of each drive at shutdown, and where every file went.
 """
 
 from __future__ import annotations
@@ -21,17 +26,19 @@ import argparse
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dad_hil.commands import _faults, _shared, add_command_parser
+from dad_hil.config import Config
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
-from dad_hil.loop.run import run_rig
-from dad_hil.loop.status import StatusLine
-from dad_hil.loop.timing import StallPattern
-from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
-from dad_hil.results.output import write_run
-from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
+
+if TYPE_CHECKING:
+    from dad_hil.loop.status import LoopObserver
+    from dad_hil.loop.timing import StallPattern
+
+# The loop, the law, python-can (which imports asammdf) and the figures are imported in main,
+# after the banner: they take seconds, and the banner is what says the command has started.
 
 EXIT_SIGNAL = 130
 
@@ -76,6 +83,9 @@ def add_subparser(sub: Any) -> None:
         "--json", action="store_true", help="print only JSON (metrics + loop statistics) on stdout"
     )
     p.add_argument(
+        "--quiet", "-q", action="store_true", help="no status or progress lines while the loop runs"
+    )
+    p.add_argument(
         "--inject-stalls",
         type=_stall_pattern,
         metavar="P,MAX_S[,SEED]",
@@ -89,6 +99,8 @@ def add_subparser(sub: Any) -> None:
 
 def _stall_pattern(text: str) -> StallPattern:
     """argparse type of ``--inject-stalls``: ``P,MAX_S`` or ``P,MAX_S,SEED``."""
+    from dad_hil.loop.timing import StallPattern  # only when the option is given: it is not cheap
+
     parts = text.split(",")
     try:
         if len(parts) not in (2, 3):
@@ -106,12 +118,13 @@ def _stall_pattern(text: str) -> StallPattern:
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
     cfg = _faults.with_faults(_shared.load(args), args.fault)
-    if args.fault and resolve_bus(cfg, args.bus, args.interface).interface != EMBEDDED_INTERFACE:
-        raise DadHilError(
-            "--fault needs the embedded emulator (bus.interface: embedded);"
-            " against another bus give --fault to the dad-hil emulate that answers on it"
-        )
+    _preflight(cfg, args)
     out = _shared.out_dir(args, "run") if args.out else None
+    # At once after the checks (a refused run stays one error line), before the emulator, the
+    # law's compilation and the drives' start-up, which take seconds.
+    print(banner(cfg, args, out), file=sys.stderr, flush=True)
+    from dad_hil.loop.run import run_rig
+
     outcome = run_rig(
         cfg,
         bus=args.bus,
@@ -121,29 +134,21 @@ def main(args: argparse.Namespace) -> int:
         lockstep=args.lockstep,
         allocation=args.allocation,
         clear_faults=args.clear_faults,
-        status=StatusLine(sys.stderr) if not args.json and sys.stderr.isatty() else None,
+        status=_observer(args),
         emulator_thread=args.emulator_thread,
         stalls=args.inject_stalls,
     )
     result, report = outcome.result, outcome.report
-    written: list[Path] = []
-    if out is not None and result.stats.cycles:
-        written = write_run(
-            "run",
-            result.series,
-            report,
-            out_dir=out,
-            series_format=args.series,
-            plot_dir=None if args.no_plots else out,
-            title=f"dad-hil run: {report['allocation']} ({report['loop']['bus']})",
-        )
+    written = _write(args, out, result, report)
+    # Where everything went, the recording included (the summary above is only the start).
+    files = [*written, *([Path(args.log)] if args.log and Path(args.log).exists() else [])]
     if args.json:
         _shared.print_json(report)
+        print(f"dad-hil: {shutdown_line(report['loop'])}", file=sys.stderr)
     else:
         _print_human(report)
-        # Where everything went, the recording included (the summary above is only the start).
-        if written or args.log:
-            print(f"wrote {', '.join(str(p) for p in [*written, *([args.log] if args.log else [])])}")
+        print(shutdown_line(report["loop"]))
+    _shared.print_wrote(files, out, json_mode=args.json)
     warning = report["loop"]["timing"]["warning"]
     if warning is not None:
         print(f"dad-hil: warning: {warning}", file=sys.stderr)
@@ -157,7 +162,89 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _preflight(cfg: Config, args: argparse.Namespace) -> None:
+    """What :func:`~dad_hil.loop.run.run_rig` refuses before it starts anything, checked here first
+    so that a refusal is the only line printed: the ``--log`` path, ``--fault`` off the embedded
+    bus, the wire protocol of the node ids and the schedule's bus load."""
+    from dad_hil.loop.recording import check_log_path
+    from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
+    from dad_hil.wire.busload import schedule_load_from_config
+    from dad_hil.wire.protocol import Protocol
+
+    if args.log:
+        check_log_path(args.log)
+    if args.fault and resolve_bus(cfg, args.bus, args.interface).interface != EMBEDDED_INTERFACE:
+        raise DadHilError(
+            "--fault needs the embedded emulator (bus.interface: embedded);"
+            " against another bus give --fault to the dad-hil emulate that answers on it"
+        )
+    Protocol.from_config(cfg)
+    schedule_load_from_config(cfg).check(cfg.bus.max_load)
+
+
+def banner(cfg: Config, args: argparse.Namespace, out: Path | None) -> str:
+    """The start line: bus, drives and profile, rate and duration, allocation, log, output folder.
+
+    From the config and the arguments alone (nothing slow imported yet): ``--bus`` without
+    ``--interface`` is SocketCAN, as :func:`dad_hil.transport.bus.resolve_bus` has it.
+    """
+    interface = args.interface or ("socketcan" if args.bus else cfg.bus.interface)
+    if interface == "embedded":
+        bus = "embedded emulator (in-process virtual bus)"
+    else:
+        bus = f"{interface} {args.bus or cfg.bus.channel} @ {cfg.bus.bitrate / 1e3:g} kbit/s"
+    drives = ", ".join(f"{d.name}=node {d.node_id}" for d in cfg.drives)
+    duration = args.duration if args.duration is not None else cfg.control.duration_s
+    mode = "lockstep" if args.lockstep else "real time"
+    return (
+        f"dad-hil run: bus {bus}; drives {drives} ({cfg.profile}); {1 / cfg.control.period_s:g} Hz"
+        f" for {duration:g} s ({mode}); allocation {args.allocation or cfg.control.allocation};"
+        f" log {args.log or 'none'}; out {out if out is not None else 'none (no --out)'}"
+    )
+
+
+def _observer(args: argparse.Namespace) -> LoopObserver | None:
+    """On a terminal the status line; on a pipe or a log a line every few seconds; none if quiet."""
+    if args.json or args.quiet:
+        return None
+    from dad_hil.loop.status import ProgressLines, StatusLine
+
+    return StatusLine(sys.stderr) if sys.stderr.isatty() else ProgressLines(sys.stderr)
+
+
+def _write(args: argparse.Namespace, out: Path | None, result: Any, report: dict[str, Any]) -> list[Path]:
+    """The output folder's files (none without ``--out`` or without a cycle run)."""
+    if out is None or not result.stats.cycles:
+        return []
+    from dad_hil.results.output import write_run
+
+    return write_run(
+        "run",
+        result.series,
+        report,
+        out_dir=out,
+        series_format=args.series,
+        plot_dir=None if args.no_plots else out,
+        title=f"dad-hil run: {report['allocation']} ({report['loop']['bus']})",
+    )
+
+
+def shutdown_line(loop: dict[str, Any]) -> str:
+    """What became of the drives when the loop stopped (the loop's own account of its shutdown)."""
+    outcome = loop.get("shutdown")
+    reason = loop["stop_reason"]
+    if outcome is None:  # the CiA 402 side sends the shutdown and does not report the answers
+        return f"shutdown ({reason}): torque 0 and disable voltage sent to every drive (outcome not reported)"
+    from dad_hil.loop.drives import ZEROED_AND_DISABLED
+
+    if all(v == ZEROED_AND_DISABLED for v in outcome.values()):
+        return f"shutdown ({reason}): both drives zeroed and disabled ({', '.join(outcome)})"
+    return f"shutdown ({reason}): " + "; ".join(f"{name} {what}" for name, what in outcome.items())
+
+
 def _print_human(report: dict[str, Any]) -> None:
+    from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
+
     loop = report["loop"]
     if "iae" in report and "iae" in report.get("truth", {}):
         _shared.print_measured_truth_table({report["allocation"]: report}, METRIC_KEYS, TRUTH_EXTRA_KEYS)
@@ -168,8 +255,10 @@ def _print_human(report: dict[str, Any]) -> None:
     def ms(v: float | None) -> str:
         return "—" if v is None else f"{v * 1e3:.3f} ms"
 
+    tim = loop["timing"]
     print(
-        f"loop: {loop['cycles']} cycles ({loop['stop_reason']}), lateness p50/p99/max"
+        f"loop: {tim['executed_cycles']} of {tim['scheduled_cycles']} scheduled cycles executed,"
+        f" {tim['skipped_slots']} slots skipped ({loop['stop_reason']}), lateness p50/p99/max"
         f" {ms(late['p50'])} / {ms(late['p99'])} / {ms(late['max'])}, overruns {loop['overruns']}"
     )
     print(
@@ -185,7 +274,6 @@ def _print_human(report: dict[str, Any]) -> None:
         f"      bus {loop['bus']}: worst-case load {loop['bus_load_worst_case'] * 100:.1f} %"
         f" of {loop['bus_bitrate'] / 1e3:g} kbit/s"
     )
-    tim = loop["timing"]
     step = tim["sync_step_max_cycles"]
     print(
         f"timing: {tim['executed_cycles']} of {tim['scheduled_cycles']} scheduled cycles executed,"
@@ -204,4 +292,4 @@ def _print_human(report: dict[str, Any]) -> None:
     print(f"truth: {truth.get('source', 'not available')}")
 
 
-__all__ = ["DadHilError", "add_subparser", "main"]
+__all__ = ["DadHilError", "add_subparser", "banner", "main", "shutdown_line"]

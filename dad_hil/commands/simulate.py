@@ -59,5 +59,5 @@ def main(args: argparse.Namespace) -> int:
         _shared.print_json(run.metrics)
     else:
         _shared.print_measured_truth_table({allocation.label: run.metrics}, METRIC_KEYS, TRUTH_EXTRA_KEYS)
-        print(f"wrote {', '.join(str(p) for p in paths)}")
+    _shared.print_wrote(paths, out, json_mode=args.json)
     return 0

@@ -200,6 +200,9 @@ class RunResult:
     bus_load: dict[str, Any]
     stop_reason: str
     error: DadHilError | None = None
+    shutdown: dict[str, str] | None = None
+    """Each drive's shutdown outcome by name (:meth:`~dad_hil.loop.drives.Drives.shutdown`);
+    None when the drive side does not report one (CiA 402)."""
 
 
 class Controller:
@@ -279,9 +282,9 @@ class Controller:
         except (can.CanError, OSError) as exc:
             error, reason = DadHilError(f"{self.bus_name}: {exc}"), "bus error"
         finally:
-            self.drives.shutdown()
+            outcome = self.drives.shutdown()
             self.stats.count_link(self.link)
-        return _result(self, rec, reason, self.drives.final_error(error, self._k))
+        return _result(self, rec, reason, self.drives.final_error(error, self._k), outcome)
 
     def _cycles(self, rec: npt.NDArray[np.float64], n_cycles: int, should_stop: Callable[[], bool]) -> int:
         """Run the cycles into ``rec``; the slot that was next when ``should_stop`` said so, else n_cycles."""
@@ -466,9 +469,14 @@ def _drive_side(cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> t
 
 
 def _result(
-    ctl: Controller, rec: npt.NDArray[np.float64], reason: str, error: DadHilError | None
+    ctl: Controller,
+    rec: npt.NDArray[np.float64],
+    reason: str,
+    error: DadHilError | None,
+    shutdown: Any = None,
 ) -> RunResult:
-    """A run's series, counters, timing and bus load from the record of its cycles (``ctl`` has run)."""
+    """A run's series, counters, timing and bus load from the record of its cycles (``ctl`` has run);
+    ``shutdown`` what the drive side's shutdown returned (a report by drive name, or None)."""
     rec = rec[:, ~np.isnan(rec[T])]  # drop skipped slots (overruns) and the unrun tail
     st = ctl.stats
     st.cycles = rec.shape[1]
@@ -493,4 +501,6 @@ def _result(
         "bitrate": ctl.cfg.bus.bitrate,
         "describe": ctl.load.describe(),
     }
-    return RunResult(series, st, timing, load, reason, error)
+    return RunResult(
+        series, st, timing, load, reason, error, shutdown if isinstance(shutdown, dict) else None
+    )

@@ -210,31 +210,63 @@ class Drives:
         for n in self.nodes:  # a first zero setpoint also starts each drive's watchdog cleanly
             link.send(proto.setpoint(n, 0.0, 0))
 
-    def shutdown(self) -> None:
-        """Zero both setpoints, then disable every drive; never raises."""
+    def shutdown(self) -> dict[str, str]:
+        """Zero both setpoints, then disable every drive; never raises.
+
+        Returns what became of each drive, by name, as the bus told it: ``"zeroed and disabled"``
+        (a STATUS after the frames says DISABLED), ``"in FAULT (output off)"``, ``"zero and
+        DISABLE sent, no answer"`` (the frames went out; no STATUS came within the drain), or
+        ``"not reached: ..."`` (the bus refused a frame to it).
+        """
         was = self._enabled
         self._enabled = False
         link, proto, clock = self.link, self.proto, self.link.clock
+        refused: dict[int, str] = {}
         # Frame by frame: one refused frame (e.g. an ENETDOWN still pending from a link that has
         # come back up) must not keep the others from going out.
-        for msg in [proto.setpoint(n, 0.0, 0) for n in self.nodes] + [
-            proto.command(n, Command.DISABLE) for n in self.nodes
+        for node, msg in [(n, proto.setpoint(n, 0.0, 0)) for n in self.nodes] + [
+            (n, proto.command(n, Command.DISABLE)) for n in self.nodes
         ]:
-            with contextlib.suppress(Exception):
+            try:
                 link.send(msg)
+            except Exception as exc:  # never raises: noted, and the other frames still go out
+                refused.setdefault(node, f"{type(exc).__name__}: {exc}")
+        answered: dict[int, DriveState] = {}
         if was:
-            # Drain briefly so the recording contains the drives' answers.
+            # Drain briefly so the recording contains the drives' answers (and so we know them).
             end = clock() + SHUTDOWN_DRAIN_S
             with contextlib.suppress(Exception):
                 while clock() < end:
                     got = link.recv(end - clock())
                     if got is None:
                         break
-                    self._note_status(got)
+                    status = self._note_status(got)
+                    if status is not None:  # the latest answer counts
+                        answered[status.node] = status.state
+        return {self.names[n]: shutdown_outcome(refused.get(n), answered.get(n)) for n in self.nodes}
 
-    def _note_status(self, msg: can.Message) -> None:
-        """Keep a drained STATUS (its fault code names the stop); everything else is dropped."""
+    def _note_status(self, msg: can.Message) -> StatusFrame | None:
+        """Keep a drained STATUS (its fault code names the stop) and return it; drop the rest."""
         with contextlib.suppress(ProtocolError, ErrorFrameError):
             parsed = self.proto.parse(msg)
             if isinstance(parsed, StatusFrame):
                 self._last_status[parsed.node] = parsed
+                return parsed
+        return None
+
+
+ZEROED_AND_DISABLED = "zeroed and disabled"
+"""A drive's shutdown outcome when its STATUS after the zero setpoint and DISABLE says DISABLED."""
+
+
+def shutdown_outcome(refused: str | None, answered: DriveState | None) -> str:
+    """One drive's shutdown in words: the bus's refusal, else its STATUS answer, else "sent"."""
+    if refused is not None:
+        return f"not reached: {refused}"
+    if answered is DriveState.DISABLED:
+        return ZEROED_AND_DISABLED
+    if answered is DriveState.FAULT:
+        return "in FAULT (output off)"
+    if answered is DriveState.ENABLED:
+        return "still ENABLED after DISABLE"
+    return "zero and DISABLE sent, no answer"

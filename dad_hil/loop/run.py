@@ -207,6 +207,7 @@ def _report(
         "bus_load_worst_case": result.bus_load["worst_case_load"],
         "bus_load_nominal": result.bus_load["nominal_load"],
         "bus_bitrate": result.bus_load["bitrate"],
+        "shutdown": result.shutdown,
     }
     if stalls is not None:
         report["loop"]["injected_stall_pattern"] = {
