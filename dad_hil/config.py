@@ -627,7 +627,7 @@ OMEGA_DT_ADVICE = 0.05
 
 def rig_summary(cfg: Config) -> dict[str, Any]:
     """Key derived numbers of a rig (what ``dad-hil check-config`` prints): pendulum, its
-    small-angle period, gear and mesh resonance, ω·dt, torque per drive, control, reference,
+    time scale (:func:`_pendulum_time_scale`), gear and mesh resonance, ω·dt, torque per drive, control, reference,
     drives and bus."""
     rig, ctl = cfg.rig, cfg.control
     n = rig.gear.ratio
@@ -637,9 +637,7 @@ def rig_summary(cfg: Config) -> dict[str, Any]:
         "file": cfg.source,
         "pendulum": f"{pendulum.configuration} {pendulum.kind}, m={pendulum.mass_kg:g} kg, "
         f"l={pendulum.length_m:g} m, J={pendulum.inertia_kgm2:.4g} kg·m²",
-        "small_angle_period_s": 2
-        * math.pi
-        * math.sqrt(pendulum.inertia_kgm2 / (pendulum.mass_kg * _STANDARD_GRAVITY * pendulum.com_distance_m)),
+        **_pendulum_time_scale(pendulum),
         "gear": f"N={n:g}, backlash {rig.gear.backlash_deg:g}° total, k={rig.gear.stiffness_nm_per_rad:g} N·m/rad",
         "mesh_resonance_hz": rig.mesh_frequency_rad_s / (2 * math.pi),
         "omega_dt": rig.mesh_frequency_rad_s * rig.substep_s,
@@ -650,3 +648,12 @@ def rig_summary(cfg: Config) -> dict[str, Any]:
         "drives": ", ".join(f"{d.name}=node {d.node_id}" for d in cfg.drives),
         "bus": f"{cfg.bus.interface} {cfg.bus.channel} @ {cfg.bus.bitrate} bit/s",
     }
+
+
+def _pendulum_time_scale(pendulum: PendulumConfig) -> dict[str, float]:
+    """A hanging pendulum's small-angle period 2π·sqrt(J/(m g l)); an inverted one has none (it
+    falls): the time constant of its unstable mode, 1/sqrt(m g l/J) (e-folding time of the fall)."""
+    rate = math.sqrt(pendulum.mass_kg * _STANDARD_GRAVITY * pendulum.com_distance_m / pendulum.inertia_kgm2)
+    if pendulum.configuration == "inverted":
+        return {"unstable_time_constant_s": 1.0 / rate}
+    return {"small_angle_period_s": 2 * math.pi / rate}

@@ -658,34 +658,19 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
 
 
 def plot_bus(analysis: LogAnalysis, path: Path, title: str) -> Path:
-    """Bus load over time and the SYNC-to-SYNC interval (cycle timing) of one log."""
-    import matplotlib
+    """Bus load over time and the SYNC-to-SYNC interval (cycle timing) of one log
+    (:func:`dad_hil.results.plots.bus_load_figure`)."""
+    from dad_hil.results.plots import bus_load_figure, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from dad_hil.results.plots import save_figure
-
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5))
-    b = analysis.bus_load
-    ax1.step(b["t"], b["nominal"] * 100.0, where="post", color="C0", lw=0.9, label="nominal (no stuffing)")
-    ax1.step(b["t"], b["worst_case"] * 100.0, where="post", color="C3", lw=0.7, label="worst-case stuffing")
-    ax1.set_ylabel(f"bus load [%] per {analysis.report['bus_load']['bin_s']:g} s")
-    ax1.set_xlabel("time since the first frame [s]")
-    ax1.grid(True, alpha=0.3)
-    ax1.legend(loc="best")
-    ax1.set_title(title)
     s = analysis.series
+    sync = None
     if len(s["t"]) > 1:
         step = _plot_step(len(s["t"]))  # every step-th interval only (plotting; never the metrics)
-        sync = analysis.rows.sync_time
-        interval = (np.asarray(sync[1::step]) - np.asarray(sync[:-1:step])) * 1e3
-        ax2.plot(np.asarray(s["t"][1::step]), interval, "C2", lw=0.6)
-    ax2.axhline(analysis.report["timing"]["nominal_period_s"] * 1e3, color="k", ls="--", lw=0.8)
-    ax2.set_ylabel("SYNC interval [ms]")
-    ax2.set_xlabel("time [s]")
-    ax2.grid(True, alpha=0.3)
-    fig.tight_layout()
+        times = analysis.rows.sync_time
+        sync = (np.asarray(s["t"][1::step]), np.asarray(times[1::step]) - np.asarray(times[:-1:step]))
+    bus = analysis.report["bus_load"]
+    period = analysis.report["timing"]["nominal_period_s"]
+    fig = bus_load_figure(analysis.bus_load, bus["bin_s"], bus["span_s"], sync, period, title)
     save_figure(fig, path, dpi=110)
     return path
 

@@ -25,7 +25,15 @@ import numpy.typing as npt
 from dad_hil.errors import DadHilError, UsageError, writing
 from dad_hil.results.plots import plot_position, plot_torques
 
-__all__ = ["ensure_out_dir", "json_safe", "write_figures", "write_metrics", "write_run", "write_series"]
+__all__ = [
+    "csv_column",
+    "ensure_out_dir",
+    "json_safe",
+    "write_figures",
+    "write_metrics",
+    "write_run",
+    "write_series",
+]
 
 
 def ensure_out_dir(path: Path) -> Path:
@@ -57,8 +65,51 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
+_CSV_UNITS = {
+    "t": "s",
+    "r": "rad",
+    "theta": "rad",
+    "error": "rad",
+    "true_theta": "rad",
+    "omega_est": "rad_s",
+    "true_omega": "rad_s",
+    "tau_d": "nm",
+    "tau1_cmd": "nm",
+    "tau2_cmd": "nm",
+    "true_mesh_tau1": "nm",
+    "true_mesh_tau2": "nm",
+    "true_peak_mesh_tau": "nm",
+    "i1_cmd": "a",
+    "i2_cmd": "a",
+    "i1_meas": "a",
+    "i2_meas": "a",
+    "true_i1": "a",
+    "true_i2": "a",
+    "clamped": "flag",
+    "feedback_ok": "flag",
+    "state1": "code",
+    "state2": "code",
+    "nominal": "fraction",
+    "worst_case": "fraction",
+}
+"""The unit of each signal whose name does not carry one (config style: ``_rad_s`` is rad/s,
+``_nm`` N·m at the load, ``_a`` amperes, ``_flag`` 0/1, ``_code`` a drive state number)."""
+
+
+def csv_column(name: str) -> str:
+    """A series' CSV column: its name with its unit, e.g. ``theta`` → ``theta_rad``.
+
+    Only the CSV header says it: the ``.npz`` keys and the in-memory series keep the plain names
+    (:mod:`dad_hil.series`), which every reader of a series uses.
+    """
+    if name in _CSV_UNITS:
+        return f"{name}_{_CSV_UNITS[name]}"
+    return name
+
+
 def write_series(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Path, fmt: str) -> Path:
-    """Write the time series as ``.npz`` (compressed) or ``.csv`` (header = signal names)."""
+    """Write the time series as ``.npz`` (compressed, keys = signal names) or ``.csv`` (header =
+    signal names with their units, :func:`csv_column`)."""
     if fmt == "npz":
         path = path_prefix.with_suffix(".npz")
         arrays: dict[str, Any] = {k: np.asarray(v) for k, v in series.items()}
@@ -69,8 +120,9 @@ def write_series(series: Mapping[str, npt.NDArray[np.float64]], path_prefix: Pat
         path = path_prefix.with_suffix(".csv")
         names = list(series)
         table = np.column_stack([np.asarray(series[n], dtype=float) for n in names])
+        header = ",".join(csv_column(n) for n in names)
         with writing(path):
-            np.savetxt(path, table, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+            np.savetxt(path, table, delimiter=",", header=header, comments="", fmt="%.9g")
         return path
     raise UsageError(f"unknown series format {fmt!r} (npz | csv)")
 

@@ -20,12 +20,16 @@ from dad_hil.errors import writing
 
 __all__ = [
     "allocation_style",
+    "bus_load_figure",
+    "error_comparison_figure",
     "plot_error_comparison",
     "plot_position",
     "plot_sweep_lines",
     "plot_sweep_ratios",
     "plot_torques",
+    "position_figure",
     "save_figure",
+    "torque_figure",
 ]
 
 Series = Mapping[str, npt.NDArray[np.float64]]
@@ -63,33 +67,61 @@ def _steady_start(t: npt.NDArray[np.float64]) -> float:
 
 
 def plot_position(series: Series, path: Path, title: str) -> Path:
-    """Load angle with its reference (top) and the tracking error (bottom).
+    """Write :func:`position_figure` to ``path``."""
+    save_figure(position_figure(series, title), path, dpi=110)
+    return path
 
-    With plant truth in the series (simulation), the true angle and the true error are drawn
+
+def position_figure(series: Series, title: str) -> Any:
+    """Load angle with its reference, the tracking error, and the steady-state error zoomed in.
+
+    Panels: angle θ and reference r [rad]; the error θ − r over the whole run [mrad] -- left out
+    when r is constant, where it would only repeat the angle panel shifted; and the steady
+    window (second half of the run, where the metrics' steady RMS is taken) at its own scale
+    [mrad], so a steady-state error of a few mrad is not squeezed into the baseline. With plant
+    truth in the series (simulation, embedded emulator) the true angle and error are drawn
     beside the encoder's.
     """
     plt = _plt()
     t = series["t"]
     truth = "true_theta" in series
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
-    ax1.plot(t, series["r"], "k--", lw=1.0, label="reference r")
+    r = series["r"]
+    constant_r = len(r) == 0 or bool(np.all(r == r[0]))
+    n = 2 if constant_r else 3
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.1 * n + 1.2), layout="constrained")
+    ax1 = axes[0]
+    ax1.plot(t, r, "k--", lw=1.0, label="reference r")
     ax1.plot(t, series["theta"], "C0", lw=1.0, label="load angle θ (encoder)")
     if truth:
         ax1.plot(t, series["true_theta"], "C2", lw=0.8, ls=":", label="load angle θ (plant truth)")
     ax1.set_ylabel("angle [rad]")
-    ax1.legend(loc="best")
-    ax1.grid(True, alpha=0.3)
+    ax1.set_xlabel("time [s]")
+    ax1.legend(loc="best", fontsize=8)
     ax1.set_title(title)
-    ax2.plot(t, series["theta"] - series["r"], "C3", lw=0.8, label="encoder")
-    if truth:
-        ax2.plot(t, series["true_theta"] - series["r"], "C2", lw=0.8, alpha=0.9, label="plant truth")
-        ax2.legend(loc="best")
-    ax2.set_ylabel("error θ − r [rad]")
-    ax2.set_xlabel("time [s]")
-    ax2.grid(True, alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    return path
+    e_mrad = (series["theta"] - r) * 1e3
+    true_mrad = (series["true_theta"] - r) * 1e3 if truth else None
+    if not constant_r:
+        _error_lines(axes[1], t, e_mrad, true_mrad)
+        axes[1].set_ylabel("error θ − r [mrad]")
+        axes[1].set_title("tracking error", fontsize=9)
+    steady = t >= _steady_start(t)
+    _error_lines(axes[-1], t[steady], e_mrad[steady], None if true_mrad is None else true_mrad[steady])
+    axes[-1].set_ylabel("error θ − r [mrad]")
+    axes[-1].set_title("steady-state error (second half of the run)", fontsize=9)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    return fig
+
+
+def _error_lines(
+    ax: Any, t: npt.NDArray[np.float64], e: npt.NDArray[np.float64], true_e: npt.NDArray[np.float64] | None
+) -> None:
+    """The encoder's error (and the true one) on ``ax``, with a time axis label."""
+    ax.plot(t, e, "C3", lw=0.8, label="encoder")
+    if true_e is not None:
+        ax.plot(t, true_e, "C2", lw=0.8, alpha=0.9, label="plant truth")
+        ax.legend(loc="best", fontsize=8)
+    ax.set_xlabel("time [s]")
 
 
 def _torque_lines(ax: Any, t: npt.NDArray[np.float64], series: Series, two_drives: bool) -> None:
@@ -115,6 +147,12 @@ def _torque_lines(ax: Any, t: npt.NDArray[np.float64], series: Series, two_drive
 
 
 def plot_torques(series: Series, path: Path, title: str) -> Path:
+    """Write :func:`torque_figure` to ``path``."""
+    save_figure(torque_figure(series, title), path, dpi=110)
+    return path
+
+
+def torque_figure(series: Series, title: str) -> Any:
     """Net driving torque τ_d with the two drives' commanded torques at the load (paper Fig. 3).
 
     Top: the whole run. Bottom: the last two seconds (or the last 10 % of a shorter run) at
@@ -127,6 +165,7 @@ def plot_torques(series: Series, path: Path, title: str) -> Path:
         2, 1, figsize=(8, 6.4), gridspec_kw={"height_ratios": [3, 2]}, layout="constrained"
     )
     _torque_lines(ax1, t, series, two)
+    ax1.set_xlabel("time [s]")
     ax1.set_title(title)
     span = min(2.0, 0.1 * float(t[-1] - t[0])) if len(t) > 1 else 0.0
     zoom = t >= t[-1] - span if len(t) else np.zeros(0, dtype=bool)
@@ -136,8 +175,7 @@ def plot_torques(series: Series, path: Path, title: str) -> Path:
     ax2.set_xlabel("time [s]")
     # One legend below both panels, where it hides no line.
     fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
-    save_figure(fig, path, dpi=110)
-    return path
+    return fig
 
 
 _COLORS = {Allocation.SINGLE: "C0", Allocation.DAD_CONSTANT: "C3", Allocation.DAD_FADING: "C2"}
@@ -154,9 +192,16 @@ def allocation_style(name: str) -> dict[str, Any]:
 
 
 def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title: str) -> Path:
+    """Write :func:`error_comparison_figure` to ``path``."""
+    save_figure(error_comparison_figure(runs, title), path, dpi=110)
+    return path
+
+
+def error_comparison_figure(runs: Sequence[tuple[str, Series]], title: str) -> Any:
     """Tracking error of several runs (paper Fig. 4 right), in plant truth when the series have it.
 
-    Top: the whole run. Bottom: the steady window (second half) at its own scale.
+    Top: the whole run [rad]. Bottom: the steady window (second half) at its own scale [mrad].
+    Each run is named for people (:attr:`~dad_hil.control.allocations.Allocation.label`).
     """
     plt = _plt()
     truth = all("true_theta" in s for _, s in runs)
@@ -166,18 +211,59 @@ def plot_error_comparison(runs: Sequence[tuple[str, Series]], path: Path, title:
         style = allocation_style(label)
         ax1.plot(s["t"], e, lw=0.9, label=_label(label), **style)
         steady = s["t"] >= _steady_start(s["t"])
-        ax2.plot(s["t"][steady], e[steady], lw=0.9, **style)
+        ax2.plot(s["t"][steady], e[steady] * 1e3, lw=0.9, label=_label(label), **style)
     what = "plant truth" if truth else "encoder"
     ax1.set_ylabel(f"error θ − r, {what} [rad]")
     ax1.set_title(title)
-    ax2.set_ylabel(f"error, {what} [rad]")
+    ax2.set_ylabel(f"error, {what} [mrad]")
     ax2.set_title("steady window (second half of the run)", fontsize=9)
+    for ax in (ax1, ax2):
+        ax.set_xlabel("time [s]")
+        ax.grid(True, alpha=0.3)
+    fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=len(runs), fontsize=9)
+    return fig
+
+
+def bus_load_figure(
+    bus_load: Mapping[str, npt.NDArray[np.float64]],
+    bin_s: float,
+    span_s: float,
+    sync: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None,
+    period_s: float,
+    title: str,
+) -> Any:
+    """Bus load over time (top) and the SYNC-to-SYNC interval (bottom) of one log.
+
+    ``bus_load``: bin starts ``t`` [s] and the ``nominal`` and ``worst_case`` load fractions per
+    bin of ``bin_s``; only the whole bins of the log's ``span_s`` are drawn (the last, partial
+    bin would show a load the bus never had), each as a step over its whole width. ``sync``:
+    (time [s], interval [s]) pairs, or None. The nominal period ``period_s`` is a labelled line.
+    """
+    plt = _plt()
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 5.5), layout="constrained")
+    whole = max(1, int(span_s // bin_s)) if bin_s > 0 else len(bus_load["t"])
+    t = np.asarray(bus_load["t"])[:whole]
+    edges = np.append(t, t[-1] + bin_s) if len(t) else t
+    for key, color, lw, label in (
+        ("nominal", "C0", 0.9, "nominal (no stuffing)"),
+        ("worst_case", "C3", 0.7, "worst-case stuffing"),
+    ):
+        if len(t):
+            v = np.asarray(bus_load[key])[:whole] * 100.0
+            ax1.stairs(v, edges, color=color, lw=lw, label=label, baseline=None)
+    ax1.set_ylabel(f"bus load [%] per {bin_s:g} s bin")
+    ax1.set_xlabel("time since the first frame [s]")
+    ax1.legend(loc="best", fontsize=8)
+    ax1.set_title(title)
+    if sync is not None and len(sync[0]):
+        ax2.plot(sync[0], sync[1] * 1e3, "C2", lw=0.6, label="SYNC interval")
+    ax2.axhline(period_s * 1e3, color="k", ls="--", lw=0.8, label=f"nominal period {period_s * 1e3:g} ms")
+    ax2.legend(loc="best", fontsize=8)
+    ax2.set_ylabel("SYNC interval [ms]")
     ax2.set_xlabel("time [s]")
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)
-    fig.legend(*ax1.get_legend_handles_labels(), loc="outside lower center", ncol=len(runs), fontsize=9)
-    save_figure(fig, path, dpi=110)
-    return path
+    return fig
 
 
 def _nan(v: Any) -> float:
