@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 from dad_hil import __version__
 from dad_hil.commands import COMMANDS, load_command
+from dad_hil.commands._help import PlainHelpFormatter
 from dad_hil.entry import EXIT_INTERRUPTED, EXIT_TERMINATED
 from dad_hil.errors import DadHilError
 from dad_hil.signals import Terminated
@@ -52,10 +53,20 @@ def build_parser(load: Collection[str] | None = None) -> argparse.ArgumentParser
             ``None`` (the default) loads every one. Every other subcommand gets a placeholder that
             takes no arguments of its own but shows the same line in ``dad-hil --help``.
     """
-    parser = _Parser(prog="dad-hil", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = _Parser(
+        prog="dad-hil",
+        description="Hardware-in-the-loop control of a Drive-Anti-Drive rig over CAN: the real-time"
+        " controller, the emulated rig, the offline simulator and the log tools.",
+        formatter_class=PlainHelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"dad-hil {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub = parser.add_subparsers(
+        dest="command",
+        metavar="COMMAND",
+        parser_class=_Parser,
+        title="commands (dad-hil COMMAND --help for each)",
+    )
     sub.required = True
     for command in COMMANDS:
         if load is None or command.name in load:

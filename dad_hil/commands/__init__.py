@@ -15,6 +15,8 @@ import importlib
 from types import ModuleType
 from typing import Any, NamedTuple
 
+from dad_hil.commands._help import PlainHelpFormatter
+
 __all__ = ["COMMANDS", "Command", "add_command_parser", "common_parent", "find_command", "load_command"]
 
 
@@ -89,9 +91,12 @@ def add_command_parser(
 ) -> argparse.ArgumentParser:
     """Add subcommand ``name``'s parser to ``sub`` with the common options and its help from :data:`COMMANDS`.
 
-    ``sub`` is what ``ArgumentParser.add_subparsers`` returned; ``kwargs`` go to its ``add_parser``
-    (e.g. ``formatter_class``).
+    ``sub`` is what ``ArgumentParser.add_subparsers`` returned; ``kwargs`` go to its ``add_parser``.
+    The help is plain text (:class:`~dad_hil.commands._help.PlainHelpFormatter`: the docstring's
+    reST markup removed, examples on lines of their own, defaults shown), whatever
+    ``formatter_class`` a command asks for (argparse's raw formatter was the way to keep examples).
     """
+    kwargs["formatter_class"] = PlainHelpFormatter
     parser: argparse.ArgumentParser = sub.add_parser(
         name, parents=[common_parent()], help=find_command(name).help, description=description, **kwargs
     )

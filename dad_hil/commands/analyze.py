@@ -41,7 +41,7 @@ def add_subparser(sub: Any) -> None:
     p = add_command_parser(sub, "analyze", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
-    _shared.add_allocation_arg(p, "allocation of the run (default: config)")
+    _shared.add_allocation_arg(p, "allocation of the run (default: the config's control.allocation)")
     p.add_argument(
         "--json",
         action="store_true",

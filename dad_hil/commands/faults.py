@@ -25,7 +25,7 @@ def add_subparser(sub: Any) -> None:
         "--allocation",
         action="append",
         choices=[a.value for a in ALLOCATIONS],
-        help="torque allocation (repeatable; default: the config's)",
+        help="torque allocation (repeatable; default: the config's control.allocation)",
     )
     p.add_argument("--json", action="store_true", help="print only JSON on stdout")
     p.set_defaults(func=main)

@@ -54,7 +54,10 @@ def add_subparser(sub: Any) -> None:
         "--interface", metavar="NAME", help="python-can interface (socketcan, pcan, kvaser, virtual, ...)"
     )
     p.add_argument(
-        "--duration", type=_shared.positive_float, metavar="S", help="seconds to run (default: config)"
+        "--duration",
+        type=_shared.positive_float,
+        metavar="S",
+        help="seconds to run (default: the config's control.duration_s)",
     )
     p.add_argument(
         "--log", metavar="FILE", help="record every frame; format by suffix (.blf .asc .log .csv .trc .mf4)"
@@ -68,7 +71,9 @@ def add_subparser(sub: Any) -> None:
         help="no deadlines: wait for each cycle's feedback (lockstep emulator)",
     )
     p.add_argument(
-        "--allocation", choices=[a.value for a in ALLOCATIONS], help="torque allocation (default: config)"
+        "--allocation",
+        choices=[a.value for a in ALLOCATIONS],
+        help="torque allocation (default: the config's control.allocation)",
     )
     p.add_argument(
         "--clear-faults", action="store_true", help="send FAULT_CLEAR to the drives before enabling"

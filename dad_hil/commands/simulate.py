@@ -19,7 +19,7 @@ def add_subparser(sub: Any) -> None:
     """Register ``simulate``."""
     p = add_command_parser(sub, "simulate", __doc__)
     add_run_args(p)
-    _shared.add_allocation_arg(p, "torque allocation (default: the config's)")
+    _shared.add_allocation_arg(p, "torque allocation (default: the config's control.allocation)")
     p.set_defaults(func=main)
 
 
@@ -27,7 +27,10 @@ def add_run_args(p: argparse.ArgumentParser) -> None:
     """Options shared by simulate and compare."""
     _shared.add_config_arg(p)
     p.add_argument(
-        "--duration", type=_shared.positive_float, metavar="S", help="rig seconds (default: config)"
+        "--duration",
+        type=_shared.positive_float,
+        metavar="S",
+        help="rig seconds (default: the config's control.duration_s)",
     )
     p.add_argument("--out", metavar="DIR", help="output folder (default: ./dad-hil-runs/<command>-<time>)")
     _shared.add_series_arg(p, "time-series file format")
