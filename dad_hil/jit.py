@@ -114,6 +114,28 @@ if JIT_ENABLED:
         if CACHE_DIR is not None:
             # numba may have been imported (and read its environment) before us.
             _numba_config.CACHE_DIR = CACHE_DIR  # type: ignore[attr-defined]
+        from numba.core import event as _numba_event
+
+        class _FirstCompileNotice(_numba_event.Listener):
+            """One line on stderr at the first kernel numba compiles in this process.
+
+            numba raises "numba:compile" only on a cache miss (a kernel loaded from the cache
+            raises none), so a warm start prints nothing and the first run after an install or
+            a source change says why it is slow, once, before the seconds of compiling.
+            """
+
+            said = False
+
+            def on_start(self, event: Any) -> None:
+                if not self.said:
+                    self.said = True
+                    where = f"first run only; cached in {CACHE_DIR}" if CACHE_DIR else "no cache: every run"
+                    print(f"dad-hil: compiling numeric kernels ({where})...", file=sys.stderr, flush=True)
+
+            def on_end(self, event: Any) -> None:
+                pass
+
+        _numba_event.register("numba:compile", _FirstCompileNotice())
 
 
 def njit(*, cache: bool = True, inline: bool = False, refcount: bool = True) -> Callable[[F], F]:

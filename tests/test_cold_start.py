@@ -32,3 +32,18 @@ def test_a_real_time_run_with_an_empty_kernel_cache_completes(tmp_path: Path) ->
     assert report["loop"]["stop_reason"] == "completed", report["loop"]
     assert report["loop"]["error"] is None
     assert any((tmp_path / "empty-cache").rglob("*.nbi"))  # it really compiled into that cache
+    # It said so, once, while it compiled; a warm start says nothing of the kind.
+    notes = [line for line in out.stderr.splitlines() if "compiling numeric kernels" in line]
+    assert len(notes) == 1 and notes[0].startswith(
+        f"dad-hil: compiling numeric kernels (first run only; cached in {tmp_path / 'empty-cache'}"
+    ), out.stderr
+    warm = subprocess.run(
+        [sys.executable, "-m", "dad_hil", "run", "--duration", "0.2", "--json"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert warm.returncode == 0, warm.stderr
+    assert "compiling numeric kernels" not in warm.stderr
