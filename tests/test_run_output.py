@@ -44,17 +44,14 @@ def test_run_says_what_it_starts_how_it_ran_how_it_stopped_and_what_it_wrote(
     )
 
 
-def test_run_json_keeps_stdout_json_and_reports_the_shutdown(
+def test_run_json_keeps_stdout_json_and_reports_the_shutdown_in_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert cli.main(["run", "--lockstep", "--duration", "0.1", "--json"]) == 0
     cap = capsys.readouterr()
     report = json.loads(cap.out)
     assert report["loop"]["shutdown"] == {"drive1": ZEROED_AND_DISABLED, "drive2": ZEROED_AND_DISABLED}
-    assert (
-        "dad-hil: shutdown (completed): both drives zeroed and disabled (drive1, drive2)"
-        in cap.err.splitlines()
-    )
+    assert cap.err == ""  # nothing needs attention: no banner, no wrote-line for nothing written
 
 
 def test_a_drive_in_fault_is_reported_as_such_at_shutdown(capsys: pytest.CaptureFixture[str]) -> None:
@@ -69,6 +66,9 @@ def test_a_drive_in_fault_is_reported_as_such_at_shutdown(capsys: pytest.Capture
     assert cli.main(argv) == 1
     lines = capsys.readouterr().out.splitlines()
     assert "shutdown (safety stop): drive1 zeroed and disabled; drive2 in FAULT (output off)" in lines
+    assert cli.main([*argv, "--json"]) == 1  # under --json too, on stderr: it needs a look
+    err = capsys.readouterr().err.splitlines()
+    assert "dad-hil: shutdown (safety stop): drive1 zeroed and disabled; drive2 in FAULT (output off)" in err
 
 
 def test_a_drive_that_does_not_answer_is_not_claimed_disabled(capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,9 +13,9 @@ same keys as the measured ones, :func:`dad_hil.results.metrics.truth_metrics`) b
 emulator or real drives have no truth to give.
 
 This module parses the arguments and prints; the run itself is :func:`dad_hil.loop.run.run_rig`.
-It says at once what it is about to do (one banner line on stderr: bus, drives, profile, rate,
-duration, log, output folder), before the loop's imports and the law's compilation, which take
-seconds; while running, a status line on a terminal or a progress line every few seconds on a
+It says what it is about to do as soon as the bus is open (one banner line on stderr: bus,
+drives, profile, rate, duration, log, output folder), before the law's compilation and the
+drives' start-up, which take seconds; while running, a status line on a terminal or a progress line every few seconds on a
 pipe or a log (none with ``--quiet``); at the end the metrics, the scheduled vs executed
 cycles and skipped slots, what became of each drive at shutdown, and where every file went.
 """
@@ -123,12 +123,22 @@ def _stall_pattern(text: str) -> StallPattern:
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
     cfg = _faults.with_faults(_shared.load(args), args.fault)
-    _preflight(cfg, args)
+    from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
+
+    if args.fault and resolve_bus(cfg, args.bus, args.interface).interface != EMBEDDED_INTERFACE:
+        raise DadHilError(
+            "--fault needs the embedded emulator (bus.interface: embedded);"
+            " against another bus give --fault to the dad-hil emulate that answers on it"
+        )
     out = _shared.out_dir(args, "run") if args.out else None
-    # At once after the checks (a refused run stays one error line), before the emulator, the
-    # law's compilation and the drives' start-up, which take seconds.
-    print(banner(cfg, args, out), file=sys.stderr, flush=True)
     from dad_hil.loop.run import run_rig
+
+    def opened() -> None:
+        # Once the bus is open (a bus that will not open stays one error line), before the law's
+        # compilation and the drives' start-up, which take seconds. Not under --json: there
+        # stderr carries only what needs attention.
+        if not args.json:
+            print(banner(cfg, args, out), file=sys.stderr, flush=True)
 
     outcome = run_rig(
         cfg,
@@ -142,6 +152,7 @@ def main(args: argparse.Namespace) -> int:
         status=_observer(args),
         emulator_thread=args.emulator_thread,
         stalls=args.inject_stalls,
+        opened=opened,
     )
     result, report = outcome.result, outcome.report
     written = _write(args, out, result, report)
@@ -149,11 +160,14 @@ def main(args: argparse.Namespace) -> int:
     files = [*written, *([Path(args.log)] if args.log and Path(args.log).exists() else [])]
     if args.json:
         _shared.print_json(report)
-        print(f"dad-hil: {shutdown_line(report['loop'])}", file=sys.stderr)
+        if not clean_shutdown(report["loop"]):  # in the JSON anyway; on stderr when it needs a look
+            print(f"dad-hil: {shutdown_line(report['loop'])}", file=sys.stderr)
+        if files:
+            _shared.print_wrote(files, out, json_mode=True)
     else:
         _print_human(report)
         print(shutdown_line(report["loop"]))
-    _shared.print_wrote(files, out, json_mode=args.json)
+        _shared.print_wrote(files, out)
     warning = report["loop"]["timing"]["warning"]
     if warning is not None:
         print(f"dad-hil: warning: {warning}", file=sys.stderr)
@@ -165,26 +179,6 @@ def main(args: argparse.Namespace) -> int:
         name = result.stop_reason.removeprefix("stopped by ").strip()
         return 128 + signal.Signals[name] if name in signal.Signals.__members__ else EXIT_SIGNAL
     return 0
-
-
-def _preflight(cfg: Config, args: argparse.Namespace) -> None:
-    """What :func:`~dad_hil.loop.run.run_rig` refuses before it starts anything, checked here first
-    so that a refusal is the only line printed: the ``--log`` path, ``--fault`` off the embedded
-    bus, the wire protocol of the node ids and the schedule's bus load."""
-    from dad_hil.loop.recording import check_log_path
-    from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
-    from dad_hil.wire.busload import schedule_load_from_config
-    from dad_hil.wire.protocol import Protocol
-
-    if args.log:
-        check_log_path(args.log)
-    if args.fault and resolve_bus(cfg, args.bus, args.interface).interface != EMBEDDED_INTERFACE:
-        raise DadHilError(
-            "--fault needs the embedded emulator (bus.interface: embedded);"
-            " against another bus give --fault to the dad-hil emulate that answers on it"
-        )
-    Protocol.from_config(cfg)
-    schedule_load_from_config(cfg).check(cfg.bus.max_load)
 
 
 def banner(cfg: Config, args: argparse.Namespace, out: Path | None) -> str:
@@ -234,15 +228,21 @@ def _write(args: argparse.Namespace, out: Path | None, result: Any, report: dict
     )
 
 
+def clean_shutdown(loop: dict[str, Any]) -> bool:
+    """Whether every drive answered its shutdown as zeroed and disabled."""
+    from dad_hil.loop.drives import ZEROED_AND_DISABLED
+
+    outcome = loop.get("shutdown")
+    return outcome is not None and all(v == ZEROED_AND_DISABLED for v in outcome.values())
+
+
 def shutdown_line(loop: dict[str, Any]) -> str:
     """What became of the drives when the loop stopped (the loop's own account of its shutdown)."""
     outcome = loop.get("shutdown")
     reason = loop["stop_reason"]
     if outcome is None:  # the CiA 402 side sends the shutdown and does not report the answers
         return f"shutdown ({reason}): torque 0 and disable voltage sent to every drive (outcome not reported)"
-    from dad_hil.loop.drives import ZEROED_AND_DISABLED
-
-    if all(v == ZEROED_AND_DISABLED for v in outcome.values()):
+    if clean_shutdown(loop):
         return f"shutdown ({reason}): both drives zeroed and disabled ({', '.join(outcome)})"
     return f"shutdown ({reason}): " + "; ".join(f"{name} {what}" for name, what in outcome.items())
 

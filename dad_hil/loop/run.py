@@ -19,7 +19,7 @@ import dataclasses
 import signal
 import sys
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,6 +74,7 @@ def run_rig(
     status: LoopObserver | None = None,
     emulator_thread: bool = False,
     stalls: StallPattern | None = None,
+    opened: Callable[[], None] | None = None,
 ) -> RunOutcome:
     """Run the controller over ``bus`` (embedded emulator when configured so) and report.
 
@@ -81,7 +82,9 @@ def run_rig(
     ``duration`` its run length; ``allocation`` its torque allocation. ``log`` records every
     frame (format by suffix). ``emulator_thread`` runs the embedded emulator in a thread of its
     own instead of servicing it inline. ``status`` is told of the loop's progress. ``stalls``
-    injects deliberate controller stalls (tests and benchmarks). SIGINT/SIGTERM stop the run
+    injects deliberate controller stalls (tests and benchmarks). ``opened`` is called once the bus
+    is open (and the embedded emulator started), before the law is compiled and the drives are
+    started up (``dad-hil run`` prints its banner there). SIGINT/SIGTERM stop the run
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down.
     """
@@ -100,6 +103,8 @@ def run_rig(
         # the log unfinished); the run stops at its next safe point instead.
         got = stack.enter_context(stop_on_signals())
         emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
+        if opened is not None:
+            opened()
         ctl = Controller(
             cfg,
             link,
