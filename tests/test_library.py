@@ -114,7 +114,7 @@ def test_analyze_of_a_recorded_log_equals_the_cli_json(
     report = result.report()
     assert isinstance(report, dict) and report["cycles"] == 2000
     cli_out = tmp_path / "cli"
-    res = _cli("analyze", str(recorded_log), "--json", "--out", str(cli_out))
+    res = _cli("analyze", str(recorded_log), "--json", "--out", str(cli_out), "--no-plots")
     assert res.returncode == 0, res.stderr
     cli = json.loads(res.stdout)
     # The same report, but for where each wrote its files.
@@ -133,7 +133,11 @@ def test_rig_summary_is_what_check_config_prints(default_cfg: Config) -> None:
     assert default_cfg.source is not None
     res = _cli("check-config", default_cfg.source, "--json")
     assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout) == {"ok": True, **_json(rig_summary(default_cfg))}
+    assert json.loads(res.stdout) == {
+        "ok": True,
+        **_json(rig_summary(default_cfg)),
+        "sources": [default_cfg.source],
+    }
 
 
 def test_write_run_writes_series_extras_metrics_then_figures(default_cfg: Config, tmp_path: Path) -> None:

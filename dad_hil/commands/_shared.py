@@ -7,11 +7,12 @@ import json
 import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dad_hil.config import Config, ConfigError, default_config_path, load_config
+from dad_hil.config import Config
+from dad_hil.config_layers import LayeredConfig, load_layers
 from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 from dad_hil.results.output import ensure_out_dir, json_safe
@@ -29,24 +30,42 @@ def positive_float(text: str) -> float:
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:
-    """``--config FILE`` (default: the shipped emulated rig)."""
+    """``--config FILE`` (repeatable: overlays, later wins) and ``--set KEY=VALUE`` (repeatable).
+
+    The rules are :mod:`dad_hil.config_layers`'; :func:`load` reads what these give.
+    """
     p.add_argument(
-        "--config", "-c", metavar="FILE", help="rig config YAML (default: the shipped emulated rig)"
+        "--config",
+        "-c",
+        metavar="FILE",
+        action="append",
+        help="rig config YAML; repeat it to lay partial overlays over it, later wins"
+        " (default: the shipped emulated rig, config/default.yaml; a file without both rig: and"
+        " control: is an overlay over that default)",
+    )
+    p.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        action="append",
+        dest="set",
+        help="set one dotted config key after the files, value read as YAML, repeatable"
+        " (e.g. --set rig.gear.backlash_deg=0.5)",
     )
 
 
 def load(args: argparse.Namespace) -> Config:
-    """Load the config named by ``--config`` (or the default)."""
-    return read_config(getattr(args, "config", None))
+    """The config of ``--config`` (repeatable) and ``--set`` (repeatable); the default when neither."""
+    return load_layered(args).config
 
 
-def read_config(path: str | None) -> Config:
-    """:func:`~dad_hil.config.load_config`, with a file that is not UTF-8 a ``ConfigError`` too."""
-    try:
-        return load_config(path)
-    except UnicodeDecodeError as exc:
-        where = path if path is not None else default_config_path()
-        raise ConfigError(f"{where}: not UTF-8 text ({exc.reason} at byte {exc.start})") from exc
+def load_layered(args: argparse.Namespace, files: Sequence[str] = ()) -> LayeredConfig:
+    """:func:`load`, with the list of layers it merged (``files`` come before ``--config``'s).
+
+    The one helper behind every command that takes a config: call it (or :func:`load`) with the
+    namespace of a parser that had :func:`add_config_arg`.
+    """
+    paths = [*files, *(getattr(args, "config", None) or ())]
+    return load_layers(paths, getattr(args, "set", None) or ())
 
 
 def add_allocation_arg(p: argparse.ArgumentParser, help_text: str) -> None:
@@ -167,3 +186,39 @@ def print_measured_truth_table(
     for name, cells in rows:
         pairs = [cells[i : i + 2] for i in range(0, len(cells), 2)]
         print(f"{name:<{width}}" + "".join(f" {a:>{cell}} {b:>{cell}}" for a, b in pairs))
+
+
+def wrote_line(paths: Sequence[Path | str], folder: Path | None = None) -> str:
+    """The one line that says what a command wrote and where: ``wrote 4 files to DIR: a, b, ...``.
+
+    ``folder``: the output folder they are in (named once, the files by name); None: the one
+    folder they share, if they do, else every full path.
+    """
+    if not paths:
+        return "wrote nothing"
+    parents = {Path(p).parent for p in paths}
+    # One folder is named once; files in several (a --log beside an --out) are named in full.
+    folder = parents.pop() if len(parents) == 1 and folder in (None, *parents) else None
+    names = [Path(p).name if folder is not None and Path(p).parent == folder else str(p) for p in paths]
+    if len(names) > 8:  # a whole comparison: the folder and a few names say enough
+        names = [*names[:6], f"... ({len(names) - 6} more)"]
+    where = f" to {folder}" if folder is not None else ""
+    total = sum(Path(p).stat().st_size for p in paths if Path(p).is_file())
+    return (
+        f"wrote {len(paths)} file{'s' if len(paths) != 1 else ''}{where} ({_size(total)}): {', '.join(names)}"
+    )
+
+
+def print_wrote(paths: Sequence[Path | str], folder: Path | None = None, *, json_mode: bool = False) -> None:
+    """Print :func:`wrote_line`: on stdout, or with ``--json`` (stdout is JSON only) on stderr."""
+    if json_mode:
+        print(f"dad-hil: {wrote_line(paths, folder)}", file=sys.stderr)
+    else:
+        print(wrote_line(paths, folder))
+
+
+def _size(n: int) -> str:
+    """Bytes for people: 512 B, 5.6 MB."""
+    if n < 1000:
+        return f"{n} B"
+    return f"{n / 1e3:.1f} kB" if n < 1_000_000 else f"{n / 1e6:.1f} MB"

@@ -41,14 +41,21 @@ def add_subparser(sub: Any) -> None:
     p = add_command_parser(sub, "analyze", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", metavar="LOG", help="log files (.blf .asc .log .csv .trc .mf4 ...)")
     _shared.add_config_arg(p)
-    _shared.add_allocation_arg(p, "allocation of the run (default: config)")
+    _shared.add_allocation_arg(p, "allocation of the run (default: the config's control.allocation)")
     p.add_argument(
         "--json",
         action="store_true",
         help="print only JSON on stdout (one object, or a list for several logs)",
     )
-    p.add_argument("--plot", metavar="DIR", help="write the figures (position, torques, bus) here")
-    p.add_argument("--out", metavar="DIR", help="write the series and the metrics JSON here")
+    p.add_argument(
+        "--out", metavar="DIR", help="write the series, the metrics JSON and the figures here (default: none)"
+    )
+    p.add_argument("--no-plots", action="store_true", help="with --out: skip the PNG figures")
+    p.add_argument(
+        "--plot",
+        metavar="DIR",
+        help="deprecated: the figures alone here; use --out DIR (which writes them too)",
+    )
     _shared.add_series_arg(p, "time-series file format for --out")
     p.add_argument(
         "--strict",
@@ -71,11 +78,17 @@ def add_subparser(sub: Any) -> None:
 def main(args: argparse.Namespace) -> int:
     """Run ``analyze``."""
     cfg = _shared.load(args)
-    plot_dir = _shared.optional_dir(args.plot)
+    if args.plot:
+        print(
+            "dad-hil: warning: --plot is deprecated; use --out DIR (series, metrics and figures)",
+            file=sys.stderr,
+        )
     out_dir = _shared.optional_dir(args.out)
+    # One --out for everything; the deprecated --plot still sends the figures where it says.
+    plot_dir = _shared.optional_dir(args.plot) or (None if args.no_plots else out_dir)
     label = "analyze" if len(args.logs) > 1 else f"analyze {Path(args.logs[0]).name}"
     if args.scheduler is not None or args.workers is not None:
-        return _print(args, _on_cluster(args, cfg, plot_dir, out_dir))
+        return _print(args, _on_cluster(args, cfg, plot_dir, out_dir), out_dir, plot_dir)
     result = analyze(
         args.logs,
         cfg,
@@ -87,7 +100,7 @@ def main(args: argparse.Namespace) -> int:
         progress=stderr_progress(label),
         strict=args.strict,
     )
-    return _print(args, result)
+    return _print(args, result, out_dir, plot_dir)
 
 
 def _on_cluster(args: argparse.Namespace, cfg: Any, plot_dir: Path | None, out_dir: Path | None) -> Any:
@@ -128,7 +141,7 @@ def _on_cluster(args: argparse.Namespace, cfg: Any, plot_dir: Path | None, out_d
     return result
 
 
-def _print(args: argparse.Namespace, result: Any) -> int:
+def _print(args: argparse.Namespace, result: Any, out_dir: Path | None, plot_dir: Path | None) -> int:
     if args.json:
         _shared.print_json(result.report())
     elif result.usable:
@@ -136,8 +149,9 @@ def _print(args: argparse.Namespace, result: Any) -> int:
         for r in result.usable:
             for line in summary_lines(r):
                 print(line)
-            for path in r.get("written", []):
-                print(f"  wrote {path}")
+    written = [p for r in result.usable for p in r.get("written", [])]
+    if written or out_dir is not None or plot_dir is not None:
+        _shared.print_wrote(written, json_mode=args.json)
     for r in result.failed:
         print(f"dad-hil: error: {r['error']}", file=sys.stderr)
     return 1 if result.failed else 0

@@ -19,7 +19,7 @@ import dataclasses
 import signal
 import sys
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -73,6 +73,7 @@ def run_rig(
     status: LoopObserver | None = None,
     emulator_thread: bool = False,
     stalls: StallPattern | None = None,
+    opened: Callable[[], None] | None = None,
 ) -> RunOutcome:
     """Run the controller over ``bus`` (embedded emulator when configured so) and report.
 
@@ -80,7 +81,9 @@ def run_rig(
     ``duration`` its run length; ``allocation`` its torque allocation. ``log`` records every
     frame (format by suffix). ``emulator_thread`` runs the embedded emulator in a thread of its
     own instead of servicing it inline. ``status`` is told of the loop's progress. ``stalls``
-    injects deliberate controller stalls (tests and benchmarks). SIGINT/SIGTERM stop the run
+    injects deliberate controller stalls (tests and benchmarks). ``opened`` is called once the bus
+    is open (and the embedded emulator started), before the law is compiled and the drives are
+    started up (``dad-hil run`` prints its banner there). SIGINT/SIGTERM stop the run
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down.
     """
@@ -99,6 +102,8 @@ def run_rig(
         # the log unfinished); the run stops at its next safe point instead.
         got = stack.enter_context(stop_on_signals())
         emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
+        if opened is not None:
+            opened()
         ctl = Controller(
             cfg,
             link,
@@ -199,6 +204,7 @@ def _report(
         "bus_load_worst_case": result.bus_load["worst_case_load"],
         "bus_load_nominal": result.bus_load["nominal_load"],
         "bus_bitrate": result.bus_load["bitrate"],
+        "shutdown": result.shutdown,
     }
     if stalls is not None:
         report["loop"]["injected_stall_pattern"] = {
