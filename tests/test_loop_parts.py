@@ -177,3 +177,30 @@ def test_run_rig_returns_the_result_and_the_report(default_cfg: Config, tmp_path
     sync_id = Protocol.from_config(default_cfg).frame_id(MessageKind.SYNC)
     syncs = [m for m in can.LogReader(str(log)) if m.arbitration_id == sync_id]
     assert len(syncs) == 100
+
+
+def test_the_recorder_waits_for_a_slow_writer_that_makes_progress(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A writer slower in all than the stall bound, but never idle that long, finishes its file:
+    the end of a run waits for progress, not for a fixed time (MF4 on a loaded machine)."""
+    import time
+
+    from dad_hil.loop import recording
+
+    monkeypatch.setattr(recording, "STALL_S", 0.2)
+    path = tmp_path / "slow.log"
+    rec = Recorder(path)
+    real = rec._writer.on_message_received
+
+    def slow(msg: can.Message) -> None:  # the real writer, 10 ms a frame
+        time.sleep(0.01)
+        real(msg)
+
+    rec._writer.on_message_received = slow
+    frames = [can.Message(arbitration_id=0x100 + i, data=bytes([i]), is_extended_id=False) for i in range(60)]
+    for msg in frames:
+        rec(msg)
+    rec.close()  # 0.6 s of writing, 3x the stall bound
+    with can.LogReader(str(path)) as reader:
+        assert [m.arbitration_id for m in reader] == [m.arbitration_id for m in frames]

@@ -21,9 +21,11 @@ from can.io.player import MESSAGE_READERS
 
 from dad_hil.errors import DadHilError
 
-__all__ = ["Recorder", "check_log_path"]
+__all__ = ["STALL_S", "Recorder", "check_log_path"]
 
 _STOP = object()
+STALL_S = 10.0
+"""A writer thread that wrote no frame for this long at the end of a run is given up on."""
 
 
 # python-can writes .txt too (a human-readable printout), but reads no such log back.
@@ -107,9 +109,24 @@ class Recorder:
                 file.flush()
 
     def close(self) -> None:
-        """Write what is queued, finish the file and stop the writer thread."""
+        """Write what is queued, finish the file and stop the writer thread.
+
+        Waits for the writer as long as it makes progress: a slow format (python-can's MF4
+        writer, ~1 ms a frame on a loaded machine) may need many seconds after a long run, and
+        finishing the file under a thread still writing it corrupts it. Only a writer that has
+        written nothing for :data:`STALL_S` is given up on (the file is then left unfinished,
+        never finished under it).
+        """
         self._queue.put(_STOP)
-        self._thread.join(timeout=10.0)
+        written = -1
+        while self._thread.is_alive() and self.frames != written:
+            written = self.frames
+            self._thread.join(timeout=STALL_S)
+        if self._thread.is_alive():
+            raise DadHilError(
+                f"{self.path}: recording failed: the writer stalled for {STALL_S:g} s"
+                f" after {self.frames} frames; the file is not finished"
+            )
         self._writer.stop()
         if self.error is not None:
             raise DadHilError(f"{self.path}: recording failed: {self.error}") from self.error
