@@ -15,13 +15,14 @@ them into the events of the native cycle kernel, following the master's own rule
 (:mod:`dad_hil.loop.cia402`):
 
 * SYNC opens a cycle. A CiA 402 SYNC carries no counter, so the cycle index comes from the SYNC
-  timestamps: the next cycle, or, once the recording shows a real-time run (at least half of
-  the SYNC intervals so far, and 16 or more, within a quarter period of the period), as many
+  timestamps: the next cycle, or, once the recording shows a real-time run (32 or more SYNC
+  intervals so far, at least half of them within a quarter period of the period, and 90 % of
+  the SYNCs within a quarter period of the grid first SYNC + n·T), as many
   periods as passed (the real-time loop's skipped slots: it sends each SYNC on the grid
   start + k·T). A lockstep recording's intervals are spread (about 10 % on period here), so it
   never skips, as the lockstep loop never does. The virtual SYNC carries k mod 256, as the
   native SYNC does. (A recording cannot tell more: a run skipping cycles within its first 16
-  intervals, or a lockstep run that ran at the period, is read with the wrong k.)
+  intervals, or a lockstep run that kept to the grid, is read with the wrong k.)
 * a drive's feedback is complete when its TPDO1 (and, for the first drive, TPDO2: the load
   angle) of the cycle are there -- one FEEDBACK event at the later frame; its statusword gives
   the drive state as the master reads it; the torque actual (per mille) is the current's raw
@@ -476,11 +477,17 @@ class Cia402Decoder(_ServiceFrames):
     S_LOAD0,
     S_INTERVALS,
     S_ON_PERIOD,
+    S_ON_GRID,
     _N_ISTATE,
-) = range(16)
-F_LAST_SYNC, _N_FSTATE = range(2)
-_MIN_INTERVALS: Final = 16
+) = range(17)
+F_LAST_SYNC, F_FIRST_SYNC, _N_FSTATE = range(3)
+_MIN_INTERVALS: Final = 32
 """SYNC intervals seen before skipped cycles are counted from the timestamps at all."""
+_ON_GRID_SHARE: Final = 0.9
+"""The share of SYNCs on the grid first SYNC + n·T (within a quarter period) that makes a
+recording real time: the real-time loop sends each SYNC at its slot of that grid, so its phase
+error stays bounded; a lockstep run's intervals, however close to T, random-walk off the grid
+(uniform phases put only half within a quarter period)."""
 _ON_PERIOD_FRACTION: Final = 0.25
 """An interval within this fraction of the period of it is 'on period' (a real-time run's are,
 mostly; a lockstep run's are spread: ~10 % on this machine)."""
@@ -526,15 +533,19 @@ def _next_k(t: float, period: float, ist: NDArray[np.int64], fst: NDArray[np.flo
     if ist[S_STARTED] == 0:
         ist[S_STARTED] = 1
         ist[S_K] = 0
+        fst[F_FIRST_SYNC] = t
     else:
         dt = t - fst[F_LAST_SYNC]
         dk = 1
-        n_int, n_on = ist[S_INTERVALS], ist[S_ON_PERIOD]
-        if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int:  # a real-time run: count skips
-            dk = max(1, int(np.floor(dt / period + 0.5)))
+        n_int, n_on, n_grid = ist[S_INTERVALS], ist[S_ON_PERIOD], ist[S_ON_GRID]
+        if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int and n_grid >= _ON_GRID_SHARE * n_int:
+            dk = max(1, int(np.floor(dt / period + 0.5)))  # a real-time run: count skips
         ist[S_INTERVALS] += 1
         if abs(dt - period) < _ON_PERIOD_FRACTION * period:
             ist[S_ON_PERIOD] += 1
+        phase = (t - fst[F_FIRST_SYNC]) / period
+        if abs(phase - np.floor(phase + 0.5)) < _ON_PERIOD_FRACTION:
+            ist[S_ON_GRID] += 1
         ist[S_K] += dk
     fst[F_LAST_SYNC] = t
     ist[S_HAVE1_0] = 0
