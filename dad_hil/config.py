@@ -30,7 +30,7 @@ import yaml
 
 from dad_hil.control.allocations import Allocation
 from dad_hil.errors import DadHilError
-from dad_hil.fault_spec import CorruptMode, FaultKind, FaultSpec, fault_problems
+from dad_hil.fault_spec import CorruptMode, Encoder, FaultKind, FaultSpec, fault_problems
 
 __all__ = [
     "OMEGA_DT_ADVICE",
@@ -41,6 +41,7 @@ __all__ = [
     "CorruptMode",
     "DriveNodeConfig",
     "DriveProfile",
+    "Encoder",
     "Estimator",
     "FaultKind",
     "FaultSpec",

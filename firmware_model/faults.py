@@ -49,8 +49,7 @@ from typing import TYPE_CHECKING, Final
 import can
 import numpy as np
 
-from dad_hil.config import Config, CorruptMode, FaultKind, FaultSpec
-from dad_hil.fault_spec import Encoder
+from dad_hil.config import Config, CorruptMode, Encoder, FaultKind, FaultSpec
 from dad_hil.transport.link import Link
 from dad_hil.wire.protocol import (
     CommandFrame,

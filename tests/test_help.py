@@ -45,7 +45,11 @@ def test_an_example_stays_on_a_line_of_its_own(capsys: pytest.CaptureFixture[str
         "  dad-hil sweep rig.gear.backlash_deg=0.25,0.5,1,2 rig.pendulum.mass_kg=0.15,0.3,0.45 --duration 60"
     )
     at = lines.index(example)
-    assert lines[at - 1] == "" and lines[at + 1] == ""
+    end = lines.index("", at)  # the example block ends at a blank line, as it began
+    block = lines[at:end]
+    assert lines[at - 1] == "" and len(block) == 3
+    assert block[1].startswith("  dad-hil sweep rig.gear.backlash_deg=0.5,1 --sample ")
+    assert all(line.startswith("  ") for line in block)  # each example on lines of its own
 
 
 def test_plain_removes_roles_literals_and_double_colons() -> None:
