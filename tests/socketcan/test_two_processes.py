@@ -123,13 +123,26 @@ def _stderr_lines(proc: DadHilProcess) -> list[str]:
     return [line for line in proc.stderr().splitlines() if line.strip()]
 
 
+REPORT_LINES = ("dad-hil: shutdown ", "dad-hil: wrote ")
+"""stderr lines a run prints beside its error under --json: what became of the drives when it did
+not end cleanly, and where its files went."""
+
+
 def _one_clear_error_line(proc: DadHilProcess) -> str:
-    """The process's stderr is exactly one ``dad-hil: error: ...`` line (no traceback); return it."""
+    """The process's stderr is one ``dad-hil: error: ...`` line (no traceback) besides the run's
+    report lines (:data:`REPORT_LINES`); return it."""
     lines = _stderr_lines(proc)
     assert "Traceback" not in proc.stderr(), proc.describe()
-    assert len(lines) == 1, f"want one line on stderr\n{proc.describe()}"
-    assert lines[0].startswith("dad-hil: error: "), proc.describe()
-    return lines[0]
+    errors = [line for line in lines if not line.startswith(REPORT_LINES)]
+    assert len(errors) == 1, f"want one error line on stderr\n{proc.describe()}"
+    assert errors[0].startswith("dad-hil: error: "), proc.describe()
+    return errors[0]
+
+
+def _shutdown_line(proc: DadHilProcess) -> str:
+    """The run's one ``dad-hil: shutdown ...`` line on stderr (an unclean shutdown)."""
+    (line,) = [line for line in _stderr_lines(proc) if line.startswith("dad-hil: shutdown ")]
+    return line
 
 
 def _decoded(proto: Protocol, frames: Sequence[can.Message]) -> list[Any]:
@@ -520,6 +533,9 @@ def test_link_down_mid_run_stops_the_controller_with_one_line_and_a_readable_log
     assert rc == 1, ctl.describe()
     line = _one_clear_error_line(ctl)
     assert CHANNEL in line and "down" in line.lower(), line
+    # The zero setpoints and the DISABLE could not go out: the run says so, drive by drive.
+    shutdown = _shutdown_line(ctl)
+    assert "drive1 not reached" in shutdown and "drive2 not reached" in shutdown, shutdown
     loop = ctl.json()["loop"]
     assert loop["error"] and line.endswith(loop["error"]), (line, loop["error"])
     assert any(e.error_code == errno.ENETDOWN for e in watcher.errors), "the link did not go down?"
