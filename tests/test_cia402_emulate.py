@@ -112,6 +112,33 @@ def test_the_heartbeat_runs_on_the_rig_clock_not_on_a_timer(cia402_cfg: Config, 
         rig.close()
 
 
+def test_lockstep_heartbeats_go_on_when_syncs_start_after_a_long_wait(
+    cia402_cfg: Config, channel: str
+) -> None:
+    """A master in another process starts long after the emulator: meanwhile the lockstep clock
+    ran on by the wall (so a lost master is seen) and the beats were scheduled on it. When the
+    SYNCs come, the clock goes on from there, and so do the beats: one per 0x1017 of SYNCs (the
+    clock used to fall back to the SYNC count's and the drives fell silent for as long as the
+    wait had been: a two-process run stopped on "sent no heartbeat")."""
+    clock = FakeClock()
+    rig = Cia402Rig(cia402_cfg, can.Bus(interface="virtual", channel=channel), lockstep=True, clock=clock)
+    bus = can.Bus(interface="virtual", channel=channel)
+    try:
+        clock.t += 30.0  # the master's process is still starting
+        rig.poll()
+        before = rig.now()
+        period = cia402_cfg.control.period_s
+        beats_per_s = 1.0 / 0.1  # 0x1017 = 100 ms in the shipped EDS
+        for _ in range(round(0.5 / period)):
+            _sync(bus, rig)
+        assert rig.now() >= before  # monotonic
+        beats = rig.slaves[0].counters.heartbeats
+        assert beats >= 1 + round(0.5 * beats_per_s) - 1, beats  # the poll's beat and ~5 in 0.5 s of SYNCs
+    finally:
+        bus.shutdown()
+        rig.close()
+
+
 def test_a_drive_whose_heartbeat_stops_is_a_safe_stop_naming_it(cfg_with: Callable[..., Config]) -> None:
     cfg = load_config(CIA402_YAML).with_changes(
         faults=[{"kind": "heartbeat-silent", "drive": "drive2", "start_cycle": 50, "duration_cycles": 5000}]

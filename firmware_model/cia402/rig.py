@@ -130,6 +130,7 @@ class Cia402Rig:
         self._session_syncs = 0
         self._epoch = clock()
         self._last_sync_wall = self._epoch
+        self._ran_on = 0.0  # lockstep: the time the clock ran on by the wall while no SYNC came
         self._started: float | None = None  # real time: rig time of the session's first SYNC
         self._done = 0  # real time: substeps integrated (or skipped) since then
         self._operational = False
@@ -169,7 +170,7 @@ class Cia402Rig:
         """The drives' clock: lockstep, the latest SYNC's time ``(SYNC count) x period``; real
         time, ``clock()`` seconds since the rig was made."""
         if self.lockstep:
-            return self._syncs * self.period_s
+            return self._syncs * self.period_s + self._ran_on
         return self.clock() - self._epoch
 
     def wait_for_syncs(self, count: int, timeout: float = 5.0) -> bool:
@@ -245,6 +246,14 @@ class Cia402Rig:
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
+            if self.lockstep:
+                # Keep the drives' clock monotonic: a silence longer than the grace (the start-up
+                # wait for a master in another process, a master that came back) ran the clock on
+                # by the wall (:meth:`wall_time`), and the heartbeats were scheduled on it.
+                silent = self.clock() - self._last_sync_wall
+                self._ran_on += max(
+                    0.0, silent - max(self.cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
+                )
             now = self.now()
             self._last_sync_wall = self.clock()
             k = self._session_syncs
