@@ -137,15 +137,6 @@ class Cia402Run:
     """``candump -L`` of the whole session (boot-up to the emulator's end)."""
 
 
-TWO_PROCESS_RUN_FAILS = pytest.mark.skip(
-    reason="known failure (issue #10): against a separate `dad-hil emulate` process in lockstep on vcan0 the"
-    " master stops at cycle 31 with 'drive1 (node 1) sent no heartbeat for 31 cycles' (CI run of 2026-12-21);"
-    " the lockstep emulate process does not produce the drives' heartbeat on the SYNC count as the embedded rig does"
-)
-"""The clean two-process run fails in the VM; skipped with its reason until it is mended, so that the
-SIGKILL test (which passes) keeps running."""
-
-
 @pytest.fixture(scope="module")
 def cia402_run(tmp_path_factory: pytest.TempPathFactory) -> Cia402Run:
     tmp = tmp_path_factory.mktemp("cia402-run")
@@ -164,7 +155,6 @@ def cia402_run(tmp_path_factory: pytest.TempPathFactory) -> Cia402Run:
     return out
 
 
-@TWO_PROCESS_RUN_FAILS
 def test_two_process_cia402_lockstep_run_completes_and_equals_the_in_process_run(
     cia402_run: Cia402Run,
 ) -> None:
@@ -186,7 +176,6 @@ def test_two_process_cia402_lockstep_run_completes_and_equals_the_in_process_run
         assert emu[d]["error_code"] == 0 and emu[d]["rpdo_length_errors"] == 0
 
 
-@TWO_PROCESS_RUN_FAILS
 def test_candump_recording_has_sync_tpdos_and_rpdos_every_cycle(cia402_run: Cia402Run) -> None:
     frames = list(can.LogReader(str(cia402_run.candump_log)))
     cycles: list[list[can.Message]] = []
