@@ -26,6 +26,13 @@ SCRIPT = Path(sys.executable).with_name("dad-hil")
 DELAYS_S = (0.0, 0.01, 0.03, 0.06, 0.1, 0.2, 0.4, 0.8, 1.6)
 
 
+def _import_line() -> int:
+    """The line of the console script that imports dad-hil's entry module (pip's generated
+    script has put it on line 3 or line 5, depending on pip's version)."""
+    lines = SCRIPT.read_text(encoding="utf-8").splitlines()
+    return next(i for i, line in enumerate(lines, 1) if line.startswith("from dad_hil.entry import"))
+
+
 def _before_dad_hil_ran(err: str) -> bool:
     """Whether the signal landed before any line of dad-hil ran: inside the interpreter's own
     start-up (CPython's "Fatal Python error: init_import_site"), or while the console script that
@@ -37,7 +44,7 @@ def _before_dad_hil_ran(err: str) -> bool:
     return (
         "Traceback" in err
         and bool(frames)
-        and frames[0].endswith(f'"{SCRIPT}", line 3, in <module>')
+        and frames[0].endswith(f'"{SCRIPT}", line {_import_line()}, in <module>')
         and ("from dad_hil.entry import run" in err)
     )
 
