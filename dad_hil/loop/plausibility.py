@@ -145,14 +145,6 @@ class EncoderGate:
             self._age[node] = 1
             self._bound[node] = self._bound_at(1)
 
-    def check(self, node: int, raw: int) -> bool:
-        """True (and remembered) when ``raw`` is a possible position for ``node`` now."""
-        if self.fits(node, raw):
-            self.accept(node, raw)
-            return True
-        self.missed(node)
-        return False
-
     def missed(self, node: int) -> None:
         """No reading from ``node`` this cycle: the next one is judged over one more period."""
         self._age[node] += 1
