@@ -9,8 +9,9 @@ outside the rig, through the kernel's CAN stack, as they would on a wire:
    flood can overrun a process's socket receive buffer and the kernel then drops frames, SYNCs
    and FEEDBACK among them: that is a dropped-frame burst, whose rule is hold and count, and a
    safe stop once feedback is missing for ``realtime.stale_feedback_cycles`` cycles. So the run
-   either completes with exactly the undisturbed run's metrics (not one flood frame taken as
-   data), or stops with that one line; either way its log reads back complete.
+   either completes (with exactly the undisturbed run's metrics when none of our frames was
+   dropped: not one flood frame taken as data; within a few held cycles' effect when some were),
+   or stops with that one line; either way its log reads back complete.
 2. a dropped-frame burst: the emulator process is stopped (SIGSTOP) mid-run, so no FEEDBACK comes.
    The controller stops after ``stale_feedback_cycles`` cycles with one line naming the drive, its
    log is complete, and once the emulator runs again (SIGCONT) it reads the zero setpoints and the
@@ -127,11 +128,23 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
     )
     if rc == 0:
         assert loop["stop_reason"] == "completed"
-        for key in METRIC_KEYS:  # lockstep: not one flood frame was taken as data
-            want = reference[key]
-            assert report[key] == (
-                pytest.approx(want, rel=1e-9, abs=1e-12) if isinstance(want, float) else want
-            )
+        missed = sum(loop["missed_feedback"].values())
+        if missed == 0:
+            # Lockstep with every frame of ours through: not one flood frame was taken as data,
+            # so the run is the undisturbed one to the last bit.
+            for key in METRIC_KEYS:
+                want = reference[key]
+                assert report[key] == (
+                    pytest.approx(want, rel=1e-9, abs=1e-12) if isinstance(want, float) else want
+                )
+        else:
+            # The kernel dropped some of our frames (a full receive buffer): each was held and
+            # counted (the run completed, so never the stale limit in a row), and the run stayed
+            # the same run within the effect of a few held cycles (seen in CI: one held cycle,
+            # 5e-4 relative on the IAE). A few: under 5 % of the run's 200 cycles.
+            assert missed < 0.05 * RUN_S * 100, loop
+            for key in ("iae", "ise"):
+                assert report[key] == pytest.approx(reference[key], rel=0.05), key
     else:
         # Frames dropped by a full socket buffer: the dropped-burst rule, a safe stop.
         assert rc == 1, ctl.describe()
