@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["CACHE_DIR", "JIT_ENABLED", "njit"]
+__all__ = ["CACHE_DIR", "COMPILE_NOTICE", "JIT_ENABLED", "njit"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -100,6 +100,10 @@ def _choose_cache_dir() -> str | None:
 
 CACHE_DIR: str | None = None
 """The folder numba caches compiled kernels in, or ``None`` when none is writable."""
+COMPILE_NOTICE: Any = None
+"""The listener that prints the one first-compile line (``None`` without numba); its ``said``
+is true once it printed, or once a host (the test suite, which checks stderr exactly in-process)
+set it so."""
 
 if JIT_ENABLED:
     CACHE_DIR = _choose_cache_dir()
@@ -135,7 +139,8 @@ if JIT_ENABLED:
             def on_end(self, event: Any) -> None:
                 pass
 
-        _numba_event.register("numba:compile", _FirstCompileNotice())
+        COMPILE_NOTICE = _FirstCompileNotice()
+        _numba_event.register("numba:compile", COMPILE_NOTICE)
 
 
 def njit(*, cache: bool = True, inline: bool = False, refcount: bool = True) -> Callable[[F], F]:

@@ -8,7 +8,13 @@ from typing import Any
 
 import pytest
 
+from dad_hil import jit
 from dad_hil.config import Config, load_config
+
+if jit.COMPILE_NOTICE is not None:
+    # In-process tests check stderr exactly, and which of them compiles a kernel first depends on
+    # the order and the cache: the first-compile line is tested in subprocesses (test_cold_start).
+    jit.COMPILE_NOTICE.said = True
 
 
 @pytest.fixture(scope="session")

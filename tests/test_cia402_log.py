@@ -97,20 +97,23 @@ def test_exported_dbc_decodes_every_frame_to_what_the_master_sent_and_received(
     assert rc == 0 and err == "" and out.count("\n") == 1 and str(dbc) in out
     db = cantools.database.load_file(str(dbc))
     known = {m.frame_id for m in db.messages}
-    sdo = {base + n for base in (0x580, 0x600) for n in (1, 2)}
     per_cycle: list[dict[str, dict[str, Any]]] = []
+    asked: dict[str, set[int]] = {"drive1": set(), "drive2": set()}
     for m in read_all(path):
-        assert m.arbitration_id in known | sdo, hex(m.arbitration_id)
-        if m.arbitration_id in sdo:
-            continue
+        assert m.arbitration_id in known, hex(m.arbitration_id)  # every frame, SDOs too
         msg = db.get_message_by_frame_id(m.arbitration_id)
         decoded = db.decode_message(m.arbitration_id, m.data, decode_choices=False)
-        if msg.name == "SYNC":
+        if msg.name.endswith("_SDO_REQUEST"):
+            drive = msg.name.removesuffix("_SDO_REQUEST")
+            asked[drive].add(int(decoded[f"{drive}_sdo_request_index"]))
+        elif msg.name == "SYNC":
             per_cycle.append({})
         elif per_cycle and msg.name not in per_cycle[-1]:
             per_cycle[-1][msg.name] = decoded  # the first of each PDO after a SYNC is the cycle's
     n = len(result.series["t"])
     assert len(per_cycle) >= n
+    for drive, indices in asked.items():  # the start-up's checks, read off the SDO messages
+        assert {w.DEVICE_TYPE, w.SUPPORTED_MODES, w.MOTOR_RATED_TORQUE} <= indices, (drive, sorted(indices))
     lsb = w.current_lsb_a(cfg)
     for j, drive in enumerate(("drive1", "drive2"), start=1):
         torque = np.array([c[f"{drive}_RPDO1"][f"{drive}_target_torque"] for c in per_cycle[:n]])

@@ -81,7 +81,6 @@ C_SYNC, C_NMT, C_MASTER_HB = 3, 4, 5
 _PER_DRIVE: Final = 6
 T1, T2, RP, EMCY, HB, SDO = range(_PER_DRIVE)
 _FIRST_DRIVE_CODE: Final = 6
-_SDO_RX_BASE: Final = 0x600
 _SDO_UPLOAD_EXPEDITED_MASK: Final = 0xE3
 _SDO_UPLOAD_EXPEDITED: Final = 0x43
 """Byte 0 of an expedited SDO upload answer (ccs 2, e and s set; n in bits 2-3)."""
@@ -277,7 +276,7 @@ class Cia402Decoder(_ServiceFrames):
             if j == 0:
                 add(f"{d.name}_TPDO2", base + T2)
             self._names[base + SDO] = f"{d.name}_SDO"
-            for sdo in (w.SDO_TX_BASE + d.node_id, _SDO_RX_BASE + d.node_id):
+            for sdo in (w.SDO_TX_BASE + d.node_id, w.SDO_RX_BASE + d.node_id):
                 self._lut[sdo] = base + SDO
             self._sig[base + T1] = self._signals(base + T1, d.name, w.TPDO1_OBJECTS)
             self._sig[base + RP] = self._signals(base + RP, d.name, w.RPDO1_OBJECTS)

@@ -84,6 +84,7 @@ TPDO2_BASE: Final = 0x280
 RPDO1_BASE: Final = 0x200
 HEARTBEAT_BASE: Final = 0x700
 SDO_TX_BASE: Final = 0x580
+SDO_RX_BASE: Final = 0x600
 NMT_OPERATIONAL_STATE: Final = 0x05
 MASTER_NODE_ID: Final = 0x7F
 """The master's own node id: its heartbeat is 0x700 + this (what the drives' 0x1016 consume)."""

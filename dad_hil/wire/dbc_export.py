@@ -7,8 +7,15 @@ master configures (:func:`dad_hil.wire.cia402.planned_pdos`: the same object lis
 struct layouts, so no bit position is spelled twice): NMT (0x000), SYNC (0x080, no data), per
 drive its RPDO1 (0x200 + node: controlword 0x6040, target torque 0x6071), TPDO1 (0x180 + node:
 statusword 0x6041, position actual 0x6064, torque actual 0x6077), the first drive's TPDO2
-(0x280 + node: the load angle, 0x60E4:1), EMCY (0x080 + node) and heartbeat (0x700 + node),
-and the master's heartbeat (0x77F).
+(0x280 + node: the load angle, 0x60E4:1), EMCY (0x080 + node), heartbeat (0x700 + node) and
+SDO request (0x600 + node) and response (0x580 + node), and the master's heartbeat (0x77F): every
+frame of a session, start-up to shutdown, has its message.
+
+An SDO frame is decoded in the layout of an initiate (expedited or not), an abort and an
+initiate's answer, which is what the master's start-up sends and gets (objects up to 4 bytes):
+command specifier, index, subindex, data (an abort's data is its abort code). A segment of a
+longer transfer carries its data in bytes 1-7; its "index" then means nothing: the command
+specifier tells (0x00-0x1F and 0x60-0x7F bar 0x60 itself are segments).
 
 Units: the torque objects stay raw per mille of the drive's motor rated torque 0x6076, because
 a vendor drive's 0x6076 is known only once the master read it at start-up; the signal comment
@@ -136,7 +143,26 @@ def _service_messages(drive: str, node: int) -> list[Message]:
         [_signal(f"{drive}_nmt_state", 0, 8, choices=_NMT_STATES)],
         senders=[drive],
     )
-    return [emcy, beat]
+    return [emcy, beat, *_sdo_messages(drive, node)]
+
+
+def _sdo_messages(drive: str, node: int) -> list[Message]:
+    """The drive's SDO request (master to drive) and response, in an initiate's layout."""
+    out = []
+    for base, name, sender, receiver in (
+        (w.SDO_RX_BASE, "SDO_REQUEST", MASTER_NODE_NAME, drive),
+        (w.SDO_TX_BASE, "SDO_RESPONSE", drive, MASTER_NODE_NAME),
+    ):
+        signals = [
+            _signal(f"{drive}_{name.lower()}_command", 0, 8, comment="SDO command specifier (CiA 301)"),
+            _signal(f"{drive}_{name.lower()}_index", 8, 16, comment="object index (initiate / abort)"),
+            _signal(f"{drive}_{name.lower()}_subindex", 24, 8, comment="object subindex (initiate / abort)"),
+            _signal(f"{drive}_{name.lower()}_data", 32, 32, comment="expedited data or abort code"),
+        ]
+        for sig in signals:
+            sig.receivers.append(receiver)
+        out.append(Message(base + node, f"{drive}_{name}", 8, signals, senders=[sender]))
+    return out
 
 
 def cia402_database(cfg: Config) -> Database:

@@ -3,8 +3,8 @@
 (a) A lockstep run recorded with ``candump -L``: it completes and equals the in-process lockstep
     run, and the recording has the cycle on the wire -- one SYNC per cycle, each answered by both
     drives' TPDO1 and drive 1's TPDO2 and followed by both RPDO1 -- checked with dad_hil's own
-    :mod:`dad_hil.wire.cia402` layouts (the log's path is kept in :class:`Cia402Run` for a decode
-    with the exported DBC).
+    :mod:`dad_hil.wire.cia402` layouts; and the same recording decodes frame by frame in cantools
+    with the DBC that ``dad-hil export-dbc`` writes for the config, to the same values.
 (b) The controller killed with SIGKILL mid-run: the emulated drives lose the master's heartbeat
     (their 0x1016 consumer) and, per 0x6007 = 1, go to FAULT with EMCY 0x8130; the test then
     reads their statusword by SDO and sends SYNCs itself: FAULT, torque actual 0.
@@ -25,6 +25,7 @@ from typing import Any
 
 import can
 import canopen
+import cantools
 import pytest
 import yaml
 from rig_processes import (
@@ -32,6 +33,7 @@ from rig_processes import (
     PROCESS_WAIT_S,
     DadHilProcess,
     FrameWatcher,
+    dad_hil_argv,
     dad_hil_process,
     frame_watcher,
     write_rig_config,
@@ -135,6 +137,8 @@ class Cia402Run:
     reference: dict[str, Any]
     candump_log: Path
     """``candump -L`` of the whole session (boot-up to the emulator's end)."""
+    cfg_path: Path
+    """The rig config both processes ran with."""
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +154,7 @@ def cia402_run(tmp_path_factory: pytest.TempPathFactory) -> Cia402Run:
         assert ctl.wait() == 0, ctl.describe()
         assert emu.running, f"the emulator must outlive the controller\n{emu.describe()}"
         assert emu.stop(signal.SIGTERM) == 0, emu.describe()
-        out = Cia402Run(ctl.json(), emu.json(), reference.report, log)
+        out = Cia402Run(ctl.json(), emu.json(), reference.report, log, cfg_path)
     assert cfg.profile.value == "cia402"
     return out
 
@@ -204,6 +208,34 @@ def test_candump_recording_has_sync_tpdos_and_rpdos_every_cycle(cia402_run: Cia4
     # The shutdown: torque 0 with enable operation, then disable voltage.
     last = [RPDO1[1].codec.unpack(bytes(m.data)) for m in frames if m.arbitration_id == RPDO1[1].cob_id][-2:]
     assert last == [(w.CW_ENABLE_OPERATION, 0), (w.CW_DISABLE_VOLTAGE, 0)]
+
+
+def test_candump_recording_decodes_frame_by_frame_with_the_exported_dbc(
+    cia402_run: Cia402Run, tmp_path: Path
+) -> None:
+    dbc = tmp_path / "rig.dbc"
+    argv = [*dad_hil_argv(), "export-dbc", "--config", str(cia402_run.cfg_path), "--out", str(dbc)]
+    done = subprocess.run(
+        argv, capture_output=True, text=True, timeout=PROCESS_WAIT_S, stdin=subprocess.DEVNULL
+    )
+    assert done.returncode == 0, done.stderr
+    db = cantools.database.load_file(str(dbc))
+    layouts = {**{t.cob_id: t for t in TPDO1.values()}, **{r.cob_id: r for r in RPDO1.values()}}
+    names: dict[str, int] = {}
+    for msg in can.LogReader(str(cia402_run.candump_log)):
+        message = db.get_message_by_frame_id(msg.arbitration_id)  # KeyError: a frame without a message
+        decoded = db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=False)
+        names[message.name] = names.get(message.name, 0) + 1
+        layout = layouts.get(msg.arbitration_id)
+        if layout is not None:  # cantools and the master's own struct read the same values
+            ordered = [decoded[s.name] for s in sorted(message.signals, key=lambda s: s.start)]
+            assert tuple(ordered) == tuple(layout.codec.unpack(bytes(msg.data))), message.name
+    cycles = cia402_run.controller["loop"]["cycles"]
+    assert names["SYNC"] == cycles + 2
+    for drive in ("drive1", "drive2"):
+        assert names[f"{drive}_TPDO1"] >= cycles and names[f"{drive}_RPDO1"] >= cycles
+        assert names[f"{drive}_SDO_REQUEST"] > 0 and names[f"{drive}_SDO_RESPONSE"] > 0
+    assert names["drive1_TPDO2"] >= cycles and names["MASTER_HEARTBEAT"] > 0
 
 
 def test_sigkilled_cia402_controller_leaves_the_drives_in_fault_with_torque_0(
