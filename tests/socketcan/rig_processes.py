@@ -67,6 +67,22 @@ RIG_OVERRIDES: dict[str, Any] = {
 }
 
 
+def run_args(cfg_path: Path, duration: float, *extra: str) -> list[str]:
+    """``dad-hil run`` against vcan0 in lockstep, JSON on stdout, ``extra`` arguments after."""
+    return [
+        "run",
+        "--bus",
+        CHANNEL,
+        "--lockstep",
+        "--json",
+        "--config",
+        str(cfg_path),
+        "--duration",
+        f"{duration:g}",
+        *extra,
+    ]
+
+
 def write_rig_config(path: Path, **overrides: Any) -> Config:
     """Write the test rig (the default config + :data:`RIG_OVERRIDES` + ``overrides``) to ``path``.
 
@@ -332,9 +348,9 @@ def emulate_args(cfg_path: Path) -> list[str]:
 
 @contextlib.contextmanager
 def rig_session(
-    cfg_path: Path, workdir: Path, watcher: FrameWatcher, proto: Protocol, run_args: Sequence[str]
+    cfg_path: Path, workdir: Path, watcher: FrameWatcher, proto: Protocol, controller_args: Sequence[str]
 ) -> Iterator[tuple[DadHilProcess, DadHilProcess]]:
-    """``dad-hil emulate`` and ``dad-hil run RUN_ARGS``, the run started once the emulator listens.
+    """``dad-hil emulate`` and ``dad-hil`` with ``controller_args`` (see :func:`run_args`), the run started once the emulator listens.
 
     Both processes start at once, the controller pre-started (:data:`PRESTART`). "Listening" is the
     emulator's boot STATUS on the wire: it opened and bound its socket before sending it, so the
@@ -342,7 +358,7 @@ def rig_session(
     """
     with (
         dad_hil_process("emulator", emulate_args(cfg_path), workdir) as emu,
-        dad_hil_process("controller", run_args, workdir, prestart=True) as ctl,
+        dad_hil_process("controller", controller_args, workdir, prestart=True) as ctl,
     ):
         watcher.wait_for(boot_status_seen(proto), "boot STATUS from the emulator", PROCESS_WAIT_S, [emu, ctl])
         ctl.go()

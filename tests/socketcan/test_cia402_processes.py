@@ -36,6 +36,7 @@ from rig_processes import (
     dad_hil_argv,
     dad_hil_process,
     frame_watcher,
+    run_args,
     write_rig_config,
 )
 
@@ -71,20 +72,6 @@ RPDO1 = {
 TPDO2_DRIVE1 = w.TPDO2_BASE + 1
 
 
-def _run_args(cfg_path: Path, duration: float) -> list[str]:
-    return [
-        "run",
-        "--bus",
-        CHANNEL,
-        "--lockstep",
-        "--json",
-        "--config",
-        str(cfg_path),
-        "--duration",
-        f"{duration:g}",
-    ]
-
-
 def _emulate_args(cfg_path: Path) -> list[str]:
     return ["emulate", "--bus", CHANNEL, "--lockstep", "--json", "--config", str(cfg_path)]
 
@@ -101,7 +88,7 @@ def _session(
     """``emulate`` and a pre-started ``run``, the run let go once both drives booted."""
     with (
         dad_hil_process("emulator", _emulate_args(cfg_path), tmp) as emu,
-        dad_hil_process("controller", _run_args(cfg_path, duration), tmp, prestart=True) as ctl,
+        dad_hil_process("controller", run_args(cfg_path, duration), tmp, prestart=True) as ctl,
     ):
         # Twice the usual hang guard: on 2026-12-21 the loaded host's VM took 421 s to boot and
         # two fresh processes did not reach the boot-up within 240 s (the SIGKILL test's did).

@@ -47,6 +47,7 @@ from rig_processes import (
     emulate_args,
     frame_watcher,
     rig_session,
+    run_args,
     setpoints_seen,
     write_rig_config,
 )
@@ -78,22 +79,6 @@ DETERMINISTIC_SERIES = (
     *MEASURED_SIGNALS,
     "feedback_ok",
 )
-
-
-def _run_args(cfg_path: Path, duration: float, *extra: str) -> list[str]:
-    """``dad-hil run`` against vcan0 in lockstep, JSON on stdout."""
-    return [
-        "run",
-        "--bus",
-        CHANNEL,
-        "--lockstep",
-        "--json",
-        "--config",
-        str(cfg_path),
-        "--duration",
-        f"{duration:g}",
-        *extra,
-    ]
 
 
 @functools.cache
@@ -216,7 +201,7 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> CleanRun:
         reference, reference_series = _lockstep_reference(cfg_yaml, RUN_S)
         watcher.wait_for(boot_status_seen(proto), "boot STATUS from the emulator", PROCESS_WAIT_S, [emu])
         ctl = stack.enter_context(
-            dad_hil_process("controller", _run_args(cfg_path, RUN_S, "--out", str(out), "--no-plots"), tmp)
+            dad_hil_process("controller", run_args(cfg_path, RUN_S, "--out", str(out), "--no-plots"), tmp)
         )
         assert ctl.wait() == 0, ctl.describe()
         assert emu.running, f"the emulator must outlive the controller\n{emu.describe()}"
@@ -363,7 +348,7 @@ def test_injected_malformed_and_foreign_frames_are_counted_and_change_nothing(
     reference, _ = _lockstep_reference(cfg_path.read_text(encoding="utf-8"), RUN_S)  # cached by test 1
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, _run_args(cfg_path, RUN_S)) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, run_args(cfg_path, RUN_S)) as (emu, ctl),
     ):
         # As early as the run is under way, so that the run is still going when all have been sent.
         watcher.wait_for(setpoints_seen(proto, 2), "the first SETPOINTs", PROCESS_WAIT_S, [emu, ctl])
@@ -429,7 +414,7 @@ def test_sigkilled_controller_leaves_the_drives_cut_by_their_watchdog(
 
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, _run_args(cfg_path, LONG_RUN_S)) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, run_args(cfg_path, LONG_RUN_S)) as (emu, ctl),
     ):
         watcher.wait_for(
             setpoints_seen(proto, UNDER_WAY_SETPOINTS), "a run under way", PROCESS_WAIT_S, [emu, ctl]
@@ -513,10 +498,10 @@ def test_link_down_mid_run_stops_the_controller_with_one_line_and_a_readable_log
     cfg = write_rig_config(cfg_path)
     proto = Protocol.from_config(cfg)
     log = tmp_path / "run.log"
-    run_args = _run_args(cfg_path, LONG_RUN_S, "--log", str(log))
+    argv = run_args(cfg_path, LONG_RUN_S, "--log", str(log))
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, run_args) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, argv) as (emu, ctl),
     ):
         watcher.wait_for(
             setpoints_seen(proto, UNDER_WAY_SETPOINTS), "a run under way", PROCESS_WAIT_S, [emu, ctl]
@@ -606,7 +591,7 @@ def test_enobufs_mid_run_is_retried_and_counted_never_an_exception(
     wanted_drops = 13
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, _run_args(cfg_path, 3.0)) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, run_args(cfg_path, 3.0)) as (emu, ctl),
     ):
         watcher.wait_for(
             setpoints_seen(proto, UNDER_WAY_SETPOINTS), "a run under way", PROCESS_WAIT_S, [emu, ctl]

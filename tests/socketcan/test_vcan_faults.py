@@ -36,6 +36,7 @@ from rig_processes import (
     DadHilProcess,
     frame_watcher,
     rig_session,
+    run_args,
     setpoints_seen,
     write_rig_config,
 )
@@ -58,23 +59,9 @@ cycle's feedback, so a run that lost its frames stops within 5 cycles of 5 s, no
 FAST_STOP = {"realtime.stale_feedback_cycles": STALE_CYCLES, "realtime.startup_timeout_s": 5.0}
 
 
-def _run_args(cfg_path: Path, duration: float, log: Path) -> list[str]:
-    return [
-        "run",
-        "--bus",
-        CHANNEL,
-        "--lockstep",
-        "--json",
-        "--config",
-        str(cfg_path),
-        "--duration",
-        f"{duration:g}",
-        "--log",
-        str(log),
-        "--no-plots",
-        "--out",
-        str(log.parent / "out"),
-    ]
+def _with_log(cfg_path: Path, duration: float, log: Path) -> list[str]:
+    """The run's arguments, recording to ``log`` and its output beside it (no figures)."""
+    return run_args(cfg_path, duration, "--log", str(log), "--no-plots", "--out", str(log.parent / "out"))
 
 
 def _log_is_complete(log: Path, loop: dict[str, Any]) -> None:
@@ -110,7 +97,7 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
     flood = [cangen, CHANNEL, "-I", "001", "-L", "8", "-D", "i", "-g", "0", "-n", str(BABBLE_FRAMES)]
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, _run_args(cfg_path, RUN_S, log)) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, _with_log(cfg_path, RUN_S, log)) as (emu, ctl),
     ):
         watcher.wait_for(setpoints_seen(proto, 2), "the first SETPOINTs", PROCESS_WAIT_S, [emu, ctl])
         subprocess.run(flood, check=True, timeout=PROCESS_WAIT_S, stdin=subprocess.DEVNULL)
@@ -159,7 +146,7 @@ def test_a_stopped_emulator_is_a_dropped_burst_and_a_safe_stop(tmp_path: Path) -
     log = tmp_path / "run.log"
     with (
         frame_watcher() as watcher,
-        rig_session(cfg_path, tmp_path, watcher, proto, _run_args(cfg_path, LONG_RUN_S, log)) as (emu, ctl),
+        rig_session(cfg_path, tmp_path, watcher, proto, _with_log(cfg_path, LONG_RUN_S, log)) as (emu, ctl),
     ):
         watcher.wait_for(setpoints_seen(proto, 20), "a run under way", PROCESS_WAIT_S, [emu, ctl])
         emu.send_signal(signal.SIGSTOP)
