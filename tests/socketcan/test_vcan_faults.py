@@ -11,7 +11,8 @@ outside the rig, through the kernel's CAN stack, as they would on a wire:
    safe stop once feedback is missing for ``realtime.stale_feedback_cycles`` cycles. So the run
    either completes (with exactly the undisturbed run's metrics when none of our frames was
    dropped: not one flood frame taken as data; within a few held cycles' effect when some were),
-   or stops with that one line; either way its log reads back complete.
+   or stops with one line (that one, or a drive's WATCHDOG fault when the dropped frames were its
+   setpoints); either way its log reads back complete and both drives end off.
 2. a dropped-frame burst: the emulator process is stopped (SIGSTOP) mid-run, so no FEEDBACK comes.
    The controller stops after ``stale_feedback_cycles`` cycles with one line naming the drive, its
    log is complete, and once the emulator runs again (SIGCONT) it reads the zero setpoints and the
@@ -133,9 +134,13 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
             for key in ("iae", "ise"):
                 assert report[key] == pytest.approx(reference[key], rel=0.05), key
     else:
-        # Frames dropped by a full socket buffer: the dropped-burst rule, a safe stop.
+        # Frames dropped by a full socket buffer, a safe stop either way: the controller's
+        # dropped-burst rule (feedback missing for the stale limit), or the drive's own watchdog
+        # when it was its SETPOINTs the kernel dropped (seen in the VM at load ~10: "drive1
+        # (node 1) reported fault WATCHDOG at cycle 5").
         assert rc == 1, ctl.describe()
-        assert "no fresh feedback from" in _one_error_line(ctl)
+        line = _one_error_line(ctl)
+        assert "no fresh feedback from" in line or "reported fault WATCHDOG" in line, line
         _drives_off(emulator)
 
 
