@@ -14,7 +14,7 @@ from typing import Any
 from dad_hil.config import Config
 from dad_hil.config_layers import LayeredConfig, load_layers
 from dad_hil.control.allocations import ALLOCATIONS
-from dad_hil.errors import DadHilError
+from dad_hil.errors import DadHilError, UsageError
 from dad_hil.results.output import ensure_out_dir, json_safe
 
 
@@ -27,6 +27,36 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def add_cluster_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--scheduler ADDRESS`` and ``--workers N``: where ``what`` runs on Dask (``sweep``, ``analyze``)."""
+    p.add_argument(
+        "--scheduler", metavar="ADDRESS", help=f"{what} on this Dask scheduler (e.g. tcp://host:8786)"
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        metavar="N",
+        help=f"{what} on a Dask LocalCluster of N worker processes (default: one per core)",
+    )
+
+
+def check_cluster_args(args: argparse.Namespace) -> None:
+    """UsageError for ``--workers`` beside ``--scheduler`` (the cluster has its own workers)."""
+    if args.scheduler is not None and args.workers is not None:
+        raise UsageError("--workers: not with --scheduler (the cluster has its workers)")
 
 
 def add_config_arg(p: argparse.ArgumentParser) -> None:

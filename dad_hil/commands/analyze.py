@@ -26,16 +26,6 @@ from dad_hil.results.metrics import METRIC_KEYS
 __all__ = ["add_subparser", "main"]
 
 
-def _jobs(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 def add_subparser(sub: Any) -> None:
     """Register ``analyze``."""
     p = add_command_parser(sub, "analyze", __doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -65,13 +55,12 @@ def add_subparser(sub: Any) -> None:
     p.add_argument(
         "--jobs",
         "-j",
-        type=_jobs,
+        type=_shared.positive_int,
         metavar="N",
         help="logs analysed in parallel (default: one per core, at most one per log)",
     )
     # On Dask (the `sweep` extra): each log is one task; --out also gets analyze.parquet|csv.
-    p.add_argument("--scheduler", metavar="ADDRESS", help="analyse on this Dask scheduler (tcp://host:8786)")
-    p.add_argument("--workers", type=_jobs, metavar="N", help="analyse on a Dask LocalCluster of N workers")
+    _shared.add_cluster_args(p, "analyse")
     p.set_defaults(func=main)
 
 
@@ -118,8 +107,7 @@ def _on_cluster(args: argparse.Namespace, cfg: Any, plot_dir: Path | None, out_d
 
     if args.jobs is not None:
         raise UsageError("--jobs: not with --scheduler/--workers (the cluster's workers run the logs)")
-    if args.scheduler is not None and args.workers is not None:
-        raise UsageError("--workers: not with --scheduler (the cluster has its workers)")
+    _shared.check_cluster_args(args)
     tasks = analyze_tasks(
         args.logs,
         cfg,

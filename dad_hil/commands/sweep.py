@@ -53,16 +53,6 @@ _SHORT = ("settle 2% s", "settle 5% s", "RMS mrad", "cycle mrad", "gap open s", 
 _SCALE = {"rms_error_steady_rad": 1e3, "limit_cycle_amplitude_rad": 1e3}
 
 
-def _count(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 def _seed(text: str) -> int:
     try:
         n = int(text)
@@ -89,7 +79,9 @@ def add_subparser(sub: Any) -> None:
         metavar="KEY=DIST(a,b)",
         help="Monte-Carlo: draw KEY from uniform(low,high), normal(mean,sd) or loguniform(low,high); repeatable",
     )
-    p.add_argument("--n", type=_count, metavar="N", help="Monte-Carlo samples per grid point (default 100)")
+    p.add_argument(
+        "--n", type=_shared.positive_int, metavar="N", help="Monte-Carlo samples per grid point (default 100)"
+    )
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="seed of the samples (default 0)")
     p.add_argument("--duration", type=_shared.positive_float, metavar="S", help="rig seconds per run")
     p.add_argument(
@@ -98,13 +90,7 @@ def add_subparser(sub: Any) -> None:
         metavar="NAME[,NAME]",
         help=f"allocations to simulate, repeatable or comma-separated (default: all: {', '.join(ALLOCATIONS)})",
     )
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler (e.g. tcp://host:8786)")
-    p.add_argument(
-        "--workers",
-        type=_count,
-        metavar="N",
-        help="run on a LocalCluster of N worker processes (default: one per core)",
-    )
+    _shared.add_cluster_args(p, "run")
     p.add_argument("--out", metavar="DIR", help="write the table, sweep.metrics.json and the figures here")
     out = p.add_mutually_exclusive_group()
     out.add_argument("--json", action="store_true", help="print only JSON on stdout")
@@ -123,8 +109,7 @@ def _plan(args: argparse.Namespace) -> Any:
     samples = [parse_sample(s) for s in args.sample or []]
     if args.n is not None and not samples:
         raise UsageError("--n: Monte-Carlo samples need at least one --sample KEY=DIST(a,b)")
-    if args.scheduler is not None and args.workers is not None:
-        raise UsageError("--workers: not with --scheduler (the cluster has its workers)")
+    _shared.check_cluster_args(args)
     allocations = parse_allocations(args.allocation) if args.allocation else ALLOCATIONS
     n = (args.n or 100) if samples else 0
     return plan_sweep(cfg, grid, samples, n, args.seed if samples else None, allocations, args.duration)
