@@ -99,3 +99,15 @@ faults: []                         # faults injected on purpose into the emulate
                                    # - {kind: drop-feedback, drive: drive1, start_cycle: 200, duration_cycles: 20}
                                    # kinds: drop-feedback delay-feedback duplicate-feedback corrupt-feedback
                                    # frozen-feedback encoder-glitch overcurrent supply-sag reboot stall babble error-frames
+
+identify:                          # dad-hil identify: commissioning experiments (load side, θ = 0 hanging down)
+  window_rad: 0.7                  # |load angle| beyond this: safe stop (both currents zero), one line
+  current_limit_a: 1.5             # no experiment commands more (≤ rig.drive.current_limit_a)
+  max_time_s: 30.0                 # an experiment planned longer than this is refused
+  backlash_travel_rad: 0.03        # reversal amplitude (motor angle / N); must exceed half the gap
+  backlash_speed_rad_s: 0.02       # slow: the hysteresis is read quasi-statically
+  sweep_amplitude_rad: 0.5         # friction/gravity: constant-speed sweeps over ±this
+  sweep_speeds_rad_s: [0.3, 0.6, 1.2]
+  sweep_acceleration_rad_s2: 6.0   # ramps between the constant-speed segments
+  swing_angle_rad: 0.3             # inertia: released from here, swings freely (motors in their gaps)
+  swing_time_s: 6.0

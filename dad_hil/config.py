@@ -355,6 +355,28 @@ class FirmwareConfig:
     heartbeat_s: float = field(default=0.1, metadata={"check": _positive})
 
 
+@dataclass(frozen=True, kw_only=True)
+class IdentifyConfig:
+    """``dad-hil identify``: the bounds of every experiment and the size of each (load side).
+
+    Every experiment stops safely (both currents zero, drives disabled) when the load encoder
+    leaves ``|θ| <= window_rad`` (θ = 0 hanging straight down) and never commands more than
+    ``current_limit_a``; an experiment whose plan is longer than ``max_time_s`` is refused.
+    """
+
+    window_rad: float = field(default=0.7, metadata={"check": _positive})
+    current_limit_a: float = field(default=1.5, metadata={"check": _positive})
+    max_time_s: float = field(default=30.0, metadata={"check": _positive})
+    backlash_travel_rad: float = field(default=0.03, metadata={"check": _positive})
+    """Reversal amplitude of one motor (motor angle / N, about its start); must exceed half the gap."""
+    backlash_speed_rad_s: float = field(default=0.02, metadata={"check": _positive})
+    sweep_amplitude_rad: float = field(default=0.5, metadata={"check": _positive})
+    sweep_speeds_rad_s: tuple[float, ...] = (0.3, 0.6, 1.2)
+    sweep_acceleration_rad_s2: float = field(default=6.0, metadata={"check": _positive})
+    swing_angle_rad: float = field(default=0.3, metadata={"check": _positive})
+    swing_time_s: float = field(default=6.0, metadata={"check": _positive})
+
+
 def _default_drives() -> tuple[DriveNodeConfig, ...]:
     return (DriveNodeConfig(name="drive1", node_id=1), DriveNodeConfig(name="drive2", node_id=2))
 
@@ -371,6 +393,8 @@ class Config:
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     faults: tuple[FaultSpec, ...] = ()
     """Faults injected on purpose into the emulated rig (:mod:`dad_hil.fault_spec`)."""
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    """The bounds and sizes of ``dad-hil identify``'s experiments."""
     source: str = field(default="<memory>", compare=False, metadata={"internal": True})
 
     @property
@@ -613,6 +637,33 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
         raise _fail(source, "firmware.watchdog_s", f"must be at least one control period ({period:g} s)")
     for key, problem in fault_problems(cfg):
         raise _fail(source, key, problem)
+    _check_identify(cfg, source)
+
+
+def _check_identify(cfg: Config, source: str) -> None:
+    """``identify:``: each sweep speed > 0 and the excursions inside the angle window."""
+    ident = cfg.identify
+    if not ident.sweep_speeds_rad_s or any(v <= 0 for v in ident.sweep_speeds_rad_s):
+        raise _fail(
+            source,
+            "identify.sweep_speeds_rad_s",
+            f"must be a non-empty list of speeds > 0, got {list(ident.sweep_speeds_rad_s)}",
+        )
+    for key in ("sweep_amplitude_rad", "swing_angle_rad", "backlash_travel_rad"):
+        value = getattr(ident, key)
+        if value >= ident.window_rad:
+            raise _fail(
+                source,
+                f"identify.{key}",
+                f"must be inside identify.window_rad ({ident.window_rad:g} rad), got {value:g}",
+            )
+    if ident.current_limit_a > cfg.rig.drive.current_limit_a:
+        raise _fail(
+            source,
+            "identify.current_limit_a",
+            f"must not exceed rig.drive.current_limit_a"
+            f" ({cfg.rig.drive.current_limit_a:g} A), got {ident.current_limit_a:g}",
+        )
 
 
 def to_dict(obj: Any) -> Any:

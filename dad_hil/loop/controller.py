@@ -208,10 +208,9 @@ class RunResult:
 class Controller:
     """The controller side of a run, over one :class:`~dad_hil.transport.link.Link`.
 
-    The link's clock is the loop's (tests can drive it); the law and the protocol are the same
-    objects the offline simulator and the emulator use. ``stalls`` injects deliberate stalls
-    before SYNCs (tests and the timing benchmark). ``status`` is told of the progress (at most
-    every ``status.interval_s``, after the cycle's setpoints went out).
+    The link's clock is the loop's; law and protocol are those of the simulator and emulator. ``step``:
+    the setpoint source, with ``control_step``'s signature (``dad-hil identify``: an experiment's).
+    ``stalls``: deliberate stalls before SYNCs (tests). ``status``: told of progress every interval_s.
     """
 
     def __init__(
@@ -241,6 +240,7 @@ class Controller:
         self._s = new_controller_state()
         self._q = make_reference_params(cfg.control.reference)
         self._out = np.zeros(law.N_OUT)
+        self.step: Callable[..., None] = control_step  # the setpoint source (identify: an experiment's)
         self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
         control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
@@ -376,7 +376,7 @@ class Controller:
         ok = drives.take_feedback(self._fb)
         if ok:
             (load1, motor1), (_, motor2) = drives.counts[n1], drives.counts[n2]
-            control_step(self._c, self._s, self._q, float(k), float(load1), float(motor1), float(motor2), out)
+            self.step(self._c, self._s, self._q, float(k), float(load1), float(motor1), float(motor2), out)
             u[0] = out[law.O_I1]
             u[1] = out[law.O_I2]
         # else: hold the previous setpoints for this cycle (no new information)

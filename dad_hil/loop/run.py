@@ -74,6 +74,7 @@ def run_rig(
     emulator_thread: bool = False,
     stalls: StallPattern | None = None,
     opened: Callable[[], None] | None = None,
+    step: Callable[..., None] | None = None,
 ) -> RunOutcome:
     """Run the controller over ``bus`` (embedded emulator when configured so) and report.
 
@@ -85,7 +86,8 @@ def run_rig(
     is open (and the embedded emulator started), before the law is compiled and the drives are
     started up (``dad-hil run`` prints its banner there). SIGINT/SIGTERM stop the run
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
-    are in ``result.error`` after the drives were shut down.
+    are in ``result.error`` after the drives were shut down. ``step`` replaces the law as the
+    setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments).
     """
     if log:
         check_log_path(log)  # before anything starts: a bad --log costs nothing
@@ -113,6 +115,8 @@ def run_rig(
             clear_faults=clear_faults,
             stalls=stalls,
         )
+        if step is not None:
+            ctl.step = step
         with os_switches(cfg.realtime, share_gil=emu is not None) as warnings:
             for w in warnings:
                 print(f"dad-hil: warning: {w}", file=sys.stderr)
