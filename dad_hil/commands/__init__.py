@@ -63,6 +63,11 @@ COMMANDS: tuple[Command, ...] = (
         "write the CAN database of the config's traffic (CiA 402: the PDO mapping configured)",
     ),
     Command(
+        "identify",
+        "dad_hil.commands.identify",
+        "commission a rig: identify backlash, friction, gravity and inertia over the bus",
+    ),
+    Command(
         "replay",
         "dad_hil.commands.replay",
         "re-send a CAN log on a bus, or re-run the controller against it",
