@@ -23,9 +23,10 @@ from dad_hil.config import Config, ConfigError, load_config
 from dad_hil.config_layers import load_layers
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.identify.experiments import Experiment, backlash_plan
-from dad_hil.identify.session import parse_tests
+from dad_hil.identify.session import identify, parse_tests, rig_runner
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.studies import compare
+from firmware_model.embedded import EmbeddedEmulator  # the emulated rig (a test may use it)
 
 TEST_RIG = {
     "rig": {
@@ -229,3 +230,15 @@ def test_bad_tests_and_bad_identify_config_are_one_clear_error() -> None:
         cfg.with_changes(**{"identify.current_limit_a": 5.0})
     with pytest.raises(ConfigError, match=r"identify\.max_time_s"):
         backlash_plan(cfg.with_changes(**{"identify.max_time_s": 5.0}), 0)
+
+
+def test_against_a_separate_emulator_on_a_bus_as_against_hardware(truth: Config, channel: str) -> None:
+    """The emulator as its own peer on a python-can bus (its own thread; no truth reaches the
+    controller side): the same experiments over ``--bus``/``--interface``, the same estimate."""
+    cfg = truth.with_changes(**{"identify.backlash_speed_rad_s": 0.04})  # half the rig time
+    with EmbeddedEmulator(cfg, channel, lockstep=True):
+        ident = identify(cfg, ("backlash",), rig_runner(bus=channel, interface="virtual", lockstep=True))
+    assert set(ident.runs) == {"backlash-motor1", "backlash-motor2"}
+    assert "true_theta" not in ident.runs["backlash-motor1"].series
+    est = ident.estimates["backlash"]["backlash_deg"]
+    assert abs(est.value - truth.rig.gear.backlash_deg) <= 360.0 / truth.rig.sensors.load_encoder_cpr

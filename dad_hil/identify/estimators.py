@@ -161,15 +161,19 @@ def _two_clusters(v: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
     return upper
 
 
-def _segments(plan: Plan, series: Series, settle_s: float = 0.15) -> list[npt.NDArray[np.int64]]:
-    """Row indices of each constant-speed segment, without its first ``settle_s``."""
+def _segments(
+    plan: Plan, series: Series, settle_s: float = 0.15, min_s: float = 0.25
+) -> list[npt.NDArray[np.int64]]:
+    """Row indices of each constant-speed segment, without its first ``settle_s``; segments left
+    shorter than ``min_s`` are dropped (the fastest sweeps' short moves: the follower is still
+    catching up after the ramp there, which biased the viscous term by a third on the default rig)."""
     k = _cycles(plan, series)
     seg = plan.segment[k]
     skip = round(settle_s / plan.period_s)
     out = []
     for s in np.unique(seg[seg >= 0]):
         rows = np.nonzero(seg == s)[0][skip:]
-        if len(rows) > 20:
+        if len(rows) * plan.period_s >= min_s:
             out.append(rows)
     return out
 
