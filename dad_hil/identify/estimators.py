@@ -124,14 +124,18 @@ def fit_backlash(cfg: Config, plan: Plan, series: Series, motor: int) -> dict[st
     q_motor = 2.0 * math.pi / cfg.rig.sensors.motor_encoder_cpr / cfg.rig.gear.ratio
     per_sample = math.hypot(speed * plan.period_s, q_motor) / math.sqrt(12.0)
     sigma_q = per_sample * math.sqrt(1.0 / max(1, upper.sum()) + 1.0 / max(1, (~upper).sum()))
-    sigma = math.hypot(sigma_fit, sigma_q)
+    # The deflection/friction correction is a model: half its size counts as its uncertainty.
+    plain = float(np.mean(delta[upper]) - np.mean(delta[~upper]))
+    sigma_model = 0.5 * abs(plain - width)
+    sigma = math.sqrt(sigma_fit**2 + sigma_q**2 + sigma_model**2)
     return {
         "backlash_deg": Estimate(
             math.degrees(width),
             math.degrees(sigma),
             "deg",
             f"{len(edge)} load-encoder edges; encoder quantisation's share of the uncertainty"
-            f" {100 * (sigma_q / sigma) ** 2:.0f} % (of the variance); one load count is"
+            f" {100 * (sigma_q / sigma) ** 2:.0f} % of the variance (fit {100 * (sigma_fit / sigma) ** 2:.0f} %,"
+            f" deflection model {100 * (sigma_model / sigma) ** 2:.0f} %); one load count is"
             f" {math.degrees(ql):.3f} deg",
         ),
         "centre_rad": Estimate(
