@@ -16,13 +16,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
 from dad_hil.config import Config, ConfigError, load_config
 from dad_hil.config_layers import load_layers
+from dad_hil.control import law
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.identify.experiments import Experiment, backlash_plan
+from dad_hil.identify.experiments import VELOCITY_FILTER_HZ, Experiment, backlash_plan
 from dad_hil.identify.session import identify, parse_tests, rig_runner
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.studies import compare
@@ -242,3 +244,15 @@ def test_against_a_separate_emulator_on_a_bus_as_against_hardware(truth: Config,
     assert "true_theta" not in ident.runs["backlash-motor1"].series
     est = ident.estimates["backlash"]["backlash_deg"]
     assert abs(est.value - truth.rig.gear.backlash_deg) <= 360.0 / truth.rig.sensors.load_encoder_cpr
+
+
+def test_an_experiment_takes_the_interval_from_the_sync_counter_after_skipped_slots(truth: Config) -> None:
+    """Real time may skip slots: the velocity the servo damps is Δangle / ((k − k_prev)·T)."""
+    exp = Experiment(truth, backlash_plan(truth, 0))
+    out, none = np.zeros(law.N_OUT), np.zeros(1)
+    exp(none, none, none, 0.0, 0.0, 0.0, 0.0, out)
+    counts_per_rad = truth.rig.sensors.motor_encoder_cpr / (2 * math.pi)
+    exp(none, none, none, 5.0, 0.0, 10.0 * 0.005 * counts_per_rad, 0.0, out)  # 10 rad/s over 5 slots
+    a = 1.0 - math.exp(-2.0 * math.pi * VELOCITY_FILTER_HZ * truth.control.period_s)
+    assert exp.w[0] == pytest.approx(a * 10.0)
+    assert out[law.O_I2] == 0.0  # the other motor is not powered in a reversal of motor 1

@@ -232,6 +232,7 @@ class Experiment:
         self.a_l = 1.0 - math.exp(-2.0 * math.pi * LOAD_FILTER_HZ * self.period)
         self.base = [0.0, 0.0]
         self.prev: list[float] | None = None
+        self.k_prev = 0.0
         self.w = [0.0, 0.0, 0.0]  # motor 1, motor 2 (motor rad/s), load (rad/s): filtered
 
     def __call__(
@@ -247,7 +248,7 @@ class Experiment:
     ) -> None:
         """One cycle: counts latched at SYNC ``k`` → two current setpoints in ``out``."""
         pos = [motor1_counts * self.q_motor, motor2_counts * self.q_motor, (load_counts + 0.5) * self.q_load]
-        self._filter(pos)
+        self._filter(pos, k)
         theta = pos[2]
         i = min(int(k), self.plan.cycles - 1)
         if abs(theta) > self.window:
@@ -265,14 +266,17 @@ class Experiment:
             self.plan.x_ref[0, i] if self.plan.mode[0, i] == Mode.TRACK else self.plan.x_ref[1, i]
         )
 
-    def _filter(self, pos: list[float]) -> None:
-        """Update the filtered velocities from this cycle's positions (the first cycle: at rest)."""
+    def _filter(self, pos: list[float], k: float) -> None:
+        """Update the filtered velocities from cycle ``k``'s positions (the first cycle: at rest).
+        The interval is (k − k_prev)·T: a real-time loop skips the slots it was too late for."""
         prev, self.prev = self.prev, pos
+        k_prev, self.k_prev = self.k_prev, k
         if prev is None:
             self.base = [pos[0] / self.n, pos[1] / self.n]
             return
+        dt = max(1.0, k - k_prev) * self.period
         for j, a in ((0, self.a_m), (1, self.a_m), (2, self.a_l)):
-            raw = (pos[j] - prev[j]) / self.period
+            raw = (pos[j] - prev[j]) / dt
             self.w[j] += a * (raw - self.w[j])
 
     def _current(self, m: int, i: int, pos: list[float]) -> float:
