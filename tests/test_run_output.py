@@ -132,3 +132,15 @@ def test_simulate_json_says_on_stderr_what_it_wrote(
     json.loads(cap.out)  # stdout stays JSON only
     assert cap.err.splitlines()[-1].startswith(f"dad-hil: wrote 2 files to {out} (")
     assert cap.err.splitlines()[-1].endswith("): dad-constant.npz, dad-constant.metrics.json")
+
+
+def test_missed_feedback_reads_by_drive_and_stays_a_dict_under_json(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # One FEEDBACK of drive1 dropped (the embedded emulator's fault): held, counted, reported.
+    argv = ["run", "--lockstep", "--duration", "0.2", "--fault", "drop-feedback"]
+    assert cli.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("      missed feedback drive1 1, drive2 0, stale 0,") for line in lines), lines
+    assert cli.main([*argv, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["loop"]["missed_feedback"] == {"drive1": 1, "drive2": 0}

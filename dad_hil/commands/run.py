@@ -23,8 +23,10 @@ cycles and skipped slots, what became of each drive at shutdown, and where every
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,6 +36,7 @@ from dad_hil.control.allocations import ALLOCATIONS
 from dad_hil.errors import DadHilError
 
 if TYPE_CHECKING:
+    from dad_hil.liveview import LiveServer
     from dad_hil.loop.status import LoopObserver
     from dad_hil.loop.timing import StallPattern
 
@@ -98,8 +101,45 @@ def add_subparser(sub: Any) -> None:
         " for up to MAX_S seconds (seeded; real time: really sleeps; lockstep: skips round(stall/T)"
         " slots). 0.011,0.02 skips ~10 %% of the slots",
     )
+    p.add_argument(
+        "--live",
+        nargs="?",
+        const=LIVE_PORT,
+        type=_port,
+        metavar="PORT",
+        help=f"serve a live view of the run on http://127.0.0.1:PORT/ (default port {LIVE_PORT};"
+        " 0 picks a free one and prints it)",
+    )
     _faults.add_fault_arg(p, "the embedded emulator (bus.interface: embedded only)")
     p.set_defaults(func=main)
+
+
+LIVE_PORT = 8765
+"""``--live`` without a port (:data:`dad_hil.liveview.DEFAULT_PORT`, not imported here: it is not cheap)."""
+
+
+def _port(text: str) -> int:
+    """argparse type of ``--live``: a TCP port, 0 for any free one."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 0..65535, got {text!r}")
+    return port
+
+
+@contextlib.contextmanager
+def _live(args: argparse.Namespace, cfg: Config) -> Iterator[LiveServer | None]:
+    """The live view's server while the run lasts (``--live``), else None; says where on stderr."""
+    if args.live is None:
+        yield None
+        return
+    from dad_hil.liveview import LiveFeed, LiveServer
+
+    with LiveServer(LiveFeed(), [d.name for d in cfg.drives], cfg.control.period_s, args.live) as server:
+        print(f"dad-hil run: live view on {server.url}", file=sys.stderr, flush=True)
+        yield server
 
 
 def _stall_pattern(text: str) -> StallPattern:
@@ -131,7 +171,6 @@ def main(args: argparse.Namespace) -> int:
             " against another bus give --fault to the dad-hil emulate that answers on it"
         )
     out = _shared.out_dir(args, "run") if args.out else None
-    from dad_hil.loop.run import run_rig
 
     def opened() -> None:
         # Once the bus is open (a bus that will not open stays one error line), before the law's
@@ -140,20 +179,8 @@ def main(args: argparse.Namespace) -> int:
         if not args.json:
             print(banner(cfg, args, out), file=sys.stderr, flush=True)
 
-    outcome = run_rig(
-        cfg,
-        bus=args.bus,
-        interface=args.interface,
-        duration=args.duration,
-        log=args.log,
-        lockstep=args.lockstep,
-        allocation=args.allocation,
-        clear_faults=args.clear_faults,
-        status=_observer(args),
-        emulator_thread=args.emulator_thread,
-        stalls=args.inject_stalls,
-        opened=opened,
-    )
+    with _live(args, cfg) as live:
+        outcome = _run(args, cfg, opened, live)
     result, report = outcome.result, outcome.report
     written = _write(args, out, result, report)
     # Where everything went, the recording included (the summary above is only the start).
@@ -179,6 +206,34 @@ def main(args: argparse.Namespace) -> int:
         name = result.stop_reason.removeprefix("stopped by ").strip()
         return 128 + signal.Signals[name] if name in signal.Signals.__members__ else EXIT_SIGNAL
     return 0
+
+
+def _run(args: argparse.Namespace, cfg: Config, opened: Any, live: LiveServer | None) -> Any:
+    """:func:`~dad_hil.loop.run.run_rig` with the arguments; the live view told how it ended."""
+    from dad_hil.loop.run import run_rig
+    from dad_hil.loop.status import Observers
+
+    status = _observer(args)
+    if live is not None:
+        status = live.feed if status is None else Observers(status, live.feed)
+    outcome = run_rig(
+        cfg,
+        bus=args.bus,
+        interface=args.interface,
+        duration=args.duration,
+        log=args.log,
+        lockstep=args.lockstep,
+        allocation=args.allocation,
+        clear_faults=args.clear_faults,
+        status=status,
+        emulator_thread=args.emulator_thread,
+        stalls=args.inject_stalls,
+        opened=opened,
+    )
+    if live is not None:
+        result = outcome.result
+        live.finish(result.stop_reason, result.shutdown, shutdown_line(outcome.report["loop"]))
+    return outcome
 
 
 def banner(cfg: Config, args: argparse.Namespace, out: Path | None) -> str:
@@ -247,6 +302,11 @@ def shutdown_line(loop: dict[str, Any]) -> str:
     return f"shutdown ({reason}): " + "; ".join(f"{name} {what}" for name, what in outcome.items())
 
 
+def missed_line(missed: dict[str, int]) -> str:
+    """Missed feedback by drive for people: ``drive1 1, drive2 0`` (``--json`` keeps the dict)."""
+    return ", ".join(f"{name} {count}" for name, count in missed.items()) or "none"
+
+
 def _print_human(report: dict[str, Any]) -> None:
     from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 
@@ -271,7 +331,7 @@ def _print_human(report: dict[str, Any]) -> None:
         f" {ms(fbl['p50'])} / {ms(fbl['p99'])} / {ms(fbl['max'])}"
     )
     print(
-        f"      missed feedback {loop['missed_feedback']},"
+        f"      missed feedback {missed_line(loop['missed_feedback'])},"
         f" stale {loop['stale_feedback']}, error frames {loop['error_frames']}, malformed {loop['malformed_frames']},"
         f" foreign {loop['foreign_frames']}, tx failures {loop['tx_failures']}"
     )

@@ -5,7 +5,8 @@ The loop calls its observer's :meth:`~LoopObserver.update` at most every
 the setpoints went out) and :meth:`~LoopObserver.close` once when the cycles end.
 :class:`StatusLine` is the one ``dad-hil run`` shows on a terminal: time, angle, error,
 commanded currents, the recent lateness p99 and the loop's counters, rewritten in place;
-:class:`ProgressLines` the whole line every few seconds it prints when stderr is not a terminal.
+:class:`ProgressLines` the whole line every few seconds it prints when stderr is not a terminal;
+:class:`Observers` several as one (with the live view, :mod:`dad_hil.liveview`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from dad_hil.series import ERROR, I1_CMD, I2_CMD, LATENESS_S, THETA, T
 if TYPE_CHECKING:
     from dad_hil.loop.controller import LoopStats
 
-__all__ = ["RECENT_CYCLES", "LoopObserver", "ProgressLines", "StatusLine"]
+__all__ = ["RECENT_CYCLES", "LoopObserver", "Observers", "ProgressLines", "StatusLine"]
 
 RECENT_CYCLES = 2000
 """Cycles the status line's lateness p99 covers (2 s at 1 kHz: recent, not the whole run)."""
@@ -98,3 +99,29 @@ class ProgressLines:
 
     def close(self) -> None:
         """Nothing to end: every line was whole."""
+
+
+class Observers:
+    """Several observers as one (the status line and the live view): each at its own interval.
+
+    The loop calls this one every :attr:`interval_s` (the shortest of theirs); each is passed on
+    only when its own interval has passed (on the wall clock, as the loop's own calls are).
+    """
+
+    def __init__(self, *observers: LoopObserver) -> None:
+        self.observers = observers
+        self.interval_s = min(o.interval_s for o in observers)
+        self._next = [0.0] * len(observers)
+
+    def update(self, rec: npt.NDArray[np.float64], k: int, stats: LoopStats) -> None:
+        """Pass cycle ``k`` on to the observers whose interval has passed."""
+        now = time.perf_counter()
+        for i, o in enumerate(self.observers):
+            if now >= self._next[i]:
+                self._next[i] = now + o.interval_s
+                o.update(rec, k, stats)
+
+    def close(self) -> None:
+        """Close every observer."""
+        for o in self.observers:
+            o.close()
