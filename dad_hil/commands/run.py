@@ -295,7 +295,7 @@ def shutdown_line(loop: dict[str, Any]) -> str:
     """What became of the drives when the loop stopped (the loop's own account of its shutdown)."""
     outcome = loop.get("shutdown")
     reason = loop["stop_reason"]
-    if outcome is None:  # the CiA 402 side sends the shutdown and does not report the answers
+    if outcome is None:  # a drive side that reports no outcome (both profiles report one now)
         return f"shutdown ({reason}): torque 0 and disable voltage sent to every drive (outcome not reported)"
     if clean_shutdown(loop):
         return f"shutdown ({reason}): both drives zeroed and disabled ({', '.join(outcome)})"

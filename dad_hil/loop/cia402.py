@@ -27,7 +27,8 @@ controller asks it for the SYNC and the setpoints instead of the DBC protocol):
   lockstep stays deterministic); the drives consume it (0x1016, set at start-up);
 * shutdown, on every path: RPDO target torque 0 (still enable operation) + SYNC, then RPDO
   disable voltage + SYNC, then NMT pre-operational (no more PDOs); before the cycle started, the
-  same by SDO.
+  same by SDO. Each drive's outcome is reported in the native words (the statusword that
+  answered the disable voltage: zeroed and disabled, in FAULT, no answer, not reached).
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.loop.cia402_master import Cia402Master, DriveSetup
+from dad_hil.loop.cia402_master import SDO_NO_ANSWER, Cia402Master, DriveSetup
+from dad_hil.loop.drives import shutdown_outcome
 from dad_hil.loop.plausibility import FeedbackGate
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
@@ -143,19 +145,29 @@ class Cia402Drives:
             self._routes[w.SDO_TX_BASE + n] = (_SDO, n)
         self._cyclic = True
 
-    def shutdown(self) -> None:
-        """Torque 0, then disable voltage, on every drive, then NMT pre-operational; never raises."""
+    def shutdown(self) -> dict[str, str]:
+        """Torque 0, then disable voltage, on every drive, then NMT pre-operational; never raises.
+
+        Returns what became of each drive, by name, in the native words
+        (:func:`~dad_hil.loop.drives.shutdown_outcome`) as the bus told it: the statusword of
+        the TPDO1 that answered the disable-voltage SYNC (before the cycle: read back by SDO),
+        ``"zeroed and disabled"`` when it is out of OPERATION ENABLED without the fault bit.
+        """
         if self._cyclic:
             self._cyclic = False
+            refused: dict[int, str] = {}
+            statuswords: dict[int, int] = {}
             for cw in (w.CW_ENABLE_OPERATION, w.CW_DISABLE_VOLTAGE):
                 for n in self.nodes:
-                    with contextlib.suppress(Exception):
+                    try:
                         self.link.send(self._rpdo(n, cw, 0))
+                    except Exception as exc:  # never raises: noted, the others still go out
+                        refused.setdefault(n, f"{type(exc).__name__}: {exc}")
                 with contextlib.suppress(Exception):
                     self.link.send(self.sync(0))  # synchronous RPDOs act at the next SYNC
-                self._drain()
+                statuswords = self._drain()  # the last one answers the disable voltage
         else:
-            self.master.sdo_disable()
+            refused, statuswords = self._sdo_shutdown()
         self.master.stop_listening()
         for n in self.nodes:
             with contextlib.suppress(Exception):
@@ -163,15 +175,36 @@ class Cia402Drives:
                     arbitration_id=0, data=bytes((_NMT_PRE_OPERATIONAL, n)), is_extended_id=False
                 )
                 self.link.send(nmt)
+        return {self.names[n]: _outcome(refused.get(n), statuswords.get(n)) for n in self.nodes}
 
-    def _drain(self) -> None:
-        """Receive briefly, so the recording has the drives' answers to a shutdown SYNC."""
+    def _sdo_shutdown(self) -> tuple[dict[int, str], dict[int, int]]:
+        """Before the cycle: the shutdown by SDO; (refusals, statuswords read back) by node."""
+        answers = self.master.sdo_disable()
+        refused = {n: why for n, why in answers.items() if why not in (None, SDO_NO_ANSWER)}
+        statuswords: dict[int, int] = {}
+        for n in self.nodes:
+            if answers.get(n) is None:  # a drive that confirmed the writes: read back what it did
+                with contextlib.suppress(Exception):
+                    statuswords[n] = int(self.master.nodes[n].sdo[w.STATUSWORD].raw)
+        return refused, statuswords
+
+    def _drain(self) -> dict[int, int]:
+        """Receive briefly, so the recording has the drives' answers to a shutdown SYNC; the
+        statusword of each drive's TPDO1 among them (the latest), by node."""
         clock = self.link.clock
         end = clock() + SHUTDOWN_DRAIN_S
+        statuswords: dict[int, int] = {}
         with contextlib.suppress(Exception):
             while clock() < end:
-                if self.link.recv(end - clock()) is None:
+                msg = self.link.recv(end - clock())
+                if msg is None:
                     break
+                route = self._routes.get(msg.arbitration_id)
+                if route is not None and route[0] == _TPDO1:
+                    layout = self.setups[route[1]].tpdo1
+                    if len(msg.data) >= layout.size:
+                        statuswords[route[1]] = layout.codec.unpack_from(msg.data)[0]
+        return statuswords
 
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error (EMCY and statusword stops already name drive and code); a safety stop
@@ -323,3 +356,14 @@ class Cia402Drives:
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (node {n})"
+
+
+def _outcome(refused: str | None, statusword: int | None) -> str:
+    """One CiA 402 drive's shutdown in the native words, from the statusword that answered it."""
+    if statusword is None or refused is not None:
+        return shutdown_outcome(refused, None)
+    if statusword & w.SW_FAULT:
+        return shutdown_outcome(None, DriveState.FAULT)
+    if statusword & w.SW_STATE_MASK == w.SW_OPERATION_ENABLED:
+        return f"still OPERATION ENABLED after disable voltage (statusword 0x{statusword:04X})"
+    return shutdown_outcome(None, DriveState.DISABLED)

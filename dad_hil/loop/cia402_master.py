@@ -53,7 +53,7 @@ from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.cia402 import PdoLayout, amps_per_permille, emcy_text, sdo_abort_text, state_name
 
-__all__ = ["Cia402Master", "DriveSetup"]
+__all__ = ["SDO_NO_ANSWER", "Cia402Master", "DriveSetup"]
 
 NOTIFIER_CYCLE_S: Final = 0.02
 """The start-up notifier's receive timeout (canopen's default, 1 s, would make each stop last 1 s)."""
@@ -102,6 +102,10 @@ class _Recorder(can.Listener):
         """Record one received frame."""
         if self.link.recorder is not None:
             self.link.recorder(msg)
+
+
+SDO_NO_ANSWER = "no SDO answer"
+""":meth:`Cia402Master.sdo_disable`'s word for a drive that did not answer (not a refusal)."""
 
 
 class Cia402Master:
@@ -287,12 +291,23 @@ class Cia402Master:
 
     # --- shutdown before the cycle ----------------------------------------------------------------
 
-    def sdo_disable(self) -> None:
-        """Target torque 0, then disable voltage, by SDO on every drive; never raises."""
-        for node in self.nodes.values():
+    def sdo_disable(self) -> dict[int, str | None]:
+        """Target torque 0, then disable voltage, by SDO on every drive; never raises.
+
+        By node: None when the drive confirmed both writes, :data:`SDO_NO_ANSWER` when it did not
+        answer (an SDO timeout: the requests went out), else the first refusal in words."""
+        refused: dict[int, str | None] = {}
+        for n, node in self.nodes.items():
+            refused[n] = None
             for index, value in ((w.TARGET_TORQUE, 0), (w.CONTROLWORD, w.CW_DISABLE_VOLTAGE)):
-                with contextlib.suppress(Exception):
+                try:
                     node.sdo[index].raw = value
+                except SdoCommunicationError:  # no answer: the request went out
+                    refused[n] = refused[n] or SDO_NO_ANSWER
+                    break  # a drive that did not answer the first will not answer the second
+                except Exception as exc:  # never raises: the other writes and drives still go
+                    refused[n] = refused[n] or f"{type(exc).__name__}: {exc}"
+        return refused
 
     # --- SDO with one-line refusals ---------------------------------------------------------------
 

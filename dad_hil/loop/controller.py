@@ -201,8 +201,9 @@ class RunResult:
     stop_reason: str
     error: DadHilError | None = None
     shutdown: dict[str, str] | None = None
-    """Each drive's shutdown outcome by name (:meth:`~dad_hil.loop.drives.Drives.shutdown`);
-    None when the drive side does not report one (CiA 402)."""
+    """Each drive's shutdown outcome by name (:meth:`~dad_hil.loop.drives.Drives.shutdown`,
+    :meth:`~dad_hil.loop.cia402.Cia402Drives.shutdown`: the same words); None when the drive
+    side reports none."""
 
 
 class Controller:
