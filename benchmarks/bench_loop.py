@@ -16,12 +16,22 @@ Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|bo
    thread): cycle lateness p50/p99/max, overruns and skipped slots, missed feedback, feedback
    latency, and the schedule's bus load. On a shared VM the tails come from the hypervisor
    (docs/design.md §5), so read p99/max with that in mind.
+3. **The live view's cost** (``--live``, instead of 1 and 2): real-time native runs of
+   ``seconds`` each, alternately without and with the live view (``dad-hil run --live``'s feed
+   and server, with a client reading the event stream from a process of its own, as an open
+   page does), ``--pairs`` times; the cycle lateness of all runs of each kind pooled (p50, p99,
+   p99.9, max), the ratio with/without, the live chunks sent and dropped. Lateness is the loop's
+   own measurement (its clock at each SYNC against the absolute schedule).
+
+   Run:  python benchmarks/bench_loop.py --live [--seconds 20] [--pairs 2]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -110,13 +120,70 @@ def pdo_paths(n: int = 20000) -> dict[str, list[float]]:
     return out
 
 
+STREAM_CLIENT = "import sys, urllib.request\nfor _ in urllib.request.urlopen(sys.argv[1]): pass"
+"""An open page, as far as the server can tell: reads the event stream until it ends."""
+
+
+def _live_run(cfg: Any, seconds: float) -> tuple[Any, int, int]:
+    """A real-time run with the live view and a client on its stream: (result, messages, dropped)."""
+    from dad_hil.liveview import LiveFeed, LiveServer
+
+    feed = LiveFeed()
+    with LiveServer(feed, [d.name for d in cfg.drives], cfg.control.period_s, port=0) as server:
+        client = subprocess.Popen([sys.executable, "-c", STREAM_CLIENT, server.url + "events"])
+        time.sleep(0.5)  # connected before the first cycle
+        outcome = run_rig(cfg, duration=seconds, status=feed)
+        server.finish(outcome.result.stop_reason, outcome.result.shutdown, "benchmark")
+        messages = server.hub.seq
+    client.wait(timeout=10)
+    return outcome.result, messages, feed.dropped
+
+
+def live_cost(cfg: Any, seconds: float, pairs: int) -> None:
+    """Section 3: lateness without and with the live view, alternating, pooled per kind."""
+    runs: dict[str, list[np.ndarray]] = {"without --live": [], "with --live": []}
+    skipped = dict.fromkeys(runs, 0)
+    sent = dropped = 0
+    run_rig(cfg, lockstep=True, duration=0.2)  # warm caches outside the measurement
+    for _ in range(pairs):
+        plain = run_rig(cfg, duration=seconds).result
+        live, messages, lost = _live_run(cfg, seconds)
+        for kind, result in (("without --live", plain), ("with --live", live)):
+            runs[kind].append(result.series["lateness_s"])
+            skipped[kind] += result.stats.skipped_cycles
+        sent, dropped = sent + messages, dropped + lost
+    print(
+        f"== live view's cost: real time, {pairs} x {seconds:g} s each kind, alternating (loop-measured lateness)"
+    )
+    pooled = {k: np.concatenate(v) for k, v in runs.items()}
+    qs = (50, 99, 99.9)
+    figures = {
+        k: [float(np.nanpercentile(v, q)) for q in qs] + [float(np.nanmax(v))] for k, v in pooled.items()
+    }
+    for kind, (p50, p99, p999, mx) in figures.items():
+        print(
+            f"  {kind:<15} {len(pooled[kind]):6d} cycles ({skipped[kind]} slots skipped)  p50 {us(p50)}  p99 {us(p99)}  p99.9 {us(p999)}  max {us(mx)}"
+        )
+    ratio = [
+        w / o if o else float("nan")
+        for w, o in zip(figures["with --live"], figures["without --live"], strict=True)
+    ]
+    print("  ratio with/without   p50 {:.2f}  p99 {:.2f}  p99.9 {:.2f}  max {:.2f}".format(*ratio))
+    print(f"  live messages published {sent}, chunks dropped (queue full) {dropped}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--profile", choices=("native", "cia402", "both"), default="both")
     ap.add_argument("--json", action="store_true", help="also dump both reports as JSON")
+    ap.add_argument("--live", action="store_true", help="only the live view's cost (section 3)")
+    ap.add_argument("--pairs", type=int, default=2, help="--live: runs of each kind (default 2)")
     args = ap.parse_args()
     cfg = load_config()
+    if args.live:
+        live_cost(cfg, args.seconds, args.pairs)
+        return
     profiles = ["native", "cia402"] if args.profile == "both" else [args.profile]
     lock: dict[str, Any] = {}
     for profile in profiles:
