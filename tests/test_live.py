@@ -25,8 +25,7 @@ from dad_hil.series import LATENESS_S, LOOP_SIGNALS, THETA, T
 
 
 def _record(n: int) -> np.ndarray:
-    rec = np.full((len(LOOP_SIGNALS), n), np.nan)
-    rec[:, :] = 0.0
+    rec = np.zeros((len(LOOP_SIGNALS), n))
     rec[T] = np.arange(n) * 1e-3
     rec[THETA] = np.arange(n) * 1e-4
     rec[LATENESS_S] = 1e-5

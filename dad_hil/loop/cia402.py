@@ -165,9 +165,9 @@ class Cia402Drives:
                         refused.setdefault(n, f"{type(exc).__name__}: {exc}")
                 with contextlib.suppress(Exception):
                     self.link.send(self.sync(0))  # synchronous RPDOs act at the next SYNC
-                statuswords = self._drain()  # the last one answers the disable voltage
+                statuswords = _drain(self.link, self._routes, self.setups)  # the last: disable voltage
         else:
-            refused, statuswords = self._sdo_shutdown()
+            refused, statuswords = _sdo_shutdown(self.master, self.nodes)
         self.master.stop_listening()
         for n in self.nodes:
             with contextlib.suppress(Exception):
@@ -176,35 +176,6 @@ class Cia402Drives:
                 )
                 self.link.send(nmt)
         return {self.names[n]: _outcome(refused.get(n), statuswords.get(n)) for n in self.nodes}
-
-    def _sdo_shutdown(self) -> tuple[dict[int, str], dict[int, int]]:
-        """Before the cycle: the shutdown by SDO; (refusals, statuswords read back) by node."""
-        answers = self.master.sdo_disable()
-        refused = {n: why for n, why in answers.items() if why not in (None, SDO_NO_ANSWER)}
-        statuswords: dict[int, int] = {}
-        for n in self.nodes:
-            if answers.get(n) is None:  # a drive that confirmed the writes: read back what it did
-                with contextlib.suppress(Exception):
-                    statuswords[n] = int(self.master.nodes[n].sdo[w.STATUSWORD].raw)
-        return refused, statuswords
-
-    def _drain(self) -> dict[int, int]:
-        """Receive briefly, so the recording has the drives' answers to a shutdown SYNC; the
-        statusword of each drive's TPDO1 among them (the latest), by node."""
-        clock = self.link.clock
-        end = clock() + SHUTDOWN_DRAIN_S
-        statuswords: dict[int, int] = {}
-        with contextlib.suppress(Exception):
-            while clock() < end:
-                msg = self.link.recv(end - clock())
-                if msg is None:
-                    break
-                route = self._routes.get(msg.arbitration_id)
-                if route is not None and route[0] == _TPDO1:
-                    layout = self.setups[route[1]].tpdo1
-                    if len(msg.data) >= layout.size:
-                        statuswords[route[1]] = layout.codec.unpack_from(msg.data)[0]
-        return statuswords
 
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error (EMCY and statusword stops already name drive and code); a safety stop
@@ -367,3 +338,34 @@ def _outcome(refused: str | None, statusword: int | None) -> str:
     if statusword & w.SW_STATE_MASK == w.SW_OPERATION_ENABLED:
         return f"still OPERATION ENABLED after disable voltage (statusword 0x{statusword:04X})"
     return shutdown_outcome(None, DriveState.DISABLED)
+
+
+def _sdo_shutdown(master: Cia402Master, nodes: list[int]) -> tuple[dict[int, str], dict[int, int]]:
+    """Before the cycle: the shutdown by SDO; (refusals, statuswords read back) by node."""
+    answers = master.sdo_disable()
+    refused = {n: why for n, why in answers.items() if why not in (None, SDO_NO_ANSWER)}
+    statuswords: dict[int, int] = {}
+    for n in nodes:
+        if answers.get(n) is None:  # a drive that confirmed the writes: read back what it did
+            with contextlib.suppress(Exception):
+                statuswords[n] = int(master.nodes[n].sdo[w.STATUSWORD].raw)
+    return refused, statuswords
+
+
+def _drain(link: Link, routes: dict[int, tuple[int, int]], setups: dict[int, DriveSetup]) -> dict[int, int]:
+    """Receive briefly, so the recording has the drives' answers to a shutdown SYNC; the
+    statusword of each drive's TPDO1 among them (the latest), by node."""
+    clock = link.clock
+    end = clock() + SHUTDOWN_DRAIN_S
+    statuswords: dict[int, int] = {}
+    with contextlib.suppress(Exception):
+        while clock() < end:
+            msg = link.recv(end - clock())
+            if msg is None:
+                break
+            route = routes.get(msg.arbitration_id)
+            if route is not None and route[0] == _TPDO1:
+                layout = setups[route[1]].tpdo1
+                if len(msg.data) >= layout.size:
+                    statuswords[route[1]] = layout.codec.unpack_from(msg.data)[0]
+    return statuswords
