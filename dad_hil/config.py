@@ -89,7 +89,8 @@ def _fraction(v: Any) -> str | None:
 
 
 def _node_id(v: Any) -> str | None:
-    return None if 1 <= v <= 0x7F else f"must be a CAN node id 1..127, got {v}"
+    # 0 is an ODrive axis's default node id; the other profiles refuse it (_check_node_ids).
+    return None if 0 <= v <= 0x7F else f"must be a CAN node id 1..127 (odrive: 0..63), got {v}"
 
 
 ABORT_CONNECTION_OPTIONS: Final = {0: "no action", 1: "fault", 2: "disable voltage", 3: "quick stop"}
@@ -299,6 +300,8 @@ class DriveProfile(enum.StrEnum):
 
     NATIVE = "native"
     CIA402 = "cia402"
+    ODRIVE = "odrive"
+    """ODrive "CAN Simple" (firmware 0.5.x), torque control (:mod:`dad_hil.loop.odrive`)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -606,6 +609,7 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
     profiles = [str(d.profile) for d in cfg.drives]
     if len(set(profiles)) != 1:
         raise _fail(source, "drives", f"all drives must share one profile, got {', '.join(profiles)}")
+    _check_node_ids(cfg, source)
     for i, d in enumerate(cfg.drives):
         if d.eds and not d.eds_path.is_file():
             raise _fail(source, f"drives[{i}].eds", f"no such EDS file: {d.eds}")
@@ -613,6 +617,15 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
         raise _fail(source, "firmware.watchdog_s", f"must be at least one control period ({period:g} s)")
     for key, problem in fault_problems(cfg):
         raise _fail(source, key, problem)
+
+
+def _check_node_ids(cfg: Config, source: str) -> None:
+    """Node id ranges per profile: an ODrive axis has 6 bits (0..63), CANopen and native 1..127."""
+    for i, d in enumerate(cfg.drives):
+        if d.profile is DriveProfile.ODRIVE and d.node_id > 0x3F:
+            raise _fail(source, f"drives[{i}].node_id", f"must be an ODrive node id 0..63, got {d.node_id}")
+        if d.profile is not DriveProfile.ODRIVE and d.node_id < 1:
+            raise _fail(source, f"drives[{i}].node_id", f"must be a CAN node id 1..127, got {d.node_id}")
 
 
 def to_dict(obj: Any) -> Any:

@@ -324,7 +324,9 @@ def new_controller_state() -> npt.NDArray[np.float64]:
 
 
 @njit(cache=True)
-def _quantize(i: float, lsb: float) -> float:
+def _quantize(i: float, lsb: float, kt: float) -> float:
+    if lsb == 0.0:  # odrive: a float32 torque at the motor (dad_hil.wire.odrive.wire_current)
+        return float(np.float32(i * kt)) / kt
     return round(i / lsb) * lsb
 
 
@@ -605,8 +607,8 @@ def control_step(
     s[S_T1_1] = mesh1
     s[S_T2_1] = mesh2
     lsb = c[C_LSB]
-    out[O_I1] = _quantize(i1, lsb)
-    out[O_I2] = _quantize(i2, lsb)
+    out[O_I1] = _quantize(i1, lsb, c[C_KT])
+    out[O_I2] = _quantize(i2, lsb, c[C_KT])
     out[O_TAU_D] = tau_d
     out[O_T1] = t1
     out[O_T2] = t2

@@ -244,7 +244,7 @@ class Controller:
         self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
         control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
-        self.drives, self._frames = _drive_side(cfg, link, self.proto, self.stats)
+        self.drives, self._frames = _drive_side(cfg, link, self.proto, self.stats, lockstep)
         self.woke_late_max_s = 0.0
         """Real time: the latest wake-up after a slot's deadline (before any skip)."""
         # State carried from cycle to cycle.
@@ -361,10 +361,10 @@ class Controller:
         clock, link, period = self.clock, self.link, self.period
         deadline = self._start + k * period
         # Lateness against the absolute grid (start + k·T of the slot used), taken when the SYNC
-        # actually goes out -- after any skip and its wait, so it is never re-based.
+        # actually goes out (after any skip and its wait, so it is never re-based).
         t_sync = clock()
-        sync_sent = link.send(self._frames.sync(k & 0xFF), deadline + period)
-        if not sync_sent:
+        sync = self._frames.sync(k & 0xFF)  # None: a profile without SYNC (odrive); send nothing
+        if not (sync_sent := link.send(sync, deadline + period) if sync is not None else True):
             self._tx_fail_run += 1
         cyc = k & 0xF
         # The drives always get their share of the period after the SYNC actually left.
@@ -457,7 +457,9 @@ class Controller:
         col[FEEDBACK_OK] = 1.0 if ok else 0.0
 
 
-def _drive_side(cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> tuple[Any, Any]:
+def _drive_side(
+    cfg: Config, link: Link, proto: Protocol, stats: LoopStats, lockstep: bool = False
+) -> tuple[Any, Any]:
     """(the drives' start-up/checks/shutdown, the builder of the SYNC and the setpoints): the
     DBC protocol's, or the CiA 402 master (imported only for that profile: it brings canopen)."""
     if cfg.profile is DriveProfile.CIA402:
@@ -465,6 +467,11 @@ def _drive_side(cfg: Config, link: Link, proto: Protocol, stats: LoopStats) -> t
 
         cia = Cia402Drives(cfg, link, stats)
         return cia, cia
+    if cfg.profile is DriveProfile.ODRIVE:
+        from dad_hil.loop.odrive import OdriveDrives
+
+        od = OdriveDrives(cfg, link, stats, lockstep=lockstep)
+        return od, od
     return Drives(cfg, link, proto, stats), proto
 
 

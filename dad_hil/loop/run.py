@@ -157,6 +157,10 @@ def _open(
     kind: Any = EmbeddedEmulator if emulator_thread else InlineEmulator
     if cfg.profile is DriveProfile.CIA402:
         kind, emulator_thread = _cia402_rig(cfg, lockstep), True  # canopen's thread answers
+    elif cfg.profile is DriveProfile.ODRIVE:
+        from firmware_model.odrive.embedded import EmbeddedOdriveRig  # harness, not law
+
+        kind, emulator_thread = EmbeddedOdriveRig, False  # serviced by the controller's link
     emu: Any = stack.enter_context(kind(cfg, channel, lockstep=lockstep))
     # Before the first SYNC. The recording stays in the emulator until the run is over.
     emu.emulator.record_truth()

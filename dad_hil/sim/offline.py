@@ -10,7 +10,9 @@ cycle the real bus runs (DESIGN §3), so a lockstep run over CAN reproduces it:
 
 The quantisation is the wire's: positions in whole encoder counts, measured currents and
 current setpoints in the protocol's current LSB (1 mA native; one per mille of the rated
-torque 0x6076 for the cia402 profile, :func:`dad_hil.wire.cia402.current_lsb_a`). The controller sees only y_k. The plant truth
+torque 0x6076 for the cia402 profile, :func:`dad_hil.wire.cia402.current_lsb_a`; a float32
+torque at the motor for odrive, whose Iq is polled every few cycles and whose load angle, with
+no load encoder, is motor 1's through the gear: :func:`wire_params`). The controller sees only y_k. The plant truth
 (``true_*``) is recorded beside it at the same latch instant t_k, so ``true_theta[k]`` is the
 angle the load encoder of cycle k floored.
 
@@ -66,6 +68,7 @@ from dad_hil.series import (
     as_series,
 )
 from dad_hil.wire.cia402 import current_lsb_a
+from dad_hil.wire.odrive import IQ_POLL_CYCLES
 from firmware_model import physics
 from firmware_model.physics import (
     advance,
@@ -109,6 +112,27 @@ class SimResult:
         return as_series(self.data, SIGNALS)
 
 
+# The profile's wire, beyond the current LSB (:func:`wire_params`); the last two carry the held
+# measured currents from one chunk of cycles to the next.
+W_IQ_EVERY, W_LOAD_FROM_MOTOR, W_CPR_M, W_RATIO, W_I1M, W_I2M = range(6)
+
+
+def wire_params(cfg: Config) -> npt.NDArray[np.float64]:
+    """What the profile's wire does to the feedback besides the current LSB: how often the
+    measured currents are refreshed (odrive: Get_Iq every :data:`dad_hil.wire.odrive.IQ_POLL_CYCLES`
+    cycles, else every cycle) and whether the load angle is motor 1's through the gear (odrive
+    without a load encoder, :func:`dad_hil.wire.odrive.load_counts_from_motor`)."""
+    from dad_hil.config import DriveProfile
+
+    w = np.zeros(6)
+    odrive = cfg.profile is DriveProfile.ODRIVE
+    w[W_IQ_EVERY] = IQ_POLL_CYCLES if odrive else 1
+    w[W_LOAD_FROM_MOTOR] = 1.0 if odrive else 0.0
+    w[W_CPR_M] = cfg.rig.sensors.motor_encoder_cpr
+    w[W_RATIO] = cfg.rig.gear.ratio
+    return w
+
+
 @njit(cache=True)
 def _run(
     x: npt.NDArray[np.float64],
@@ -123,16 +147,27 @@ def _run(
     k0: int,
     k1: int,
     rec: npt.NDArray[np.float64],
+    wire: npt.NDArray[np.float64],
 ) -> None:
     diag = np.zeros(physics.N_DIAG)
     out = np.zeros(law.N_OUT)
     rad_per_count = 2.0 * math.pi / p[physics.P_CPR_L]
+    iq_every = int(wire[W_IQ_EVERY])
+    load_from_motor = wire[W_LOAD_FROM_MOTOR] != 0.0
+    i1m, i2m = wire[W_I1M], wire[W_I2M]
     for k in range(k0, k1):
         t = k * period
         # 1. Drives latch their sensors at SYNC; the truth is recorded at the same instant.
         lc, m1, m2 = sample_counts(x, p)
-        i1m = round(x[physics.X_I1] / lsb) * lsb
-        i2m = round(x[physics.X_I2] / lsb) * lsb
+        if load_from_motor:  # odrive without a load encoder: motor 1 through the gear
+            lc = math.floor(float(m1) * p[physics.P_CPR_L] / (wire[W_CPR_M] * wire[W_RATIO]))
+        if k % iq_every == 0:  # odrive: Get_Iq is polled every iq_every cycles, held between
+            if lsb == 0.0:  # a float32 (odrive's Iq)
+                i1m = float(np.float32(x[physics.X_I1]))
+                i2m = float(np.float32(x[physics.X_I2]))
+            else:
+                i1m = round(x[physics.X_I1] / lsb) * lsb
+                i2m = round(x[physics.X_I2] / lsb) * lsb
         rec[TRUE_THETA, k] = x[physics.X_TL]
         rec[TRUE_OMEGA, k] = x[physics.X_WL]
         rec[TRUE_I1, k] = x[physics.X_I1]
@@ -166,6 +201,7 @@ def _run(
         rec[TRUE_GAP_OPEN, k] = diag[physics.D_GAP_OPEN_SUBSTEPS] / n_sub
         rec[TRUE_SATURATED, k] = diag[physics.D_SAT_SUBSTEPS] / n_sub
         rec[TRUE_PEAK_MESH, k] = diag[physics.D_PEAK_MESH]
+    wire[W_I1M], wire[W_I2M] = i1m, i2m
 
 
 def simulate(
@@ -197,10 +233,11 @@ def simulate(
     q = make_reference_params(cfg.control.reference)
     u = np.zeros(2)
     rec = np.zeros((len(SIGNALS), n_cycles))
+    wire = wire_params(cfg)
     chunk = max(1, round(1.0 / period))
     for k0 in range(0, n_cycles, chunk):
         k1 = min(n_cycles, k0 + chunk)
-        _run(x, p, c, s, q, cfg.substeps_per_period, period, lsb, u, k0, k1, rec)
+        _run(x, p, c, s, q, cfg.substeps_per_period, period, lsb, u, k0, k1, rec, wire)
         if progress is not None:
             progress(k1 / n_cycles)
     return SimResult(config=cfg, allocation=alloc, data=rec, extra={"clamp_cycles": int(s[law.S_CLAMPS])})

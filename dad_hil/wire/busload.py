@@ -2,7 +2,7 @@
 
 Every control cycle puts 1 SYNC + n SETPOINT + n FEEDBACK frames on the bus, and each drive
 sends one STATUS heartbeat per heartbeat period (DRIVE_COMMAND frames are rare events and
-are not part of the schedule). The CiA 402 profile's schedule is :func:`cia402_schedule_load`. The frame lengths (DLCs) are those of the shipped CAN database, as
+are not part of the schedule). The CiA 402 profile's schedule is :func:`cia402_schedule_load`, ODrive's :func:`odrive_schedule_load`. The frame lengths (DLCs) are those of the shipped CAN database, as
 the layout engine (:mod:`dad_hil.wire.layout`) reads it.
 :func:`schedule_load` turns that into bits per second and a load fraction, worst case (maximum
 bit stuffing) and nominal (no stuffing); :meth:`ScheduleLoad.check` raises
@@ -66,6 +66,7 @@ __all__ = [
     "fd_payload_length",
     "frame_time_s",
     "max_rate_hz",
+    "odrive_schedule_load",
     "schedule_load",
     "schedule_load_from_config",
 ]
@@ -348,12 +349,57 @@ def cia402_schedule_load(
     return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 1, extra)
 
 
+def odrive_schedule_load(
+    period_s: float,
+    bitrate: float,
+    n_drives: int = 2,
+    heartbeat_s: float = DEFAULT_HEARTBEAT_S,
+    fd: bool = False,
+    data_bitrate: float | None = None,
+    iq_poll_cycles: int = 10,
+) -> ScheduleLoad:
+    """Bus load of the ODrive CAN Simple schedule (:mod:`dad_hil.loop.odrive`) per ``period_s``.
+
+    Per cycle and axis: one Set_Input_Torque and one Get_Encoder_Estimates, 8 bytes each (the
+    lengths of ODrive's published database, ``config/odrive.dbc``; no SYNC); every
+    ``iq_poll_cycles`` cycles per axis one Get_Iq RTR (a remote frame carries no data bytes on
+    the wire) and its 8-byte answer, counted at their average rate; each axis's 8-byte
+    Heartbeat every ``heartbeat_s``. At 1 kHz and 1 Mbit/s: 540 bits per cycle worst case plus
+    38 per cycle for the polling, 58.1 % with the two heartbeats per 100 ms (the worst single
+    cycle, a polling one, is 920 µs of the 1000).
+    """
+    import dataclasses
+
+    base = _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, n_drives * [8, 8], 8)
+    dbr = bitrate if data_bitrate is None or not fd else data_bitrate
+
+    def poll(worst: bool) -> float:  # bus seconds per cycle, averaged over the polling period
+        t = sum(frame_time_s(n, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) for n in (0, 8))
+        return n_drives * t / iq_poll_cycles
+
+    rate = 1.0 / period_s
+    worst, nominal = base.worst_load + rate * poll(True), base.nominal_load + rate * poll(False)
+    return dataclasses.replace(
+        base,
+        frames_per_s=base.frames_per_s + rate * 2 * n_drives / iq_poll_cycles,
+        cycle_time_worst_s=base.cycle_time_worst_s + poll(True),
+        worst_bits_per_s=worst * bitrate,
+        nominal_bits_per_s=nominal * bitrate,
+        worst_load=worst,
+        nominal_load=nominal,
+    )
+
+
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
     """The load of a configuration's schedule (control period, bus, drives, heartbeat), for its
     drive profile (the drives' heartbeat period is ``firmware.heartbeat_s`` for both)."""
     args = (cfg.control.period_s, cfg.bus.bitrate, len(cfg.drives), cfg.firmware.heartbeat_s, cfg.bus.fd)
     if cfg.profile is DriveProfile.CIA402:
         return cia402_schedule_load(*args, data_bitrate=cfg.bus.data_bitrate)
+    if cfg.profile is DriveProfile.ODRIVE:
+        from dad_hil.wire.odrive import IQ_POLL_CYCLES
+
+        return odrive_schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, iq_poll_cycles=IQ_POLL_CYCLES)
     proto = Protocol.from_config(cfg)
     dlcs = {k: proto.dlc(k) for k in MessageKind}
     return schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, dlcs=dlcs)

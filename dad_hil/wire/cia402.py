@@ -144,12 +144,15 @@ def emulated_rated_torque_mnm(torque_constant_nm_per_a: float, current_limit_a: 
 def current_lsb_a(cfg: Config) -> float:
     """The current setpoint resolution a run of ``cfg`` has on the wire, in A.
 
-    native: the DBC's 1 mA; cia402: one per mille of the emulated drive's rated torque (the
+    native: the DBC's 1 mA; odrive: 0.0, meaning a float32 torque at the motor (the law and the
+    simulator then quantise as :func:`dad_hil.wire.odrive.wire_current`); cia402: one per mille of the emulated drive's rated torque (the
     simulator models the emulated drive; a vendor drive's 0x6076 is read at start-up instead).
     """
     from dad_hil.config import DriveProfile  # config imports nothing of the wire: no cycle
     from dad_hil.wire.protocol import CURRENT_LSB_A
 
+    if cfg.profile is DriveProfile.ODRIVE:
+        return 0.0  # a float32 torque, no fixed LSB (dad_hil.wire.odrive.wire_current)
     if cfg.profile is not DriveProfile.CIA402:
         return CURRENT_LSB_A
     motor = cfg.rig.motor

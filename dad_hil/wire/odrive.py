@@ -36,6 +36,7 @@ whole counts ``round(turns · cpr)`` (exact below 2^23 counts); Iq is a float32.
 from __future__ import annotations
 
 import enum
+import math
 import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -55,6 +56,7 @@ __all__ = [
     "GET_IQ",
     "GET_MOTOR_ERROR",
     "HEARTBEAT",
+    "IQ_POLL_CYCLES",
     "MAX_NODE_ID",
     "MOTOR_ERRORS",
     "SET_AXIS_STATE",
@@ -66,6 +68,7 @@ __all__ = [
     "InputMode",
     "error_names",
     "frame_id",
+    "load_counts_from_motor",
     "odrive_database",
     "split_id",
     "wire_current",
@@ -80,6 +83,10 @@ SET_CONTROLLER_MODE: Final = 0x0B
 SET_INPUT_TORQUE: Final = 0x0E
 GET_IQ: Final = 0x14
 CLEAR_ERRORS: Final = 0x18
+IQ_POLL_CYCLES: Final = 10
+"""The controller asks each axis for Get_Iq (an RTR) every this many cycles, in the cycle's
+first slot: Iq is not cyclic in firmware 0.5.x, and asking every cycle would take about 38 % of
+a 1 Mbit/s bus at 1 kHz. The law does not read it (the measured current is for the record)."""
 MAX_NODE_ID: Final = 0x3F
 """Six bits of node id above the five of the command id."""
 DLC: Final = 8
@@ -202,6 +209,14 @@ def wire_current(current_a: float, kt_nm_per_a: float) -> float:
     """The current an axis applies for a setpoint of ``current_a``: the float32 torque at the
     motor ``float32(i·K_t)`` divided by ``K_t`` again (what the emulated axis computes)."""
     return float(np.float32(current_a * kt_nm_per_a)) / kt_nm_per_a
+
+
+def load_counts_from_motor(motor_counts: int, load_cpr: int, motor_cpr: int, ratio: float) -> int:
+    """The load angle in load-encoder counts from motor 1's counts through the gear, for a rig
+    with no load encoder: floor(m · cpr_L / (cpr_M · N)), in this order of float64 operations
+    (the simulator's kernel computes the same). An approximation: it holds only while motor 1's
+    mesh is loaded (D-AD's preload keeps it so) and is off by the half gap α then."""
+    return math.floor(float(motor_counts) * float(load_cpr) / (float(motor_cpr) * float(ratio)))
 
 
 # --- payloads ----------------------------------------------------------------------------------

@@ -729,8 +729,13 @@ class Protocol:
         """
         from dad_hil.config import ConfigError  # here: at module level this file needs Config only for types
 
+        ids = [d.node_id for d in cfg.drives]
+        if str(cfg.profile) == "odrive":
+            # The DBC protocol never goes on the wire for ODrive axes (dad_hil.loop.odrive builds
+            # the frames); the loop keeps one for its current LSB only, and node id 0 is valid there.
+            ids = [n + 1 for n in ids]
         try:
-            return cls([d.node_id for d in cfg.drives], dbc_path, fd=cfg.bus.fd)
+            return cls(ids, dbc_path, fd=cfg.bus.fd)
         except UsageError as exc:
             raise ConfigError(f"{cfg.source}: drives: {exc}") from exc
 

@@ -1,0 +1,264 @@
+"""The ODrive axes as the control loop sees them (``profile: odrive``, CAN Simple firmware 0.5.x).
+
+:class:`OdriveDrives` stands where :class:`dad_hil.loop.drives.Drives` and
+:class:`dad_hil.loop.cia402.Cia402Drives` stand, with the same duties and rules, and builds the
+cycle's frames (docs/design.md §11 has the timing):
+
+* start-up (:meth:`OdriveDrives.startup`), each step named in a refusal of one line naming the
+  drive, its node id and the error: every axis's Heartbeat within ``realtime.startup_timeout_s``
+  ("missing heartbeat"); an axis error in it is read out with Get_Motor_Error / Get_Encoder_Error
+  and refused ("axis error at start"; ``--clear-faults`` sends Clear_Errors first); an axis not in
+  IDLE is refused ("wrong axis state": another master, or a calibration running); then
+  Set_Controller_Mode (TORQUE_CONTROL, PASSTHROUGH), Set_Axis_State CLOSED_LOOP_CONTROL, and a
+  Heartbeat with CLOSED_LOOP_CONTROL and no error from each axis; while waiting, RTR frames keep
+  the axes' watchdogs fed. Last, a zero Set_Input_Torque to each axis (in lockstep the first tick);
+* the cycle: ODrive has no SYNC, so the controller's own schedule is the cycle and :meth:`sync`
+  sends no frame (every :data:`~dad_hil.wire.odrive.IQ_POLL_CYCLES` cycles it sends the Get_Iq
+  RTRs instead). Feedback is taken by arrival time: each axis's Get_Encoder_Estimates that came
+  since the previous cycle took its own is this cycle's (one more in the same cycle is counted as
+  a duplicate and left for the next); in real time an estimate received more than one period
+  before this cycle began is stale. The position (float32 motor turns) becomes whole counts,
+  ``round(turns · cpr)``; with no load encoder the load angle is motor 1's through the gear
+  (:func:`~dad_hil.wire.odrive.load_counts_from_motor`, an approximation stated in the README).
+  The cycle field of today's protocol becomes the controller's own cycle counter: a feedback is
+  labelled with the cycle that took it, so the native collection, deadline, plausibility gate and
+  stale rules apply unchanged;
+* setpoints: Set_Input_Torque, float32 ``i · K_t`` (N·m at the motor);
+* safety: a Heartbeat with an axis error or out of CLOSED_LOOP_CONTROL, or none for three
+  heartbeat periods (counted in cycles), stops the run with one line naming the axis and the
+  error; missing feedback for ``realtime.stale_feedback_cycles`` cycles too. After the shutdown
+  the motor and encoder errors of an axis that stopped with an error are read and added;
+* shutdown, on every path: Set_Input_Torque 0 to each axis, then Set_Axis_State IDLE, then a
+  short wait for each axis's Heartbeat (its state is the shutdown's account).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Final
+
+import can
+
+from dad_hil.config import Config
+from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop.cia402 import HeartbeatConsumer
+from dad_hil.loop.plausibility import FeedbackGate
+from dad_hil.transport.link import Link
+from dad_hil.wire import odrive as w
+from dad_hil.wire.odrive import AxisState
+from dad_hil.wire.protocol import DriveState, FeedbackFrame, Unwrapper
+
+if TYPE_CHECKING:
+    from dad_hil.loop.controller import LoopStats
+
+__all__ = ["HEARTBEAT_TIMEOUT_PERIODS", "OdriveDrives"]
+
+HEARTBEAT_TIMEOUT_PERIODS: Final = 3
+"""An axis is lost after this many heartbeat periods without one (counted in cycles)."""
+ERROR_READ_S: Final = 0.1
+"""How long the start-up and the stop wait for the answers to Get_Motor_Error / Get_Encoder_Error."""
+_POLL_S: Final = 0.02
+
+
+class OdriveDrives:
+    """The configured ODrive axes over ``link`` (see the module docstring)."""
+
+    def __init__(self, cfg: Config, link: Link, stats: LoopStats, *, lockstep: bool = False) -> None:
+        self.cfg, self.link, self.stats, self.lockstep = cfg, link, stats, lockstep
+        self.nodes = [d.node_id for d in cfg.drives]
+        self.names = {d.node_id: d.name for d in cfg.drives}
+        self.counts = {n: (0, 0) for n in self.nodes}
+        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        self.current_lsb_a = 0.0
+        """The law's setpoint quantisation: 0.0, a float32 torque (:func:`~dad_hil.wire.odrive.wire_current`)."""
+        self.kt = cfg.rig.motor.torque_constant_nm_per_a
+        self.cpr = cfg.rig.sensors.motor_encoder_cpr
+        self.period = cfg.control.period_s
+        self.heartbeats: dict[int, w.Heartbeat] = {}
+        self._gate = FeedbackGate(cfg, self.nodes, 32, 32)
+        self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
+        self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
+        self._missing_run = dict.fromkeys(self.nodes, 0)
+        self._iq = dict.fromkeys(self.nodes, 0.0)
+        self._est: dict[int, tuple[float, float] | None] = dict.fromkeys(self.nodes)
+        self._iq_due: set[int] = set()
+        self._errors: dict[int, tuple[int | None, int | None]] = {}
+        self._failed: int | None = None  # the axis whose axis error stopped the run
+        self._cyclic = False
+        self._cyc = 0
+        self._slot = -1
+        self._t_cycle = 0.0
+        beat_cycles = max(1, round(cfg.firmware.heartbeat_s / self.period))
+        self.beats = HeartbeatConsumer(self.nodes, HEARTBEAT_TIMEOUT_PERIODS * beat_cycles)
+        """The heartbeat consumer, counted in cycles."""
+        self._by_id = {w.frame_id(n, c): (n, c) for n in self.nodes for c in range(32)}
+
+    # --- start-up and shutdown (dad_hil.loop.odrive_startup) ---------------------------------------
+
+    def startup(self, clear_faults: bool = False) -> None:
+        """Every axis to CLOSED_LOOP_CONTROL in torque control, or a one-line refusal."""
+        from dad_hil.loop.odrive_startup import startup
+
+        startup(self, clear_faults)
+        self._est = dict.fromkeys(self.nodes)  # what came during the start-up is no cycle's
+        self._cyclic = True
+
+    def shutdown(self) -> dict[str, str]:
+        """Torque 0, then IDLE, to every axis; each axis's state as its heartbeat then says."""
+        from dad_hil.loop.odrive_startup import shutdown
+
+        return shutdown(self)
+
+    def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
+        """The run's error; a stop because of an axis gets its motor and encoder errors read
+        and named, and a safety stop during the cycles its cycle (``stats.stop_cycle``)."""
+        from dad_hil.loop.odrive_startup import read_errors
+
+        n = self._failed
+        if isinstance(error, SafetyStop) and n is not None:
+            error = SafetyStop(f"{error} ({self._who(n)}: {read_errors(self, n)})")
+        if isinstance(error, SafetyStop) and cycle >= 0:
+            self.stats.stop_cycle = cycle
+            error = SafetyStop(f"{error} at cycle {cycle}")
+        return error
+
+    # --- frames ------------------------------------------------------------------------------------
+
+    def _msg(self, node: int, cmd: int, data: bytes = b"", rtr: bool = False) -> can.Message:
+        return can.Message(
+            arbitration_id=w.frame_id(node, cmd),
+            data=data,
+            is_extended_id=False,
+            is_remote_frame=rtr,
+            dlc=w.DLC if rtr else len(data),
+            check=False,
+        )
+
+    def sync(self, counter: int) -> None:
+        """The start of cycle ``counter`` (the slot mod 256): no frame (ODrive has no SYNC); the
+        Get_Iq RTRs of a polling cycle are sent here. Returns None: the controller sends nothing."""
+        self._slot = counter if self._slot < 0 else self._slot + (((counter - self._slot) & 0xFF) or 1)
+        self._cyc = counter & 0xF
+        self._t_cycle = time.time()  # received frames carry time.time() stamps
+        self._iq_due.clear()
+        if self._slot % w.IQ_POLL_CYCLES == 0:
+            for n in self.nodes:
+                self._iq_due.add(n)
+                self.link.send(self._msg(n, w.GET_IQ, rtr=True))
+        return None
+
+    def setpoint(self, node: int, current_a: float, cycle: int) -> can.Message:
+        """Set_Input_Torque of axis ``node``: the float32 torque ``current_a · K_t`` at the motor."""
+        return self._msg(node, w.SET_INPUT_TORQUE, w.pack_torque(current_a * self.kt))
+
+    # --- received frames -------------------------------------------------------------------------
+
+    def classify(self, msg: can.Message) -> FeedbackFrame | None:
+        """An axis's complete feedback of this cycle, or None; raises SafetyStop on a heartbeat
+        with an error or out of CLOSED_LOOP_CONTROL. Unusable frames are counted."""
+        if msg.is_error_frame:
+            self.stats.error_frames += 1
+            return None
+        route = None if msg.is_extended_id or msg.is_remote_frame else self._by_id.get(msg.arbitration_id)
+        if route is None:
+            self.stats.foreign_frames += 1
+            return None
+        n, cmd = route
+        data = msg.data
+        if len(data) < w.DLC and cmd in (w.HEARTBEAT, w.ENCODER_ESTIMATES, w.GET_IQ, w.GET_MOTOR_ERROR):
+            self.stats.malformed_frames += 1
+            return None
+        if cmd == w.HEARTBEAT:
+            self._heartbeat(n, w.Heartbeat.unpack(data))
+        elif cmd == w.ENCODER_ESTIMATES and self._cyclic:
+            if not self.lockstep and msg.timestamp < self._t_cycle - self.period:
+                self.stats.stale_feedback += 1
+                return None
+            if self._est[n] is not None:
+                self.stats.duplicate_feedback += 1
+            self._est[n] = w.unpack_f32_pair(data)
+            return self._complete(n)
+        elif cmd == w.GET_IQ:
+            self._iq[n] = w.unpack_f32_pair(data)[1]
+            self._iq_due.discard(n)
+            return self._complete(n) if self._cyclic else None
+        elif cmd == w.GET_MOTOR_ERROR:
+            self._errors[n] = (w.unpack_u64(data), self._errors.get(n, (None, None))[1])
+        elif cmd == w.GET_ENCODER_ERROR and len(data) >= 4:
+            self._errors[n] = (self._errors.get(n, (None, None))[0], w.unpack_u32(data))
+        return None
+
+    def _complete(self, n: int) -> FeedbackFrame | None:
+        """Axis ``n``'s feedback once its estimate (and, in a polling cycle, its Iq) is in."""
+        est = self._est[n]
+        if est is None or n in self._iq_due:
+            return None
+        self._est[n] = None
+        motor = round(est[0] * self.cpr)
+        rig = self.cfg.rig
+        load = w.load_counts_from_motor(motor, rig.sensors.load_encoder_cpr, self.cpr, rig.gear.ratio)
+        hb = self.heartbeats.get(n)
+        ok = hb is not None and hb.axis_error == 0 and hb.axis_state == AxisState.CLOSED_LOOP_CONTROL
+        return FeedbackFrame(
+            n, load, motor, self._iq[n], self._cyc, DriveState.ENABLED if ok else DriveState.FAULT
+        )
+
+    def _heartbeat(self, n: int, hb: w.Heartbeat) -> None:
+        self.heartbeats[n] = hb
+        if not self._cyclic:
+            return
+        self.beats.heard(n, max(self._slot, 0))
+        if hb.axis_error or hb.axis_state != AxisState.CLOSED_LOOP_CONTROL:
+            self._failed = n if hb.axis_error else None
+            raise SafetyStop(f"{self._axis_problem(n, hb)}; stopped the rig")
+
+    def _axis_problem(self, n: int, hb: w.Heartbeat) -> str:
+        what = f"axis error {w.error_names(hb.axis_error, w.AXIS_ERRORS)} (0x{hb.axis_error:X})"
+        if not hb.axis_error:
+            what = "no axis error"
+        return f"{self._who(n)} left CLOSED_LOOP_CONTROL (heartbeat: {hb.state_name}, {what})"
+
+    def take_feedback(self, fb: dict[int, FeedbackFrame]) -> bool:
+        """Check and unwrap one cycle's feedback (node → frame); True when every axis's came.
+
+        SafetyStop for feedback missing ``stale_limit`` cycles in a row and for an axis whose
+        heartbeat was not heard for :attr:`beats` ``.limit`` cycles.
+        """
+        silent = self.beats.silent(max(self._slot, 0))
+        if silent is not None:
+            n, cycles = silent
+            raise SafetyStop(
+                f"{self._who(n)} sent no heartbeat for {cycles} cycles (limit {self.beats.limit},"
+                f" {HEARTBEAT_TIMEOUT_PERIODS} periods of {self.cfg.firmware.heartbeat_s:g} s); stopped the rig"
+            )
+        ok = True
+        for n in self.nodes:
+            f = fb.get(n)
+            if f is None:
+                self._gate.missed(n)
+            elif f.state != DriveState.ENABLED:
+                hb = self.heartbeats[n]
+                self._failed = n if hb.axis_error else None
+                raise SafetyStop(f"{self._axis_problem(n, hb)}; stopped the rig")
+            elif not self._gate.plausible(n, f, self.stats):
+                f = None  # an impossible position: never acted on
+            if f is None:
+                self._missing_run[n] += 1
+                self.stats.missed_feedback[self.names[n]] += 1
+                ok = False
+                if self._missing_run[n] >= self.stale_limit:
+                    why = self._gate.why.get(n) or "no fresh Get_Encoder_Estimates"
+                    raise SafetyStop(
+                        f"{why} from {self._who(n)} for {self._missing_run[n]} cycles"
+                        f" (limit {self.stale_limit}); stopped the rig"
+                    )
+                continue
+            self._missing_run[n] = 0
+            self.counts[n] = (
+                self._load_unwrap[n].update(f.load_counts),
+                self._motor_unwrap[n].update(f.motor_counts),
+            )
+        return ok
+
+    def _who(self, n: int) -> str:
+        return f"{self.names[n]} (ODrive node {n})"

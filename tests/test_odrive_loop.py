@@ -1,0 +1,264 @@
+"""The controller over ODrive CAN Simple (``profile: odrive``) against the emulated ODrive axes.
+
+Real python-can virtual buses, the real emulated axes and physics, real log files decoded by
+cantools with the shipped ``config/odrive.dbc``; no mocks. Lockstep equals ``simulate`` bit for
+bit (both allocations), the start-up refusals are one line naming the axis and the error, an
+axis error during the run is a safe stop naming it, the axis watchdog trips without frames,
+and the shutdown leaves both axes IDLE with no current. Nothing is timed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from dad_hil.config import Config, ConfigError, load_config, shipped_file
+from dad_hil.loop.controller import Controller, RunResult, loop_link
+from dad_hil.loop.run import run_rig
+from dad_hil.sim.offline import simulate
+from dad_hil.wire import odrive as w
+from dad_hil.wire.busload import BusLoadError, schedule_load_from_config
+from dad_hil.wire.odrive import AxisState
+from firmware_model.odrive.embedded import EmbeddedOdriveRig
+from firmware_model.odrive.rig import OdriveRig
+
+ODRIVE_YAML = shipped_file("odrive.yaml")
+
+
+@pytest.fixture(scope="module")
+def odrive_cfg() -> Config:
+    return load_config(ODRIVE_YAML)
+
+
+@contextmanager
+def rig_and_controller(
+    cfg: Config, channel: str, rig_cfg: Config | None = None
+) -> Iterator[tuple[EmbeddedOdriveRig, Controller]]:
+    """The emulated axes (built from ``rig_cfg``, default ``cfg``) and a lockstep controller."""
+    with EmbeddedOdriveRig(rig_cfg or cfg, channel, lockstep=True) as emu:
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            link = loop_link(bus, cfg, name="test bus", service=emu.service, peer_in_process=True)
+            yield emu, Controller(cfg, link, lockstep=True)
+        finally:
+            bus.shutdown()
+
+
+SIGNALS = ("theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "load_counts", "motor1_counts", "motor2_counts")
+
+
+@pytest.mark.parametrize("allocation", ["dad-constant", "single"])
+def test_lockstep_run_equals_simulate_bit_for_bit(odrive_cfg: Config, allocation: str) -> None:
+    cfg = odrive_cfg.with_changes(**{"control.allocation": allocation})
+    out = run_rig(cfg, lockstep=True, duration=2.0)
+    assert out.result.error is None and out.result.stop_reason == "completed"
+    assert out.result.stats.cycles == 2000 and out.result.stats.stale_feedback == 0
+    sim = simulate(cfg, duration_s=2.0).as_dict()
+    series = out.result.series
+    for name in (*SIGNALS, "true_theta"):
+        np.testing.assert_array_equal(series[name], sim[name], err_msg=name)
+    assert np.any(series["i1_cmd"] != 0.0)  # the law drove the motors (not a trivially equal run)
+    # The currents are float32 torques over K_t, not a 1 mA grid.
+    kt = cfg.rig.motor.torque_constant_nm_per_a
+    i1 = series["i1_cmd"]
+    assert np.array_equal(i1, np.float32(i1 * kt).astype(np.float64) / kt)
+    assert out.result.shutdown == {"drive1": "IDLE", "drive2": "IDLE"}
+
+
+def _refused(
+    cfg: Config, channel: str, spoil: Callable[[OdriveRig], None], rig_cfg: Config | None = None
+) -> RunResult:
+    with rig_and_controller(cfg, channel, rig_cfg) as (emu, ctl):
+        assert emu.rig is not None
+        spoil(emu.rig)
+        result = ctl.run(0.05)
+        for axis in emu.rig.axes:  # a refused start-up leaves every axis without current
+            assert axis.current_a() == 0.0 and not axis.closed_loop
+        return result
+
+
+def _axis_error(rig: OdriveRig) -> None:
+    rig.axes[1].axis_error = 0x40  # MOTOR_FAILED
+    rig.axes[1].motor_error = 0x1000  # CURRENT_LIMIT_VIOLATION
+
+
+def _wrong_state(rig: OdriveRig) -> None:
+    rig.axes[0].state = AxisState.CLOSED_LOOP_CONTROL
+
+
+def test_an_axis_error_at_start_is_refused_naming_axis_and_errors(odrive_cfg: Config, channel: str) -> None:
+    result = _refused(odrive_cfg, channel, _axis_error)
+    assert result.stop_reason == "safety stop"
+    assert str(result.error) == (
+        "drive2 (ODrive node 1) reports axis error MOTOR_FAILED (0x40), motor error"
+        " CURRENT_LIMIT_VIOLATION, encoder error NONE, at start-up; clear it with --clear-faults"
+        " once the cause is fixed"
+    )
+
+
+def test_clear_faults_clears_the_axis_error_and_runs(odrive_cfg: Config, channel: str) -> None:
+    with rig_and_controller(odrive_cfg, channel) as (emu, ctl):
+        assert emu.rig is not None
+        _axis_error(emu.rig)
+        ctl.clear_faults = True
+        result = ctl.run(0.05)
+        assert result.error is None and result.stats.cycles == 50
+        assert emu.rig.axes[1].axis_error == 0 and emu.rig.axes[1].state is AxisState.IDLE
+
+
+def test_a_wrong_axis_state_at_start_is_refused(odrive_cfg: Config, channel: str) -> None:
+    result = _refused(odrive_cfg, channel, _wrong_state)
+    assert str(result.error) == (
+        "drive1 (ODrive node 0) is in axis state CLOSED_LOOP_CONTROL at start-up, expected IDLE"
+        " (wrong axis state: another master driving it, or a calibration running?)"
+    )
+    assert "\n" not in str(result.error)
+
+
+def test_a_missing_heartbeat_is_refused_naming_the_axis(odrive_cfg: Config, channel: str) -> None:
+    # The bus has axes 0 and 7; the controller expects 0 and 1: axis 1 never beats.
+    rig_cfg = odrive_cfg.with_changes(
+        drives=[
+            {"name": "drive1", "node_id": 0, "profile": "odrive"},
+            {"name": "x", "node_id": 7, "profile": "odrive"},
+        ]
+    )
+    cfg = odrive_cfg.with_changes(**{"realtime.startup_timeout_s": 0.3})
+    result = _refused(cfg, channel, lambda rig: None, rig_cfg)
+    assert str(result.error) == (
+        "no heartbeat within 0.3 s from drive2 (ODrive node 1) on test bus (missing heartbeat);"
+        " is the ODrive powered, on this bus, with this node id?"
+    )
+
+
+def test_an_axis_error_during_the_run_is_a_safe_stop_naming_axis_and_errors(
+    odrive_cfg: Config, channel: str
+) -> None:
+    with rig_and_controller(odrive_cfg, channel) as (emu, ctl):
+        rig = emu.rig
+        assert rig is not None
+        serve = emu.service
+
+        def service() -> None:  # the rig's own service, with an encoder failure at tick 300
+            serve()
+            if rig.ticks == 300 and rig.axes[0].closed_loop:
+                rig.axes[0].axis_error, rig.axes[0].encoder_error = 0x100, 0x4
+                rig.axes[0].fail()
+
+        ctl.link.service = service  # type: ignore[attr-defined]
+        result = ctl.run(5.0)
+        assert result.stop_reason == "safety stop"
+        assert str(result.error) == (
+            "drive1 (ODrive node 0) left CLOSED_LOOP_CONTROL (heartbeat: IDLE, axis error ENCODER_FAILED"
+            " (0x100)); stopped the rig (drive1 (ODrive node 0): motor error NONE, encoder error"
+            f" NO_RESPONSE) at cycle {ctl.stats.stop_cycle}"
+        )
+        assert 300 <= ctl.stats.stop_cycle <= 300 + 100  # at the next heartbeat (tick clock, 100 ms)
+        assert all(a.current_a() == 0.0 and a.state is AxisState.IDLE for a in rig.axes)
+
+
+def test_the_axis_watchdog_trips_without_frames_and_the_heartbeat_says_so(
+    odrive_cfg: Config, channel: str
+) -> None:
+    sniffer = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    rig = OdriveRig(odrive_cfg, can.Bus(interface="virtual", channel=channel), lockstep=False)
+    try:
+        t0 = 100.0
+        rig.handle(_frame(0, w.SET_CONTROLLER_MODE, w.pack_controller_mode(1, 1)), t0)
+        rig.handle(_frame(0, w.SET_AXIS_STATE, w.pack_u32(AxisState.CLOSED_LOOP_CONTROL)), t0)
+        rig.handle(_frame(0, w.SET_INPUT_TORQUE, w.pack_torque(0.05)), t0 + 0.05)
+        assert rig.axes[0].closed_loop and rig.axes[0].current_a() == pytest.approx(0.05 / 0.0234, rel=1e-6)
+        rig.poll(t0 + 0.05 + 0.099)  # fed 99 ms ago: still running
+        assert rig.axes[0].closed_loop
+        rig.poll(t0 + 0.05 + 0.101)
+        assert rig.axes[0].state is AxisState.IDLE and rig.axes[0].current_a() == 0.0
+        assert rig.axes[0].axis_error == 0x800 and rig.axes[0].counters.watchdog_trips == 1
+        rig.poll(t0 + 1.0)  # the next heartbeat
+        beats = [m for m in iter(lambda: sniffer.recv(0.0), None) if m.arbitration_id == w.frame_id(0, 1)]
+        last = w.Heartbeat.unpack(beats[-1].data)
+        assert last.axis_error == 0x800 and last.axis_state == AxisState.IDLE
+        assert w.error_names(last.axis_error, w.AXIS_ERRORS) == "WATCHDOG_TIMER_EXPIRED"
+    finally:
+        rig.bus.shutdown()
+        sniffer.shutdown()
+
+
+def test_the_current_limit_bounds_the_torque(odrive_cfg: Config, channel: str) -> None:
+    rig = OdriveRig(odrive_cfg, can.Bus(interface="virtual", channel=channel), lockstep=False)
+    try:
+        rig.handle(_frame(1, w.SET_CONTROLLER_MODE, w.pack_controller_mode(1, 1)), 1.0)
+        rig.handle(_frame(1, w.SET_AXIS_STATE, w.pack_u32(AxisState.CLOSED_LOOP_CONTROL)), 1.0)
+        rig.handle(_frame(1, w.SET_INPUT_TORQUE, w.pack_torque(-1.0)), 1.0)
+        assert rig.axes[1].current_a() == pytest.approx(-3.0, rel=1e-6)
+        rig.handle(_frame(1, w.SET_CONTROLLER_MODE, w.pack_controller_mode(2, 1)), 1.0)  # velocity mode
+        assert rig.axes[1].current_a() == 0.0
+    finally:
+        rig.bus.shutdown()
+
+
+def _frame(node: int, cmd: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=w.frame_id(node, cmd), data=data, is_extended_id=False)
+
+
+def test_the_recording_decodes_frame_by_frame_with_the_odrive_dbc(odrive_cfg: Config, tmp_path: Path) -> None:
+    log = tmp_path / "odrive.log"
+    out = run_rig(odrive_cfg, lockstep=True, duration=0.3, log=str(log))
+    assert out.result.error is None
+    cycles = out.result.stats.cycles
+    db = cantools.database.load_file(str(shipped_file("odrive.dbc")))
+    torques: dict[int, list[float]] = {0: [], 1: []}
+    estimates = {0: 0, 1: 0}
+    with can.LogReader(str(log)) as reader:
+        frames = list(reader)
+    limit = float(
+        np.float32(odrive_cfg.rig.drive.current_limit_a * odrive_cfg.rig.motor.torque_constant_nm_per_a)
+    )
+    for msg in frames:
+        node, cmd = w.split_id(msg.arbitration_id)
+        assert node in (0, 1), hex(msg.arbitration_id)
+        if msg.is_remote_frame:
+            assert cmd in (w.GET_IQ, w.GET_MOTOR_ERROR, w.GET_ENCODER_ERROR)
+            continue
+        decoded = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+        if cmd == w.SET_INPUT_TORQUE:
+            assert abs(decoded["Input_Torque"]) <= limit
+            torques[node].append(decoded["Input_Torque"])
+        elif cmd == w.ENCODER_ESTIMATES:
+            estimates[node] += 1
+            assert abs(decoded["Pos_Estimate"]) < 100.0  # motor turns: the pendulum swings a few degrees
+        elif cmd == w.HEARTBEAT:
+            assert decoded["Axis_Error"] == 0
+            assert decoded["Axis_State"] in (AxisState.IDLE, AxisState.CLOSED_LOOP_CONTROL)
+    for node in (0, 1):
+        # One per cycle, plus the start-up's zero (the first tick) and the shutdown's zero.
+        assert len(torques[node]) == cycles + 2
+        assert torques[node][0] == 0.0 and torques[node][-1] == 0.0
+        assert estimates[node] >= cycles
+    assert any(t != 0.0 for t in torques[0])
+
+
+def test_bus_load_of_the_odrive_schedule(odrive_cfg: Config) -> None:
+    load = schedule_load_from_config(odrive_cfg)
+    # Per cycle 4 × 135 bits + Get_Iq polling (2 × (55 + 135) / 10), + 2 × 135 bits / 100 ms.
+    assert load.worst_load == pytest.approx((540 + 38) / 1000 + 2 * 135 / 1e5)
+    assert load.frames_per_cycle == 4
+    with pytest.raises(BusLoadError, match="worst case"):
+        schedule_load_from_config(odrive_cfg.with_changes(**{"bus.bitrate": 500000})).check(0.7)
+
+
+def test_odrive_node_ids_are_0_to_63_and_node_0_only_for_odrive(odrive_cfg: Config) -> None:
+    with pytest.raises(ConfigError, match=r"drives\[1\]\.node_id: must be an ODrive node id 0\.\.63, got 64"):
+        odrive_cfg.with_changes(
+            drives=[
+                {"name": "a", "node_id": 0, "profile": "odrive"},
+                {"name": "b", "node_id": 64, "profile": "odrive"},
+            ]
+        )
+    with pytest.raises(ConfigError, match=r"drives\[0\]\.node_id: must be a CAN node id 1\.\.127, got 0"):
+        odrive_cfg.with_changes(drives=[{"name": "a", "node_id": 0}, {"name": "b", "node_id": 1}])
