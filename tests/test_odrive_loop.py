@@ -262,3 +262,25 @@ def test_odrive_node_ids_are_0_to_63_and_node_0_only_for_odrive(odrive_cfg: Conf
         )
     with pytest.raises(ConfigError, match=r"drives\[0\]\.node_id: must be a CAN node id 1\.\.127, got 0"):
         odrive_cfg.with_changes(drives=[{"name": "a", "node_id": 0}, {"name": "b", "node_id": 1}])
+
+
+def test_run_cli_works_out_of_the_box_and_export_dbc_matches_the_shipped_dbc(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dad_hil import cli
+
+    log = tmp_path / "run.log"
+    argv = ["run", "--config", str(ODRIVE_YAML), "--lockstep", "--duration", "0.2", "--log", str(log)]
+    assert cli.main(argv) == 0
+    captured = capsys.readouterr()
+    assert "shutdown (completed): drive1 IDLE; drive2 IDLE" in captured.out + captured.err
+    assert log.stat().st_size > 0
+    out = tmp_path / "odrive.dbc"
+    assert cli.main(["export-dbc", "--config", str(ODRIVE_YAML), "--out", str(out)]) == 0
+    assert out.read_text() == shipped_file("odrive.dbc").read_text()
+    capsys.readouterr()
+    # analyze does not read ODrive recordings yet: one line, no traceback.
+    assert cli.main(["analyze", "--config", str(ODRIVE_YAML), str(log)]) != 0
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("dad-hil: error: ") and "profile odrive" in lines[-1]
+    assert not any("Traceback" in line for line in lines)

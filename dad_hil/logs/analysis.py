@@ -405,6 +405,11 @@ def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, s
     from dad_hil.config import DriveProfile
     from dad_hil.logs.cia402 import Cia402Decoder, as_cia402, sniff_profile
 
+    if cfg.profile is DriveProfile.ODRIVE:  # not yet: one clear line rather than a native misreading
+        raise LogError(
+            f"{cfg.source}: profile odrive: analyze and replay do not read ODrive CAN Simple recordings"
+            " yet; decode them frame by frame with config/odrive.dbc (dad-hil export-dbc)"
+        )
     if cfg.profile is DriveProfile.CIA402:
         return Cia402Decoder(cfg), "cia402", "config"
     if first is not None and sniff_profile(first) is DriveProfile.CIA402:
