@@ -1,6 +1,6 @@
 """Real-time loop figures: per-cycle controller CPU time, and a 60 s real-time run at 1 kHz.
 
-Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|both]
+Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|odrive|both|all] [--no-realtime]
 
 1. **Per-cycle controller compute** -- the time the controller spends in one cycle on decoding
    the feedback frames, the law, encoding the setpoints and handing them to the bus (the
@@ -12,6 +12,9 @@ Run:  python benchmarks/bench_loop.py [--seconds 60] [--profile native|cia402|bo
    RPDO per drive), beside native, and the PDO paths alone: canopen's per-message path
    (``PdoMap.on_message`` + ``PdoVariable.raw`` per object, ``.raw =`` setters) against the
    struct path the loop uses, per cycle (two drives: 4 TPDOs decoded, 2 RPDOs encoded).
+   ``--profile odrive`` (in ``all``, the default) adds the same lockstep run over ODrive CAN
+   Simple (``config/odrive.yaml``: two Get_Encoder_Estimates decoded, two Set_Input_Torque
+   encoded per cycle, the Get_Iq RTRs every 10th cycle), so the three p99 stand in one run.
 2. **Real-time run** (native only here; the embedded CiA 402 rig also runs in real time now): ``seconds`` at 1 kHz against the embedded emulator (same process, its own
    thread): cycle lateness p50/p99/max, overruns and skipped slots, missed feedback, feedback
    latency, and the schedule's bus load. On a shared VM the tails come from the hypervisor
@@ -113,14 +116,16 @@ def pdo_paths(n: int = 20000) -> dict[str, list[float]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--profile", choices=("native", "cia402", "both"), default="both")
+    ap.add_argument("--profile", choices=("native", "cia402", "odrive", "both", "all"), default="all")
+    ap.add_argument("--no-realtime", action="store_true", help="the lockstep compute figures only")
     ap.add_argument("--json", action="store_true", help="also dump both reports as JSON")
     args = ap.parse_args()
     cfg = load_config()
-    profiles = ["native", "cia402"] if args.profile == "both" else [args.profile]
+    groups = {"both": ["native", "cia402"], "all": ["native", "cia402", "odrive"]}
+    profiles = groups.get(args.profile, [args.profile])
     lock: dict[str, Any] = {}
     for profile in profiles:
-        c = cfg if profile == "native" else load_config(shipped_file("cia402.yaml"))
+        c = cfg if profile == "native" else load_config(shipped_file(f"{profile}.yaml"))
         run_rig(c, lockstep=True, duration=0.2)  # warm caches outside the measurement
         lock[profile] = run_rig(c, lockstep=True, duration=args.seconds).report
         show(f"{profile}, lockstep {args.seconds:g} s (controller compute per cycle)", lock[profile])
@@ -128,7 +133,11 @@ def main() -> None:
         print("== CiA 402 PDO work per cycle (2 drives: 4 TPDOs decoded, 2 RPDOs encoded)")
         for name, (p50, p99, mx) in pdo_paths().items():
             print(f"  {name:<26} p50 {us(p50)}  p99 {us(p99)}  max {us(mx)}")
-    if "native" not in profiles:
+    print("== per-cycle controller compute, lockstep, one run (p50 / p99 / max)")
+    for profile, report in lock.items():
+        c = report["loop"]["compute_s"]
+        print(f"  {profile:<8} {us(c.get('p50'))} / {us(c.get('p99'))} / {us(c.get('max'))}")
+    if "native" not in profiles or args.no_realtime:
         return
     rt = run_rig(cfg, duration=args.seconds).report
     show(f"real time {args.seconds:g} s at {1 / cfg.control.period_s:g} Hz", rt)
