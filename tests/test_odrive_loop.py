@@ -284,3 +284,61 @@ def test_run_cli_works_out_of_the_box_and_export_dbc_matches_the_shipped_dbc(
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("dad-hil: error: ") and "profile odrive" in lines[-1]
     assert not any("Traceback" in line for line in lines)
+
+
+def _controller_then_silence(cfg: Config, channel: str, out: dict[str, object]) -> None:
+    """Run a lockstep controller against ``emulate``, then start the axes again and fall silent
+    (a master killed in closed loop); note the heartbeats until the watchdog trips, then SIGINT."""
+    import os
+    import signal
+
+    from dad_hil.loop.controller import LoopStats
+    from dad_hil.loop.odrive import OdriveDrives
+
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        link = loop_link(bus, cfg, name="test bus", peer_in_process=True)
+        out["result"] = Controller(cfg, link, lockstep=True).run(0.2)
+        OdriveDrives(cfg, link, LoopStats()).startup()  # closed loop, then no frame at all
+        end = link.clock() + 10.0
+        while link.clock() < end and "tripped" not in out:
+            msg = bus.recv(0.1)
+            if msg is not None and msg.arbitration_id == w.frame_id(0, w.HEARTBEAT):
+                hb = w.Heartbeat.unpack(msg.data)
+                if hb.axis_error:
+                    out["tripped"] = hb
+        os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        bus.shutdown()
+
+
+def test_emulate_serves_odrive_and_its_watchdog_trips_when_the_master_falls_silent(
+    odrive_cfg: Config, channel: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import threading
+
+    from dad_hil import cli
+
+    out: dict[str, object] = {}
+    t = threading.Thread(target=_controller_then_silence, args=(odrive_cfg, channel, out), daemon=True)
+    t.start()
+    args = ["emulate", "--config", str(ODRIVE_YAML), "--interface", "virtual", "--bus", channel]
+    rc = cli.main([*args, "--lockstep", "--json", "--duration", "120"])
+    t.join(30.0)
+    assert rc == 0
+    result = out["result"]
+    assert isinstance(result, RunResult) and result.error is None and result.stats.cycles == 200
+    tripped = out["tripped"]
+    assert isinstance(tripped, w.Heartbeat)
+    assert tripped.axis_state == AxisState.IDLE and tripped.axis_error == 0x800  # WATCHDOG_TIMER_EXPIRED
+    captured = capsys.readouterr()
+    data = json.loads(captured.out)
+    assert "ODrive axes drive1 (node 0), drive2 (node 1)" in captured.err
+    assert data["profile"] == "odrive" and data["sessions"] == 2
+    assert (
+        data["ticks"] == 1 + 200 + 1 + 1
+    )  # start-up zero, the cycles, the shutdown zero; the second start-up's zero
+    for d in ("drive1", "drive2"):
+        assert data[d]["watchdog_trips"] == 1 and data[d]["state"] == "IDLE"
+        assert data[d]["axis_error"] == "WATCHDOG_TIMER_EXPIRED"

@@ -75,6 +75,8 @@ def main(args: argparse.Namespace) -> int:
         _note("python-can 'virtual' buses exist only inside one process: no other program can reach it")
     if cfg.profile is DriveProfile.CIA402:
         return _emulate_cia402(cfg, spec, args)
+    if cfg.profile is DriveProfile.ODRIVE:
+        return _emulate_odrive(cfg, spec, args)
     stop = threading.Event()
     # Signals are caught from here on, so a SIGTERM during start-up also ends cleanly.
     with _stop_on_signals(stop):
@@ -130,6 +132,41 @@ def _emulate_cia402(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
         print(
             f"{name} (node {d['node_id']}): NMT {d['nmt_state']}, {d['state']}{'; ' + counters if counters else ''}"
         )
+    return 0
+
+
+def _emulate_odrive(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int:
+    """``profile: odrive``: two ODrive CAN Simple axes and the physics (:mod:`firmware_model.odrive`).
+
+    The same stop, --duration and --json as native; the counters are the rig's (sessions, lockstep
+    ticks, per axis: state, errors, torques, estimates, heartbeats, watchdog trips).
+    """
+    from firmware_model.odrive.rig import OdriveRig
+
+    if cfg.faults:
+        raise DadHilError(f"{cfg.source}: faults: the emulated ODrive axes inject none yet")
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        bus = open_bus(*spec)
+        try:
+            rig = OdriveRig(cfg, bus, lockstep=args.lockstep)
+            clock = "lockstep" if args.lockstep else "real time"
+            names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
+            _note(f"emulating ODrive axes {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
+            rig.run(stop, duration=args.duration)
+            stats = rig.stats()
+        finally:
+            bus.shutdown()
+    if args.json:
+        _shared.print_json(
+            {"interface": spec.interface, "channel": spec.channel, "profile": "odrive", **stats}
+        )
+        return 0
+    for key in ("sessions", "ticks"):
+        print(f"{key:<22}{stats.pop(key)}")
+    for name, d in stats.items():
+        counters = ", ".join(f"{k} {v}" for k, v in d.items() if k not in ("node_id", "state") and v)
+        print(f"{name} (ODrive node {d['node_id']}): {d['state']}; {counters}")
     return 0
 
 

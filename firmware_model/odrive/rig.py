@@ -242,9 +242,17 @@ class OdriveRig:
             self._send(axis.node, w.HEARTBEAT, axis.heartbeat().pack())
         self._next_beat = max(self._next_beat + self.heartbeat_s, t + 0.5 * self.heartbeat_s)
 
-    def run(self, stop: threading.Event, clock: Callable[[], float] = time.perf_counter) -> None:
-        """Receive and poll until ``stop`` is set (the ``emulate`` command's loop)."""
-        while not stop.is_set():
+    def run(
+        self,
+        stop: threading.Event,
+        *,
+        duration: float | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        """Receive and poll until ``stop`` is set or ``duration`` seconds passed (``emulate``'s loop)."""
+        end = None if duration is None else clock() + duration
+        self.poll(clock())
+        while not stop.is_set() and (end is None or clock() < end):
             msg = self.bus.recv(self.poll_interval_s)
             now = clock()
             if msg is not None:
