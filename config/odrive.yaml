@@ -1,8 +1,10 @@
 # dad-hil rig with ODrive axes: config/default.yaml's rig, both motors on ODrive "CAN Simple"
 # (firmware 0.5.x) axes in torque control (README "ODrive drives"). With bus.interface: embedded,
 # `dad-hil run --config config/odrive.yaml` (and `--lockstep`) runs against two emulated axes.
-# No load encoder is configured: the load angle is motor 1's through the gear, an approximation
-# that holds only while motor 1's mesh is loaded (D-AD's preload keeps it so; off by the half gap).
+# The load angle comes from a CANopen CiA 406 absolute encoder on the load (load_encoder: below,
+# emulated too). Without one (load_encoder.profile: none) it is motor 1's through the gear, an
+# approximation that holds only while motor 1's mesh is loaded (D-AD's preload keeps it so) and is
+# then off by the half gap.
 
 rig:
   pendulum:
@@ -36,7 +38,7 @@ rig:
     current_limit_a: 3.0           # the axes' current limit (motor.config.current_lim)
     current_loop_bandwidth_hz: 1500.0
   sensors:
-    load_encoder_cpr: 4000         # counts per load revolution (here: motor 1's counts through the gear)
+    load_encoder_cpr: 4000         # counts per load revolution (the CiA 406 encoder's 0x6001)
     motor_encoder_cpr: 4096        # the axes' encoder cpr; positions arrive as float32 turns
   substep_s: 0.0001
 
@@ -65,7 +67,8 @@ bus:
   bitrate: 1000000
   fd: false
   data_bitrate: 5000000
-  max_load: 0.7
+  max_load: 0.75                   # two axes + the CiA 406 encoder need 73.1 % worst case at 1 kHz
+                                   # (check-config prints it); 70 % is the usual ceiling
   options: {}
 
 drives:                            # one ODrive board: axis 0 and axis 1 (CAN Simple node ids)
@@ -75,6 +78,12 @@ drives:                            # one ODrive board: axis 0 and axis 1 (CAN Si
   - name: drive2
     node_id: 1
     profile: odrive
+
+load_encoder:                      # the load angle: a CiA 406 encoder, position value 0x6004 by TPDO1 on SYNC
+  profile: cia406                  # none | cia406
+  node_id: 16                      # its CANopen node id (ids 0x090, 0x190, 0x590/0x610, 0x710)
+  counts_per_turn: 4000            # 0x6001, checked at start-up; must equal rig.sensors.load_encoder_cpr
+                                   # eds: FILE names a vendor's EDS (default: the shipped cia406_encoder.eds)
 
 realtime:
   feedback_deadline_fraction: 0.8

@@ -47,6 +47,8 @@ __all__ = [
     "FaultSpec",
     "FrictionCompensation",
     "FrictionModel",
+    "LoadEncoderConfig",
+    "LoadEncoderProfile",
     "RealtimeConfig",
     "ReferenceConfig",
     "RigConfig",
@@ -323,6 +325,38 @@ class DriveNodeConfig:
         return Path(self.eds) if self.eds else shipped_file("cia402_drive.eds")
 
 
+class LoadEncoderProfile(enum.StrEnum):
+    """A separate load encoder on the bus (``load_encoder.profile``)."""
+
+    NONE = "none"
+    """None: the load angle comes from the drives (native, cia402) or from motor 1 (odrive)."""
+    CIA406 = "cia406"
+    """A CANopen CiA 406 encoder: position value 0x6004 in TPDO1 on SYNC (odrive only, for now)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoadEncoderConfig:
+    """The load encoder of a rig whose drives do not read one (``load_encoder:``)."""
+
+    profile: LoadEncoderProfile = LoadEncoderProfile.NONE
+    node_id: int = field(default=0, metadata={"check": _node_id})
+    """cia406: its CANopen node id, 1..127."""
+    counts_per_turn: int = field(default=0, metadata={"check": _nonnegative})
+    """cia406: 0x6001 measuring units per revolution, checked at start-up (0: rig.sensors.load_encoder_cpr)."""
+    eds: str = ""
+    """cia406: its EDS file (empty: the shipped ``config/cia406_encoder.eds``)."""
+
+    @property
+    def eds_path(self) -> Path:
+        """The encoder's EDS: :attr:`eds`, or the shipped one."""
+        return Path(self.eds) if self.eds else shipped_file("cia406_encoder.eds")
+
+    @property
+    def present(self) -> bool:
+        """A load encoder is configured."""
+        return self.profile is not LoadEncoderProfile.NONE
+
+
 @dataclass(frozen=True, kw_only=True)
 class BusConfig:
     """The CAN bus. ``interface`` is any python-can interface name; ``embedded`` runs the
@@ -372,6 +406,8 @@ class Config:
     drives: tuple[DriveNodeConfig, ...] = field(default_factory=_default_drives)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
+    load_encoder: LoadEncoderConfig = field(default_factory=LoadEncoderConfig)
+    """A separate load encoder on the bus (CiA 406), or none."""
     faults: tuple[FaultSpec, ...] = ()
     """Faults injected on purpose into the emulated rig (:mod:`dad_hil.fault_spec`)."""
     source: str = field(default="<memory>", compare=False, metadata={"internal": True})
@@ -610,6 +646,7 @@ def _check_cross_fields(cfg: Config, source: str) -> None:
     if len(set(profiles)) != 1:
         raise _fail(source, "drives", f"all drives must share one profile, got {', '.join(profiles)}")
     _check_node_ids(cfg, source)
+    _check_load_encoder(cfg, source)
     for i, d in enumerate(cfg.drives):
         if d.eds and not d.eds_path.is_file():
             raise _fail(source, f"drives[{i}].eds", f"no such EDS file: {d.eds}")
@@ -626,6 +663,52 @@ def _check_node_ids(cfg: Config, source: str) -> None:
             raise _fail(source, f"drives[{i}].node_id", f"must be an ODrive node id 0..63, got {d.node_id}")
         if d.profile is not DriveProfile.ODRIVE and d.node_id < 1:
             raise _fail(source, f"drives[{i}].node_id", f"must be a CAN node id 1..127, got {d.node_id}")
+
+
+def _check_load_encoder(cfg: Config, source: str) -> None:
+    """A CiA 406 encoder: a CANopen node id, the law's counts per turn, ids apart from the axes'."""
+    enc = cfg.load_encoder
+    if not enc.present:
+        return
+    if cfg.profile is not DriveProfile.ODRIVE:
+        raise _fail(
+            source,
+            "load_encoder.profile",
+            f"cia406 is supported with drive profile odrive only (yet), not {cfg.profile}",
+        )
+    if not 1 <= enc.node_id <= 0x7F:
+        raise _fail(source, "load_encoder.node_id", f"must be a CANopen node id 1..127, got {enc.node_id}")
+    cpr = cfg.rig.sensors.load_encoder_cpr
+    if enc.counts_per_turn not in (0, cpr):
+        raise _fail(
+            source,
+            "load_encoder.counts_per_turn",
+            f"must equal rig.sensors.load_encoder_cpr ({cpr}, the law's resolution) or be 0, got {enc.counts_per_turn}",
+        )
+    if enc.eds and not enc.eds_path.is_file():
+        raise _fail(source, "load_encoder.eds", f"no such EDS file: {enc.eds}")
+    from dad_hil.wire.odrive import USED_COMMANDS  # config imports no wire module at load time
+
+    ids = {0x080: "SYNC"} | {
+        base + enc.node_id: what
+        for base, what in (
+            (0x080, "EMCY"),
+            (0x180, "TPDO1"),
+            (0x580, "SDO"),
+            (0x600, "SDO"),
+            (0x700, "heartbeat"),
+        )
+    }
+    for i, d in enumerate(cfg.drives):
+        for cmd in USED_COMMANDS:  # CAN Simple keeps command 0 free for CANopen's NMT, SYNC, heartbeat
+            cob = d.node_id << 5 | cmd
+            if cob in ids:
+                raise _fail(
+                    source,
+                    f"drives[{i}].node_id",
+                    f"ODrive node {d.node_id} command 0x{cmd:02X} has id 0x{cob:03X}, the load encoder's"
+                    f" {ids[cob]}; choose other node ids",
+                )
 
 
 def to_dict(obj: Any) -> Any:

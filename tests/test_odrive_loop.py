@@ -53,9 +53,11 @@ def rig_and_controller(
 SIGNALS = ("theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "load_counts", "motor1_counts", "motor2_counts")
 
 
-@pytest.mark.parametrize("allocation", ["dad-constant", "single"])
-def test_lockstep_run_equals_simulate_bit_for_bit(odrive_cfg: Config, allocation: str) -> None:
-    cfg = odrive_cfg.with_changes(**{"control.allocation": allocation})
+@pytest.mark.parametrize(
+    ("allocation", "encoder"), [("dad-constant", "cia406"), ("single", "cia406"), ("dad-constant", "none")]
+)
+def test_lockstep_run_equals_simulate_bit_for_bit(odrive_cfg: Config, allocation: str, encoder: str) -> None:
+    cfg = odrive_cfg.with_changes(**{"control.allocation": allocation, "load_encoder.profile": encoder})
     out = run_rig(cfg, lockstep=True, duration=2.0)
     assert out.result.error is None and out.result.stop_reason == "completed"
     assert out.result.stats.cycles == 2000 and out.result.stats.stale_feedback == 0
@@ -211,7 +213,12 @@ def test_the_recording_decodes_frame_by_frame_with_the_odrive_dbc(odrive_cfg: Co
     out = run_rig(odrive_cfg, lockstep=True, duration=0.3, log=str(log))
     assert out.result.error is None
     cycles = out.result.stats.cycles
+    from dad_hil.wire.dbc_export import dbc_text
+
     db = cantools.database.load_file(str(shipped_file("odrive.dbc")))
+    mixed = cantools.database.load_string(dbc_text(odrive_cfg), database_format="dbc")  # + the encoder's
+    enc = odrive_cfg.load_encoder.node_id
+    syncs, positions = 0, []
     torques: dict[int, list[float]] = {0: [], 1: []}
     estimates = {0: 0, 1: 0}
     with can.LogReader(str(log)) as reader:
@@ -220,6 +227,14 @@ def test_the_recording_decodes_frame_by_frame_with_the_odrive_dbc(odrive_cfg: Co
         np.float32(odrive_cfg.rig.drive.current_limit_a * odrive_cfg.rig.motor.torque_constant_nm_per_a)
     )
     for msg in frames:
+        if msg.arbitration_id in (0x000, 0x080, 0x080 + enc, 0x180 + enc, 0x700 + enc):
+            decoded = mixed.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            syncs += msg.arbitration_id == 0x080
+            if msg.arbitration_id == 0x180 + enc:
+                positions.append(decoded["Position_Value"])
+            continue
+        if msg.arbitration_id in (0x600 + enc, 0x580 + enc):  # the start-up's SDO (not in the DBC)
+            continue
         node, cmd = w.split_id(msg.arbitration_id)
         assert node in (0, 1), hex(msg.arbitration_id)
         if msg.is_remote_frame:
@@ -241,15 +256,22 @@ def test_the_recording_decodes_frame_by_frame_with_the_odrive_dbc(odrive_cfg: Co
         assert torques[node][0] == 0.0 and torques[node][-1] == 0.0
         assert estimates[node] >= cycles
     assert any(t != 0.0 for t in torques[0])
+    # One SYNC per cycle, each answered by the encoder's position value (counts of 0x6001 = 4000 per turn).
+    assert syncs == cycles and len(positions) == cycles
+    assert positions[0] == int(odrive_cfg.rig.pendulum.initial_angle_rad / (2 * np.pi) * 4000)
 
 
 def test_bus_load_of_the_odrive_schedule(odrive_cfg: Config) -> None:
-    load = schedule_load_from_config(odrive_cfg)
+    load = schedule_load_from_config(odrive_cfg.with_changes(**{"load_encoder.profile": "none"}))
     # Per cycle 4 × 135 bits + Get_Iq polling (2 × (55 + 135) / 10), + 2 × 135 bits / 100 ms.
     assert load.worst_load == pytest.approx((540 + 38) / 1000 + 2 * 135 / 1e5)
     assert load.frames_per_cycle == 4
+    # With the CiA 406 encoder: + SYNC (55) + TPDO1 of 4 bytes (95) per cycle, + its 65-bit heartbeat.
+    mixed = schedule_load_from_config(odrive_cfg)
+    assert mixed.worst_load == pytest.approx((540 + 38 + 55 + 95) / 1000 + (2 * 135 + 65) / 1e5)
+    assert mixed.frames_per_cycle == 6 and mixed.worst_load > 0.7
     with pytest.raises(BusLoadError, match="worst case"):
-        schedule_load_from_config(odrive_cfg.with_changes(**{"bus.bitrate": 500000})).check(0.7)
+        mixed.check(0.7)
 
 
 def test_odrive_node_ids_are_0_to_63_and_node_0_only_for_odrive(odrive_cfg: Config) -> None:
@@ -277,7 +299,16 @@ def test_run_cli_works_out_of_the_box_and_export_dbc_matches_the_shipped_dbc(
     assert log.stat().st_size > 0
     out = tmp_path / "odrive.dbc"
     assert cli.main(["export-dbc", "--config", str(ODRIVE_YAML), "--out", str(out)]) == 0
-    assert out.read_text() == shipped_file("odrive.dbc").read_text()
+    exported = cantools.database.load_file(str(out))
+    shipped = cantools.database.load_file(str(shipped_file("odrive.dbc")))
+    # The mixed schedule: every CAN Simple message of the shipped DBC, plus the CiA 406 encoder's.
+    assert {m.frame_id for m in exported.messages} == {m.frame_id for m in shipped.messages} | {
+        0x000,
+        0x080,
+        0x090,
+        0x190,
+        0x710,
+    }
     capsys.readouterr()
     # analyze does not read ODrive recordings yet: one line, no traceback.
     assert cli.main(["analyze", "--config", str(ODRIVE_YAML), str(log)]) != 0
@@ -328,7 +359,8 @@ def test_emulate_serves_odrive_and_its_watchdog_trips_when_the_master_falls_sile
     t.join(30.0)
     assert rc == 0
     result = out["result"]
-    assert isinstance(result, RunResult) and result.error is None and result.stats.cycles == 200
+    assert isinstance(result, RunResult)
+    assert result.error is None and result.stats.cycles == 200, (result.error, result.stats.cycles)
     tripped = out["tripped"]
     assert isinstance(tripped, w.Heartbeat)
     assert tripped.axis_state == AxisState.IDLE and tripped.axis_error == 0x800  # WATCHDOG_TIMER_EXPIRED
@@ -342,3 +374,37 @@ def test_emulate_serves_odrive_and_its_watchdog_trips_when_the_master_falls_sile
     for d in ("drive1", "drive2"):
         assert data[d]["watchdog_trips"] == 1 and data[d]["state"] == "IDLE"
         assert data[d]["axis_error"] == "WATCHDOG_TIMER_EXPIRED"
+
+
+def test_the_cia406_encoder_is_configured_by_sdo_and_a_wrong_resolution_is_refused(
+    odrive_cfg: Config, channel: str
+) -> None:
+    def spoil(rig: OdriveRig) -> None:
+        assert rig.encoder is not None
+        rig.encoder.node.set_data(0x6001, 0, (1024).to_bytes(4, "little"))
+
+    result = _refused(odrive_cfg, channel, spoil)
+    assert str(result.error) == (
+        "load encoder (CiA 406 node 16): measuring units per revolution 0x6001 = 1024, the config says 4000;"
+        " start-up refused"
+    )
+    with rig_and_controller(odrive_cfg, channel) as (emu, ctl):
+        assert ctl.run(0.05).error is None
+        assert emu.rig is not None and emu.rig.encoder is not None
+        node = emu.rig.encoder.node
+        assert int.from_bytes(node.get_data(0x1A00, 1), "little") == 0x60040020  # what the master mapped
+        assert int.from_bytes(node.get_data(0x1800, 2), "little") == 1  # every SYNC
+        assert int.from_bytes(node.get_data(0x1017, 0), "little") == 100  # producer heartbeat, ms
+        assert (
+            emu.rig.encoder.tpdos == 50 and emu.rig.encoder.state == "PRE-OPERATIONAL"
+        )  # after the shutdown
+
+
+def test_a_missing_cia406_encoder_is_refused_in_one_line(odrive_cfg: Config, channel: str) -> None:
+    cfg = odrive_cfg.with_changes(**{"realtime.startup_timeout_s": 0.2})
+    rig_cfg = odrive_cfg.with_changes(**{"load_encoder.node_id": 17})  # on the bus as node 17, not 16
+    result = _refused(cfg, channel, lambda rig: None, rig_cfg)
+    assert (
+        str(result.error)
+        == "load encoder (CiA 406 node 16): no SDO answer for device type 0x1000; is it on this bus?"
+    )

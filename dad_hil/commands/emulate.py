@@ -164,6 +164,9 @@ def _emulate_odrive(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
         return 0
     for key in ("sessions", "ticks"):
         print(f"{key:<22}{stats.pop(key)}")
+    enc = stats.pop("load_encoder", None)
+    if enc is not None:
+        print(f"load encoder (CiA 406 node {enc['node_id']}): NMT {enc['nmt_state']}, tpdos {enc['tpdos']}")
     for name, d in stats.items():
         counters = ", ".join(f"{k} {v}" for k, v in d.items() if k not in ("node_id", "state") and v)
         print(f"{name} (ODrive node {d['node_id']}): {d['state']}; {counters}")

@@ -92,6 +92,23 @@ class OdriveDrives:
         self.beats = HeartbeatConsumer(self.nodes, HEARTBEAT_TIMEOUT_PERIODS * beat_cycles)
         """The heartbeat consumer, counted in cycles."""
         self._by_id = {w.frame_id(n, c): (n, c) for n in self.nodes for c in range(32)}
+        enc = cfg.load_encoder
+        self.encoder: int | None = enc.node_id if enc.present else None
+        """The CiA 406 load encoder's node id (None: the load angle is motor 1's through the gear)."""
+        self.encoder_beats = HeartbeatConsumer([enc.node_id] if enc.present else [], self.beats.limit)
+        self._load: int | None = None  # the encoder's position value of this cycle
+        self._sdo: bytes | None = None  # the encoder's latest SDO answer (start-up)
+        self._sync_msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        self._enc_routes = (
+            {}
+            if self.encoder is None
+            else {
+                0x180 + self.encoder: "tpdo",
+                0x080 + self.encoder: "emcy",
+                0x700 + self.encoder: "heartbeat",
+                0x580 + self.encoder: "sdo",
+            }
+        )
 
     # --- start-up and shutdown (dad_hil.loop.odrive_startup) ---------------------------------------
 
@@ -134,18 +151,23 @@ class OdriveDrives:
             check=False,
         )
 
-    def sync(self, counter: int) -> None:
-        """The start of cycle ``counter`` (the slot mod 256): no frame (ODrive has no SYNC); the
-        Get_Iq RTRs of a polling cycle are sent here. Returns None: the controller sends nothing."""
+    def sync(self, counter: int) -> can.Message | None:
+        """The start of cycle ``counter`` (the slot mod 256): no frame (ODrive has no SYNC) unless a
+        CiA 406 load encoder is configured, which answers a SYNC (0x080) with its TPDO; the Get_Iq
+        RTRs of a polling cycle are sent here. None: the controller sends nothing."""
         self._slot = counter if self._slot < 0 else self._slot + (((counter - self._slot) & 0xFF) or 1)
         self._cyc = counter & 0xF
         self._t_cycle = time.time()  # received frames carry time.time() stamps
         self._iq_due.clear()
+        self._load = None
         if self._slot % w.IQ_POLL_CYCLES == 0:
             for n in self.nodes:
                 self._iq_due.add(n)
                 self.link.send(self._msg(n, w.GET_IQ, rtr=True))
-        return None
+        if self.encoder is None:
+            return None
+        self._sync_msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+        return self._sync_msg  # the CiA 406 encoder's TPDO answers it
 
     def setpoint(self, node: int, current_a: float, cycle: int) -> can.Message:
         """Set_Input_Torque of axis ``node``: the float32 torque ``current_a · K_t`` at the motor."""
@@ -159,6 +181,9 @@ class OdriveDrives:
         if msg.is_error_frame:
             self.stats.error_frames += 1
             return None
+        kind = self._enc_routes.get(msg.arbitration_id)
+        if kind is not None and not msg.is_remote_frame:
+            return self._encoder_frame(kind, msg)
         route = None if msg.is_extended_id or msg.is_remote_frame else self._by_id.get(msg.arbitration_id)
         if route is None:
             self.stats.foreign_frames += 1
@@ -193,15 +218,48 @@ class OdriveDrives:
         est = self._est[n]
         if est is None or n in self._iq_due:
             return None
-        self._est[n] = None
         motor = round(est[0] * self.cpr)
         rig = self.cfg.rig
-        load = w.load_counts_from_motor(motor, rig.sensors.load_encoder_cpr, self.cpr, rig.gear.ratio)
+        if self.encoder is not None and n == self.nodes[0]:  # the law reads drive 1's load angle
+            if self._load is None:
+                return None  # the encoder's TPDO of this cycle first (the estimate waits)
+            load = self._load
+        else:  # motor 1 (or, for the plausibility gate only, the axis's own motor) through the gear
+            load = w.load_counts_from_motor(motor, rig.sensors.load_encoder_cpr, self.cpr, rig.gear.ratio)
+        self._est[n] = None
         hb = self.heartbeats.get(n)
         ok = hb is not None and hb.axis_error == 0 and hb.axis_state == AxisState.CLOSED_LOOP_CONTROL
         return FeedbackFrame(
             n, load, motor, self._iq[n], self._cyc, DriveState.ENABLED if ok else DriveState.FAULT
         )
+
+    def _encoder_frame(self, kind: str, msg: can.Message) -> FeedbackFrame | None:
+        """The CiA 406 encoder's TPDO (this cycle's load angle), EMCY, heartbeat or SDO answer."""
+        data, n = bytes(msg.data), self.encoder
+        if kind == "sdo":
+            self._sdo = data
+        elif kind == "tpdo" and self._cyclic:
+            if len(data) < 4:
+                self.stats.malformed_frames += 1
+            elif not self.lockstep and msg.timestamp < self._sync_msg.timestamp:
+                self.stats.stale_feedback += 1  # received before this cycle's SYNC left
+            else:
+                raw = int.from_bytes(data[:4], "little")
+                self._load = raw - (1 << 32) if raw & 0x80000000 else raw
+                return self._complete(self.nodes[0])
+        elif kind == "emcy" and len(data) >= 3 and data[0] | data[1] << 8:
+            raise SafetyStop(
+                f"load encoder (CiA 406 node {n}) sent EMCY 0x{data[0] | data[1] << 8:04X}, error register"
+                f" 0x{data[2]:02X}; stopped the rig"
+            )
+        elif kind == "heartbeat" and self._cyclic and data:
+            assert n is not None
+            self.encoder_beats.heard(n, max(self._slot, 0))
+            if data[0] != 0x05:
+                raise SafetyStop(
+                    f"load encoder (CiA 406 node {n}) left NMT OPERATIONAL (heartbeat 0x{data[0]:02X}); stopped the rig"
+                )
+        return None
 
     def _heartbeat(self, n: int, hb: w.Heartbeat) -> None:
         self.heartbeats[n] = hb
@@ -225,6 +283,12 @@ class OdriveDrives:
         heartbeat was not heard for :attr:`beats` ``.limit`` cycles.
         """
         silent = self.beats.silent(max(self._slot, 0))
+        quiet = self.encoder_beats.silent(max(self._slot, 0))
+        if quiet is not None:
+            raise SafetyStop(
+                f"load encoder (CiA 406 node {quiet[0]}) sent no heartbeat for {quiet[1]} cycles"
+                f" (limit {self.encoder_beats.limit}); stopped the rig"
+            )
         if silent is not None:
             n, cycles = silent
             raise SafetyStop(

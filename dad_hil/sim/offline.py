@@ -127,7 +127,9 @@ def wire_params(cfg: Config) -> npt.NDArray[np.float64]:
     w = np.zeros(6)
     odrive = cfg.profile is DriveProfile.ODRIVE
     w[W_IQ_EVERY] = IQ_POLL_CYCLES if odrive else 1
-    w[W_LOAD_FROM_MOTOR] = 1.0 if odrive else 0.0
+    w[W_LOAD_FROM_MOTOR] = (
+        1.0 if odrive and not cfg.load_encoder.present else 0.0
+    )  # CiA 406: the load encoder
     w[W_CPR_M] = cfg.rig.sensors.motor_encoder_cpr
     w[W_RATIO] = cfg.rig.gear.ratio
     return w

@@ -357,6 +357,7 @@ def odrive_schedule_load(
     fd: bool = False,
     data_bitrate: float | None = None,
     iq_poll_cycles: int = 10,
+    load_encoder: bool = False,
 ) -> ScheduleLoad:
     """Bus load of the ODrive CAN Simple schedule (:mod:`dad_hil.loop.odrive`) per ``period_s``.
 
@@ -367,20 +368,35 @@ def odrive_schedule_load(
     Heartbeat every ``heartbeat_s``. At 1 kHz and 1 Mbit/s: 540 bits per cycle worst case plus
     38 per cycle for the polling, 58.1 % with the two heartbeats per 100 ms (the worst single
     cycle, a polling one, is 920 µs of the 1000).
+
+    With ``load_encoder`` (a CiA 406 encoder) each cycle adds a SYNC (0 bytes) and the encoder's
+    TPDO1 (0x6004, 4 bytes), and every ``heartbeat_s`` its 1-byte NMT heartbeat: 73.1 % worst
+    case at 1 kHz and 1 Mbit/s, over the default 70 % ceiling (``config/odrive.yaml`` sets 75 %).
     """
     import dataclasses
 
-    base = _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, n_drives * [8, 8], 8)
+    frames = n_drives * [8, 8] + ([0, 4] if load_encoder else [])
+    base = _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 8)
     dbr = bitrate if data_bitrate is None or not fd else data_bitrate
 
     def poll(worst: bool) -> float:  # bus seconds per cycle, averaged over the polling period
         t = sum(frame_time_s(n, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) for n in (0, 8))
         return n_drives * t / iq_poll_cycles
 
+    def beat(worst: bool) -> float:  # the encoder's 1-byte heartbeat, bus seconds per second
+        return (
+            frame_time_s(1, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) / heartbeat_s
+            if load_encoder
+            else 0.0
+        )
+
     rate = 1.0 / period_s
-    worst, nominal = base.worst_load + rate * poll(True), base.nominal_load + rate * poll(False)
+    worst = base.worst_load + rate * poll(True) + beat(True)
+    nominal = base.nominal_load + rate * poll(False) + beat(False)
     return dataclasses.replace(
         base,
+        heartbeat_load=base.heartbeat_load + beat(True),
+        heartbeats=n_drives + (1 if load_encoder else 0),
         frames_per_s=base.frames_per_s + rate * 2 * n_drives / iq_poll_cycles,
         cycle_time_worst_s=base.cycle_time_worst_s + poll(True),
         worst_bits_per_s=worst * bitrate,
@@ -399,7 +415,12 @@ def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
     if cfg.profile is DriveProfile.ODRIVE:
         from dad_hil.wire.odrive import IQ_POLL_CYCLES
 
-        return odrive_schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, iq_poll_cycles=IQ_POLL_CYCLES)
+        return odrive_schedule_load(
+            *args,
+            data_bitrate=cfg.bus.data_bitrate,
+            iq_poll_cycles=IQ_POLL_CYCLES,
+            load_encoder=cfg.load_encoder.present,
+        )
     proto = Protocol.from_config(cfg)
     dlcs = {k: proto.dlc(k) for k in MessageKind}
     return schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, dlcs=dlcs)

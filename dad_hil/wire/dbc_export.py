@@ -192,7 +192,8 @@ def dbc_text(cfg: Config) -> str:
     if cfg.profile is DriveProfile.ODRIVE:  # CAN Simple, as in config/odrive.dbc, for the configured axes
         from dad_hil.wire.odrive import odrive_database
 
-        return str(odrive_database([d.node_id for d in cfg.drives], MASTER_NODE_NAME).as_dbc_string())
+        enc = cfg.load_encoder.node_id if cfg.load_encoder.present else None
+        return str(odrive_database([d.node_id for d in cfg.drives], MASTER_NODE_NAME, enc).as_dbc_string())
     from dad_hil.wire.protocol import Protocol
 
     return str(Protocol.from_config(cfg).database.as_dbc_string())

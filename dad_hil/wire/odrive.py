@@ -62,6 +62,7 @@ __all__ = [
     "SET_AXIS_STATE",
     "SET_CONTROLLER_MODE",
     "SET_INPUT_TORQUE",
+    "USED_COMMANDS",
     "AxisState",
     "ControlMode",
     "Heartbeat",
@@ -87,6 +88,18 @@ IQ_POLL_CYCLES: Final = 10
 """The controller asks each axis for Get_Iq (an RTR) every this many cycles, in the cycle's
 first slot: Iq is not cyclic in firmware 0.5.x, and asking every cycle would take about 38 % of
 a 1 Mbit/s bus at 1 kHz. The law does not read it (the measured current is for the record)."""
+USED_COMMANDS: Final = (
+    HEARTBEAT,
+    GET_MOTOR_ERROR,
+    GET_ENCODER_ERROR,
+    SET_AXIS_STATE,
+    ENCODER_ESTIMATES,
+    SET_CONTROLLER_MODE,
+    SET_INPUT_TORQUE,
+    GET_IQ,
+    CLEAR_ERRORS,
+)
+"""The commands dad-hil sends or reads (their ids must not be another node's on a mixed bus)."""
 MAX_NODE_ID: Final = 0x3F
 """Six bits of node id above the five of the command id."""
 DLC: Final = 8
@@ -365,8 +378,9 @@ def message_name(node: int, cmd: int) -> str:
     return f"Axis{node}_{_MSG_NAMES[cmd]}"
 
 
-def odrive_database(nodes: Iterable[int], master: str = "master") -> Database:
-    """A cantools ``Database`` of the CAN Simple messages above for each axis in ``nodes``."""
+def odrive_database(nodes: Iterable[int], master: str = "master", encoder: int | None = None) -> Database:
+    """A cantools ``Database`` of the CAN Simple messages above for each axis in ``nodes`` and,
+    with ``encoder`` (a node id), the CiA 406 load encoder's cyclic traffic: the mixed schedule."""
     from cantools.database.can import Database, Message, Node, Signal
     from cantools.database.conversion import BaseConversion
 
@@ -401,4 +415,56 @@ def odrive_database(nodes: Iterable[int], master: str = "master") -> Database:
                 )
             )
     bus_nodes = [Node(master)] + [Node(f"ODrive_Axis{n}") for n in nodes]
+    if encoder is not None:
+        messages += _encoder_messages(encoder, master)
+        bus_nodes.append(Node(f"CiA406_Encoder{encoder}"))
     return Database(messages=messages, nodes=bus_nodes)
+
+
+def _encoder_messages(node: int, master: str) -> list[Any]:
+    """The CiA 406 load encoder's traffic of the mixed schedule: NMT, SYNC, its TPDO1 (0x6004
+    position value), EMCY and heartbeat (its SDO start-up is not part of the cycle)."""
+    from cantools.database.can import Message, Signal
+
+    enc = f"CiA406_Encoder{node}"
+
+    def sig(
+        name: str, start: int, length: int, unit: str = "", choices: Mapping[int, str] | None = None
+    ) -> Any:
+        from cantools.database.conversion import BaseConversion
+
+        conv = BaseConversion.factory(scale=1, offset=0, choices=_choices(choices), is_float=False)
+        return Signal(name, start, length, "little_endian", False, conversion=conv, unit=unit or None)
+
+    nmt = {0x05: "operational", 0x7F: "pre_operational", 0x04: "stopped", 0x00: "boot_up"}
+    return [
+        Message(
+            frame_id=0x000,
+            name="NMT",
+            length=2,
+            signals=[sig("NMT_Command", 0, 8), sig("NMT_Node", 8, 8)],
+            senders=[master],
+        ),
+        Message(frame_id=0x080, name="SYNC", length=0, signals=[], senders=[master]),
+        Message(
+            frame_id=0x180 + node,
+            name=f"Encoder{node}_TPDO1",
+            length=4,
+            signals=[sig("Position_Value", 0, 32, "counts")],
+            senders=[enc],
+        ),
+        Message(
+            frame_id=0x080 + node,
+            name=f"Encoder{node}_EMCY",
+            length=8,
+            signals=[sig("Error_Code", 0, 16), sig("Error_Register", 16, 8)],
+            senders=[enc],
+        ),
+        Message(
+            frame_id=0x700 + node,
+            name=f"Encoder{node}_Heartbeat",
+            length=1,
+            signals=[sig("NMT_State", 0, 8, "", nmt)],
+            senders=[enc],
+        ),
+    ]

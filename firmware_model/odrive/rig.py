@@ -47,7 +47,8 @@ from dad_hil.wire import odrive as w
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
 from firmware_model.emulator import SEND_POLICY
 from firmware_model.odrive.axis import OdriveAxis
-from firmware_model.physics import X_I1, X_I2
+from firmware_model.odrive.encoder import Cia406Encoder
+from firmware_model.physics import X_I1, X_I2, X_TL
 from firmware_model.plant import Plant
 
 __all__ = ["POLL_S", "OdriveRig"]
@@ -94,12 +95,18 @@ class OdriveRig:
         self._next_beat = 0.0
         self._next_est = 0.0
         self.lock = threading.RLock()
+        self.encoder: Cia406Encoder | None = None
+        """The CiA 406 load encoder, when the config has one (``load_encoder.profile: cia406``)."""
+        if cfg.load_encoder.present:
+            self.encoder = Cia406Encoder(cfg, bus)
 
     # --- frames --------------------------------------------------------------------------------
 
     def handle(self, msg: can.Message, now: float) -> None:
         """One received frame at ``now`` (foreign ids and frames of other nodes are ignored)."""
         if msg.is_error_frame or msg.is_extended_id:
+            return
+        if self.encoder is not None and self._encoder_frame(msg, now):
             return
         node, cmd = w.split_id(msg.arbitration_id)
         j = self._index.get(node)
@@ -117,6 +124,17 @@ class OdriveRig:
             if not self.lockstep:
                 self._applied[j] = axis.current_a()
         self.poll(now)
+
+    def _encoder_frame(self, msg: can.Message, now: float) -> bool:
+        """NMT, SYNC and SDO for the encoder (the SYNC latches the load angle at ``now``)."""
+        assert self.encoder is not None
+        with self.lock:
+            self._catch_up(now)
+            return self.encoder.handle(msg, float(self.plant.x[X_TL]), self._clock(now))
+
+    def _clock(self, now: float) -> float:
+        """The rig's clock: ticks × period in a lockstep session after its first tick, else ``now``."""
+        return self._k * self.period if self.lockstep and self._session and self._k >= 0 else now
 
     def _command(self, j: int, cmd: int, data: bytes, now: float) -> None:
         axis = self.axes[j]
@@ -178,6 +196,8 @@ class OdriveRig:
         self.plant.seal_truth()
         self._applied = [0.0] * len(self.axes)
         self._next_beat = now  # back on the wall clock
+        if self.encoder is not None:
+            self.encoder.restart_clock(now)
 
     def _tick(self, now: float) -> None:
         """Lockstep: one period under the applied currents, latch, estimates, new currents."""
@@ -185,6 +205,8 @@ class OdriveRig:
         if self._k < 0:
             self.plant.start(now)
             self._next_beat = 0.0  # from now on the heartbeats keep to the tick clock
+            if self.encoder is not None:
+                self.encoder.restart_clock(0.0)
         else:
             self.plant.advance(self._applied[0], self._applied[1], self.plant.n_sub)
         self.ticks += 1
@@ -235,6 +257,8 @@ class OdriveRig:
                 self._beats(now)
 
     def _beats(self, t: float) -> None:
+        if self.encoder is not None:
+            self.encoder.poll(t)
         if t + 1e-9 < self._next_beat:
             return
         for axis in self.axes:
@@ -262,8 +286,8 @@ class OdriveRig:
 
     def stats(self) -> dict[str, Any]:
         """Sessions, ticks and each axis's report, by drive name."""
-        return {
-            "sessions": self.sessions,
-            "ticks": self.ticks,
-            **{a.name: a.report() for a in self.axes},
-        }
+        out: dict[str, Any] = {"sessions": self.sessions, "ticks": self.ticks}
+        out.update({a.name: a.report() for a in self.axes})
+        if self.encoder is not None:
+            out["load_encoder"] = self.encoder.report()
+        return out
