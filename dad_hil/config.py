@@ -687,8 +687,6 @@ def _check_load_encoder(cfg: Config, source: str) -> None:
         )
     if enc.eds and not enc.eds_path.is_file():
         raise _fail(source, "load_encoder.eds", f"no such EDS file: {enc.eds}")
-    from dad_hil.wire.odrive import USED_COMMANDS  # config imports no wire module at load time
-
     ids = {0x080: "SYNC"} | {
         base + enc.node_id: what
         for base, what in (
@@ -700,7 +698,9 @@ def _check_load_encoder(cfg: Config, source: str) -> None:
         )
     }
     for i, d in enumerate(cfg.drives):
-        for cmd in USED_COMMANDS:  # CAN Simple keeps command 0 free for CANopen's NMT, SYNC, heartbeat
+        # An axis reads every id of its node as a command (a TPDO landing on 0x10 would start
+        # anticogging); CAN Simple keeps command 0 free for CANopen's NMT, SYNC and heartbeats.
+        for cmd in range(1, 32):
             cob = d.node_id << 5 | cmd
             if cob in ids:
                 raise _fail(

@@ -408,3 +408,56 @@ def test_a_missing_cia406_encoder_is_refused_in_one_line(odrive_cfg: Config, cha
         str(result.error)
         == "load encoder (CiA 406 node 16): no SDO answer for device type 0x1000; is it on this bus?"
     )
+
+
+def test_an_emcy_of_the_load_encoder_is_a_safe_stop_naming_it(odrive_cfg: Config, channel: str) -> None:
+    with rig_and_controller(odrive_cfg, channel) as (emu, ctl):
+        rig = emu.rig
+        assert rig is not None and rig.encoder is not None
+        encoder, serve = rig.encoder, emu.service
+
+        def service() -> None:  # the rig's own service; the encoder reports a fault at tick 200
+            serve()
+            if rig.ticks == 200 and encoder.tpdos == 200:
+                encoder._send(0x080 + encoder.node_id, bytes((0x00, 0x50, 0x01, 0, 0, 0, 0, 0)))
+                encoder.tpdos += 1  # once
+
+        ctl.link.service = service  # type: ignore[attr-defined]
+        result = ctl.run(5.0)
+    assert result.stop_reason == "safety stop"
+    assert str(result.error) == (
+        f"load encoder (CiA 406 node 16) sent EMCY 0x5000, error register 0x01; stopped the rig at cycle {ctl.stats.stop_cycle}"
+    )
+    assert 199 <= ctl.stats.stop_cycle <= 201
+    assert all(a.current_a() == 0.0 and a.state is AxisState.IDLE for a in rig.axes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "line"),
+    [
+        (
+            {"load_encoder.counts_per_turn": 1024},
+            "load_encoder.counts_per_turn: must equal rig.sensors.load_encoder_cpr (4000, the law's resolution) or be 0, got 1024",
+        ),
+        ({"load_encoder.node_id": 0}, "load_encoder.node_id: must be a CANopen node id 1..127, got 0"),
+        (
+            {"drives": [{"name": "a", "node_id": 1}, {"name": "b", "node_id": 2}]},
+            "load_encoder.profile: cia406 is supported with drive profile odrive only (yet), not native",
+        ),
+        (
+            {
+                "drives": [
+                    {"name": "a", "node_id": 0, "profile": "odrive"},
+                    {"name": "b", "node_id": 12, "profile": "odrive"},
+                ]
+            },
+            "drives[1].node_id: ODrive node 12 command 0x10 has id 0x190",
+        ),
+    ],
+)
+def test_load_encoder_config_refusals_are_one_line(
+    odrive_cfg: Config, changes: dict[str, object], line: str
+) -> None:
+    with pytest.raises(ConfigError) as err:
+        odrive_cfg.with_changes(**changes)
+    assert line in str(err.value) and "\n" not in str(err.value)
