@@ -185,6 +185,11 @@ def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
         cia402 = str(getattr(cfg.profile, "value", cfg.profile)) == "cia402"
         if f.kind == FaultKind.HEARTBEAT_SILENT and not cia402:
             yield f"{key}.kind", "heartbeat-silent needs profile cia402 (native drives beat with STATUS)"
+        if str(getattr(cfg.profile, "value", cfg.profile)) == "odrive":
+            yield (
+                f"{key}.kind",
+                "profile odrive injects no faults yet (the emulated ODrive axes carry out none)",
+            )
         if cia402 and f.kind not in CIA402_FAULT_KINDS:
             kinds = ", ".join(k.value for k in CIA402_FAULT_KINDS)
             yield f"{key}.kind", f"profile cia402 injects only {kinds} (the rest is the native emulator's)"
