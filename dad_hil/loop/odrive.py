@@ -183,7 +183,7 @@ class OdriveDrives:
             return None
         kind = self._enc_routes.get(msg.arbitration_id)
         if kind is not None and not msg.is_remote_frame:
-            return self._encoder_frame(kind, msg)
+            return _encoder_frame(self, kind, msg)
         route = None if msg.is_extended_id or msg.is_remote_frame else self._by_id.get(msg.arbitration_id)
         if route is None:
             self.stats.foreign_frames += 1
@@ -232,34 +232,6 @@ class OdriveDrives:
         return FeedbackFrame(
             n, load, motor, self._iq[n], self._cyc, DriveState.ENABLED if ok else DriveState.FAULT
         )
-
-    def _encoder_frame(self, kind: str, msg: can.Message) -> FeedbackFrame | None:
-        """The CiA 406 encoder's TPDO (this cycle's load angle), EMCY, heartbeat or SDO answer."""
-        data, n = bytes(msg.data), self.encoder
-        if kind == "sdo":
-            self._sdo = data
-        elif kind == "tpdo" and self._cyclic:
-            if len(data) < 4:
-                self.stats.malformed_frames += 1
-            elif not self.lockstep and msg.timestamp < self._sync_msg.timestamp:
-                self.stats.stale_feedback += 1  # received before this cycle's SYNC left
-            else:
-                raw = int.from_bytes(data[:4], "little")
-                self._load = raw - (1 << 32) if raw & 0x80000000 else raw
-                return self._complete(self.nodes[0])
-        elif kind == "emcy" and len(data) >= 3 and data[0] | data[1] << 8:
-            raise SafetyStop(
-                f"load encoder (CiA 406 node {n}) sent EMCY 0x{data[0] | data[1] << 8:04X}, error register"
-                f" 0x{data[2]:02X}; stopped the rig"
-            )
-        elif kind == "heartbeat" and self._cyclic and data:
-            assert n is not None
-            self.encoder_beats.heard(n, max(self._slot, 0))
-            if data[0] != 0x05:
-                raise SafetyStop(
-                    f"load encoder (CiA 406 node {n}) left NMT OPERATIONAL (heartbeat 0x{data[0]:02X}); stopped the rig"
-                )
-        return None
 
     def _heartbeat(self, n: int, hb: w.Heartbeat) -> None:
         self.heartbeats[n] = hb
@@ -326,3 +298,32 @@ class OdriveDrives:
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (ODrive node {n})"
+
+
+def _encoder_frame(d: OdriveDrives, kind: str, msg: can.Message) -> FeedbackFrame | None:
+    """The CiA 406 encoder's TPDO (this cycle's load angle), EMCY, heartbeat or SDO answer."""
+    data, n = bytes(msg.data), d.encoder
+    if kind == "sdo":
+        d._sdo = data
+    elif kind == "tpdo" and d._cyclic:
+        if len(data) < 4:
+            d.stats.malformed_frames += 1
+        elif not d.lockstep and msg.timestamp < d._sync_msg.timestamp:
+            d.stats.stale_feedback += 1  # received before this cycle's SYNC left
+        else:
+            raw = int.from_bytes(data[:4], "little")
+            d._load = raw - (1 << 32) if raw & 0x80000000 else raw
+            return d._complete(d.nodes[0])
+    elif kind == "emcy" and len(data) >= 3 and data[0] | data[1] << 8:
+        raise SafetyStop(
+            f"load encoder (CiA 406 node {n}) sent EMCY 0x{data[0] | data[1] << 8:04X}, error register"
+            f" 0x{data[2]:02X}; stopped the rig"
+        )
+    elif kind == "heartbeat" and d._cyclic and data:
+        assert n is not None
+        d.encoder_beats.heard(n, max(d._slot, 0))
+        if data[0] != 0x05:
+            raise SafetyStop(
+                f"load encoder (CiA 406 node {n}) left NMT OPERATIONAL (heartbeat 0x{data[0]:02X}); stopped the rig"
+            )
+    return None
