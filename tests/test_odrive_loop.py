@@ -322,12 +322,18 @@ def _controller_then_silence(cfg: Config, channel: str, out: dict[str, object]) 
     (a master killed in closed loop); note the heartbeats until the watchdog trips, then SIGINT."""
     import os
     import signal
+    import time
 
     from dad_hil.loop.controller import LoopStats
     from dad_hil.loop.odrive import OdriveDrives
 
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
+        end = time.monotonic() + 60.0  # a virtual bus hears only what is sent after it opened:
+        while time.monotonic() < end:  # the emulator is up once an axis beats
+            msg = bus.recv(0.1)
+            if msg is not None and msg.arbitration_id == w.frame_id(0, w.HEARTBEAT):
+                break
         link = loop_link(bus, cfg, name="test bus", peer_in_process=True)
         out["result"] = Controller(cfg, link, lockstep=True).run(0.2)
         OdriveDrives(cfg, link, LoopStats()).startup()  # closed loop, then no frame at all
