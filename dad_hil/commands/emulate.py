@@ -11,6 +11,10 @@ current, a last STATUS), bus closed, counters printed (``--json``: only JSON on 
 With a ``profile: cia402`` config (``config/cia402.yaml``) it answers as two CANopen CiA 402
 servo drives instead (cyclic synchronous torque; :mod:`firmware_model.cia402`), in lockstep or
 real time, with their heartbeats on the rig's clock and their 0x6007 communication-loss reaction.
+
+With a ``profile: odrive`` config (``config/odrive.yaml``) it answers as two ODrive CAN Simple axes
+(firmware 0.5.x; :mod:`firmware_model.odrive`) and, when configured, the CiA 406 load encoder;
+in lockstep one period per pair of Set_Input_Torque frames (ODrive has no SYNC).
 """
 
 from __future__ import annotations

@@ -2,8 +2,10 @@
 
 For ``profile: cia402`` the DBC of the PDO mapping the controller configures (NMT, SYNC, each
 drive's RPDO1 / TPDO1 / TPDO2, EMCY and heartbeat, the master's heartbeat), built from the same
-PDO layouts the master uses (:mod:`dad_hil.wire.dbc_export`); for a native config the protocol's
-own DBC. It refuses to overwrite a file unless ``--force``.
+PDO layouts the master uses (:mod:`dad_hil.wire.dbc_export`); for ``profile: odrive`` the CAN
+Simple messages of the configured axes (:mod:`dad_hil.wire.odrive`) plus, with a CiA 406 load
+encoder, its NMT, SYNC, TPDO1, EMCY and heartbeat (the mixed schedule); for a native config the
+protocol's own DBC. It refuses to overwrite a file unless ``--force``.
 """
 
 from __future__ import annotations
