@@ -35,10 +35,11 @@ def _import_line() -> int:
 
 def _before_dad_hil_ran(err: str) -> bool:
     """Whether the signal landed before any line of dad-hil ran: inside the interpreter's own
-    start-up (CPython's "Fatal Python error: init_import_site"), or while the console script that
+    start-up (CPython's "Fatal Python error: init_import_site" or "init_sys_streams", both seen
+    here on a loaded machine), or while the console script that
     pip generates was importing dad-hil's entry module (its own ``from dad_hil.entry import run``
     line, the last frame of the traceback). Neither is code of ours to handle it in."""
-    if err.startswith("Fatal Python error: init_import_site"):
+    if err.startswith(("Fatal Python error: init_import_site", "Fatal Python error: init_sys_streams")):
         return True
     frames = [line for line in err.splitlines() if line.startswith("  File ")]
     return (
