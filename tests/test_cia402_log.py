@@ -72,6 +72,13 @@ def assert_metrics_equal(got: dict[str, Any], want: dict[str, Any]) -> None:
             assert g == pytest.approx(v), key
 
 
+def _only_the_lockstep_warning(warnings: list[str]) -> bool:
+    """No warning but, maybe, the one that a lockstep recording ran faster than real time: whether
+    it fires depends on how fast this machine ran the recorded lockstep run (2.8x on an idle CI
+    machine, under 2x on a loaded one), not on the analysis."""
+    return all(w.startswith("SYNC ran ") and "(a lockstep run?)" in w for w in warnings)
+
+
 def run_cli(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
     rc = cli.main(argv)
     out, err = capsys.readouterr()
@@ -235,7 +242,7 @@ def test_analyze_of_a_cia402_recording_gives_the_run_metrics_and_series(
     cyc = a.report["cycle_stats"]
     assert cyc["recorded"] == report["cycles"] and cyc["skipped_cycles"] == 0
     assert cyc["unanswered_cycles_dropped"] == 0 and cyc["setpoints_for_other_cycles"] == 0
-    assert a.report["warnings"] == []
+    assert _only_the_lockstep_warning(a.report["warnings"])
     log = a.report["log"]
     assert log["malformed_frames"] == 0 and log["foreign_frames"] == 0
     assert log["messages"]["SYNC"] >= report["cycles"] and log["messages"]["MASTER_HEARTBEAT"] > 0
@@ -422,7 +429,7 @@ def test_chunk_boundaries_anywhere_give_the_same_cycles(
     rebuilds the same cycles, the shutdown's included."""
     path, result, report = runs(".log")
     a = analyze_log(path, cfg, chunk_frames=chunk_frames)
-    assert a.report["cycles"] == report["cycles"] and a.report["warnings"] == []
+    assert a.report["cycles"] == report["cycles"] and _only_the_lockstep_warning(a.report["warnings"])
     for key in SERIES:
         np.testing.assert_array_equal(a.series[key], result.series[key], err_msg=key)
     assert a.report["drives"]["drive1"]["commands"] == {"DISABLE": 1}
