@@ -70,6 +70,8 @@ RPDO1 = {
     for n in (1, 2)
 }
 TPDO2_DRIVE1 = w.TPDO2_BASE + 1
+HEARTBEAT_CONSUMER_TIMEOUT = 0x8130
+"""CiA 301 EMCY "life guard error or heartbeat consumer timeout"."""
 
 
 def _emulate_args(cfg_path: Path) -> list[str]:
@@ -134,10 +136,12 @@ def cia402_run(tmp_path_factory: pytest.TempPathFactory) -> Cia402Run:
     cfg_path = tmp / "rig.yaml"
     cfg = write_rig_config(cfg_path, drives=CIA402_DRIVES)
     log = tmp / "candump.log"
+    # The in-process reference first: computed while the session ran, it kept the emulator waiting
+    # after the controller's exit for as long as it took (minutes without numba in the VM).
+    reference = run_rig(
+        parse_config(yaml.safe_load(cfg_path.read_text()), source="ref"), lockstep=True, duration=RUN_S
+    )
     with frame_watcher() as watcher, _candump(log), _session(cfg_path, tmp, watcher, RUN_S) as (emu, ctl):
-        reference = run_rig(
-            parse_config(yaml.safe_load(cfg_path.read_text()), source="ref"), lockstep=True, duration=RUN_S
-        )
         assert ctl.wait() == 0, ctl.describe()
         assert emu.running, f"the emulator must outlive the controller\n{emu.describe()}"
         assert emu.stop(signal.SIGTERM) == 0, emu.describe()
@@ -164,7 +168,11 @@ def test_two_process_cia402_lockstep_run_completes_and_equals_the_in_process_run
     assert emu["syncs"] == loop["cycles"] + 2  # and the shutdown's two SYNCs
     assert emu["sessions"] == 1
     for d in ("drive1", "drive2"):
-        assert emu[d]["error_code"] == 0 and emu[d]["rpdo_length_errors"] == 0
+        # 0 or 0x8130: once the controller has exited, its heartbeat stops and each drive's 0x1016
+        # consumer times out (3 periods, 0.3 s) while the emulator waits for its SIGTERM, as a real
+        # drive's would (seen in the VM: 33072 = 0x8130). The run itself had no EMCY: it completed.
+        assert emu[d]["error_code"] in (0, HEARTBEAT_CONSUMER_TIMEOUT), (d, hex(emu[d]["error_code"]))
+        assert emu[d]["rpdo_length_errors"] == 0
 
 
 def test_candump_recording_has_sync_tpdos_and_rpdos_every_cycle(cia402_run: Cia402Run) -> None:

@@ -17,7 +17,7 @@ import signal
 from pathlib import Path
 
 import pytest
-from rig_processes import CHANNEL, frame_watcher, rig_session, write_rig_config
+from rig_processes import CHANNEL, PROCESS_WAIT_S, frame_watcher, rig_session, write_rig_config
 
 from dad_hil.wire.protocol import Protocol
 
@@ -43,7 +43,8 @@ def test_identify_backlash_against_an_emulator_process_on_vcan0(tmp_path: Path) 
     args = ["identify", "--bus", CHANNEL, "--lockstep", "--json", "--config", str(cfg_path)]
     args += ["--tests", "backlash", "--out", str(out)]
     with frame_watcher() as watcher, rig_session(cfg_path, tmp_path, watcher, proto, args) as (emu, ctl):
-        assert ctl.wait() == 0, ctl.describe()
+        # After the experiments, the fits, the CSVs and the figure: minutes in the VM without numba.
+        assert ctl.wait(timeout=3 * PROCESS_WAIT_S) == 0, ctl.describe()
         assert emu.running, f"the emulator must outlive the controller\n{emu.describe()}"
         assert emu.stop(signal.SIGTERM) == 0, emu.describe()
         report = ctl.json()
