@@ -405,11 +405,10 @@ def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, s
     from dad_hil.config import DriveProfile
     from dad_hil.logs.cia402 import Cia402Decoder, as_cia402, sniff_profile
 
-    if cfg.profile is DriveProfile.ODRIVE:  # not yet: one clear line rather than a native misreading
-        raise LogError(
-            f"{cfg.source}: profile odrive: analyze and replay do not read ODrive CAN Simple recordings"
-            " yet; decode them frame by frame with config/odrive.dbc (dad-hil export-dbc)"
-        )
+    if cfg.profile is DriveProfile.ODRIVE:
+        from dad_hil.logs.odrive import OdriveDecoder
+
+        return OdriveDecoder(cfg), "odrive", "config"
     if cfg.profile is DriveProfile.CIA402:
         return Cia402Decoder(cfg), "cia402", "config"
     if first is not None and sniff_profile(first) is DriveProfile.CIA402:
@@ -690,7 +689,10 @@ def _log_sections(path: str, cfg: Config, rec: Reconstruction) -> dict[str, Any]
     }
     t0 = float(ts[0]) if len(ts) else None
     extra = getattr(decoder, "report", None)  # a CiA 402 decoder: rated torques, EMCY, NMT states
-    if extra is not None:
+    if extra is not None and rec.profile == "odrive":  # heartbeat axis states and errors
+        log["odrive"] = extra()
+        warnings.extend(getattr(decoder, "warnings", list)())
+    elif extra is not None:
         log["cia402"] = extra()
         for name, d in log["cia402"].items():
             if d["emcy_total"]:

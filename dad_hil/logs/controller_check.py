@@ -34,6 +34,7 @@ from dad_hil.errors import LogError
 from dad_hil.jit import njit
 from dad_hil.logs.analysis import reconstruct
 from dad_hil.logs.cycles import BOTH_DRIVES
+from dad_hil.wire.layout import SignalLayout
 
 __all__ = ["DEFAULT_TOLERANCE_LSB", "ControllerCheck", "Divergence", "check_controller"]
 
@@ -145,9 +146,7 @@ def check_controller(
     got = np.zeros((len(rows), 2))
     _rerun(c, new_controller_state(), q, period, rows.k, rows.fb_mask, rows.load0, rows.motor, got)
     sigs = builder.setpoint_signals  # per drive (a CiA 402 drive's per mille is its own)
-    got_raw = np.stack(
-        [np.rint((got[:, j] - sigs[j].offset) / sigs[j].scale).astype(np.int64) for j in range(2)], axis=1
-    )
+    got_raw = np.stack([_raw(sigs[j], got[:, j]) for j in range(2)], axis=1)
     present = np.stack([(rows.sp_mask & 1) != 0, (rows.sp_mask & 2) != 0], axis=1)
     diff = np.where(present, got_raw - rows.setpoint_raw, 0)
     names = [d.name for d in cfg.drives]
@@ -179,3 +178,12 @@ def check_controller(
         first_divergence=divergence(int(beyond[0])) if len(beyond) else None,
         error=str(rec.error) if rec.error is not None else None,
     )
+
+
+def _raw(sig: SignalLayout, current_a: NDArray[np.float64]) -> NDArray[np.int64]:
+    """The raw setpoint the controller would send for ``current_a``: the signal's own rule when it
+    has one (an ODrive float32 torque: its bit pattern, so a difference counts float32 steps)."""
+    raw_of = getattr(sig, "raw_of", None)
+    if raw_of is not None:
+        return np.asarray(raw_of(current_a), np.int64)
+    return np.rint((current_a - sig.offset) / sig.scale).astype(np.int64)
