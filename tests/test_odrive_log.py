@@ -293,3 +293,46 @@ def test_chunk_boundaries_anywhere_give_the_same_cycles(
     assert a.report["cycles"] == report["cycles"]
     assert_series_equal(a.series, result.series)
     assert a.report["drives"]["drive1"]["commands"] == {"DISABLE": 1}
+
+
+@pytest.mark.parametrize("encoder", ENCODERS)
+def test_a_run_stopped_by_an_axis_error_analyzes_to_its_own_series_and_names_the_error(
+    channel: str, tmp_path: Path, encoder: str
+) -> None:
+    """An encoder failure of axis 0 at tick 300: the controller stops at the next heartbeat and
+    shuts down; the log's cycles are the run's (the stopped one left out, as the run leaves it out)
+    and the report names the axis error the heartbeat carried."""
+    from dad_hil.loop.controller import Controller, loop_link
+    from dad_hil.loop.recording import Recorder
+    from firmware_model.odrive.embedded import EmbeddedOdriveRig
+
+    cfg = config_for(encoder)
+    path = tmp_path / "axis-error.blf"
+    with Recorder(path) as recorder, EmbeddedOdriveRig(cfg, channel, lockstep=True) as emu:
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            rig, serve = emu.rig, emu.service
+            assert rig is not None
+
+            def service() -> None:  # the rig's own service, with an encoder failure at tick 300
+                serve()
+                if rig.ticks == 300 and rig.axes[0].closed_loop:
+                    rig.axes[0].axis_error, rig.axes[0].encoder_error = 0x100, 0x4
+                    rig.axes[0].fail()
+
+            link = loop_link(
+                bus, cfg, name="test bus", service=service, recorder=recorder, peer_in_process=True
+            )
+            result = Controller(cfg, link, lockstep=True).run(5.0)
+        finally:
+            bus.shutdown()
+    assert result.stop_reason == "safety stop" and "ENCODER_FAILED" in str(result.error)
+    a = analyze_log(path, cfg)
+    n = len(result.series["t"])
+    assert a.report["cycles"] == n >= 300
+    assert_series_equal(a.series, result.series)
+    errors = a.report["log"]["odrive"]["drive1"]["axis_errors"]
+    assert errors and errors[0]["axis_error"] == "0x100" and errors[0]["names"] == "ENCODER_FAILED"
+    assert any(line.startswith("drive1: ") and "ENCODER_FAILED" in line for line in a.report["warnings"])
+    check = check_controller(path, cfg)
+    assert check.passed and check.equal == check.setpoints_compared
