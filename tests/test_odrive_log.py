@@ -331,6 +331,11 @@ def test_a_run_stopped_by_an_axis_error_analyzes_to_its_own_series_and_names_the
     n = len(result.series["t"])
     assert a.report["cycles"] == n >= 300
     assert_series_equal(a.series, result.series)
+    cyc = a.report["cycle_stats"]
+    if encoder == "cia406":  # the stopped cycle's SYNC opened it; unanswered, it is dropped
+        assert (cyc["unanswered_cycles_dropped"], cyc["stale_feedback"]) == (1, 0)
+    else:  # no frame marks the stopped cycle's start: its two estimates are stale in the one before
+        assert (cyc["unanswered_cycles_dropped"], cyc["stale_feedback"]) == (0, 2)
     errors = a.report["log"]["odrive"]["drive1"]["axis_errors"]
     assert errors and errors[0]["axis_error"] == "0x100" and errors[0]["names"] == "ENCODER_FAILED"
     assert any(line.startswith("drive1: ") and "ENCODER_FAILED" in line for line in a.report["warnings"])

@@ -121,7 +121,97 @@ def _float_signal(s: SignalLayout, divisor: float) -> Float32Signal:
     return Float32Signal(**fields, divisor=divisor)
 
 
-class OdriveDecoder:
+class _ServiceFrames:
+    """What an ODrive recording shows besides the cycles: the frame counts, each axis's heartbeats
+    (last state, axis errors) for the report (a part of :class:`OdriveDecoder`)."""
+
+    cfg: Config
+    encoder: int | None
+    stats: DecodeStats
+    _names: list[str]
+    _lut: NDArray[np.int16]
+    _heard: list[dict[str, Any]]
+    _axis_errors: list[list[dict[str, Any]]]
+
+    def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
+        """Each axis's last heartbeat and the heartbeats with an axis error (for the report)."""
+        for j in range(2):
+            rows = np.flatnonzero(codes == _FIRST_AXIS_CODE + _PER_AXIS * j + A_HB)
+            if not len(rows):
+                continue
+            last = rows[-1]
+            self._heard[j] = {"axis_error": int(values[last, 0]), "axis_state": int(values[last, 1])}
+            for r in rows[values[rows, 0] != 0][: max(0, _MAX_ERRORS - len(self._axis_errors[j]))].tolist():
+                bits = int(values[r, 0])
+                self._axis_errors[j].append(
+                    {
+                        "timestamp": float(ts[r]),
+                        "axis_error": f"0x{bits:X}",
+                        "names": w.error_names(bits, w.AXIS_ERRORS),
+                    }
+                )
+
+    def report(self) -> dict[str, Any]:
+        """What only an ODrive recording shows, per drive: the last heartbeat's axis state and
+        error, and the heartbeats that carried an axis error (the first :data:`_MAX_ERRORS`)."""
+        out: dict[str, Any] = {}
+        for j, d in enumerate(self.cfg.drives):
+            h = self._heard[j]
+            state = h.get("axis_state")
+            out[d.name] = {
+                "node_id": d.node_id,
+                "last_axis_state": None if state is None else _state_name(state),
+                "last_axis_error": None if not h else f"0x{h['axis_error']:X}",
+                "axis_errors": self._axis_errors[j],
+            }
+        out["load_encoder"] = None if self.encoder is None else {"profile": "cia406", "node_id": self.encoder}
+        return out
+
+    def warnings(self) -> list[str]:
+        """One line per drive whose heartbeat reported an axis error."""
+        return [
+            f"{d.name}: heartbeat with axis error {e[0]['names']} ({e[0]['axis_error']})"
+            for d, e in zip(self.cfg.drives, self._axis_errors, strict=True)
+            if e
+        ]
+
+    def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
+        st = self.stats
+        if not len(codes):
+            return
+        st.frames += len(codes)
+        per = np.bincount(codes, minlength=_N_CODES)
+        for code in np.flatnonzero(per[C_SYNC:]) + C_SYNC:
+            name = self._names[int(code)]
+            st.messages[name] = st.messages.get(name, 0) + int(per[code])
+        st.error_frames += int(per[CODE_ERROR_FRAME])
+        st.malformed_frames += int(per[CODE_MALFORMED])
+        raw_codes = self._lut[np.minimum(chunk.arbitration_id, _STD_ID_SPACE)]
+        taken = np.zeros(len(codes), bool)
+        for r, mask in enumerate(reasons):
+            mask = mask & ~taken
+            taken |= mask
+            for code in np.flatnonzero(np.bincount(raw_codes[mask], minlength=_N_CODES)):
+                name = self._names[int(code)]
+                entry = st.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
+                entry[MALFORMED_REASONS[r]] += int(np.count_nonzero(raw_codes[mask] == code))
+                if MALFORMED_REASONS[r] == "length":
+                    lens, cnt = np.unique(chunk.length[mask & (raw_codes == code)], return_counts=True)
+                    seen = st.lengths_seen.setdefault(name, {})
+                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
+                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
+        foreign = codes == CODE_FOREIGN
+        if foreign.any():
+            st.foreign_frames += int(np.count_nonzero(foreign))
+            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
+            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
+                st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
+        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
+        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
+        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
+
+
+class OdriveDecoder(_ServiceFrames):
     """Decodes the chunks of an ODrive recording into the native cycle events (module docstring)."""
 
     def __init__(self, cfg: Config) -> None:
@@ -307,83 +397,6 @@ class OdriveDecoder:
         ehb = codes == C_ENC_HB
         values[ehb, 0] = lo[ehb] & 0xFF
         return values
-
-    def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
-        """Each axis's last heartbeat and the heartbeats with an axis error (for the report)."""
-        for j in range(2):
-            rows = np.flatnonzero(codes == _FIRST_AXIS_CODE + _PER_AXIS * j + A_HB)
-            if not len(rows):
-                continue
-            last = rows[-1]
-            self._heard[j] = {"axis_error": int(values[last, 0]), "axis_state": int(values[last, 1])}
-            for r in rows[values[rows, 0] != 0][: max(0, _MAX_ERRORS - len(self._axis_errors[j]))].tolist():
-                bits = int(values[r, 0])
-                self._axis_errors[j].append(
-                    {
-                        "timestamp": float(ts[r]),
-                        "axis_error": f"0x{bits:X}",
-                        "names": w.error_names(bits, w.AXIS_ERRORS),
-                    }
-                )
-
-    def report(self) -> dict[str, Any]:
-        """What only an ODrive recording shows, per drive: the last heartbeat's axis state and
-        error, and the heartbeats that carried an axis error (the first :data:`_MAX_ERRORS`)."""
-        out: dict[str, Any] = {}
-        for j, d in enumerate(self.cfg.drives):
-            h = self._heard[j]
-            state = h.get("axis_state")
-            out[d.name] = {
-                "node_id": d.node_id,
-                "last_axis_state": None if state is None else _state_name(state),
-                "last_axis_error": None if not h else f"0x{h['axis_error']:X}",
-                "axis_errors": self._axis_errors[j],
-            }
-        out["load_encoder"] = None if self.encoder is None else {"profile": "cia406", "node_id": self.encoder}
-        return out
-
-    def warnings(self) -> list[str]:
-        """One line per drive whose heartbeat reported an axis error."""
-        return [
-            f"{d.name}: heartbeat with axis error {e[0]['names']} ({e[0]['axis_error']})"
-            for d, e in zip(self.cfg.drives, self._axis_errors, strict=True)
-            if e
-        ]
-
-    def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
-        st = self.stats
-        if not len(codes):
-            return
-        st.frames += len(codes)
-        per = np.bincount(codes, minlength=_N_CODES)
-        for code in np.flatnonzero(per[C_SYNC:]) + C_SYNC:
-            name = self._names[int(code)]
-            st.messages[name] = st.messages.get(name, 0) + int(per[code])
-        st.error_frames += int(per[CODE_ERROR_FRAME])
-        st.malformed_frames += int(per[CODE_MALFORMED])
-        raw_codes = self._lut[np.minimum(chunk.arbitration_id, _STD_ID_SPACE)]
-        taken = np.zeros(len(codes), bool)
-        for r, mask in enumerate(reasons):
-            mask = mask & ~taken
-            taken |= mask
-            for code in np.flatnonzero(np.bincount(raw_codes[mask], minlength=_N_CODES)):
-                name = self._names[int(code)]
-                entry = st.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
-                entry[MALFORMED_REASONS[r]] += int(np.count_nonzero(raw_codes[mask] == code))
-                if MALFORMED_REASONS[r] == "length":
-                    lens, cnt = np.unique(chunk.length[mask & (raw_codes == code)], return_counts=True)
-                    seen = st.lengths_seen.setdefault(name, {})
-                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
-                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
-        foreign = codes == CODE_FOREIGN
-        if foreign.any():
-            st.foreign_frames += int(np.count_nonzero(foreign))
-            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
-            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
-                st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
-        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
-        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
-        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
 
     def _translate(
         self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64], cut: int
