@@ -9,6 +9,7 @@ and the shutdown leaves both axes IDLE with no current. Nothing is timed.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -310,11 +311,9 @@ def test_run_cli_works_out_of_the_box_and_export_dbc_matches_the_shipped_dbc(
         0x710,
     }
     capsys.readouterr()
-    # analyze does not read ODrive recordings yet: one line, no traceback.
-    assert cli.main(["analyze", "--config", str(ODRIVE_YAML), str(log)]) != 0
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert lines[-1].startswith("dad-hil: error: ") and "profile odrive" in lines[-1]
-    assert not any("Traceback" in line for line in lines)
+    # analyze reads the recording (tests/test_odrive_log.py checks its numbers against the run's).
+    assert cli.main(["analyze", "--config", str(ODRIVE_YAML), str(log), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["cycles"] == 200
 
 
 def _controller_then_silence(cfg: Config, channel: str, out: dict[str, object]) -> None:
