@@ -24,7 +24,7 @@ from dad_hil.config import Config, ConfigError, load_config
 from dad_hil.config_layers import load_layers
 from dad_hil.control import law
 from dad_hil.errors import DadHilError, SafetyStop
-from dad_hil.identify.experiments import VELOCITY_FILTER_HZ, Experiment, backlash_plan
+from dad_hil.identify.experiments import VELOCITY_FILTER_HZ, Experiment, backlash_plan, check_servo
 from dad_hil.identify.session import identify, parse_tests, rig_runner
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.studies import compare
@@ -217,6 +217,72 @@ def test_an_inverted_pendulum_is_refused_in_one_line(tmp_path: Path) -> None:
     assert (
         res.stderr.strip().splitlines()[-1].startswith("dad-hil: error: identify: rig.pendulum.configuration")
     )
+
+
+def test_a_period_too_slow_for_the_servo_is_refused_before_any_run(rig_file: Path, tmp_path: Path) -> None:
+    """At 200 Hz the servo's stiffness (bounded by the one-period delay, ∝ 1/T²) leaves the motor
+    behind its target by more than it can travel past the flank: the backlash run would find no
+    encoder edge. That is refused up front, naming the period and what would do."""
+    res = _cli(
+        "identify",
+        "--lockstep",
+        "--config",
+        str(rig_file),
+        "--set",
+        "control.period_s=0.005",
+        "--tests",
+        "backlash",
+        "--out",
+        str(tmp_path / "o"),
+    )
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    errors = [line for line in res.stderr.splitlines() if line.startswith("dad-hil: error:")]
+    assert len(errors) == 1 and "control.period_s = 0.005 s is too slow" in errors[0], res.stderr
+    assert "use a period below" in errors[0]
+    assert "rig time" not in res.stderr  # no experiment ran
+    cfg = load_layers([str(rig_file)], ()).config
+    check_servo(cfg)  # the shipped 1 kHz passes; so does the VM test's 500 Hz
+    check_servo(cfg.with_changes(**{"control.period_s": 0.002}))
+    substep = cfg.rig.substep_s  # a period must hold whole physics substeps
+    # The hints are right: the period named passes; on the default rig (whose following motor
+    # still fits its gap at 200 Hz) the longer travel named passes too.
+    lines = []
+    for rig in (cfg, load_layers([], ()).config):
+        with pytest.raises(ConfigError, match=r"use a period below") as err:
+            check_servo(rig.with_changes(**{"control.period_s": 0.005}))
+        lines.append(err.value.args[0])
+        fastest = float(lines[-1].split("use a period below ")[1].split(" s")[0])
+        check_servo(rig.with_changes(**{"control.period_s": substep * math.floor(0.98 * fastest / substep)}))
+    # The test rig's following motor would leave its gap too: a longer travel would not help.
+    assert "backlash_travel_rad above" not in lines[0]
+    line = lines[1]
+    assert "identify.backlash_travel_rad above" in line
+    travel = float(line.split("above ")[1].split(" rad")[0])
+    check_servo(rig.with_changes(**{"control.period_s": 0.005, "identify.backlash_travel_rad": travel}))
+
+
+def test_a_swinging_load_is_refused_not_read_as_backlash(tmp_path: Path) -> None:
+    """A hanging pendulum started at 0.1 rad swings: read as a hysteresis loop it gave 0.40° for
+    a 1° gap. The settle phase (no current) sees the load move and stops in one line."""
+    overlay = tmp_path / "swinging.yaml"
+    overlay.write_text(
+        yaml.safe_dump({"rig": {"pendulum": {"configuration": "hanging", "initial_angle_rad": 0.1}}}),
+        encoding="utf-8",
+    )
+    res = _cli(
+        "identify",
+        "--lockstep",
+        "--config",
+        str(overlay),
+        "--tests",
+        "backlash",
+        "--out",
+        str(tmp_path / "o"),
+    )
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    errors = [line for line in res.stderr.splitlines() if line.startswith("dad-hil: error:")]
+    assert len(errors) == 1 and "the load is not at rest" in errors[0], res.stderr
+    assert "both currents set to zero" in errors[0]
 
 
 def test_bad_tests_and_bad_identify_config_are_one_clear_error() -> None:

@@ -117,6 +117,7 @@ exactly what a frame can carry.
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -143,6 +144,7 @@ __all__ = [
     "O_T2",
     "O_TAU_D",
     "O_THETA",
+    "StepFn",
     "control_step",
     "make_controller_params",
     "new_controller_state",
@@ -543,6 +545,24 @@ def _power_direction(
         d1 += toward * rest1
         d2 += toward * rest2
     return d1, d2
+
+
+class StepFn(Protocol):
+    """The setpoint source's call signature: :func:`control_step`'s (``dad-hil identify``'s
+    experiments take the law's place with it; :attr:`dad_hil.loop.controller.Controller.step`)."""
+
+    def __call__(
+        self,
+        c: npt.NDArray[np.float64],
+        s: npt.NDArray[np.float64],
+        q: npt.NDArray[np.float64],
+        k: float,
+        load_counts: float,
+        motor1_counts: float,
+        motor2_counts: float,
+        out: npt.NDArray[np.float64],
+    ) -> None:
+        """One cycle: the encoder counts latched at SYNC ``k`` → the setpoints in ``out``."""
 
 
 @njit(cache=True)

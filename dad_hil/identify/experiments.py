@@ -41,7 +41,17 @@ from dad_hil.config import Config, ConfigError
 from dad_hil.control import law
 from dad_hil.errors import SafetyStop
 
-__all__ = ["Experiment", "Mode", "Plan", "backlash_plan", "ramp_profile", "sweep_plan", "swing_plan"]
+__all__ = [
+    "Experiment",
+    "Mode",
+    "Plan",
+    "backlash_plan",
+    "check_servo",
+    "ramp_profile",
+    "servo_gains",
+    "sweep_plan",
+    "swing_plan",
+]
 
 SETTLE_S = 0.3
 """Every plan starts with this long at zero current: the velocity filters start, the rig rests."""
@@ -49,6 +59,9 @@ VELOCITY_FILTER_HZ = 100.0
 """First-order low-pass on the motors' finite-difference velocities (the servo's damping term)."""
 LOAD_FILTER_HZ = 10.0
 """First-order low-pass on the load's finite-difference velocity (FOLLOW's velocity reference)."""
+REST_COUNTS = 2
+"""How many load-encoder counts the load may move while settling (no current) and still count as
+at rest: a count's flicker at an edge, never a swing."""
 
 
 class Mode(enum.IntEnum):
@@ -204,6 +217,58 @@ def swing_plan(cfg: Config, centres: tuple[float, float]) -> Plan:
     return _checked(plan, cfg)
 
 
+def servo_gains(cfg: Config) -> tuple[float, float, float]:
+    """The experiments' PD gains from the config's nominal inertias: (Kp TRACK, Kd, Kp FOLLOW).
+
+    Kd = 0.3·J_rotor/T keeps a free rotor well damped under the one-period delay; Kp makes TRACK
+    critically damped on the rotor plus the reflected load. FOLLOW moves a free rotor: critically
+    damped on the rotor alone, stiffer, so that its lag behind the load stays inside the gap. All
+    three scale with 1/T², so a slow cycle leaves a soft servo (:func:`check_servo`).
+    """
+    rig, period = cfg.rig, cfg.control.period_s
+    j_rotor = rig.motor.rotor_inertia_kgm2
+    j_eff = j_rotor + rig.pendulum.inertia_kgm2 / rig.gear.ratio**2
+    kd = 0.3 * j_rotor / period
+    return j_eff * (kd / (2.0 * j_eff)) ** 2, kd, kd**2 / (4.0 * j_rotor)
+
+
+def check_servo(cfg: Config) -> None:
+    """Refuse, in one line, a control period too slow for the experiments' servo.
+
+    The servo's stiffness is bounded by the one-period delay (:func:`servo_gains`), so a motor
+    lags its target by its Coulomb friction / Kp. In the backlash test the motor must still push
+    the load past its flank: the lag (at the load) has to stay below the reversal amplitude less
+    half the nominal gap; in FOLLOW it has to stay inside half the gap. Both lags grow as T².
+    """
+    rig, period = cfg.rig, cfg.control.period_s
+    kp, _kd, kp_free = servo_gains(cfg)
+    friction, n = rig.motor.coulomb_friction_nm, rig.gear.ratio
+    half_gap = 0.5 * math.radians(rig.gear.backlash_deg)
+    travel = cfg.identify.backlash_travel_rad
+    checks = (
+        (friction / kp / n, travel - half_gap, "identify.backlash_travel_rad less half the gap"),
+        (friction / kp_free / n, half_gap, "half the gap (a following motor would touch its flank)"),
+    )
+    failed = [(lag, room, what) for lag, room, what in checks if lag >= room]
+    if not failed:
+        return
+    lag, room, what = failed[0]
+    # Both lags grow as T²: the longest period that passes every check.
+    fastest = period * min(math.sqrt(max(r, 0.0) / g) for g, r, _w in failed)
+    # A longer travel helps only when the backlash run's check is the one that failed.
+    other = (
+        f" or raise identify.backlash_travel_rad above {1.5 * lag + half_gap:.3g} rad"
+        if [c[2] for c in failed] == [checks[0][2]]
+        else ""
+    )
+    raise ConfigError(
+        f"identify: control.period_s = {period:g} s is too slow for the experiments' servo: its"
+        f" stiffness at this period leaves the motors {lag:.4f} rad (at the load) behind their"
+        f" targets against Coulomb friction, not less than {what} ({room:.4f} rad); use a period"
+        f" below {fastest:.3g} s{other}"
+    )
+
+
 class Experiment:
     """A :class:`Plan` as the controller's setpoint source (call signature of ``control_step``).
 
@@ -221,19 +286,16 @@ class Experiment:
         self.q_motor = 2.0 * math.pi / rig.sensors.motor_encoder_cpr
         self.window = ident.window_rad
         self.i_max = ident.current_limit_a
-        j_rotor = rig.motor.rotor_inertia_kgm2
-        j_eff = j_rotor + rig.pendulum.inertia_kgm2 / self.n**2
-        self.kd = 0.3 * j_rotor / self.period
-        self.kp = j_eff * (self.kd / (2.0 * j_eff)) ** 2
-        # FOLLOW moves a free rotor: critically damped on the rotor alone, 8x stiffer, so that its
-        # lag behind the load (its own friction / Kp) stays well inside the gap.
-        self.kp_free = self.kd**2 / (4.0 * j_rotor)
+        self.kp, self.kd, self.kp_free = servo_gains(cfg)
         self.a_m = 1.0 - math.exp(-2.0 * math.pi * VELOCITY_FILTER_HZ * self.period)
         self.a_l = 1.0 - math.exp(-2.0 * math.pi * LOAD_FILTER_HZ * self.period)
         self.base = [0.0, 0.0]
         self.prev: list[float] | None = None
         self.k_prev = 0.0
         self.w = [0.0, 0.0, 0.0]  # motor 1, motor 2 (motor rad/s), load (rad/s): filtered
+        self.settle_cycles = round(SETTLE_S / self.period)
+        # The load counts seen while settling; None once checked.
+        self.rest_range: list[float] | None = [math.inf, -math.inf]
 
     def __call__(
         self,
@@ -257,6 +319,8 @@ class Experiment:
                 f" ±{self.window:g} rad (identify.window_rad) at t = {k * self.period:.3f} s;"
                 " both currents set to zero"
             )
+        if self.rest_range is not None:
+            self._check_rest(i, load_counts)
         out[:] = 0.0
         for m in (0, 1):
             out[law.O_I1 if m == 0 else law.O_I2] = self._current(m, i, pos)
@@ -265,6 +329,25 @@ class Experiment:
         out[law.O_R] = float(
             self.plan.x_ref[0, i] if self.plan.mode[0, i] == Mode.TRACK else self.plan.x_ref[1, i]
         )
+
+    def _check_rest(self, i: int, load_counts: float) -> None:
+        """While settling (no current): the load must rest. A swinging load would be read as
+        backlash and friction, so one that moved over the settle time stops the experiment (zero
+        currents) in one line, at the settle's last cycle (the window's stop comes first)."""
+        assert self.rest_range is not None
+        lo, hi = self.rest_range
+        lo, hi = min(lo, load_counts), max(hi, load_counts)
+        self.rest_range = [lo, hi]
+        if i < self.settle_cycles - 1:  # a real-time loop may skip the last slot: ">=" below
+            return
+        self.rest_range = None
+        moved = hi - lo
+        if moved > REST_COUNTS:
+            raise SafetyStop(
+                f"identify {self.plan.name}: the load is not at rest: it moved {moved:.0f} load-encoder"
+                f" counts in the first {(i + 1) * self.period:.2f} s without current; let the pendulum"
+                " hang still, then start again (both currents set to zero)"
+            )
 
     def _filter(self, pos: list[float], k: float) -> None:
         """Update the filtered velocities from cycle ``k``'s positions (the first cycle: at rest).

@@ -13,8 +13,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yaml
@@ -65,23 +68,37 @@ def write_data(ident: Identification, cfg: Config, out: Path) -> list[Path]:
 
 
 def write_figures(ident: Identification, cfg: Config, out: Path) -> list[Path]:
-    """The figure of each test that ran."""
+    """The figure of each test that ran (``identify.<test>.png``)."""
     paths = []
-    if "backlash" in ident.estimates:
-        paths.append(_backlash_figure(ident, cfg, out / "identify.backlash.png"))
-    if "friction" in ident.estimates:
-        paths.append(_friction_figure(ident, out / "identify.friction.png"))
-    if "gravity" in ident.estimates:
-        paths.append(_gravity_figure(ident, cfg, out / "identify.gravity.png"))
-    if "inertia" in ident.estimates:
-        paths.append(_inertia_figure(ident, out / "identify.inertia.png"))
+    for test, draw in _FIGURES.items():
+        if test in ident.estimates:
+            path = out / f"identify.{test}.png"
+            with _figure(path, *_FIGSIZE[test]) as axes:
+                draw(ident, cfg, axes)
+            paths.append(path)
     return paths
 
 
-def _backlash_figure(ident: Identification, cfg: Config, path: Path) -> Path:
-    """Motor angle / N against load angle for each mesh's reversal run, the edges used marked."""
+@contextlib.contextmanager
+def _figure(path: Path, ncols: int, width: float) -> Iterator[list[Any]]:
+    """A figure of ``ncols`` panels; on leaving: grid, legend, layout, written to ``path`` and closed."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    fig, axes = plt.subplots(1, ncols, figsize=(width, 4.5), squeeze=False)
+    panels = list(axes[0])
+    try:
+        yield panels
+    except BaseException:
+        plt.close(fig)
+        raise
+    for ax in panels:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, DPI)  # closes it
+
+
+def _backlash_figure(ident: Identification, cfg: Config, axes: list[Any]) -> None:
+    """Motor angle / N against load angle for each mesh's reversal run, the edges used marked."""
     n = cfg.rig.gear.ratio
     qm = 2.0 * math.pi / cfg.rig.sensors.motor_encoder_cpr
     ql = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
@@ -99,18 +116,11 @@ def _backlash_figure(ident: Identification, cfg: Config, path: Path) -> Path:
         ax.set_title(f"mesh {m + 1}: gap {est.value:.4f} ± {est.sigma:.4f}°")
         ax.set_xlabel("load angle [mrad]")
         ax.set_ylabel(f"motor {m + 1} angle / N [mrad]")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, DPI)
-    plt.close(fig)
-    return path
 
 
-def _friction_figure(ident: Identification, path: Path) -> Path:
+def _friction_figure(ident: Identification, cfg: Config, axes: list[Any]) -> None:
     """Each motor's friction (segment means, motor in its gap) against speed, with the fitted line."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    (ax,) = axes
     for m, fit in sorted(ident.fits["follower"].items()):
         w, tau = fit["speeds_rad_s"], fit["torques_nm"]
         tc, b = fit["coulomb_friction_nm"].value, fit["viscous_friction_nms"].value
@@ -122,18 +132,11 @@ def _friction_figure(ident: Identification, path: Path) -> Path:
     ax.set_xlabel("motor speed [rad/s]")
     ax.set_ylabel("friction torque [mN·m]")
     ax.set_title("friction of each motor (the other drives the load)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, DPI)
-    plt.close(fig)
-    return path
 
 
-def _gravity_figure(ident: Identification, cfg: Config, path: Path) -> Path:
+def _gravity_figure(ident: Identification, cfg: Config, axes: list[Any]) -> None:
     """The driving motor's torque at the load against sin θ on the constant-speed segments."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    (ax,) = axes
     ql = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
     for d, fit in sorted(ident.fits["driver"].items()):
         s = ident.runs[f"sweep-motor{d + 1}"].series
@@ -150,24 +153,17 @@ def _gravity_figure(ident: Identification, cfg: Config, path: Path) -> Path:
     ax.set_xlabel("sin θ (load encoder)")
     ax.set_ylabel("N·K_t·i of the driving motor [N·m]")
     ax.set_title("gravity: torque at the load on the constant-speed sweeps")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, DPI)
-    plt.close(fig)
-    return path
 
 
-def _inertia_figure(ident: Identification, path: Path) -> Path:
+def _inertia_figure(ident: Identification, cfg: Config, axes: list[Any]) -> None:
     """The free swing's acceleration (Savitzky-Golay of the load encoder) and the fitted model."""
-    plt = _plt()
+    (ax,) = axes
     fit = ident.fits["swing"]
     s = ident.runs["swing"].series
     rows = fit["rows"]
     a, beta = fit["x"]
     theta, acc = fit["theta"], fit["acc"]
     w = np.gradient(theta, s["t"])
-    fig, ax = plt.subplots(figsize=(8, 4.5))
     ax.plot(s["t"][rows], acc[rows], lw=1, label="θ̈ from the load encoder")
     ax.plot(
         s["t"][rows],
@@ -180,12 +176,17 @@ def _inertia_figure(ident: Identification, path: Path) -> Path:
     ax.set_title(f"free swing: mgl/J = {a:.4g} 1/s², J = {j.value:.4g} ± {j.sigma:.2g} kg·m²")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("load acceleration [rad/s²]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, DPI)
-    plt.close(fig)
-    return path
+
+
+_FIGURES: dict[str, Callable[[Identification, Config, list[Any]], None]] = {
+    "backlash": _backlash_figure,
+    "friction": _friction_figure,
+    "gravity": _gravity_figure,
+    "inertia": _inertia_figure,
+}
+"""Each test's figure, drawn into the panels :func:`_figure` made."""
+_FIGSIZE = {"backlash": (2, 10.0), "friction": (1, 7.0), "gravity": (1, 7.0), "inertia": (1, 8.0)}
+"""Each figure's panels and width in inches."""
 
 
 def write_config(ident: Identification, cfg: Config, path: Path) -> Path:

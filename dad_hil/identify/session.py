@@ -31,7 +31,7 @@ from dad_hil.config import Config, ConfigError
 from dad_hil.errors import DadHilError
 from dad_hil.identify import estimators as est
 from dad_hil.identify.estimators import Estimate
-from dad_hil.identify.experiments import Experiment, Plan, backlash_plan, sweep_plan, swing_plan
+from dad_hil.identify.experiments import Experiment, Plan, backlash_plan, check_servo, sweep_plan, swing_plan
 
 __all__ = ["TESTS", "ExperimentRun", "Identification", "identify", "parse_tests"]
 
@@ -113,6 +113,7 @@ def _check_rig(cfg: Config) -> None:
         )
     if abs(cfg.rig.gear.efficiency - 1.0) > 1e-9:
         raise ConfigError("identify: rig.gear.efficiency must be 1 (the fits assume a lossless mesh)")
+    check_servo(cfg)
 
 
 Runner = Callable[[Config, Plan], ExperimentRun]

@@ -241,7 +241,7 @@ class Controller:
         self._s = new_controller_state()
         self._q = make_reference_params(cfg.control.reference)
         self._out = np.zeros(law.N_OUT)
-        self.step: Callable[..., None] = control_step  # the setpoint source (identify: an experiment's)
+        self.step: law.StepFn = control_step  # the setpoint source (identify: an experiment's)
         self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
         control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))

@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dad_hil.config import Config, DriveProfile
+from dad_hil.control.law import StepFn
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.ostune import os_switches
 from dad_hil.loop.recording import Recorder, check_log_path
@@ -74,7 +75,7 @@ def run_rig(
     emulator_thread: bool = False,
     stalls: StallPattern | None = None,
     opened: Callable[[], None] | None = None,
-    step: Callable[..., None] | None = None,
+    step: StepFn | None = None,
 ) -> RunOutcome:
     """Run the controller over ``bus`` (embedded emulator when configured so) and report.
 

@@ -106,7 +106,9 @@ def test_sigkilled_odrive_controller_trips_both_axis_watchdogs(
             [emu, ctl],
         )
         ctl.send_signal(signal.SIGKILL)
-        assert ctl.wait() == -signal.SIGKILL
+        assert ctl.wait() == -signal.SIGKILL, (
+            f"the controller ended before its SIGKILL\n{ctl.describe()}\n{emu.describe()}"
+        )
         frames = watcher.wait_for(
             tripped, "WATCHDOG_TIMER_EXPIRED + IDLE from both axes", socketcan_timeout, [emu]
         )
@@ -133,5 +135,5 @@ def test_sigkilled_odrive_controller_trips_both_axis_watchdogs(
     emulator = emu.json()
     assert emulator["profile"] == "odrive"
     for d in ("drive1", "drive2"):
-        assert emulator[d]["state"] == "IDLE" and emulator[d]["watchdog_trips"] == 1
-        assert emulator[d]["axis_error"] == "WATCHDOG_TIMER_EXPIRED"
+        assert emulator[d]["state"] == "IDLE" and emulator[d]["watchdog_trips"] == 1, (d, emulator[d])
+        assert emulator[d]["axis_error"] == "WATCHDOG_TIMER_EXPIRED", (d, emulator[d])
