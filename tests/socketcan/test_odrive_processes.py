@@ -6,8 +6,9 @@ both axes' Heartbeats, then reads the errors as a new master would (Get_Motor_Er
 checks the emulator's own account. Modelled on ``test_cia402_processes.py``. Waits are bounded
 (hang guards), never timing assertions.
 
-Run in the VM on 2026-12-21: passed once, failed once (a fresh-clone CI run); xfail, not strict,
-until the cause is read (issue #12).
+The VM runs of 2026-12-21 passed once and failed once (output lost); on 2026-12-23 it passed twice,
+once at a host load of 5. The axes' watchdog here is 3 s (see the test) and every assertion carries
+both processes' stderr, so a failure says why.
 """
 
 from __future__ import annotations
@@ -80,15 +81,13 @@ def _session(
         yield emu, ctl
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="issue #12: passed in the VM once (2026-12-21 21:15), failed once in a fresh-clone CI run (22:19);"
-    " cause not yet read: it reports without gating CI until it is",
-)
 def test_sigkilled_odrive_controller_trips_both_axis_watchdogs(
     tmp_path: Path, socketcan_timeout: float
 ) -> None:
-    watchdog_s = 1.0  # lockstep: the axes' watchdog runs on the wall clock (at least 0.5 s)
+    # Lockstep: the axes' watchdog runs on the wall clock (at least 0.5 s) and any frame feeds it. A
+    # lockstep cycle of the live controller in the VM can pause for a second (9p, a loaded host), and
+    # a trip then would end the run before the SIGKILL: 3 s keeps the trip for the kill alone.
+    watchdog_s = 3.0
     cfg_path = tmp_path / "rig.yaml"
     write_rig_config(cfg_path, drives=ODRIVE_DRIVES, **{"firmware.watchdog_s": watchdog_s})
 
