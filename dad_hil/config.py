@@ -442,6 +442,11 @@ class Config:
         return self.drives[0].profile
 
     @property
+    def load_from_motor(self) -> bool:
+        """The load angle is motor 1's through the gear: an ODrive rig with no load encoder."""
+        return self.profile is DriveProfile.ODRIVE and not self.load_encoder.present
+
+    @property
     def substeps_per_period(self) -> int:
         """Physics substeps per control period (validated to be an integer)."""
         return round(self.control.period_s / self.rig.substep_s)

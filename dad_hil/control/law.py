@@ -194,8 +194,9 @@ EST_CODE: dict[Estimator, int] = {Estimator.LOAD_ENCODER: EST_LOAD, Estimator.FU
     C_UBAND,
     C_JR,
     C_DELAY,
-) = range(31)
-N_PARAM = 31
+    C_NO_LOAD_ENC,
+) = range(32)
+N_PARAM = 32
 
 # Controller state indices (per-motor entries j = 1, 2 are adjacent: index + j − 1).
 (
@@ -317,6 +318,11 @@ def make_controller_params(
     c[C_UBAND] = c[C_J] * ctl.gains.k1 * STICTION_ERROR_BAND_RAD
     c[C_JR] = rig.motor.rotor_inertia_kgm2 * n * n
     c[C_DELAY] = DELAY_CYCLES * ctl.period_s
+    # No load encoder (odrive, ``load_encoder.profile: none``): the "load count" is motor 1's own
+    # through the gear, so its edges cannot calibrate the motors' zeros (they would put the load
+    # on motor 1, half a gap off): the motor encoders' zero is the load's (the fused estimator's
+    # known-flank model alone).
+    c[C_NO_LOAD_ENC] = 1.0 if cfg.load_from_motor else 0.0
     return c
 
 
@@ -402,9 +408,11 @@ def _estimate(
             continue
         sigma = 1.0 if tau > 0.0 else -1.0
         pj = (m + 0.5) * scale - sigma * c[C_ALPHA] - tau / c[C_KMESH]
-        if s[S_EDGES1 + j] == 0.0:
+        if c[C_NO_LOAD_ENC] != 0.0:
+            pass  # no load encoder to calibrate on: b_j = 0
+        elif s[S_EDGES1 + j] == 0.0:
             s[S_OFF1 + j] = theta_mid - pj  # no edge seen yet: the middle of the count
-        if s[S_IN1 + j] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
+        if c[C_NO_LOAD_ENC] == 0.0 and s[S_IN1 + j] != 0.0 and (d_lc == 1.0 or d_lc == -1.0):
             sample = edge + 0.5 * (pj - s[S_PREV_P1 + j]) - pj
             if s[S_EDGES1 + j] == 0.0:
                 s[S_OFF1 + j] = sample
