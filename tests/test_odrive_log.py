@@ -130,16 +130,20 @@ def test_exported_dbc_decodes_every_frame_to_what_the_controller_sent_and_receiv
     torques: dict[int, list[float]] = {0: [], 1: []}
     est: dict[int, list[float]] = {0: [], 1: []}
     tpdo: list[int] = []
+    sdo = 0
     for m in read_all(path):
-        if encoder == "cia406" and m.arbitration_id in (0x580 + enc, 0x600 + enc):
-            continue  # the encoder's SDO start-up: not part of the cyclic schedule's DBC
-        assert m.arbitration_id in known, hex(m.arbitration_id)
+        assert m.arbitration_id in known, hex(m.arbitration_id)  # the encoder's SDO start-up too
         if m.is_remote_frame:
             continue
         decoded = db.decode_message(m.arbitration_id, m.data, decode_choices=False)
         node, cmd = w.split_id(m.arbitration_id)
-        if m.arbitration_id == 0x180 + enc and encoder == "cia406":
-            # The DBC spells 0x6004 UNSIGNED32 (CiA 406); the controller reads it as int32.
+        if encoder == "cia406" and m.arbitration_id in (0x580 + enc, 0x600 + enc):
+            sdo += 1
+            index = decoded[f"Encoder{enc}_sdo_{'request' if m.arbitration_id > 0x600 else 'response'}_index"]
+            assert index in (0x1000, 0x6001, 0x1800, 0x1A00, 0x1017), hex(index)
+        elif m.arbitration_id == 0x180 + enc and encoder == "cia406":
+            # 0x6004 is UNSIGNED32 (CiA 406): a load below the encoder's zero is 2^32 - counts on
+            # the wire, and the controller's 32-bit unwrapper places it nearest 0 (a negative count).
             tpdo.append((int(decoded["Position_Value"]) + (1 << 31)) % (1 << 32) - (1 << 31))
         elif cmd == w.SET_INPUT_TORQUE and node in (0, 1):
             torques[node].append(float(decoded["Input_Torque"]))
@@ -156,6 +160,7 @@ def test_exported_dbc_decodes_every_frame_to_what_the_controller_sent_and_receiv
         np.testing.assert_array_equal(motor, result.series[f"motor{j + 1}_counts"])
     if encoder == "cia406":
         np.testing.assert_array_equal(np.array(tpdo[:n]), result.series["load_counts"])
+        assert sdo == 2 * 9  # 2 uploads + 7 downloads, each answered
 
 
 # --- analyze and replay --controller ---------------------------------------------------------------
@@ -249,6 +254,31 @@ def test_damaged_odrive_logs_give_the_readable_part(
     part = {k: np.asarray(v)[:n] for k, v in result.series.items()}
     assert_metrics_equal(a.report, compute_metrics(part, MetricSpec.from_config(cfg, None, 0.0)))
     assert_series_equal(a.series, result.series, n)
+
+
+def test_the_encoder_position_is_unsigned32_and_crosses_2_pow_31_without_a_jump(
+    runs: Callable[[str, str], Recording], tmp_path: Path
+) -> None:
+    """0x6004 is UNSIGNED32: the recorded positions moved so that the middle of the swing is at
+    2^31, where the top bit flips. The rebuilt load counts are the run's plus that offset (less
+    2^32 when the first lands above 2^31: the unwrapper places it nearest 0), with no jump."""
+    path, result, _ = runs("cia406", ".blf")
+    enc = config_for("cia406").load_encoder.node_id
+    msgs = read_all(path)
+    tpdos = [m for m in msgs if m.arbitration_id == 0x180 + enc]
+    signed = [(int.from_bytes(m.data[:4], "little") + (1 << 31)) % (1 << 32) - (1 << 31) for m in tpdos]
+    offset = (1 << 31) - (min(signed) + max(signed)) // 2
+    if signed[0] + offset >= 1 << 31:
+        offset -= 1 << 32  # the first reading is placed nearest 0
+    moved = []
+    for m in tpdos:
+        raw = (int.from_bytes(m.data[:4], "little") + offset) % (1 << 32)
+        m.data = bytearray(raw.to_bytes(4, "little"))
+        moved.append(raw)
+    assert max(moved) >= 1 << 31 and min(moved) < 1 << 31  # the top bit does flip
+    a = analyze_log(write_all(tmp_path / "moved.blf", msgs), config_for("cia406"))
+    n = len(result.series["t"])
+    np.testing.assert_array_equal(a.series["load_counts"][:n], result.series["load_counts"] + offset)
 
 
 @pytest.mark.parametrize("encoder", ENCODERS)

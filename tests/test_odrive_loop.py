@@ -228,13 +228,19 @@ def test_the_recording_decodes_frame_by_frame_with_the_odrive_dbc(odrive_cfg: Co
         np.float32(odrive_cfg.rig.drive.current_limit_a * odrive_cfg.rig.motor.torque_constant_nm_per_a)
     )
     for msg in frames:
-        if msg.arbitration_id in (0x000, 0x080, 0x080 + enc, 0x180 + enc, 0x700 + enc):
+        if msg.arbitration_id in (
+            0x000,
+            0x080,
+            0x080 + enc,
+            0x180 + enc,
+            0x700 + enc,
+            0x580 + enc,
+            0x600 + enc,
+        ):
             decoded = mixed.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
             syncs += msg.arbitration_id == 0x080
             if msg.arbitration_id == 0x180 + enc:
                 positions.append(decoded["Position_Value"])
-            continue
-        if msg.arbitration_id in (0x600 + enc, 0x580 + enc):  # the start-up's SDO (not in the DBC)
             continue
         node, cmd = w.split_id(msg.arbitration_id)
         assert node in (0, 1), hex(msg.arbitration_id)
@@ -302,13 +308,16 @@ def test_run_cli_works_out_of_the_box_and_export_dbc_matches_the_shipped_dbc(
     assert cli.main(["export-dbc", "--config", str(ODRIVE_YAML), "--out", str(out)]) == 0
     exported = cantools.database.load_file(str(out))
     shipped = cantools.database.load_file(str(shipped_file("odrive.dbc")))
-    # The mixed schedule: every CAN Simple message of the shipped DBC, plus the CiA 406 encoder's.
+    # The mixed schedule: every CAN Simple message of the shipped DBC, plus the CiA 406 encoder's
+    # (NMT, SYNC, EMCY, TPDO1, heartbeat, and its start-up's SDO response and request).
     assert {m.frame_id for m in exported.messages} == {m.frame_id for m in shipped.messages} | {
         0x000,
         0x080,
         0x090,
         0x190,
         0x710,
+        0x590,
+        0x610,
     }
     capsys.readouterr()
     # analyze reads the recording (tests/test_odrive_log.py checks its numbers against the run's).

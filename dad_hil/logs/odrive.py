@@ -245,7 +245,7 @@ class OdriveDecoder(_ServiceFrames):
             add(f"Encoder{e}_TPDO1", 0x180 + e, C_ENC_TPDO)
             add(f"Encoder{e}_EMCY", 0x080 + e, C_ENC_EMCY)
             add(f"Encoder{e}_Heartbeat", 0x700 + e, C_ENC_HB)
-            self._names[C_ENC_SDO] = f"Encoder{e}_SDO"  # its start-up, not in the cyclic DBC
+            self._names[C_ENC_SDO] = f"Encoder{e}_SDO"  # its start-up (request and response: one code)
             self._lut[0x580 + e] = self._lut[0x600 + e] = C_ENC_SDO
         per_cmd = {
             w.HEARTBEAT: A_HB,
@@ -391,7 +391,7 @@ class OdriveDecoder(_ServiceFrames):
         st = axis & (kinds == A_STATE)
         values[st, 0] = lo[st]
         tpdo = codes == C_ENC_TPDO
-        values[tpdo, 0] = as_i32[tpdo]
+        values[tpdo, 0] = lo[tpdo]  # 0x6004 is UNSIGNED32: the cycle kernel unwraps it modulo 2^32
         emcy = codes == C_ENC_EMCY
         values[emcy, 0], values[emcy, 1] = lo[emcy] & 0xFFFF, (lo[emcy] >> 16) & 0xFF
         ehb = codes == C_ENC_HB

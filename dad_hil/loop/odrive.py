@@ -311,8 +311,9 @@ def _encoder_frame(d: OdriveDrives, kind: str, msg: can.Message) -> FeedbackFram
         elif not d.lockstep and msg.timestamp < d._sync_msg.timestamp:
             d.stats.stale_feedback += 1  # received before this cycle's SYNC left
         else:
-            raw = int.from_bytes(data[:4], "little")
-            d._load = raw - (1 << 32) if raw & 0x80000000 else raw
+            # 0x6004 is UNSIGNED32 (CiA 406); the 32-bit unwrapper places the first reading at the
+            # count congruent to it nearest 0, so a load below its zero (2^32 - 1 ...) reads as -1 ...
+            d._load = int.from_bytes(data[:4], "little")
             return d._complete(d.nodes[0])
     elif kind == "emcy" and len(data) >= 3 and data[0] | data[1] << 8:
         raise SafetyStop(

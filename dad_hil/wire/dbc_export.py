@@ -35,7 +35,7 @@ from dad_hil.wire import cia402 as w
 if TYPE_CHECKING:
     from dad_hil.config import Config
 
-__all__ = ["MASTER_NODE_NAME", "cia402_database", "dbc_text", "export_dbc", "signal_name"]
+__all__ = ["MASTER_NODE_NAME", "cia402_database", "dbc_text", "export_dbc", "sdo_messages", "signal_name"]
 
 MASTER_NODE_NAME: Final = "master"
 
@@ -143,15 +143,20 @@ def _service_messages(drive: str, node: int) -> list[Message]:
         [_signal(f"{drive}_nmt_state", 0, 8, choices=_NMT_STATES)],
         senders=[drive],
     )
-    return [emcy, beat, *_sdo_messages(drive, node)]
+    return [emcy, beat, *sdo_messages(drive, node)]
 
 
-def _sdo_messages(drive: str, node: int) -> list[Message]:
-    """The drive's SDO request (master to drive) and response, in an initiate's layout."""
+def sdo_messages(
+    drive: str, node: int, device: str | None = None, master: str = MASTER_NODE_NAME
+) -> list[Message]:
+    """The SDO request (``master`` to node ``node``) and response, in an initiate's layout, named
+    ``<drive>_SDO_REQUEST`` / ``<drive>_SDO_RESPONSE``; ``device`` is the DBC node that answers
+    (default ``drive``). Used for the CiA 402 drives and for the CiA 406 load encoder."""
+    device = device or drive
     out = []
     for base, name, sender, receiver in (
-        (w.SDO_RX_BASE, "SDO_REQUEST", MASTER_NODE_NAME, drive),
-        (w.SDO_TX_BASE, "SDO_RESPONSE", drive, MASTER_NODE_NAME),
+        (w.SDO_RX_BASE, "SDO_REQUEST", master, device),
+        (w.SDO_TX_BASE, "SDO_RESPONSE", device, master),
     ):
         signals = [
             _signal(f"{drive}_{name.lower()}_command", 0, 8, comment="SDO command specifier (CiA 301)"),

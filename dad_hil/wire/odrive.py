@@ -423,8 +423,10 @@ def odrive_database(nodes: Iterable[int], master: str = "master", encoder: int |
 
 def _encoder_messages(node: int, master: str) -> list[Any]:
     """The CiA 406 load encoder's traffic of the mixed schedule: NMT, SYNC, its TPDO1 (0x6004
-    position value), EMCY and heartbeat (its SDO start-up is not part of the cycle)."""
+    position value, UNSIGNED32), EMCY and heartbeat, and its SDO start-up's request and response."""
     from cantools.database.can import Message, Signal
+
+    from dad_hil.wire.dbc_export import sdo_messages
 
     enc = f"CiA406_Encoder{node}"
 
@@ -467,4 +469,5 @@ def _encoder_messages(node: int, master: str) -> list[Any]:
             signals=[sig("NMT_State", 0, 8, "", nmt)],
             senders=[enc],
         ),
+        *sdo_messages(f"Encoder{node}", node, enc, master),
     ]
