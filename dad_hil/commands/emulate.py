@@ -116,6 +116,8 @@ def _emulate_cia402(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
         try:
             clock = "lockstep" if args.lockstep else "real time"
             names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
+            if rig.encoder is not None:
+                names += f", CiA 406 load encoder (node {rig.encoder.node_id})"
             _note(f"emulating CiA 402 drives {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
             rig.run(stop, args.duration)
             stats = rig.stats()
@@ -129,6 +131,7 @@ def _emulate_cia402(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
     for key in ("syncs", "sessions"):
         print(f"{key:<22}{stats.pop(key)}")
     stats.pop("lockstep")
+    _print_encoder(stats)
     for name, d in stats.items():
         counters = ", ".join(
             f"{k} {v}" for k, v in d.items() if k not in ("node_id", "nmt_state", "state") and v
@@ -168,13 +171,21 @@ def _emulate_odrive(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
         return 0
     for key in ("sessions", "ticks"):
         print(f"{key:<22}{stats.pop(key)}")
-    enc = stats.pop("load_encoder", None)
-    if enc is not None:
-        print(f"load encoder (CiA 406 node {enc['node_id']}): NMT {enc['nmt_state']}, tpdos {enc['tpdos']}")
+    _print_encoder(stats)
     for name, d in stats.items():
         counters = ", ".join(f"{k} {v}" for k, v in d.items() if k not in ("node_id", "state") and v)
         print(f"{name} (ODrive node {d['node_id']}): {d['state']}; {counters}")
     return 0
+
+
+def _print_encoder(stats: dict[str, Any]) -> None:
+    """The CiA 406 load encoder's line (taken out of ``stats``), when the rig has one."""
+    enc = stats.pop("load_encoder", None)
+    if enc is not None:
+        print(
+            f"load encoder (CiA 406 node {enc['node_id']}): NMT {enc['nmt_state']}, tpdos {enc['tpdos']},"
+            f" heartbeats {enc['heartbeats']}"
+        )
 
 
 def report(stats: EmulatorStats, spec: BusSpec, *, as_json: bool) -> None:

@@ -24,7 +24,8 @@ them into the events of the native cycle kernel, following the master's own rule
   native SYNC does. (A recording cannot tell more: a run skipping cycles within its first 16
   intervals, or a lockstep run that kept to the grid, is read with the wrong k.)
 * a drive's feedback is complete when its TPDO1 (and, for the first drive, TPDO2: the load
-  angle) of the cycle are there -- one FEEDBACK event at the later frame; its statusword gives
+  angle; with a CiA 406 load encoder, the encoder's TPDO1, 0x6004 UNSIGNED32, instead) of the
+  cycle are there -- one FEEDBACK event at the later frame; its statusword gives
   the drive state as the master reads it; the torque actual (per mille) is the current's raw
   value.
 * RPDO1 with controlword 0x000F (enable operation) is the cycle's SETPOINT (target torque, per
@@ -68,12 +69,12 @@ from dad_hil.logs.decode import (
     MessageLayout,
 )
 from dad_hil.wire import cia402 as w
-from dad_hil.wire.dbc_export import cia402_database, signal_name
+from dad_hil.wire.dbc_export import ENCODER_NODE_NAME, cia402_database, signal_name
 from dad_hil.wire.layout import WORD_BYTES, SignalLayout
 from dad_hil.wire.layout import MessageLayout as WireMessageLayout
 from dad_hil.wire.protocol import SYNC_NODE, Command, DriveState, MessageKind
 
-__all__ = ["Cia402Decoder", "Cia402Wire", "as_cia402", "sniff_profile"]
+__all__ = ["Cia402Decoder", "Cia402Wire", "as_cia402", "cycle_index", "sniff_profile"]
 
 _STD_ID_SPACE: Final = 1 << 11
 # Row codes beyond the decoder's three shared ones (foreign, error frame, malformed).
@@ -81,6 +82,10 @@ C_SYNC, C_NMT, C_MASTER_HB = 3, 4, 5
 _PER_DRIVE: Final = 6
 T1, T2, RP, EMCY, HB, SDO = range(_PER_DRIVE)
 _FIRST_DRIVE_CODE: Final = 6
+# The CiA 406 load encoder's frames besides its TPDO1 (which takes the first drive's TPDO2 code).
+C_ENC_EMCY, C_ENC_HB, C_ENC_SDO = 18, 19, 20
+_N_CODES: Final = 21
+_ENCODER_OBJECTS: Final = ((w.ENCODER_POSITION_VALUE, 0),)
 _SDO_UPLOAD_EXPEDITED_MASK: Final = 0xE3
 _SDO_UPLOAD_EXPEDITED: Final = 0x43
 """Byte 0 of an expedited SDO upload answer (ccs 2, e and s set; n in bits 2-3)."""
@@ -154,15 +159,15 @@ class _ServiceFrames:
     _emcy: list[list[dict[str, Any]]]
     _emcy_total: list[int]
     _nmt_last: list[int | None]
+    _service_codes: list[tuple[int, int]]
 
     def _virtual_layouts(self) -> None:
         raise NotImplementedError
 
     def _services(self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]) -> None:
         """EMCY frames (code not 0: an error) and the last heartbeat state, per drive."""
-        for j in range(2):
-            base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
-            rows = np.flatnonzero((codes == base + EMCY) & (values[:, 0] != 0))
+        for j, (c_emcy, c_hb) in enumerate(self._service_codes):
+            rows = np.flatnonzero((codes == c_emcy) & (values[:, 0] != 0))
             self._emcy_total[j] += len(rows)
             for r in rows[: max(0, _MAX_EMCY - len(self._emcy[j]))].tolist():
                 code = int(values[r, 0])
@@ -174,7 +179,7 @@ class _ServiceFrames:
                         "error_register": f"0x{int(values[r, 1]):02X}",
                     }
                 )
-            beats = np.flatnonzero(codes == base + HB)
+            beats = np.flatnonzero(codes == c_hb)
             if len(beats):
                 self._nmt_last[j] = int(values[beats[-1], 0])
 
@@ -197,6 +202,15 @@ class _ServiceFrames:
                 "amps_per_permille": self.proto.amps_per_permille[j],
                 "emcy": self._emcy[j],
                 "emcy_total": self._emcy_total[j],
+                "last_nmt_state": None if nmt is None else _NMT_NAMES.get(nmt, f"0x{nmt:02X}"),
+            }
+        if self.cfg.load_encoder.present:
+            nmt = self._nmt_last[2]
+            out["load_encoder"] = {
+                "profile": "cia406",
+                "node_id": self.cfg.load_encoder.node_id,
+                "emcy": self._emcy[2],
+                "emcy_total": self._emcy_total[2],
                 "last_nmt_state": None if nmt is None else _NMT_NAMES.get(nmt, f"0x{nmt:02X}"),
             }
         return out
@@ -245,56 +259,64 @@ class Cia402Decoder(_ServiceFrames):
         # The wire messages (stats, length checks) from the exported DBC.
         self.wire: dict[int, MessageLayout] = {}
         self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int16)
-        self._dlc = np.full(_FIRST_DRIVE_CODE + _PER_DRIVE * 2, -1, np.int16)  # -1: any length
+        self._dlc = np.full(_N_CODES, -1, np.int16)  # -1: any length
         self._names = ["foreign", "error frame", "malformed", "SYNC", "NMT", "MASTER_HEARTBEAT"]
-        self._names += [""] * (_PER_DRIVE * 2)
-
-        def add(name: str, code: int) -> None:
-            m = db.get_message_by_name(name)
-            layout = WireMessageLayout.from_message(m)
-            self.wire[code] = MessageLayout(
-                layout.name,
-                layout.frame_id,
-                layout.dlc,
-                layout.signals,
-                kind=MessageKind.SYNC,
-                node=0,
-                code=code,
-            )
-            self._lut[m.frame_id] = code
-            self._dlc[code] = m.length
-            self._names[code] = name
-
-        add("SYNC", C_SYNC)
-        add("NMT", C_NMT)
-        add("MASTER_HEARTBEAT", C_MASTER_HB)
+        self._names += [""] * (_N_CODES - len(self._names))
+        encoder = cfg.load_encoder.node_id if cfg.load_encoder.present else None
         self._sig: dict[int, tuple[SignalLayout, ...]] = {}
+        self._service_codes: list[tuple[int, int]] = []  # (EMCY, heartbeat) per drive, then the encoder's
+        self._add(db, "SYNC", C_SYNC)
+        self._add(db, "NMT", C_NMT)
+        self._add(db, "MASTER_HEARTBEAT", C_MASTER_HB)
         for j, d in enumerate(cfg.drives):
             base = _FIRST_DRIVE_CODE + _PER_DRIVE * j
-            for suffix, off in (("TPDO1", T1), ("RPDO1", RP), ("EMCY", EMCY), ("HEARTBEAT", HB)):
-                add(f"{d.name}_{suffix}", base + off)
-            if j == 0:
-                add(f"{d.name}_TPDO2", base + T2)
-            self._names[base + SDO] = f"{d.name}_SDO"
-            for sdo in (w.SDO_TX_BASE + d.node_id, w.SDO_RX_BASE + d.node_id):
-                self._lut[sdo] = base + SDO
+            for suffix, off in (("TPDO1", T1), ("RPDO1", RP)):
+                self._add(db, f"{d.name}_{suffix}", base + off)
             self._sig[base + T1] = self._signals(base + T1, d.name, w.TPDO1_OBJECTS)
             self._sig[base + RP] = self._signals(base + RP, d.name, w.RPDO1_OBJECTS)
-            if j == 0:
-                self._sig[base + T2] = self._signals(base + T2, d.name, w.TPDO2_OBJECTS)
-            emcy = self.wire[base + EMCY]
-            self._sig[base + EMCY] = (
-                emcy.signal(f"{d.name}_emcy_error_code"),
-                emcy.signal(f"{d.name}_emcy_error_register"),
-            )
-            self._sig[base + HB] = (self.wire[base + HB].signal(f"{d.name}_nmt_state"),)
-        self._emcy: list[list[dict[str, Any]]] = [[], []]
-        self._emcy_total = [0, 0]
-        self._nmt_last: list[int | None] = [None, None]
+            if j == 0:  # the load angle: drive 1's TPDO2, or the CiA 406 encoder's TPDO1
+                name, objects = (
+                    (f"{d.name}_TPDO2", w.TPDO2_OBJECTS)
+                    if encoder is None
+                    else (f"{ENCODER_NODE_NAME}_TPDO1", _ENCODER_OBJECTS)
+                )
+                self._add(db, name, base + T2)
+                self._sig[base + T2] = self._signals(base + T2, name.rsplit("_", 1)[0], objects)
+            self._service(db, d.name, d.node_id, base + EMCY, base + HB, base + SDO)
+        if encoder is not None:
+            self._service(db, ENCODER_NODE_NAME, encoder, C_ENC_EMCY, C_ENC_HB, C_ENC_SDO)
+        self._emcy: list[list[dict[str, Any]]] = [[] for _ in self._service_codes]
+        self._emcy_total = [0 for _ in self._service_codes]
+        self._nmt_last: list[int | None] = [None for _ in self._service_codes]
         self._virtual_layouts()
         self._ist = np.zeros(_N_ISTATE, np.int64)
         self._fst = np.full(_N_FSTATE, np.nan)
         self._carry: tuple[NDArray[np.int16], NDArray[np.float64], NDArray[np.int64]] | None = None
+
+    def _add(self, db: Any, name: str, code: int) -> None:
+        """Row code ``code`` for the DBC's message ``name`` (its id, length and signals)."""
+        m = db.get_message_by_name(name)
+        layout = WireMessageLayout.from_message(m)
+        self.wire[code] = MessageLayout(
+            layout.name, layout.frame_id, layout.dlc, layout.signals, kind=MessageKind.SYNC, node=0, code=code
+        )
+        self._lut[m.frame_id] = code
+        self._dlc[code] = m.length
+        self._names[code] = name
+
+    def _service(self, db: Any, prefix: str, node: int, c_emcy: int, c_hb: int, c_sdo: int) -> None:
+        """A node's EMCY, heartbeat and SDO frames (a drive's, or the CiA 406 encoder's)."""
+        self._add(db, f"{prefix}_EMCY", c_emcy)
+        self._add(db, f"{prefix}_HEARTBEAT", c_hb)
+        emcy = self.wire[c_emcy]
+        self._sig[c_emcy] = (
+            emcy.signal(f"{prefix}_emcy_error_code"),
+            emcy.signal(f"{prefix}_emcy_error_register"),
+        )
+        self._sig[c_hb] = (self.wire[c_hb].signal(f"{prefix}_nmt_state"),)
+        self._names[c_sdo] = f"{prefix}_SDO"
+        self._lut[w.SDO_TX_BASE + node] = self._lut[w.SDO_RX_BASE + node] = c_sdo
+        self._service_codes.append((c_emcy, c_hb))
 
     def _signals(
         self, code: int, drive: str, objects: tuple[tuple[int, int], ...]
@@ -355,7 +377,8 @@ class Cia402Decoder(_ServiceFrames):
         if len(syncs):
             last = int(syncs[-1])
             tail = codes[last:]
-            rpdo = (tail >= _FIRST_DRIVE_CODE) & ((tail - _FIRST_DRIVE_CODE) % _PER_DRIVE == RP)
+            drives = (tail >= _FIRST_DRIVE_CODE) & (tail < _FIRST_DRIVE_CODE + 2 * _PER_DRIVE)
+            rpdo = drives & ((tail - _FIRST_DRIVE_CODE) % _PER_DRIVE == RP)
             if not rpdo.any() and len(tail) < _MAX_CARRY:  # bounded: a SYNC never answered is no shutdown
                 cut = last
         self._carry = (codes[cut:], ts[cut:], values[cut:]) if cut < len(codes) else None
@@ -518,7 +541,7 @@ def _shutdown_syncs(
     next_cw = -1
     for row in range(n - 1, -1, -1):
         c = codes[row]
-        if c >= first and (c - first) % per == RP:
+        if first <= c < first + 2 * per and (c - first) % per == RP:
             next_cw = values[row, 0]
         elif c == C_SYNC:
             shutdown[row] = next_cw != -1 and next_cw != _CW_ENABLE_OPERATION
@@ -527,30 +550,50 @@ def _shutdown_syncs(
 
 
 @njit(cache=True)
-def _next_k(t: float, period: float, ist: NDArray[np.int64], fst: NDArray[np.float64]) -> int:
-    """The cycle index of a SYNC at ``t`` (see the module docstring: skips only in real time)."""
-    if ist[S_STARTED] == 0:
-        ist[S_STARTED] = 1
-        ist[S_K] = 0
-        fst[F_FIRST_SYNC] = t
+def cycle_index(
+    t: float,
+    period: float,
+    ist: NDArray[np.int64],
+    fst: NDArray[np.float64],
+    s_started: int,
+    s_k: int,
+    s_intervals: int,
+    f_last: int,
+    f_first: int,
+) -> int:
+    """The index of a cycle beginning at ``t`` (see the module docstring: skips only in real
+    time), on a reader's kernel state: ``ist[s_started]``, ``ist[s_k]``, the three counters
+    ``ist[s_intervals : s_intervals + 3]`` (intervals, on period, on grid), and the last and
+    first cycle start ``fst[f_last]``, ``fst[f_first]``. The ODrive reader uses it too."""
+    if ist[s_started] == 0:
+        ist[s_started] = 1
+        ist[s_k] = 0
+        fst[f_first] = t
     else:
-        dt = t - fst[F_LAST_SYNC]
+        dt = t - fst[f_last]
         dk = 1
-        n_int, n_on, n_grid = ist[S_INTERVALS], ist[S_ON_PERIOD], ist[S_ON_GRID]
+        n_int, n_on, n_grid = ist[s_intervals], ist[s_intervals + 1], ist[s_intervals + 2]
         if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int and n_grid >= _ON_GRID_SHARE * n_int:
             dk = max(1, int(np.floor(dt / period + 0.5)))  # a real-time run: count skips
-        ist[S_INTERVALS] += 1
+        ist[s_intervals] += 1
         if abs(dt - period) < _ON_PERIOD_FRACTION * period:
-            ist[S_ON_PERIOD] += 1
-        phase = (t - fst[F_FIRST_SYNC]) / period
+            ist[s_intervals + 1] += 1
+        phase = (t - fst[f_first]) / period
         if abs(phase - np.floor(phase + 0.5)) < _ON_PERIOD_FRACTION:
-            ist[S_ON_GRID] += 1
-        ist[S_K] += dk
-    fst[F_LAST_SYNC] = t
+            ist[s_intervals + 2] += 1
+        ist[s_k] += dk
+    fst[f_last] = t
+    return int(ist[s_k])
+
+
+@njit(cache=True)
+def _next_k(t: float, period: float, ist: NDArray[np.int64], fst: NDArray[np.float64]) -> int:
+    """The cycle index of a SYNC at ``t``; no TPDO of the new cycle is in yet."""
+    k = cycle_index(t, period, ist, fst, S_STARTED, S_K, S_INTERVALS, F_LAST_SYNC, F_FIRST_SYNC)
     ist[S_HAVE1_0] = 0
     ist[S_HAVE1_1] = 0
     ist[S_HAVE2_0] = 0
-    return int(ist[S_K])
+    return k
 
 
 @njit(cache=True)

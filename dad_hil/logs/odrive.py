@@ -51,7 +51,7 @@ from dad_hil.config import Config
 from dad_hil.errors import LogError
 from dad_hil.jit import njit
 from dad_hil.logs.chunk import FrameChunk
-from dad_hil.logs.cia402 import _MIN_INTERVALS, _ON_GRID_SHARE, _ON_PERIOD_FRACTION, _virtual
+from dad_hil.logs.cia402 import _virtual, cycle_index
 from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
     CODE_ERROR_FRAME,
@@ -455,30 +455,6 @@ _PER: Final = _PER_AXIS
 
 
 @njit(cache=True)
-def _next_k(t: float, period: float, ist: NDArray[np.int64], fst: NDArray[np.float64]) -> int:
-    """The index of a cycle beginning at ``t`` (the rule of :mod:`dad_hil.logs.cia402`)."""
-    if ist[S_STARTED] == 0:
-        ist[S_STARTED] = 1
-        ist[S_K] = 0
-        fst[F_FIRST] = t
-    else:
-        dt = t - fst[F_LAST]
-        dk = 1
-        n_int, n_on, n_grid = ist[S_INTERVALS], ist[S_ON_PERIOD], ist[S_ON_GRID]
-        if n_int >= _MIN_INTERVALS and 2 * n_on >= n_int and n_grid >= _ON_GRID_SHARE * n_int:
-            dk = max(1, int(np.floor(dt / period + 0.5)))  # a real-time run: count skips
-        ist[S_INTERVALS] += 1
-        if abs(dt - period) < _ON_PERIOD_FRACTION * period:
-            ist[S_ON_PERIOD] += 1
-        phase = (t - fst[F_FIRST]) / period
-        if abs(phase - np.floor(phase + 0.5)) < _ON_PERIOD_FRACTION:
-            ist[S_ON_GRID] += 1
-        ist[S_K] += dk
-    fst[F_LAST] = t
-    return int(ist[S_K])
-
-
-@njit(cache=True)
 def _complete(
     j: int, slot: int, encoder: bool, ist: NDArray[np.int64], ev: NDArray[np.int8], out: NDArray[np.int64]
 ) -> None:
@@ -510,7 +486,7 @@ def _open(
 ) -> None:
     """A cycle begins after log row ``row`` (its index from ``t``): a virtual SYNC, then the
     feedback already complete (estimates that came before the cycle began)."""
-    k = _next_k(t, period, ist, fst)
+    k = cycle_index(t, period, ist, fst, S_STARTED, S_K, S_INTERVALS, F_LAST, F_FIRST)
     ev[_SLOTS * row + 1] = EV_SYNC
     out[_SLOTS * row + 1, 0] = k & 255
     ist[S_LOAD_HAVE] = 0

@@ -16,6 +16,9 @@ controller asks it for the SYNC and the setpoints instead of the DBC protocol):
   :class:`~dad_hil.wire.protocol.FeedbackFrame`, so the controller's collection, deadline and
   stale rules are the native ones. TPDOs carry no cycle counter: a TPDO received before the
   SYNC of the cycle left (by its receive timestamp) is stale;
+* a CiA 406 load encoder (``load_encoder.profile: cia406``): configured by the master before the
+  drives (:mod:`dad_hil.loop.cia406`); its TPDO1 (0x6004, UNSIGNED32) on the same SYNC stands for
+  the first drive's TPDO2, its EMCY and heartbeat are watched as a drive's (a stop names it);
 * setpoints: RPDO1 = controlword 0x0F (enable operation) + target torque in per mille of the
   drive's 0x6076, from the law's motor current (``round(i / amps_per_permille)``);
 * safety: an EMCY (0x080 + node, code not 0), a statusword with the fault or warning bit or out of
@@ -40,6 +43,7 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop import cia406
 from dad_hil.loop.cia402_master import SDO_NO_ANSWER, Cia402Master, DriveSetup
 from dad_hil.loop.drives import shutdown_outcome
 from dad_hil.loop.plausibility import FeedbackGate
@@ -121,6 +125,11 @@ class Cia402Drives:
         self._slot = -1  # the unwrapped slot of the latest SYNC (the controller sends k mod 256)
         self._next_beat = 0
         watched = [n for n in self.nodes if w.PRODUCER_HEARTBEAT in self.master.nodes[n].object_dictionary]
+        enc = cfg.load_encoder
+        self.encoder: int | None = enc.node_id if enc.present else None
+        """The CiA 406 load encoder's node id, or None (the load angle is drive 1's 0x60E4:1)."""
+        if self.encoder is not None:
+            watched.append(self.encoder)  # its 0x1017 is set by its start-up
         self.beats = HeartbeatConsumer(watched, w.HEARTBEAT_TIMEOUT_PERIODS * self.heartbeat_cycles)
         """The master's consumer of the drives' heartbeats (those whose EDS has 0x1017)."""
 
@@ -143,6 +152,9 @@ class Cia402Drives:
             self._routes[w.EMCY_BASE + n] = (_EMCY, n)
             self._routes[w.HEARTBEAT_BASE + n] = (_HEARTBEAT, n)
             self._routes[w.SDO_TX_BASE + n] = (_SDO, n)
+        if self.encoder is not None:  # its TPDO1 is drive 1's tpdo2 (the load angle)
+            for base, kind in ((w.EMCY_BASE, _EMCY), (w.HEARTBEAT_BASE, _HEARTBEAT), (w.SDO_TX_BASE, _SDO)):
+                self._routes[base + self.encoder] = (kind, self.encoder)
         self._cyclic = True
 
     def shutdown(self) -> dict[str, str]:
@@ -171,10 +183,8 @@ class Cia402Drives:
         self.master.stop_listening()
         for n in self.nodes:
             with contextlib.suppress(Exception):
-                nmt = can.Message(
-                    arbitration_id=0, data=bytes((_NMT_PRE_OPERATIONAL, n)), is_extended_id=False
-                )
-                self.link.send(nmt)
+                cia406.nmt(self.link, _NMT_PRE_OPERATIONAL, n)
+        cia406.stop_encoder(self.cfg, self.link)
         return {self.names[n]: _outcome(refused.get(n), statuswords.get(n)) for n in self.nodes}
 
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
@@ -326,7 +336,7 @@ class Cia402Drives:
         return ok
 
     def _who(self, n: int) -> str:
-        return f"{self.names[n]} (node {n})"
+        return self.master.who(n)
 
 
 def _outcome(refused: str | None, statusword: int | None) -> str:

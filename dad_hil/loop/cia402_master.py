@@ -8,6 +8,10 @@ SDO client: :meth:`Cia402Master.listen` starts a ``can.Notifier`` on the bus for
 :meth:`Cia402Master.stop_listening` stops it before the first SYNC, so that in the cycle the
 controller alone reads the bus (``Link.recv``), with no thread hand-off in the hot path.
 
+With a CiA 406 load encoder (``load_encoder.profile: cia406``) the master first configures it
+by the same canopen SDO client (:func:`dad_hil.loop.cia406.configure_encoder`, a ``RemoteNode``
+from the encoder's EDS): a missing or wrong encoder is refused before any drive is touched.
+
 Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a refusal:
 
 1. NMT pre-operational;
@@ -16,8 +20,8 @@ Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a 
 3. the PDOs with canopen's ``PdoMap.save()`` (the CiA 301 procedure): RPDO1 = 0x6040 controlword
    + 0x6071 target torque; TPDO1 = 0x6041 statusword + 0x6064 position actual + 0x6077 torque
    actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder), on the first drive
-   only (both latch the same encoder; the law reads the first's); all transmission type 1 (every
-   SYNC); every other PDO invalidated;
+   only (both latch the same encoder; the law reads the first's) and not at all with a CiA 406
+   load encoder; all transmission type 1 (every SYNC); every other PDO invalidated;
 4. 0x6007 abort connection option = the drive's ``abort_connection_option`` (default 1: fault
    on a communication loss); 0x1006 communication
    cycle period = the control period (SYNC supervision), where the EDS has it; heartbeats,
@@ -38,6 +42,7 @@ code's meaning.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -49,6 +54,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from dad_hil.config import ABORT_CONNECTION_OPTIONS, Config, DriveNodeConfig
 from dad_hil.errors import DadHilError
+from dad_hil.loop import cia406
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.cia402 import PdoLayout, amps_per_permille, emcy_text, sdo_abort_text, state_name
@@ -72,7 +78,8 @@ class DriveSetup:
     rpdo1: PdoLayout
     tpdo1: PdoLayout
     tpdo2: PdoLayout | None
-    """The load angle: configured on the first drive only (None on the others)."""
+    """The load angle's PDO: the first drive's TPDO2, or the CiA 406 encoder's TPDO1 (None on
+    the other drive)."""
 
 
 class _LinkNetwork(canopen.Network):
@@ -124,10 +131,20 @@ class Cia402Master:
             # drive that does not answer within the start-up timeout is not there.
             node.sdo.RESPONSE_TIMEOUT = max(node.sdo.RESPONSE_TIMEOUT, cfg.realtime.startup_timeout_s)
             self.nodes[d.node_id] = node
+        enc = cfg.load_encoder
+        self.encoder: canopen.RemoteNode | None = None
+        """The CiA 406 load encoder (configured by the same SDO client), or None."""
+        if enc.present:
+            self.encoder = self.network.add_node(
+                canopen.RemoteNode(enc.node_id, canopen.import_od(str(enc.eds_path), enc.node_id))
+            )
+            self.encoder.sdo.RESPONSE_TIMEOUT = self.nodes[cfg.drives[0].node_id].sdo.RESPONSE_TIMEOUT
         self.notifier: can.Notifier | None = None
 
     def who(self, node_id: int) -> str:
-        """'drive1 (node 1)'."""
+        """'drive1 (node 1)'; the encoder is 'load encoder (CiA 406 node 16)'."""
+        if node_id not in self.drives:
+            return cia406.who(node_id)
         return f"{self.drives[node_id].name} (node {node_id})"
 
     # --- the receive thread of the start-up -----------------------------------------------------
@@ -148,8 +165,15 @@ class Cia402Master:
     # --- start-up ---------------------------------------------------------------------------------
 
     def configure(self) -> list[DriveSetup]:
-        """Steps 1-5 of the module docstring on every drive; their set-ups in config order."""
-        return [self._configure(d) for d in self.cfg.drives]
+        """The load encoder, then steps 1-5 of the module docstring on every drive; the drives'
+        set-ups in config order (the first one's ``tpdo2`` is the encoder's TPDO1 if it has one)."""
+        if self.encoder is not None:
+            cia406.configure_encoder(self.cfg, self.link, _EncoderSdo(self, self.cfg.load_encoder.node_id))
+        setups = [self._configure(d) for d in self.cfg.drives]
+        encoder_tpdo = w.encoder_tpdo(self.cfg)
+        if encoder_tpdo is not None:
+            setups[0] = dataclasses.replace(setups[0], tpdo2=encoder_tpdo)
+        return setups
 
     def _configure(self, d: DriveNodeConfig) -> DriveSetup:
         n, who = d.node_id, self.who(d.node_id)
@@ -172,7 +196,8 @@ class Cia402Master:
             raise DadHilError(f"{who}: motor rated torque 0x6076 = {rated} mN·m; start-up refused")
         # Both drives latch the same load encoder: only the first one sends it (the law reads
         # drive 1's), which keeps the 1 kHz schedule at 61 % of 1 Mbit/s instead of 70.5 %.
-        rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who, load_angle=d is self.cfg.drives[0])
+        first = d is self.cfg.drives[0] and not self.cfg.load_encoder.present
+        rpdo1, tpdo1, tpdo2 = self._configure_pdos(n, who, load_angle=first)
         option = d.abort_connection_option  # the config's (validated 0-3)
         what = f"abort connection option code ({option}: {ABORT_CONNECTION_OPTIONS[option]})"
         self.write(n, w.ABORT_CONNECTION_OPTION, 0, option, what)
@@ -314,17 +339,20 @@ class Cia402Master:
     def read(self, n: int, index: int, sub: int, what: str) -> Any:
         """SDO upload of ``index:sub`` from drive ``n``, refusals as one line (:meth:`refusal`)."""
         with self.refusal(self.who(n), index, sub, what):
-            return _sdo_var(self.nodes[n], index, sub).raw
+            return _sdo_var(self._node(n), index, sub).raw
 
     def write(self, n: int, index: int, sub: int, value: int, what: str) -> None:
         """SDO download of ``value`` to ``index:sub`` of drive ``n``, refusals as one line."""
         with self.refusal(self.who(n), index, sub, what):
-            _sdo_var(self.nodes[n], index, sub).raw = value
+            _sdo_var(self._node(n), index, sub).raw = value
+
+    def _node(self, n: int) -> canopen.RemoteNode:
+        return self.encoder if self.encoder is not None and n == self.encoder.id else self.nodes[n]
 
     @contextlib.contextmanager
     def refusal(self, who: str, index: int, sub: int, what: str) -> Iterator[None]:
         """Turn canopen's errors for object ``index:sub`` into one-line start-up refusals."""
-        obj = f"{what} 0x{index:04X}" + (f":{sub}" if sub else "")
+        obj = w.object_label(what, index, sub)
         try:
             yield
         except SdoAbortedError as exc:
@@ -333,10 +361,26 @@ class Cia402Master:
             ) from exc
         except SdoCommunicationError as exc:
             raise DadHilError(
-                f"{who}: {obj}: no SDO answer on {self.link.name} ({exc}); is the drive powered and on this bus?"
+                f"{who}: {obj}: no SDO answer on {self.link.name} ({exc}); is it powered and on this bus?"
             ) from exc
         except KeyError as exc:
             raise DadHilError(f"{who}: its EDS has no object {obj}; start-up refused") from exc
+
+
+class _EncoderSdo:
+    """The encoder's :class:`~dad_hil.loop.cia406.SdoPort`: canopen's client, through the master
+    (its refusals are one line; canopen encodes a value by the EDS's data type)."""
+
+    def __init__(self, master: Cia402Master, node_id: int) -> None:
+        self.master, self.node_id = master, node_id
+
+    def upload(self, index: int, sub: int, what: str) -> int:
+        """SDO upload of ``index:sub``."""
+        return int(self.master.read(self.node_id, index, sub, what))
+
+    def download(self, index: int, sub: int, value: int, size: int, what: str) -> None:
+        """SDO download of ``value`` to ``index:sub`` (its size is the EDS's)."""
+        self.master.write(self.node_id, index, sub, value, what)
 
 
 def _sdo_var(node: canopen.RemoteNode, index: int, sub: int) -> Any:

@@ -16,7 +16,9 @@ from typing import TYPE_CHECKING
 import can
 
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop import cia406
 from dad_hil.wire import odrive as w
+from dad_hil.wire.cia402 import object_label
 from dad_hil.wire.odrive import AxisState, ControlMode, InputMode
 
 if TYPE_CHECKING:
@@ -70,68 +72,45 @@ def _sdo(d: OdriveDrives, request: bytes, what: str) -> bytes:
     d._sdo = None
     d.link.send(can.Message(arbitration_id=0x600 + n, data=request, is_extended_id=False))
     if not _wait(d, max(ERROR_READ_S, d.cfg.realtime.startup_timeout_s), lambda: d._sdo is not None):
-        raise SafetyStop(f"load encoder (CiA 406 node {n}): no SDO answer for {what}; is it on this bus?")
+        raise SafetyStop(f"{cia406.who(n)}: no SDO answer for {what}; is it on this bus?")
     answer = d._sdo or b""
     if answer[:1] == b"\x80":
         from dad_hil.wire.cia402 import sdo_abort_text
 
         code = int.from_bytes(answer[4:8], "little")
         raise SafetyStop(
-            f"load encoder (CiA 406 node {n}): {what}: SDO abort 0x{code:08X} ({sdo_abort_text(code)}); start-up refused"
+            f"{cia406.who(n)}: {what}: SDO abort 0x{code:08X} ({sdo_abort_text(code)}); start-up refused"
         )
     return answer
 
 
-def _upload(d: OdriveDrives, index: int, sub: int, what: str) -> int:
-    answer = _sdo(d, bytes((0x40, index & 0xFF, index >> 8, sub, 0, 0, 0, 0)), what)
-    return int.from_bytes(answer[4:8], "little")
+class _ExpeditedSdo:
+    """The encoder's :class:`~dad_hil.loop.cia406.SdoPort` here: expedited transfers by
+    :func:`_sdo`, answered while :func:`_wait` receives (no notifier thread runs)."""
 
+    def __init__(self, d: OdriveDrives) -> None:
+        self.d = d
 
-def _download(d: OdriveDrives, index: int, sub: int, value: int, size: int, what: str) -> None:
-    command = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
-    payload = value.to_bytes(size, "little") + bytes(4 - size)
-    _sdo(d, bytes((command, index & 0xFF, index >> 8, sub)) + payload, what)
+    def upload(self, index: int, sub: int, what: str) -> int:
+        """Initiate upload of ``index:sub``; its expedited data."""
+        request = bytes((0x40, index & 0xFF, index >> 8, sub, 0, 0, 0, 0))
+        answer = _sdo(self.d, request, object_label(what, index, sub))
+        return int.from_bytes(answer[4:8], "little")
 
-
-def configure_encoder(d: OdriveDrives) -> None:
-    """The CiA 406 load encoder by SDO: NMT pre-operational; 0x1000 profile 406; 0x6001 = the
-    configured counts per turn; TPDO1 = 0x6004 position value, transmission type 1 (every SYNC);
-    0x1017 producer heartbeat = ``firmware.heartbeat_s``; NMT operational."""
-    n = d.encoder
-    if n is None:
-        return
-    link, enc = d.link, d.cfg.load_encoder
-    link.send(can.Message(arbitration_id=0, data=bytes((0x80, n)), is_extended_id=False))
-    device = _upload(d, 0x1000, 0, "device type 0x1000")
-    if device & 0xFFFF != 406:
-        raise SafetyStop(
-            f"load encoder (CiA 406 node {n}): device type 0x1000 = 0x{device:08X} is device profile"
-            f" {device & 0xFFFF}, not CiA 406 (an encoder); start-up refused"
+    def download(self, index: int, sub: int, value: int, size: int, what: str) -> None:
+        """Expedited download of ``size`` bytes of ``value`` to ``index:sub``."""
+        command = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
+        payload = value.to_bytes(size, "little") + bytes(4 - size)
+        _sdo(
+            self.d, bytes((command, index & 0xFF, index >> 8, sub)) + payload, object_label(what, index, sub)
         )
-    cpr = enc.counts_per_turn or d.cfg.rig.sensors.load_encoder_cpr
-    units = _upload(d, 0x6001, 0, "measuring units per revolution 0x6001")
-    if units != cpr:
-        raise SafetyStop(
-            f"load encoder (CiA 406 node {n}): measuring units per revolution 0x6001 = {units},"
-            f" the config says {cpr}; start-up refused"
-        )
-    for index, sub, value, size in (
-        (0x1800, 1, 0x80000180 + n, 4),  # TPDO1 invalid while it is mapped
-        (0x1A00, 0, 0, 1),
-        (0x1A00, 1, 0x60040020, 4),  # 0x6004 position value, 32 bits
-        (0x1A00, 0, 1, 1),
-        (0x1800, 2, 1, 1),  # synchronous, every SYNC
-        (0x1800, 1, 0x180 + n, 4),
-        (0x1017, 0, round(d.cfg.firmware.heartbeat_s * 1000), 2),
-    ):
-        _download(d, index, sub, value, size, f"0x{index:04X}:{sub}")
-    link.send(can.Message(arbitration_id=0, data=bytes((0x01, n)), is_extended_id=False))
 
 
 def startup(d: OdriveDrives, clear_faults: bool) -> None:
     """Bring every axis to CLOSED_LOOP_CONTROL in torque control, or refuse in one line."""
     timeout = d.cfg.realtime.startup_timeout_s
-    configure_encoder(d)
+    if d.encoder is not None:
+        cia406.configure_encoder(d.cfg, d.link, _ExpeditedSdo(d))
     if clear_faults:
         for n in d.nodes:
             d.link.send(d._msg(n, w.CLEAR_ERRORS))
@@ -217,9 +196,7 @@ def shutdown(d: OdriveDrives) -> dict[str, str]:
         with contextlib.suppress(Exception):
             sent[n] = link.send(d._msg(n, w.SET_AXIS_STATE, w.pack_u32(AxisState.IDLE)))
     d._cyclic = False
-    if d.encoder is not None:  # no more TPDOs
-        with contextlib.suppress(Exception):
-            link.send(can.Message(arbitration_id=0, data=bytes((0x80, d.encoder)), is_extended_id=False))
+    cia406.stop_encoder(d.cfg, link)  # no more TPDOs
     d.heartbeats.clear()
     with contextlib.suppress(Exception):
         _wait(d, 1.5 * d.cfg.firmware.heartbeat_s, lambda: all(_left(d, n) for n in d.nodes if sent.get(n)))

@@ -268,7 +268,7 @@ def schedule_load(
     d = dict(_shipped_dlcs()) if dlcs is None else dict(dlcs)
     frames = [d[MessageKind.SYNC]] + n_drives * [d[MessageKind.SETPOINT], d[MessageKind.FEEDBACK]]
     return _frames_load(
-        period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, d[MessageKind.STATUS]
+        period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, n_drives * [d[MessageKind.STATUS]]
     )
 
 
@@ -280,11 +280,12 @@ def _frames_load(
     fd: bool,
     data_bitrate: float | None,
     cycle_dlcs: list[int],
-    heartbeat_dlc: int,
-    extra_heartbeats: int = 0,
+    beat_dlcs: list[int],
+    polled_dlcs: tuple[list[int], int] = ([], 1),
 ) -> ScheduleLoad:
-    """The load of one cycle of frames of ``cycle_dlcs`` bytes per ``period_s``, plus one
-    heartbeat of ``heartbeat_dlc`` bytes per drive (and ``extra_heartbeats`` more) per ``heartbeat_s``."""
+    """The load of one cycle of frames of ``cycle_dlcs`` bytes per ``period_s``, one heartbeat
+    of each of ``beat_dlcs`` bytes per ``heartbeat_s``, and ``polled_dlcs`` = (frames, every n
+    cycles), counted at their average rate (every schedule's load is this one sum)."""
     if period_s <= 0:
         raise ValueError(f"period must be > 0, got {period_s}")
     if bitrate <= 0:
@@ -294,17 +295,17 @@ def _frames_load(
     if heartbeat_s <= 0:
         raise ValueError(f"heartbeat period must be > 0, got {heartbeat_s}")
     dbr = bitrate if data_bitrate is None or not fd else data_bitrate
+    polled, every = polled_dlcs
 
-    def t(n_data: int, worst: bool) -> float:
-        return frame_time_s(n_data, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst)
+    def t(dlcs: list[int], worst: bool) -> float:
+        return sum(frame_time_s(n, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) for n in dlcs)
 
-    def cycle(worst: bool) -> float:
-        return sum(t(n, worst) for n in cycle_dlcs)
+    def cycle(worst: bool) -> float:  # bus seconds per cycle, the polling averaged over its period
+        return t(cycle_dlcs, worst) + t(polled, worst) / every
 
     rate = 1.0 / period_s
-    hb_rate = (n_drives + extra_heartbeats) / heartbeat_s
-    worst_load = rate * cycle(True) + hb_rate * t(heartbeat_dlc, True)
-    nominal_load = rate * cycle(False) + hb_rate * t(heartbeat_dlc, False)
+    worst_load = rate * cycle(True) + t(beat_dlcs, True) / heartbeat_s
+    nominal_load = rate * cycle(False) + t(beat_dlcs, False) / heartbeat_s
     return ScheduleLoad(
         period_s=period_s,
         bitrate=bitrate,
@@ -313,14 +314,14 @@ def _frames_load(
         fd=fd,
         data_bitrate=dbr,
         frames_per_cycle=len(cycle_dlcs),
-        frames_per_s=rate * len(cycle_dlcs) + hb_rate,
+        frames_per_s=rate * (len(cycle_dlcs) + len(polled) / every) + len(beat_dlcs) / heartbeat_s,
         cycle_time_worst_s=cycle(True),
         worst_bits_per_s=worst_load * bitrate,
         nominal_bits_per_s=nominal_load * bitrate,
         worst_load=worst_load,
         nominal_load=nominal_load,
-        heartbeat_load=hb_rate * t(heartbeat_dlc, True),
-        heartbeats=n_drives + extra_heartbeats,
+        heartbeat_load=t(beat_dlcs, True) / heartbeat_s,
+        heartbeats=len(beat_dlcs),
     )
 
 
@@ -332,6 +333,7 @@ def cia402_schedule_load(
     fd: bool = False,
     data_bitrate: float | None = None,
     master_heartbeat: bool = True,
+    load_encoder: bool = False,
 ) -> ScheduleLoad:
     """Bus load of the CiA 402 schedule (:mod:`dad_hil.loop.cia402`) per ``period_s``.
 
@@ -343,10 +345,13 @@ def cia402_schedule_load(
     heartbeat consumer watches it; the master sends it every ``heartbeat_s`` rounded to whole
     cycles). At 1 kHz and 1 Mbit/s that is 610 bits per cycle worst case, 61.2 % of the bus with
     the three 1-byte heartbeats per 100 ms (``dad-hil check-config config/cia402.yaml`` prints it).
+
+    With ``load_encoder`` (a CiA 406 encoder) the encoder's TPDO1 (0x6004, 4 bytes) replaces the
+    first drive's TPDO2, and its 1-byte NMT heartbeat comes every ``heartbeat_s`` too.
     """
-    frames = [0] + n_drives * [4, 8] + ([4] if n_drives else [])
-    extra = 1 if master_heartbeat else 0
-    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 1, extra)
+    frames = [0] + n_drives * [4, 8] + ([4] if n_drives or load_encoder else [])
+    beats = [1] * (n_drives + (1 if master_heartbeat else 0) + (1 if load_encoder else 0))
+    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, beats)
 
 
 def odrive_schedule_load(
@@ -373,37 +378,10 @@ def odrive_schedule_load(
     TPDO1 (0x6004, 4 bytes), and every ``heartbeat_s`` its 1-byte NMT heartbeat: 73.1 % worst
     case at 1 kHz and 1 Mbit/s, over the default 70 % ceiling (``config/odrive.yaml`` sets 75 %).
     """
-    import dataclasses
-
     frames = n_drives * [8, 8] + ([0, 4] if load_encoder else [])
-    base = _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, 8)
-    dbr = bitrate if data_bitrate is None or not fd else data_bitrate
-
-    def poll(worst: bool) -> float:  # bus seconds per cycle, averaged over the polling period
-        t = sum(frame_time_s(n, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) for n in (0, 8))
-        return n_drives * t / iq_poll_cycles
-
-    def beat(worst: bool) -> float:  # the encoder's 1-byte heartbeat, bus seconds per second
-        return (
-            frame_time_s(1, bitrate, fd=fd, data_bitrate=dbr, worst_case=worst) / heartbeat_s
-            if load_encoder
-            else 0.0
-        )
-
-    rate = 1.0 / period_s
-    worst = base.worst_load + rate * poll(True) + beat(True)
-    nominal = base.nominal_load + rate * poll(False) + beat(False)
-    return dataclasses.replace(
-        base,
-        heartbeat_load=base.heartbeat_load + beat(True),
-        heartbeats=n_drives + (1 if load_encoder else 0),
-        frames_per_s=base.frames_per_s + rate * 2 * n_drives / iq_poll_cycles,
-        cycle_time_worst_s=base.cycle_time_worst_s + poll(True),
-        worst_bits_per_s=worst * bitrate,
-        nominal_bits_per_s=nominal * bitrate,
-        worst_load=worst,
-        nominal_load=nominal,
-    )
+    beats = n_drives * [8] + ([1] if load_encoder else [])
+    polled = (n_drives * [0, 8], iq_poll_cycles)
+    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, beats, polled)
 
 
 def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
@@ -411,7 +389,9 @@ def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
     drive profile (the drives' heartbeat period is ``firmware.heartbeat_s`` for both)."""
     args = (cfg.control.period_s, cfg.bus.bitrate, len(cfg.drives), cfg.firmware.heartbeat_s, cfg.bus.fd)
     if cfg.profile is DriveProfile.CIA402:
-        return cia402_schedule_load(*args, data_bitrate=cfg.bus.data_bitrate)
+        return cia402_schedule_load(
+            *args, data_bitrate=cfg.bus.data_bitrate, load_encoder=cfg.load_encoder.present
+        )
     if cfg.profile is DriveProfile.ODRIVE:
         from dad_hil.wire.odrive import IQ_POLL_CYCLES
 

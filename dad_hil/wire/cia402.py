@@ -48,6 +48,8 @@ __all__ = [
     "emcy_codes",
     "emcy_text",
     "emulated_rated_torque_mnm",
+    "encoder_tpdo",
+    "object_label",
     "planned_pdos",
     "sdo_abort_text",
     "state_name",
@@ -69,6 +71,8 @@ TARGET_TORQUE: Final = 0x6071
 MOTOR_RATED_TORQUE: Final = 0x6076
 TORQUE_ACTUAL: Final = 0x6077
 ADDITIONAL_POSITION: Final = 0x60E4
+ENCODER_POSITION_VALUE: Final = 0x6004
+"""CiA 406 position value (UNSIGNED32): the load angle of a CiA 406 load encoder."""
 SUPPORTED_MODES: Final = 0x6502
 
 DRIVE_PROFILE_402: Final = 402
@@ -276,13 +280,34 @@ def planned_pdos(cfg: Config) -> list[DrivePdos]:
             except ValueError as exc:
                 raise ValueError(f"{d.name}: its EDS {d.eds_path}: {exc}") from None
 
-        tpdo2 = layout(TPDO2_BASE + n, TPDO2_OBJECTS) if i == 0 else None
+        # The load angle: drive 1's 0x60E4:1, unless a CiA 406 encoder sends it (encoder_tpdo()).
+        tpdo2 = layout(TPDO2_BASE + n, TPDO2_OBJECTS) if i == 0 and not cfg.load_encoder.present else None
         out.append(
             DrivePdos(
                 n, d.name, layout(RPDO1_BASE + n, RPDO1_OBJECTS), layout(TPDO1_BASE + n, TPDO1_OBJECTS), tpdo2
             )
         )
     return out
+
+
+def object_label(what: str, index: int, sub: int) -> str:
+    """How a refusal names an object: ``"statusword 0x6041"``, ``"TPDO1 mapping 0x1A00:1"``."""
+    return f"{what} 0x{index:04X}" + (f":{sub}" if sub else "")
+
+
+def encoder_tpdo(cfg: Config) -> PdoLayout | None:
+    """The CiA 406 load encoder's TPDO1 as its start-up maps it (0x6004 position value, the type
+    of its EDS: UNSIGNED32), or None without one. KeyError / ValueError as :func:`planned_pdos`."""
+    import canopen
+
+    enc = cfg.load_encoder
+    if not enc.present:
+        return None
+    od = canopen.import_od(str(enc.eds_path), enc.node_id)
+    try:
+        return PdoLayout.from_mapping(TPDO1_BASE + enc.node_id, [_od_entry(od, ENCODER_POSITION_VALUE, 0)])
+    except KeyError as exc:
+        raise KeyError(f"load_encoder: its EDS {enc.eds_path} has no object {exc.args[0]}") from None
 
 
 # --- codes -------------------------------------------------------------------------------------

@@ -9,7 +9,10 @@ drive its RPDO1 (0x200 + node: controlword 0x6040, target torque 0x6071), TPDO1 
 statusword 0x6041, position actual 0x6064, torque actual 0x6077), the first drive's TPDO2
 (0x280 + node: the load angle, 0x60E4:1), EMCY (0x080 + node), heartbeat (0x700 + node) and
 SDO request (0x600 + node) and response (0x580 + node), and the master's heartbeat (0x77F): every
-frame of a session, start-up to shutdown, has its message.
+frame of a session, start-up to shutdown, has its message. With a CiA 406 load encoder
+(``load_encoder.profile: cia406``) the first drive has no TPDO2; the encoder (DBC node
+``load_encoder``) has its TPDO1 (0x180 + node: 0x6004 position value, UNSIGNED32), EMCY,
+heartbeat and SDO messages, named as a drive's.
 
 An SDO frame is decoded in the layout of an initiate (expedited or not), an abort and an
 initiate's answer, which is what the master's start-up sends and gets (objects up to 4 bytes):
@@ -35,9 +38,19 @@ from dad_hil.wire import cia402 as w
 if TYPE_CHECKING:
     from dad_hil.config import Config
 
-__all__ = ["MASTER_NODE_NAME", "cia402_database", "dbc_text", "export_dbc", "sdo_messages", "signal_name"]
+__all__ = [
+    "ENCODER_NODE_NAME",
+    "MASTER_NODE_NAME",
+    "cia402_database",
+    "dbc_text",
+    "export_dbc",
+    "sdo_messages",
+    "signal_name",
+]
 
 MASTER_NODE_NAME: Final = "master"
+ENCODER_NODE_NAME: Final = "load_encoder"
+"""The CiA 406 load encoder's DBC node and message prefix in a CiA 402 database."""
 
 _OBJECT_SIGNALS: Final = {
     # (index, sub) -> (signal suffix, unit, comment)
@@ -47,6 +60,7 @@ _OBJECT_SIGNALS: Final = {
     (w.POSITION_ACTUAL, 0): ("position_actual", "counts", "0x6064 position actual value (motor encoder)"),
     (w.TORQUE_ACTUAL, 0): ("torque_actual", "permille", "0x6077 torque actual value"),
     (w.ADDITIONAL_POSITION, 1): ("load_position", "counts", "0x60E4:1 additional position actual value (load encoder)"),
+    (w.ENCODER_POSITION_VALUE, 0): ("position_value", "counts", "0x6004 position value (CiA 406 load encoder, UNSIGNED32)"),
 }  # fmt: skip
 _NMT_STATES: Final[dict[int, str]] = {
     0x00: "boot_up",
@@ -209,6 +223,12 @@ def cia402_database(cfg: Config) -> Database:
             messages.append(_pdo_message("TPDO2", d.tpdo2, d.name, d.name, MASTER_NODE_NAME, note))
         messages.extend(_service_messages(d.name, d.node_id))
     nodes = [Node(MASTER_NODE_NAME)] + [Node(d.name) for d in drives]
+    encoder = w.encoder_tpdo(cfg)
+    if encoder is not None:
+        enc = ENCODER_NODE_NAME
+        messages.append(_pdo_message("TPDO1", encoder, enc, enc, MASTER_NODE_NAME, ""))
+        messages.extend(_service_messages(enc, cfg.load_encoder.node_id))
+        nodes.append(Node(enc))
     db = Database(messages=messages, nodes=nodes)
     db.refresh()
     return db

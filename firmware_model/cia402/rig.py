@@ -15,7 +15,10 @@ On each SYNC (COB-ID 0x080), in this order:
 2. the sensors are latched from the physics state at this instant: own motor encoder -> 0x6064,
    load encoder -> 0x60E4:1 (both drives report it), motor current -> 0x6077;
 3. the TPDOs due are sent (NMT OPERATIONAL only);
-4. the physics advances one period under the two currents of step 1.
+4. with a CiA 406 load encoder (``load_encoder.profile: cia406``, :mod:`firmware_model.cia406`
+   on the rig's network), its heartbeat when due and its TPDO1 (0x6004, latched at the same
+   instant as the drives' sensors), after the drives' TPDOs;
+5. the physics advances one period under the two currents of step 1.
 
 So a controlword sent after SYNC k shows in the statusword of the TPDO at SYNC k+1, and a target
 torque sent after SYNC k acts on the plant from SYNC k+1 on -- one cycle, as in
@@ -52,11 +55,13 @@ import numpy as np
 from dad_hil.config import Config
 from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.slave import Cia402Slave
+from firmware_model.cia406 import Cia406Encoder
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
 from firmware_model.faults import heartbeat_silences
 from firmware_model.physics import (
     X_I1,
     X_I2,
+    X_TL,
     Rig,
     advance,
     initial_state,
@@ -85,7 +90,9 @@ class Cia402Rig:
     ``lockstep=True`` (the default): one control period per SYNC, the drives' clock is the SYNC
     count. ``lockstep=False``: the physics follows ``clock`` (wall seconds), as the native
     real-time emulator's does, and the drives' deadlines and heartbeats run on it too (someone
-    must call :meth:`poll` between SYNCs: :meth:`run` does). The rig takes ownership of ``bus``:
+    must call :meth:`poll` between SYNCs: :meth:`run` does). ``engaged`` (default: motor 2 only
+    with a D-AD allocation, as :class:`firmware_model.plant.Plant` and the simulator) says which
+    meshes are engaged. The rig takes ownership of ``bus``:
     :meth:`close` (or leaving a ``with`` block) shuts it down.
     """
 
@@ -94,12 +101,12 @@ class Cia402Rig:
         cfg: Config,
         bus: can.BusABC,
         *,
-        engaged: tuple[bool, bool] = (True, True),
+        engaged: tuple[bool, bool] | None = None,
         lockstep: bool = True,
         clock: Callable[[], float] = time.perf_counter,
     ) -> None:
-        try:
-            self._build(cfg, bus, engaged, lockstep, clock)
+        try:  # by default, as the native plant and the simulator: "single" disengages motor 2
+            self._build(cfg, bus, engaged or (True, cfg.control.allocation.is_dad), lockstep, clock)
         except BaseException:
             bus.shutdown()  # ours from the first line, as promised
             raise
@@ -147,6 +154,9 @@ class Cia402Rig:
         )
         for s in self.slaves:
             s.attach(self.network)
+        enc = Cia406Encoder(cfg, bus, self.network) if cfg.load_encoder.present else None
+        self.encoder: Cia406Encoder | None = enc
+        """The CiA 406 load encoder, when the config has one (its SDO server on the rig's network)."""
         self.network.subscribe(obj.NMT_COB_ID, self._on_nmt)  # after the slaves' own handlers
         self.network.subscribe(obj.SYNC_COB_ID, self._on_sync)
         self.network.connect()
@@ -188,6 +198,8 @@ class Cia402Rig:
                 s.check(t)
         for s in self.slaves:
             s.counters.heartbeats += s.node.produce_heartbeat(t)
+        if self.encoder is not None:
+            self.encoder.poll(t)
 
     def wall_time(self) -> float:
         """The drives' clock as the wall sees it. Real time: :meth:`now`. Lockstep: the SYNC
@@ -223,10 +235,14 @@ class Cia402Rig:
                     "error_code": s.drive.error_code,
                     **vars(s.counters),
                 }
+            if self.encoder is not None:
+                out["load_encoder"] = self.encoder.report()
             return out
 
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
+            if self.encoder is not None:
+                self.encoder.nmt(data, self.now())
             before, self._operational = (
                 self._operational,
                 any(s.nmt_state == "OPERATIONAL" for s in self.slaves),
@@ -265,6 +281,7 @@ class Cia402Rig:
                 self.truth.latch(k, self.rig.state, self.rig.params)
             load, m1, m2 = self.rig.counts()
             x = self.rig.state
+            load_rad = float(x[X_TL])
             for i, (s, m, cur) in enumerate(zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True)):
                 s.latch(position=m, load_position=load, current_a=float(cur))
                 s.node.nmt.silent = any(d == i and a <= k < b for d, a, b in self._silence)
@@ -273,6 +290,9 @@ class Cia402Rig:
             # (so in lockstep it sees the beat in this very cycle, deterministically).
             s.counters.heartbeats += s.node.produce_heartbeat(now)
             s.send_tpdos()
+        if self.encoder is not None:  # last: its TPDO completes drive 1's feedback
+            self.encoder.poll(now)
+            self.encoder.sync(load_rad)
         with self._synced:
             if self.lockstep:
                 self._advance(i1, i2, self.rig.substeps)

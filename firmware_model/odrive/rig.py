@@ -44,10 +44,10 @@ import numpy as np
 from dad_hil.config import Config
 from dad_hil.transport.link import Link
 from dad_hil.wire import odrive as w
+from firmware_model.cia406 import Cia406Encoder
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
 from firmware_model.emulator import SEND_POLICY
 from firmware_model.odrive.axis import OdriveAxis
-from firmware_model.odrive.encoder import Cia406Encoder
 from firmware_model.physics import X_I1, X_I2, X_TL
 from firmware_model.plant import Plant
 

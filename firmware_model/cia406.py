@@ -1,4 +1,6 @@
-"""An emulated CiA 406 absolute rotary encoder on the load shaft (``load_encoder.profile: cia406``).
+"""An emulated CiA 406 absolute rotary encoder on the load shaft (``load_encoder.profile: cia406``),
+hosted by the ODrive rig (:mod:`firmware_model.odrive.rig`) and the CiA 402 rig
+(:mod:`firmware_model.cia402.rig`).
 
 :class:`Cia406Encoder` is a ``canopen`` LocalNode built from its EDS (``config/cia406_encoder.eds``
 by default): the master configures it by SDO -- canopen's own SDO server answers from the object
@@ -11,9 +13,11 @@ dictionary -- and the encoder acts on what was written:
   angle as whole counts of 0x6001 per revolution into 0x6004 and sends TPDO1 (4 bytes);
 * heartbeat: every 0x1017 ms (0 = none) on the clock the rig gives it.
 
-It is fed by :class:`firmware_model.odrive.rig.OdriveRig` in the rig's own thread (canopen's
+The ODrive rig feeds it in the rig's own thread (:meth:`Cia406Encoder.handle`; canopen's
 ``Network.notify`` dispatches a frame to the SDO server synchronously; no notifier thread), so a
-lockstep run stays deterministic.
+lockstep run stays deterministic. The CiA 402 rig gives it its own ``canopen.Network`` instead,
+whose notifier thread serves the SDO and calls the rig's NMT and SYNC handlers, which pass them
+on (:meth:`Cia406Encoder.nmt`, :meth:`Cia406Encoder.sync`).
 """
 
 from __future__ import annotations
@@ -47,10 +51,11 @@ def _no_thread(*_args: object) -> None:
 class Cia406Encoder:
     """The encoder as a LocalNode on ``bus`` (see the module docstring)."""
 
-    def __init__(self, cfg: Config, bus: can.BusABC) -> None:
+    def __init__(self, cfg: Config, bus: can.BusABC, network: canopen.Network | None = None) -> None:
         enc = cfg.load_encoder
         self.node_id = enc.node_id
-        self.network = canopen.Network(bus)  # sends through ``bus``; frames are fed by notify()
+        # Without ``network``, one of its own that sends through ``bus``, fed by handle().
+        self.network = canopen.Network(bus) if network is None else network
         self.node = canopen.LocalNode(enc.node_id, str(enc.eds_path))
         self.network.add_node(self.node)
         # canopen's NMT slave would start its own heartbeat thread (wall clock, its own state byte)
@@ -76,18 +81,21 @@ class Cia406Encoder:
     def handle(self, msg: can.Message, load_rad: float, now: float) -> bool:
         """One frame at ``now`` (the load angle then is ``load_rad``); True when it was the encoder's."""
         cob = msg.arbitration_id
-        if cob == 0x000 and len(msg.data) >= 2 and msg.data[1] in (0, self.node_id):
-            self._nmt(msg.data[0], now)
-            return True
+        if cob == 0x000:
+            return self.nmt(msg.data, now)
         if cob == 0x080:
-            self._sync(load_rad)
+            self.sync(load_rad)
             return False  # a SYNC is everyone's
         if cob == 0x600 + self.node_id:
             self.network.notify(cob, bytearray(msg.data), msg.timestamp)
             return True
         return False
 
-    def _nmt(self, command: int, now: float) -> None:
+    def nmt(self, data: bytes | bytearray, now: float) -> bool:
+        """An NMT frame at ``now``; True when it was addressed to the encoder (or to all)."""
+        if len(data) < 2 or data[1] not in (0, self.node_id):
+            return False
+        command = data[0]
         if command == 0x01:
             self.state = "OPERATIONAL"
         elif command == 0x02:
@@ -95,8 +103,10 @@ class Cia406Encoder:
         elif command in (0x80, 0x81, 0x82):
             self.state = "PRE-OPERATIONAL"
         self._next_beat = now  # the producer starts (or restarts) at once
+        return True
 
-    def _sync(self, load_rad: float) -> None:
+    def sync(self, load_rad: float) -> None:
+        """A SYNC with the load at ``load_rad``: latch 0x6004 and send TPDO1 (module docstring)."""
         if self.state != "OPERATIONAL":
             return
         cob_id, trans = self._u(TPDO1_COMM, 1), self._u(TPDO1_COMM, 2)
