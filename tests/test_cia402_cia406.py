@@ -13,8 +13,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -33,6 +32,7 @@ from dad_hil.wire import cia402 as w
 from dad_hil.wire.busload import frame_time_s, schedule_load_from_config
 from dad_hil.wire.dbc_export import dbc_text
 from firmware_model.cia402 import Cia402Rig, State
+from tests.test_cia402_master import rig_and_controller
 
 CIA402_YAML = shipped_file("cia402.yaml")
 ENC = 16
@@ -44,20 +44,6 @@ SIGNALS = ("theta", "i1_cmd", "i2_cmd", "i1_meas", "i2_meas", "load_counts", "mo
 @pytest.fixture(scope="module")
 def enc_cfg() -> Config:
     return load_config(CIA402_YAML).with_changes(**WITH_ENCODER)
-
-
-@contextmanager
-def rig_and_controller(
-    cfg: Config, channel: str, rig_cfg: Config | None = None
-) -> Iterator[tuple[Cia402Rig, Controller]]:
-    """The emulated rig (from ``rig_cfg``, default ``cfg``) and a lockstep controller on one channel."""
-    rig = Cia402Rig(rig_cfg or cfg, can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
-    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-    try:
-        yield rig, Controller(cfg, loop_link(bus, cfg, name="test bus", peer_in_process=True), lockstep=True)
-    finally:
-        bus.shutdown()
-        rig.close()
 
 
 def _wait_for(what: Callable[[], bool]) -> bool:

@@ -32,9 +32,12 @@ CIA402_YAML = shipped_file("cia402.yaml")
 
 
 @contextmanager
-def rig_and_controller(cfg: Config, channel: str) -> Iterator[tuple[Cia402Rig, Controller]]:
-    """The emulated rig and a lockstep controller on two virtual buses of one channel."""
-    rig = Cia402Rig(cfg, can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
+def rig_and_controller(
+    cfg: Config, channel: str, rig_cfg: Config | None = None
+) -> Iterator[tuple[Cia402Rig, Controller]]:
+    """The emulated rig (built from ``rig_cfg``, default ``cfg``) and a lockstep controller on
+    two virtual buses of one channel."""
+    rig = Cia402Rig(rig_cfg or cfg, can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
         yield rig, Controller(cfg, loop_link(bus, cfg, name="test bus", peer_in_process=True), lockstep=True)
