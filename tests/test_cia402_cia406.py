@@ -54,9 +54,14 @@ def _wait_for(what: Callable[[], bool]) -> bool:
     return what()
 
 
-@pytest.mark.parametrize("allocation", ["dad-constant", "single"])
-def test_lockstep_run_equals_simulate_bit_for_bit(enc_cfg: Config, allocation: str) -> None:
+@pytest.mark.parametrize(
+    ("allocation", "encoder"), [("dad-constant", True), ("single", True), ("single", False)]
+)
+def test_lockstep_run_equals_simulate_bit_for_bit(enc_cfg: Config, allocation: str, encoder: bool) -> None:
+    """Also without the encoder for ``single``: the CiA 402 rig disengages motor 2 as the simulator does."""
     cfg = enc_cfg.with_changes(**{"control.allocation": allocation})
+    if not encoder:
+        cfg = cfg.with_changes(**{"load_encoder.profile": "none"})
     out = run_rig(cfg, lockstep=True, duration=2.0)
     assert out.result.error is None and out.result.stop_reason == "completed"
     assert out.result.stats.cycles == 2000 and out.result.stats.stale_feedback == 0
