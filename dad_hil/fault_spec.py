@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "CIA402_FAULT_KINDS",
+    "ODRIVE_FAULT_KINDS",
     "CorruptMode",
     "Encoder",
     "FaultKind",
@@ -72,7 +73,8 @@ class FaultKind(enum.StrEnum):
     REORDER_SETPOINT = "reorder-setpoint"
     """Two cycles' SETPOINTs to the drive swapped: a cycle's frame arrives after the next one's."""
     HEARTBEAT_SILENT = "heartbeat-silent"
-    """CiA 402 only: the drive's heartbeat producer (0x1017) falls silent; all else goes on."""
+    """CiA 402 and ODrive: the drive's heartbeat (0x1017 producer, the axis's Heartbeat) falls
+    silent; all else goes on."""
     REORDER_FEEDBACK = "reorder-feedback"
     """Two cycles' FEEDBACK of the drive swapped: a cycle's frame goes out after the next one's."""
     FLIP_BIT = "flip-bit"
@@ -168,6 +170,31 @@ class FaultSpec:
 CIA402_FAULT_KINDS = frozenset({FaultKind.HEARTBEAT_SILENT})
 """The kinds the emulated CiA 402 rig carries out (:mod:`firmware_model.cia402.rig`)."""
 
+ODRIVE_FAULT_KINDS = frozenset(
+    {
+        FaultKind.DROP_FEEDBACK,
+        FaultKind.DELAY_FEEDBACK,
+        FaultKind.DUPLICATE_FEEDBACK,
+        FaultKind.CORRUPT_FEEDBACK,
+        FaultKind.FROZEN_FEEDBACK,
+        FaultKind.FLIP_BIT,
+        FaultKind.ENCODER_GLITCH,
+        FaultKind.OVERCURRENT,
+        FaultKind.SUPPLY_SAG,
+        FaultKind.REBOOT,
+        FaultKind.STALL,
+        FaultKind.BABBLE,
+        FaultKind.ERROR_FRAMES,
+        FaultKind.DROP_SETPOINT,
+        FaultKind.DUPLICATE_SETPOINT,
+        FaultKind.HEARTBEAT_SILENT,
+    }
+)
+"""The kinds the emulated ODrive axes carry out (:mod:`firmware_model.odrive.faults`). Not:
+reordered or delayed frames between cycles and drives (an axis applies a torque on arrival and
+its estimates carry no cycle field, so these are the delayed and duplicated kinds again), and
+bus-off (0.5.x has no error for it)."""
+
 
 def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
     """(dotted key, problem) for every fault entry that does not fit the rest of ``cfg``."""
@@ -182,19 +209,35 @@ def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
             yield f"{key}.duration_s", "give duration_cycles or duration_s, not both"
         if f.kind == FaultKind.SUPPLY_SAG and f.voltage_v >= cfg.rig.drive.supply_voltage_v:
             yield f"{key}.voltage_v", f"must be below the supply ({cfg.rig.drive.supply_voltage_v:g} V)"
-        cia402 = str(getattr(cfg.profile, "value", cfg.profile)) == "cia402"
-        if f.kind == FaultKind.HEARTBEAT_SILENT and not cia402:
-            yield f"{key}.kind", "heartbeat-silent needs profile cia402 (native drives beat with STATUS)"
-        if str(getattr(cfg.profile, "value", cfg.profile)) == "odrive":
+        profile = str(getattr(cfg.profile, "value", cfg.profile))
+        cia402 = profile == "cia402"
+        if f.kind == FaultKind.HEARTBEAT_SILENT and profile == "native":
             yield (
                 f"{key}.kind",
-                "profile odrive injects no faults yet (the emulated ODrive axes carry out none)",
+                "heartbeat-silent needs profile cia402 or odrive (native drives beat with STATUS)",
             )
+        if profile == "odrive":
+            yield from _odrive_problems(cfg, key, f)
         if cia402 and f.kind not in CIA402_FAULT_KINDS:
             kinds = ", ".join(k.value for k in CIA402_FAULT_KINDS)
             yield f"{key}.kind", f"profile cia402 injects only {kinds} (the rest is the native emulator's)"
         if f.kind == FaultKind.ENCODER_GLITCH and f.counts == 0:
             yield f"{key}.counts", "must not be 0 (a glitch moves the encoder)"
+
+
+def _odrive_problems(cfg: Config, key: str, f: FaultSpec) -> Iterator[tuple[str, str]]:
+    """What an ODrive rig cannot carry out of fault ``f``."""
+    if f.kind not in ODRIVE_FAULT_KINDS:
+        yield (
+            f"{key}.kind",
+            f"profile odrive does not inject {f.kind.value} (an ODrive axis has no such fault over"
+            " CAN Simple; see the README's ODrive faults)",
+        )
+    elif f.kind == FaultKind.ENCODER_GLITCH and f.encoder == Encoder.LOAD and not cfg.load_encoder.present:
+        yield (
+            f"{key}.encoder",
+            "profile odrive without a load encoder has no load encoder to glitch (use motor)",
+        )
 
 
 def parse_fault_arg(text: str) -> dict[str, Any]:

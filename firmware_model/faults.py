@@ -69,9 +69,14 @@ __all__ = [
     "OVERCURRENT_FACTOR",
     "OVERCURRENT_SAMPLES",
     "UNDERVOLTAGE_FRACTION",
+    "ActiveFault",
     "FaultInjector",
     "MutableLink",
+    "copy_frame",
+    "fault_window",
+    "flip_bit",
     "heartbeat_silences",
+    "noise_frames",
 ]
 
 OVERCURRENT_FACTOR: Final = 1.5
@@ -120,8 +125,9 @@ class MutableLink(Link):
 
 
 @dataclass
-class _Active:
-    """One configured fault and its state in the current session."""
+class ActiveFault:
+    """One configured fault and its state in the current session (also the ODrive rig's,
+    :mod:`firmware_model.odrive.faults`)."""
 
     spec: FaultSpec
     drive: int
@@ -168,7 +174,7 @@ class FaultInjector:
         self._oc_run = [0] * len(drives)
         names = [d.name for d in cfg.drives]
         self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
-        self._faults: list[_Active] = []
+        self._faults: list[ActiveFault] = []
         self.reset()
 
     @classmethod
@@ -228,7 +234,7 @@ class FaultInjector:
     def reset(self) -> None:
         """A new session: every fault armed again, every generator re-seeded."""
         period = self._cfg.control.period_s
-        self._faults = [_Active(s, i, *_window(s, period)) for s, i in self._specs]
+        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
         self._oc_run = [0] * len(self._drives)
         self._params[physics.P_VS] = self._supply_v
         self._link.muted = False
@@ -254,7 +260,7 @@ class FaultInjector:
             elif kind == FaultKind.STALL:
                 muted = True
             elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
-                extra += _noise(f.spec)
+                extra += noise_frames(f.spec)
         self._params[physics.P_VS] = supply
         if supply < UNDERVOLTAGE_FRACTION * self._supply_v:
             for d in self._drives:
@@ -266,7 +272,7 @@ class FaultInjector:
         self.injected += len(extra)
         return extra
 
-    def _bus_off(self, f: _Active) -> set[int]:
+    def _bus_off(self, f: ActiveFault) -> set[int]:
         """A bus-off cycle of ``f``'s drive: the trip on its first, and the ids it cannot send."""
         drive = self._drives[f.drive]
         if not f.fired:
@@ -345,7 +351,7 @@ class FaultInjector:
             drive.trip(FaultCode.OVERCURRENT)
             self.injected += 1
 
-    def _frame_fault(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
+    def _frame_fault(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
         """Apply one frame fault to this cycle's frames."""
         kind = f.spec.kind
         if kind == FaultKind.DELAY_FEEDBACK:
@@ -362,19 +368,19 @@ class FaultInjector:
             if f.held is None:
                 f.held = frames[-1]
             self.injected += 1
-            return [*frames[:-1], _copy(f.held)]
+            return [*frames[:-1], copy_frame(f.held)]
         if not f.hits(k):
             return frames
         self.injected += 1
         if kind == FaultKind.DROP_FEEDBACK:
             return frames[:-1]
         if kind == FaultKind.DUPLICATE_FEEDBACK:
-            return [*frames, _copy(frames[-1])]
+            return [*frames, copy_frame(frames[-1])]
         if kind == FaultKind.FLIP_BIT:
-            return [*frames[:-1], _flip(frames[-1], f.spec.bit, f.rng)]
-        return [*frames[:-1], _corrupt(frames[-1], f.spec.mode)]
+            return [*frames[:-1], flip_bit(frames[-1], f.spec.bit, f.rng)]
+        return [*frames[:-1], corrupt_frame(frames[-1], f.spec.mode)]
 
-    def _reorder(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
+    def _reorder(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
         """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
         late, f.held = f.held, None
         if late is not None:
@@ -386,7 +392,7 @@ class FaultInjector:
         return frames
 
 
-def _window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
+def fault_window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
     """The fault's cycles; a bus-off without recovery lasts to the end of the session."""
     first, end = spec.window(period_s)
     if spec.kind == FaultKind.BUS_OFF and not spec.recover:
@@ -394,7 +400,7 @@ def _window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
     return first, end
 
 
-def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
+def flip_bit(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
     """A copy with payload ``bit`` (-1: one drawn from ``rng``) flipped (a corrupted sender)."""
     data = bytearray(msg.data)
     bit = bit if 0 <= bit < 8 * len(data) else int(rng.integers(0, 8 * len(data)))
@@ -402,7 +408,7 @@ def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
     return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
 
 
-def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
+def corrupt_frame(msg: can.Message, mode: CorruptMode) -> can.Message:
     """A damaged copy: one byte short, or the state nibble (bits 60..63) at 15, undefined."""
     data = bytearray(msg.data)
     if mode == CorruptMode.DLC:
@@ -412,16 +418,16 @@ def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
     return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
 
 
-def _noise(spec: FaultSpec) -> list[can.Message]:
+def noise_frames(spec: FaultSpec) -> list[can.Message]:
     """One cycle of a babbling node or of an error-frame burst."""
     if spec.kind == FaultKind.BABBLE:
         frame = can.Message(arbitration_id=spec.arbitration_id, data=bytes(8), is_extended_id=False)
     else:
         frame = can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, dlc=8)
-    return [frame] + [_copy(frame) for _ in range(spec.frames - 1)]
+    return [frame] + [copy_frame(frame) for _ in range(spec.frames - 1)]
 
 
-def _copy(msg: can.Message) -> can.Message:
+def copy_frame(msg: can.Message) -> can.Message:
     """A fresh copy (a python-can message is mutable: a frame sent twice must be two objects)."""
     return can.Message(
         arbitration_id=msg.arbitration_id,

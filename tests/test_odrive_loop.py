@@ -466,8 +466,3 @@ def test_load_encoder_config_refusals_are_one_line(
     with pytest.raises(ConfigError) as err:
         odrive_cfg.with_changes(**changes)
     assert line in str(err.value) and "\n" not in str(err.value)
-
-
-def test_faults_are_refused_for_the_odrive_profile(odrive_cfg: Config) -> None:
-    with pytest.raises(ConfigError, match=r"faults\[0\]\.kind: profile odrive injects no faults yet"):
-        odrive_cfg.with_changes(faults=[{"kind": "drop-feedback", "start_cycle": 5}])

@@ -143,12 +143,11 @@ def _emulate_odrive(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
     """``profile: odrive``: two ODrive CAN Simple axes and the physics (:mod:`firmware_model.odrive`).
 
     The same stop, --duration and --json as native; the counters are the rig's (sessions, lockstep
-    ticks, per axis: state, errors, torques, estimates, heartbeats, watchdog trips).
+    ticks, faults injected, per axis: state, errors, torques, estimates, heartbeats, watchdog
+    trips). --fault takes the kinds the ODrive axes carry out (the config check refuses the rest).
     """
     from firmware_model.odrive.rig import OdriveRig
 
-    if cfg.faults:
-        raise DadHilError(f"{cfg.source}: faults: the emulated ODrive axes inject none yet")
     stop = threading.Event()
     with _stop_on_signals(stop):
         bus = open_bus(*spec)
@@ -166,7 +165,7 @@ def _emulate_odrive(cfg: Config, spec: BusSpec, args: argparse.Namespace) -> int
             {"interface": spec.interface, "channel": spec.channel, "profile": "odrive", **stats}
         )
         return 0
-    for key in ("sessions", "ticks"):
+    for key in ("sessions", "ticks", "faults_injected"):
         print(f"{key:<22}{stats.pop(key)}")
     enc = stats.pop("load_encoder", None)
     if enc is not None:

@@ -65,6 +65,8 @@ class MatrixRow:
     """The fault's frames are corrupted or implausible: the controller must never act on them."""
     visible: bool = True
     """False: nothing of it reaches the controller (a lost setpoint the drive rides through)."""
+    cycles: int = RUN_CYCLES
+    """Length of the row's run."""
 
 
 def matrix_rows(cfg: Config) -> list[MatrixRow]:
@@ -74,6 +76,8 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
     stale = cfg.realtime.stale_feedback_cycles
     longer = 2 * stale + 10
     watchdog = round(cfg.firmware.watchdog_s / cfg.control.period_s)
+    if str(cfg.profile) == "odrive":
+        return _odrive_rows(cfg, stale, longer, watchdog)
     return [
         MatrixRow("none", {}, False, 0),
         MatrixRow("drop 1 frame", {"kind": "drop-feedback"}, False, 0),
@@ -130,6 +134,97 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
     ]
 
 
+def _odrive_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[MatrixRow]:
+    """The matrix of ``profile: odrive`` (the kinds of :data:`~dad_hil.fault_spec.ODRIVE_FAULT_KINDS`).
+
+    An axis that trips (watchdog, over-current, DC bus, reboot) zeroes its own current at once
+    and tells the controller with its next Heartbeat: such a stop comes within one heartbeat
+    period ``beat`` of the trip. A silent heartbeat stops the run once the consumer's limit
+    (three periods, counted from the last beat heard, at most ``beat`` before the fault) passed.
+    """
+    from dad_hil.loop.odrive import HEARTBEAT_TIMEOUT_PERIODS
+    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
+
+    beat = max(1, round(cfg.firmware.heartbeat_s / cfg.control.period_s))
+    silent = HEARTBEAT_TIMEOUT_PERIODS * beat + 1
+    foreign = (1 + max(d.node_id for d in cfg.drives)) << 5
+    return [
+        MatrixRow("none", {}, False, 0),
+        MatrixRow("drop 1 estimate", {"kind": "drop-feedback"}, False, 0),
+        MatrixRow("drop burst", {"kind": "drop-feedback", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("drop 1 torque", {"kind": "drop-setpoint"}, False, 0, visible=False),
+        MatrixRow(
+            "drop torque burst (watchdog)",
+            {"kind": "drop-setpoint", "duration_cycles": watchdog + beat + 20},
+            True,
+            watchdog + beat,
+        ),
+        MatrixRow(
+            "duplicate torque", {"kind": "duplicate-setpoint", "duration_cycles": 20}, False, 0, visible=False
+        ),
+        *_odrive_estimate_rows(cfg, stale, longer),
+        MatrixRow(
+            "overcurrent",
+            {"kind": "overcurrent", "duration_cycles": longer},
+            True,
+            OVERCURRENT_SAMPLES - 1 + beat,
+        ),
+        MatrixRow("supply sag (DC bus)", {"kind": "supply-sag", "duration_cycles": longer}, True, beat),
+        MatrixRow("reboot", {"kind": "reboot"}, True, beat),
+        MatrixRow(
+            "heartbeat silent short",
+            {"kind": "heartbeat-silent", "duration_cycles": beat},
+            False,
+            0,
+            visible=False,
+        ),
+        MatrixRow(
+            "heartbeat silent",
+            {"kind": "heartbeat-silent", "duration_cycles": silent + 20},
+            True,
+            silent,
+            cycles=FAULT_CYCLE + silent + 50,
+        ),
+        MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
+        MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
+        # Every 11-bit id is some ODrive node's: the babbler floods the lowest id of a node that
+        # is not ours (one of ours, e.g. 0x001 = node 0's Heartbeat, would impersonate the axis).
+        MatrixRow("babble", {"kind": "babble", "duration_cycles": 50, "arbitration_id": foreign}, False, 0),
+        MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
+    ]
+
+
+def _odrive_estimate_rows(cfg: Config, stale: int, longer: int) -> list[MatrixRow]:
+    """The ODrive matrix's rows on the axes' Get_Encoder_Estimates and the load encoder."""
+    return [
+        MatrixRow("delay 1 estimate", {"kind": "delay-feedback"}, False, 0),
+        MatrixRow("duplicate estimate", {"kind": "duplicate-feedback", "duration_cycles": 20}, False, 0),
+        MatrixRow("corrupt dlc", {"kind": "corrupt-feedback", "mode": "dlc"}, False, 0, True),
+        MatrixRow("corrupt value (NaN)", {"kind": "corrupt-feedback", "mode": "value"}, False, 0, True),
+        MatrixRow("frozen estimate", {"kind": "frozen-feedback", "duration_cycles": longer}, True, stale),
+        MatrixRow("flip bit (exponent)", {"kind": "flip-bit", "bit": 30}, False, 0, True),
+        *(
+            [MatrixRow("load encoder glitch", {"kind": "encoder-glitch"}, False, 0, True)]
+            if cfg.load_encoder.present
+            else []
+        ),
+        MatrixRow(
+            "motor encoder glitch",
+            {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000},
+            False,
+            0,
+            True,
+        ),
+        MatrixRow(
+            "motor encoder offset",
+            {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000, "duration_cycles": longer},
+            True,
+            stale - 1,
+            True,
+        ),
+    ]
+
+
 @dataclass
 class FaultRow:
     """What one row's run showed (plain data: :meth:`FaultMatrix.as_dict`)."""
@@ -179,7 +274,7 @@ def run_fault_matrix(
             run_cfg = base.with_changes(faults=faults)
             log = Path(tmp) / f"row{i}.log"
             outcome = run_rig(
-                run_cfg, duration=RUN_CYCLES * cfg.control.period_s, lockstep=True, log=str(log)
+                run_cfg, duration=row.cycles * cfg.control.period_s, lockstep=True, log=str(log)
             )
             results.append(_judge(row, run_cfg, outcome, log))
     return FaultMatrix(alloc, cfg.source, results)
@@ -205,7 +300,7 @@ def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> Fault
     zero = None
     if stop is not None:
         zero = stop + 1 - start
-        problems += _zero_problems(report, stop)
+        problems += _zero_problems(report, stop, str(cfg.profile) == "odrive")
     if row.stops and (stop is None or stop - start > row.within):
         problems.append(f"expected a stop within {row.within} cycles, got {result.stop_reason}")
     if not row.stops and (stop is not None or result.stop_reason != "completed"):
@@ -239,15 +334,33 @@ def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> Fault
     )
 
 
-def _zero_problems(report: dict[str, Any], stop: int) -> list[str]:
-    """Whether both emulated drives were at zero current, not ENABLED, with no SYNC after the stop."""
+def _zero_problems(report: dict[str, Any], stop: int, odrive: bool = False) -> list[str]:
+    """Whether both emulated drives were at zero current, not ENABLED, with no SYNC after the stop
+    (ODrive: both axes out of CLOSED_LOOP_CONTROL at zero current, and no tick after the one of
+    the shutdown's zero torques: the plant ran under no other torque than the stop cycle's)."""
     emulator = report.get("emulator") or {}
+    if odrive:
+        return _odrive_zero_problems(emulator, stop)
     problems = []
     for d in emulator.get("drives", ()):
         if d["state"] == "ENABLED" or d["applied_current_a"] != 0.0:
             problems.append(f"{d['name']} still {d['state']} at {d['applied_current_a']:g} A after the stop")
     if emulator.get("syncs", 0) > stop + 1:
         problems.append(f"{emulator['syncs'] - stop - 1} SYNC(s) after the stop")
+    return problems
+
+
+def _odrive_zero_problems(emulator: dict[str, Any], stop: int) -> list[str]:
+    """:func:`_zero_problems` for the emulated ODrive axes (their report is keyed by drive name)."""
+    problems = []
+    for name, axis in emulator.items():
+        if not isinstance(axis, dict) or "applied_current_a" not in axis:
+            continue  # the counters beside the axes
+        if axis["state"] == "CLOSED_LOOP_CONTROL" or axis["applied_current_a"] != 0.0:
+            problems.append(f"{name} still {axis['state']} at {axis['applied_current_a']:g} A after the stop")
+    # Ticks: the start-up's (latch only), one per cycle before the stop, the shutdown's zero torques.
+    if emulator.get("ticks", 0) > stop + 2:
+        problems.append(f"{emulator['ticks'] - stop - 2} tick(s) after the shutdown's zero torques")
     return problems
 
 

@@ -34,6 +34,7 @@ cycle's frames (docs/design.md §13 has the timing):
 
 from __future__ import annotations
 
+import math
 import time
 from typing import TYPE_CHECKING, Final
 
@@ -81,9 +82,12 @@ class OdriveDrives:
         self._missing_run = dict.fromkeys(self.nodes, 0)
         self._iq = dict.fromkeys(self.nodes, 0.0)
         self._est: dict[int, tuple[float, float] | None] = dict.fromkeys(self.nodes)
+        self._last_est: dict[int, bytes] = dict.fromkeys(self.nodes, b"")
         self._iq_due: set[int] = set()
         self._errors: dict[int, tuple[int | None, int | None]] = {}
         self._failed: int | None = None  # the axis whose axis error stopped the run
+        self.failed_errors: str | None = None
+        """Its motor and encoder errors, read by the shutdown (so the recording has the frames)."""
         self._cyclic = False
         self._cyc = 0
         self._slot = -1
@@ -129,11 +133,9 @@ class OdriveDrives:
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error; a stop because of an axis gets its motor and encoder errors read
         and named, and a safety stop during the cycles its cycle (``stats.stop_cycle``)."""
-        from dad_hil.loop.odrive_startup import read_errors
-
         n = self._failed
-        if isinstance(error, SafetyStop) and n is not None:
-            error = SafetyStop(f"{error} ({self._who(n)}: {read_errors(self, n)})")
+        if isinstance(error, SafetyStop) and n is not None and self.failed_errors is not None:
+            error = SafetyStop(f"{error} ({self._who(n)}: {self.failed_errors})")
         if isinstance(error, SafetyStop) and cycle >= 0:
             self.stats.stop_cycle = cycle
             error = SafetyStop(f"{error} at cycle {cycle}")
@@ -196,13 +198,7 @@ class OdriveDrives:
         if cmd == w.HEARTBEAT:
             self._heartbeat(n, w.Heartbeat.unpack(data))
         elif cmd == w.ENCODER_ESTIMATES and self._cyclic:
-            if not self.lockstep and msg.timestamp < self._t_cycle - self.period:
-                self.stats.stale_feedback += 1
-                return None
-            if self._est[n] is not None:
-                self.stats.duplicate_feedback += 1
-            self._est[n] = w.unpack_f32_pair(data)
-            return self._complete(n)
+            return self._estimate(n, msg)
         elif cmd == w.GET_IQ:
             self._iq[n] = w.unpack_f32_pair(data)[1]
             self._iq_due.discard(n)
@@ -212,6 +208,31 @@ class OdriveDrives:
         elif cmd == w.GET_ENCODER_ERROR and len(data) >= 4:
             self._errors[n] = (self._errors.get(n, (None, None))[0], w.unpack_u32(data))
         return None
+
+    def _estimate(self, n: int, msg: can.Message) -> FeedbackFrame | None:
+        """Axis ``n``'s Get_Encoder_Estimates: this cycle's, unless stale or unusable.
+
+        A position that is not finite or beyond an INTEGER32 count is malformed (never decoded
+        into counts). An estimate equal byte for byte to the axis's previous one although its
+        velocity says the axis moved at least one count in a period cannot be fresh (a frozen
+        sender): stale. A standing axis's frozen estimate looks like a fresh one (the limit of a
+        frame without a cycle counter)."""
+        if not self.lockstep and msg.timestamp < self._t_cycle - self.period:
+            self.stats.stale_feedback += 1
+            return None
+        data = bytes(msg.data[: w.DLC])
+        pos, vel = w.unpack_f32_pair(data)
+        if not (math.isfinite(pos) and math.isfinite(vel)) or abs(pos * self.cpr) >= 2.0**31:
+            self.stats.malformed_frames += 1
+            return None
+        if data == self._last_est[n] and abs(vel) * self.period * self.cpr >= 0.5:
+            self.stats.stale_feedback += 1
+            return None
+        self._last_est[n] = data
+        if self._est[n] is not None:
+            self.stats.duplicate_feedback += 1
+        self._est[n] = (pos, vel)
+        return self._complete(n)
 
     def _complete(self, n: int) -> FeedbackFrame | None:
         """Axis ``n``'s feedback once its estimate (and, in a polling cycle, its Iq) is in."""

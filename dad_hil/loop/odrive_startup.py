@@ -223,6 +223,8 @@ def shutdown(d: OdriveDrives) -> dict[str, str]:
     d.heartbeats.clear()
     with contextlib.suppress(Exception):
         _wait(d, 1.5 * d.cfg.firmware.heartbeat_s, lambda: all(_left(d, n) for n in d.nodes if sent.get(n)))
+    if d._failed is not None:  # an axis error stopped the run: its motor and encoder errors name it
+        d.failed_errors = read_errors(d, d._failed)
     out = {}
     for n in d.nodes:
         hb = d.heartbeats.get(n)

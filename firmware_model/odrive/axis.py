@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dad_hil.config import Config
 from dad_hil.wire import odrive as w
 from dad_hil.wire.odrive import AxisState, ControlMode
 
@@ -59,7 +60,16 @@ class OdriveAxis:
         self.motor_error = 0
         self.encoder_error = 0
         self.last_rx = 0.0
+        self.last_rx_tick = -1
+        """Lockstep: the rig's latch index when the latest frame to the axis came."""
         self.counters = AxisCounters()
+
+    @classmethod
+    def from_config(cls, cfg: Config, node: int, name: str) -> OdriveAxis:
+        """Axis ``node`` of the rig of ``cfg`` (its motor's K_t, the drive's current limit, the
+        firmware's watchdog)."""
+        limit = cfg.rig.drive.current_limit_a
+        return cls(node, name, cfg.rig.motor.torque_constant_nm_per_a, limit, cfg.firmware.watchdog_s)
 
     @property
     def closed_loop(self) -> bool:
@@ -75,9 +85,11 @@ class OdriveAxis:
             encoder_error_flag=self.encoder_error != 0,
         )
 
-    def fed(self, now: float) -> None:
-        """A frame addressed to this axis arrived at ``now``: the watchdog is fed."""
+    def fed(self, now: float, tick: int = -1) -> None:
+        """A frame addressed to this axis arrived at ``now`` (lockstep: at latch ``tick``): the
+        watchdog is fed."""
         self.last_rx = now
+        self.last_rx_tick = tick
 
     def request_state(self, requested: int, now: float) -> None:
         """Set_Axis_State: IDLE always; CLOSED_LOOP_CONTROL only without an error."""
@@ -119,12 +131,27 @@ class OdriveAxis:
 
     def check_watchdog(self, now: float) -> bool:
         """Trip the watchdog when no frame came for ``watchdog_s`` in closed loop; True if it did."""
-        if self.closed_loop and now - self.last_rx > self.watchdog_s:
-            self.axis_error |= WATCHDOG_TIMER_EXPIRED
-            self.counters.watchdog_trips += 1
-            self.fail()
-            return True
-        return False
+        return self.closed_loop and now - self.last_rx > self.watchdog_s and self._expire()
+
+    def check_watchdog_ticks(self, tick: int, limit: int) -> bool:
+        """Lockstep: trip the watchdog when no frame came for more than ``limit`` latches (the
+        rig's clock, ``watchdog_s`` / period) in closed loop; True if it did."""
+        if self.last_rx_tick > tick:  # fed in an earlier session (its latch index): count from now
+            self.last_rx_tick = tick
+        return self.closed_loop and tick - self.last_rx_tick > limit and self._expire()
+
+    def _expire(self) -> bool:
+        self.axis_error |= WATCHDOG_TIMER_EXPIRED
+        self.counters.watchdog_trips += 1
+        self.fail()
+        return True
+
+    def reboot(self) -> None:
+        """The board restarts: IDLE, no errors, the controller mode back to ODrive's default."""
+        self.clear_errors()
+        self.fail()
+        self.control_mode = int(ControlMode.POSITION_CONTROL)
+        self.input_mode = int(w.InputMode.PASSTHROUGH)
 
     def current_a(self) -> float:
         """The motor current it applies now (see the module docstring)."""

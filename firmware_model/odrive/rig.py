@@ -46,8 +46,10 @@ from dad_hil.transport.link import Link
 from dad_hil.wire import odrive as w
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
 from firmware_model.emulator import SEND_POLICY
+from firmware_model.faults import MutableLink
 from firmware_model.odrive.axis import OdriveAxis
 from firmware_model.odrive.encoder import Cia406Encoder
+from firmware_model.odrive.faults import OdriveFaults
 from firmware_model.physics import X_I1, X_I2, X_TL
 from firmware_model.plant import Plant
 
@@ -65,25 +67,17 @@ class OdriveRig:
 
     def __init__(self, cfg: Config, bus: can.BusABC, *, lockstep: bool) -> None:
         self.cfg, self.bus, self.lockstep = cfg, bus, lockstep
-        self.link = Link(bus, name="odrive-emulator", policy=SEND_POLICY)
+        self.link = (MutableLink if cfg.faults else Link)(bus, name="odrive-emulator", policy=SEND_POLICY)
         self.plant = Plant(cfg)
-        motor, drive = cfg.rig.motor, cfg.rig.drive
-        self.axes = [
-            OdriveAxis(
-                d.node_id,
-                d.name,
-                motor.torque_constant_nm_per_a,
-                drive.current_limit_a,
-                cfg.firmware.watchdog_s,
-            )
-            for d in cfg.drives
-        ]
+        self.axes = [OdriveAxis.from_config(cfg, d.node_id, d.name) for d in cfg.drives]
         self._index = {a.node: j for j, a in enumerate(self.axes)}
         self.period = cfg.control.period_s
         self.cpr = cfg.rig.sensors.motor_encoder_cpr
         self.heartbeat_s = cfg.firmware.heartbeat_s
         self.poll_interval_s = POLL_S
         self.wall_watchdog_s = max(cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
+        self.watchdog_ticks = round(cfg.firmware.watchdog_s / self.period)  # lockstep: in latches
+        self.faults = OdriveFaults(cfg, self.axes, self.plant, self.link) if cfg.faults else None
         self.sessions = 0
         self.ticks = 0
         self._k = -1  # the session's latch index
@@ -115,12 +109,18 @@ class OdriveRig:
         with self.lock:
             self._catch_up(now)
             axis = self.axes[j]
-            axis.fed(now)
+            times = 1 if self.faults is None else self.faults.deliveries(self._k, j, msg)
+            if times == 0:  # lost on its way: the axis hears nothing (the lockstep tick is the bus's)
+                if cmd == w.SET_INPUT_TORQUE:
+                    self._arrived(j, now)
+                return
+            axis.fed(now, self._k)
             if msg.is_remote_frame:
                 if cmd in _RTR_ANSWERS:
                     self._answer(j, cmd)
                 return
-            self._command(j, cmd, bytes(msg.data), now)
+            for i in range(times):  # a duplicate's second arrival is no tick
+                self._command(j, cmd, bytes(msg.data), now, tick=i == 0)
             if not self.lockstep:
                 self._applied[j] = axis.current_a()
         self.poll(now)
@@ -130,21 +130,20 @@ class OdriveRig:
         assert self.encoder is not None
         with self.lock:
             self._catch_up(now)
-            return self.encoder.handle(msg, float(self.plant.x[X_TL]), self._clock(now))
+            glitch = 0.0 if self.faults is None else self.faults.load_rad(self._k, msg)
+            return self.encoder.handle(msg, float(self.plant.x[X_TL]) + glitch, self._clock(now))
 
     def _clock(self, now: float) -> float:
         """The rig's clock: ticks × period in a lockstep session after its first tick, else ``now``."""
         return self._k * self.period if self.lockstep and self._session and self._k >= 0 else now
 
-    def _command(self, j: int, cmd: int, data: bytes, now: float) -> None:
+    def _command(self, j: int, cmd: int, data: bytes, now: float, *, tick: bool = True) -> None:
         axis = self.axes[j]
         try:
             if cmd == w.SET_INPUT_TORQUE:
                 axis.set_torque(w.unpack_torque(data))
-                if self.lockstep and self._session:
-                    self._fresh[j] = True
-                    if all(self._fresh):
-                        self._tick(now)
+                if tick:
+                    self._arrived(j, now)
             elif cmd == w.SET_AXIS_STATE:
                 was_running = any(a.closed_loop for a in self.axes)
                 axis.request_state(w.unpack_u32(data), now)
@@ -156,6 +155,13 @@ class OdriveRig:
         except Exception:  # a short payload (struct.error): ignored, as the firmware does
             return
 
+    def _arrived(self, j: int, now: float) -> None:
+        """Lockstep: axis ``j``'s Set_Input_Torque of this cycle came; a tick once every axis's did."""
+        if self.lockstep and self._session:
+            self._fresh[j] = True
+            if all(self._fresh):
+                self._tick(now)
+
     def _answer(self, j: int, cmd: int) -> None:
         axis = self.axes[j]
         axis.counters.rtr_answers += 1
@@ -164,6 +170,7 @@ class OdriveRig:
             return
         if cmd == w.GET_IQ:
             i_meas = self._latched_i[j] if self.lockstep else float(self.plant.x[_X_I[j]])
+            i_meas += 0.0 if self.faults is None or self.lockstep else self.faults.offset_a[j]
             data = w.pack_f32_pair(self._applied[j], i_meas)
         elif cmd == w.GET_MOTOR_ERROR:
             data = w.pack_u64(axis.motor_error)
@@ -172,7 +179,11 @@ class OdriveRig:
         self._send(axis.node, cmd, data)
 
     def _send(self, node: int, cmd: int, data: bytes) -> None:
-        self.link.send(can.Message(arbitration_id=w.frame_id(node, cmd), data=data, is_extended_id=False))
+        msg = can.Message(arbitration_id=w.frame_id(node, cmd), data=data, is_extended_id=False)
+        if self.faults is None:
+            self.link.send(msg)
+        else:  # as the faults of this latch leave it
+            self.faults.send(self._k, msg)
 
     # --- sessions, ticks, latches ----------------------------------------------------------------
 
@@ -185,6 +196,8 @@ class OdriveRig:
             self._fresh = [False] * len(self.axes)
             self._applied = [0.0] * len(self.axes)
             self._prev_counts = [None] * len(self.axes)
+            if self.faults is not None:
+                self.faults.reset()
             if not self.lockstep:
                 self.plant.start(now)
                 self._next_est = now
@@ -211,12 +224,16 @@ class OdriveRig:
             self.plant.advance(self._applied[0], self._applied[1], self.plant.n_sub)
         self.ticks += 1
         self._latch()
+        for axis in self.axes:
+            axis.check_watchdog_ticks(self._k, self.watchdog_ticks)
         self._applied = [a.current_a() for a in self.axes]
         self._beats(self._k * self.period)
 
     def _latch(self) -> None:
         self._k += 1
         _load, m1, m2, i1, i2 = self.plant.latch(self._k)
+        if self.faults is not None:
+            i1, i2, m1, m2 = self.faults.latch(self._k, i1, i2, m1, m2)
         self._latched_i = [float(np.float32(i1)), float(np.float32(i2))]
         for j, counts in enumerate((m1, m2)):
             prev = self._prev_counts[j]
@@ -287,7 +304,9 @@ class OdriveRig:
     def stats(self) -> dict[str, Any]:
         """Sessions, ticks and each axis's report, by drive name."""
         out: dict[str, Any] = {"sessions": self.sessions, "ticks": self.ticks}
-        out.update({a.name: a.report() for a in self.axes})
+        out["faults_injected"] = 0 if self.faults is None else self.faults.injected
+        for a, applied in zip(self.axes, self._applied, strict=True):
+            out[a.name] = {**a.report(), "applied_current_a": applied}
         if self.encoder is not None:
             out["load_encoder"] = self.encoder.report()
         return out

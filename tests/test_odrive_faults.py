@@ -1,0 +1,112 @@
+"""Faults injected into the emulated ODrive axes (``profile: odrive``) and the controller's reactions.
+
+Real lockstep runs over python-can virtual buses against the embedded ODrive rig (no mocks, no
+timing assertions): the fault matrix of ``config/odrive.yaml`` has no unsafe row for either
+allocation, a random fault is the same on every run, the axis watchdog trips on the rig's clock
+when the torques stop reaching an axis, and the kinds an ODrive axis cannot carry out are refused
+in one line naming the kind and the profile.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dad_hil import cli
+from dad_hil.config import Config, ConfigError, load_config, shipped_file
+from dad_hil.fault_spec import ODRIVE_FAULT_KINDS, FaultKind
+from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
+from dad_hil.loop.run import RunOutcome, run_rig
+
+ODRIVE_YAML = shipped_file("odrive.yaml")
+
+
+@pytest.fixture(scope="module")
+def odrive_cfg() -> Config:
+    return load_config(ODRIVE_YAML)
+
+
+def _run(cfg: Config, cycles: int, *faults: dict[str, Any]) -> RunOutcome:
+    run_cfg = cfg.with_changes(faults=[{"start_cycle": FAULT_CYCLE, **f} for f in faults])
+    return run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True)
+
+
+@pytest.mark.parametrize("allocation", ["single", "dad-constant"])
+def test_the_odrive_fault_matrix_has_no_unsafe_row(odrive_cfg: Config, allocation: str) -> None:
+    matrix = run_fault_matrix(odrive_cfg, allocation=allocation)
+    assert [(r.name, r.problems) for r in matrix.unsafe] == []
+    rows = {r.name: r for r in matrix.rows}
+    assert {r.kind for r in matrix.rows} - {"none"} == {k.value for k in ODRIVE_FAULT_KINDS}
+    assert not rows["none"].detected and rows["drop 1 estimate"].detect_cycles == 0
+    assert all(r.recording_complete for r in matrix.rows)
+    assert all(r.max_current_a <= odrive_cfg.rig.drive.current_limit_a for r in matrix.rows)
+    # The axis's own protections are named with the axis and its errors.
+    assert "WATCHDOG_TIMER_EXPIRED" in rows["drop torque burst (watchdog)"].reaction
+    assert "CURRENT_LIMIT_VIOLATION" in rows["overcurrent"].reaction
+    assert "SYSTEM_LEVEL" in rows["supply sag (DC bus)"].reaction
+    assert "heartbeat: IDLE" in rows["reboot"].reaction
+    assert "sent no heartbeat" in rows["heartbeat silent"].reaction
+    assert "malformed frames 1" in rows["corrupt value (NaN)"].reaction  # a NaN is never a count
+    for r in matrix.rows:
+        if r.expected.startswith("stop"):
+            assert r.zero_cycles == r.detect_cycles + 1  # zero torques in the stop cycle
+
+
+def test_a_random_fault_is_the_same_on_every_run(odrive_cfg: Config) -> None:
+    fault = {"kind": "drop-feedback", "probability": 0.3, "seed": 7, "duration_cycles": 60}
+    a, b = (_run(odrive_cfg, 300, fault) for _ in range(2))
+    assert a.result.stop_reason == b.result.stop_reason == "completed"
+    missed = a.report["loop"]["missed_feedback"]
+    assert 0 < sum(missed.values()) == sum(b.report["loop"]["missed_feedback"].values())
+    for name in ("i1_cmd", "i2_cmd", "feedback_ok", "true_theta"):
+        np.testing.assert_array_equal(a.result.series[name], b.result.series[name], err_msg=name)
+    assert a.report["emulator"]["faults_injected"] == b.report["emulator"]["faults_injected"] > 0
+
+
+def test_the_axis_watchdog_trips_on_the_rig_clock_when_torques_stop_arriving(odrive_cfg: Config) -> None:
+    watchdog = round(odrive_cfg.firmware.watchdog_s / odrive_cfg.control.period_s)
+    start = 150  # the trip then falls between two heartbeats: the axis zeroes before the controller knows
+    fault = {"kind": "drop-setpoint", "drive": "drive2", "duration_cycles": 250, "start_cycle": start}
+    out = _run(odrive_cfg, 500, fault)
+    assert out.result.stop_reason == "safety stop"
+    assert "drive2 (ODrive node 1)" in str(out.result.error)
+    assert "WATCHDOG_TIMER_EXPIRED" in str(out.result.error) and "\n" not in str(out.result.error)
+    axes = out.report["emulator"]
+    assert axes["drive2"]["watchdog_trips"] == 1 and axes["drive1"]["watchdog_trips"] == 0
+    assert axes["drive2"]["axis_error"] == "WATCHDOG_TIMER_EXPIRED"
+    # The last frame drive2 heard was cycle start - 1's torque: it trips at latch start + W and
+    # applies nothing from then on (in plant truth its current is gone while the law still
+    # commands one); its next Heartbeat stops the run.
+    trip = start + watchdog
+    stop = out.report["loop"]["stop_cycle"]
+    assert trip < stop <= trip + round(odrive_cfg.firmware.heartbeat_s / odrive_cfg.control.period_s)
+    series = out.result.series
+    assert abs(series["true_i2"][trip - 1]) > 1e-3 and abs(series["i2_cmd"][stop - 1]) > 1e-3
+    assert np.all(np.abs(series["true_i2"][trip + 2 : stop]) < 1e-6)
+    for axis in ("drive1", "drive2"):
+        assert axes[axis]["state"] == "IDLE" and axes[axis]["applied_current_a"] == 0.0
+
+
+@pytest.mark.parametrize(
+    "kind",
+    sorted(k.value for k in FaultKind if k not in ODRIVE_FAULT_KINDS),
+)
+def test_kinds_an_odrive_axis_has_not_are_refused_in_one_line(odrive_cfg: Config, kind: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        odrive_cfg.with_changes(faults=[{"kind": kind}])
+    message = str(err.value)
+    assert f"faults[0].kind: profile odrive does not inject {kind}" in message and "\n" not in message
+
+
+def test_a_load_glitch_without_a_load_encoder_is_refused(odrive_cfg: Config) -> None:
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.encoder: profile odrive without a load encoder"):
+        odrive_cfg.with_changes(**{"load_encoder.profile": "none"}, faults=[{"kind": "encoder-glitch"}])
+
+
+def test_faults_json_for_the_odrive_config_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["faults", "--config", str(ODRIVE_YAML), "--json", "--allocation", "single"]) == 0
+    (matrix,) = json.loads(capsys.readouterr().out)
+    assert matrix["allocation"] == "single" and all(r["safe"] for r in matrix["rows"])
