@@ -42,7 +42,7 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Final
 
@@ -66,13 +66,17 @@ if TYPE_CHECKING:
     from firmware_model.emulator import EmulatorStats
 
 __all__ = [
+    "FRAME_KINDS",
     "OVERCURRENT_FACTOR",
     "OVERCURRENT_SAMPLES",
     "UNDERVOLTAGE_FRACTION",
     "ActiveFault",
+    "CycleEvents",
     "FaultInjector",
     "MutableLink",
+    "apply_frame_fault",
     "copy_frame",
+    "cycle_events",
     "fault_window",
     "flip_bit",
     "heartbeat_silences",
@@ -94,7 +98,7 @@ _SETPOINT_KINDS: Final = frozenset(
         FaultKind.REORDER_SETPOINT,
     }
 )
-_FRAME_KINDS: Final = frozenset(
+FRAME_KINDS: Final = frozenset(
     {
         FaultKind.DROP_FEEDBACK,
         FaultKind.DELAY_FEEDBACK,
@@ -240,37 +244,26 @@ class FaultInjector:
         self._link.muted = False
 
     def _begin(self, k: int) -> list[can.Message]:
-        """Session cycle ``k`` starts: reboots, sags, stalls; the extra frames (babble, error
-        frames) to send first."""
-        supply, muted = self._supply_v, False
-        extra: list[can.Message] = []
+        """Session cycle ``k`` starts: reboots, sags, stalls, bus-off; the extra frames (babble,
+        error frames) to send first."""
+        ev = cycle_events(self._faults, k, self._supply_v, self._reboot)
         off: set[int] = set()
-        for f in self._faults:
-            kind = f.spec.kind
-            if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
-                f.fired = True
-                self._drives[f.drive].reboot()
-                self.injected += 1
-            elif not f.on(k):
-                continue
-            elif kind == FaultKind.BUS_OFF:
-                off |= self._bus_off(f)
-            elif kind == FaultKind.SUPPLY_SAG:
-                supply = min(supply, f.spec.voltage_v or 0.5 * self._supply_v)
-            elif kind == FaultKind.STALL:
-                muted = True
-            elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
-                extra += noise_frames(f.spec)
-        self._params[physics.P_VS] = supply
-        if supply < UNDERVOLTAGE_FRACTION * self._supply_v:
+        for f in ev.bus_off:
+            off |= self._bus_off(f)
+        self._params[physics.P_VS] = ev.supply_v
+        if ev.supply_v < UNDERVOLTAGE_FRACTION * self._supply_v:
             for d in self._drives:
                 if d.state == DriveState.ENABLED:
                     d.trip(FaultCode.UNDERVOLTAGE)
                     self.injected += 1
-        self._link.muted = muted
+        self._link.muted = ev.muted
         self._link.muted_ids = frozenset(off)
-        self.injected += len(extra)
-        return extra
+        self.injected += len(ev.extra)
+        return ev.extra
+
+    def _reboot(self, i: int) -> None:
+        self._drives[i].reboot()
+        self.injected += 1
 
     def _bus_off(self, f: ActiveFault) -> set[int]:
         """A bus-off cycle of ``f``'s drive: the trip on its first, and the ids it cannot send."""
@@ -310,7 +303,7 @@ class FaultInjector:
         self._protect(i, drive, current)
         frames = [self._protocol.feedback(drive.node_id, load, motor, current, cycle, drive.state)]
         for f in self._faults:
-            if f.drive == i and f.spec.kind in _FRAME_KINDS:
+            if f.drive == i and f.spec.kind in FRAME_KINDS:
                 frames = self._frame_fault(f, k, frames)
         return frames
 
@@ -353,43 +346,94 @@ class FaultInjector:
 
     def _frame_fault(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
         """Apply one frame fault to this cycle's frames."""
-        kind = f.spec.kind
-        if kind == FaultKind.DELAY_FEEDBACK:
-            late, f.held = f.held, None
-            if f.hits(k):
-                f.held, frames = frames[-1], frames[:-1]
-                self.injected += 1
-            return frames if late is None else [late, *frames]
-        if kind == FaultKind.REORDER_FEEDBACK:
-            return self._reorder(f, k, frames)
-        if kind == FaultKind.FROZEN_FEEDBACK:
-            if not f.on(k):
-                return frames
-            if f.held is None:
-                f.held = frames[-1]
-            self.injected += 1
-            return [*frames[:-1], copy_frame(f.held)]
-        if not f.hits(k):
-            return frames
-        self.injected += 1
-        if kind == FaultKind.DROP_FEEDBACK:
-            return frames[:-1]
-        if kind == FaultKind.DUPLICATE_FEEDBACK:
-            return [*frames, copy_frame(frames[-1])]
-        if kind == FaultKind.FLIP_BIT:
-            return [*frames[:-1], flip_bit(frames[-1], f.spec.bit, f.rng)]
-        return [*frames[:-1], corrupt_frame(frames[-1], f.spec.mode)]
-
-    def _reorder(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
-        """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
-        late, f.held = f.held, None
-        if late is not None:
-            return [*frames, late]
-        if f.hits(k) and frames:
-            f.held = frames[-1]
-            self.injected += 1
-            return frames[:-1]
+        frames, injected = apply_frame_fault(f, k, frames)
+        self.injected += injected
         return frames
+
+
+@dataclass
+class CycleEvents:
+    """What a cycle's start brings (:func:`cycle_events`)."""
+
+    supply_v: float
+    """The supply now (the lowest sag on; the nominal one else)."""
+    muted: bool = False
+    """A stall: the emulator sends nothing."""
+    extra: list[can.Message] = field(default_factory=list)
+    """Babble and error frames to send first."""
+    bus_off: list[ActiveFault] = field(default_factory=list)
+    """The bus-off faults on."""
+
+
+def cycle_events(
+    faults: Sequence[ActiveFault], k: int, supply_v: float, reboot: Callable[[int], None]
+) -> CycleEvents:
+    """The start of cycle ``k`` under ``faults`` (native drives and ODrive axes alike): each
+    ``reboot`` fault's drive index handed to ``reboot`` once, at its first cycle; the supply under
+    the sags on (nominal ``supply_v``), the stall, the extra frames and the bus-off faults on."""
+    ev = CycleEvents(supply_v)
+    for f in faults:
+        kind = f.spec.kind
+        if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
+            f.fired = True
+            reboot(f.drive)
+        elif not f.on(k):
+            continue
+        elif kind == FaultKind.BUS_OFF:
+            ev.bus_off.append(f)
+        elif kind == FaultKind.SUPPLY_SAG:
+            ev.supply_v = min(ev.supply_v, f.spec.voltage_v or 0.5 * supply_v)
+        elif kind == FaultKind.STALL:
+            ev.muted = True
+        elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
+            ev.extra += noise_frames(f.spec)
+    return ev
+
+
+def apply_frame_fault(
+    f: ActiveFault,
+    k: int,
+    frames: list[can.Message],
+    corrupt: Callable[[can.Message, CorruptMode], can.Message] | None = None,
+) -> tuple[list[can.Message], int]:
+    """One frame fault (:data:`FRAME_KINDS`) applied to a cycle's frames of its drive: (the frames
+    that go out, faulty events carried out). ``corrupt`` damages a frame (default: the native
+    FEEDBACK's :func:`corrupt_frame`; the ODrive rig has its own)."""
+    kind = f.spec.kind
+    if kind == FaultKind.DELAY_FEEDBACK:
+        late, f.held = f.held, None
+        hit = f.hits(k) and bool(frames)
+        if hit:
+            f.held, frames = frames[-1], frames[:-1]
+        return (frames if late is None else [late, *frames]), int(hit)
+    if kind == FaultKind.REORDER_FEEDBACK:
+        return _reorder(f, k, frames)
+    if kind == FaultKind.FROZEN_FEEDBACK:
+        if not f.on(k) or not frames:
+            return frames, 0
+        if f.held is None:
+            f.held = frames[-1]
+        return [*frames[:-1], copy_frame(f.held)], 1
+    if not frames or not f.hits(k):
+        return frames, 0
+    if kind == FaultKind.DROP_FEEDBACK:
+        return frames[:-1], 1
+    if kind == FaultKind.DUPLICATE_FEEDBACK:
+        return [*frames, copy_frame(frames[-1])], 1
+    if kind == FaultKind.FLIP_BIT:
+        return [*frames[:-1], flip_bit(frames[-1], f.spec.bit, f.rng)], 1
+    return [*frames[:-1], (corrupt or corrupt_frame)(frames[-1], f.spec.mode)], 1
+
+
+def _reorder(f: ActiveFault, k: int, frames: list[can.Message]) -> tuple[list[can.Message], int]:
+    """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
+    late, f.held = f.held, None
+    if late is not None:
+        return [*frames, late], 0
+    if f.hits(k) and frames:
+        f.held = frames[-1]
+        return frames[:-1], 1
+    return frames, 0
 
 
 def fault_window(spec: FaultSpec, period_s: float) -> tuple[int, int]:

@@ -466,3 +466,20 @@ def test_load_encoder_config_refusals_are_one_line(
     with pytest.raises(ConfigError) as err:
         odrive_cfg.with_changes(**changes)
     assert line in str(err.value) and "\n" not in str(err.value)
+
+
+def test_real_time_truth_is_the_latch_each_cycle_took(odrive_cfg: Config) -> None:
+    # Real time: the rig latches on its own clock from CLOSED_LOOP_CONTROL on (during the
+    # start-up too), so its latch count runs tens of latches ahead of the cycle index. The truth
+    # row of cycle k must be the plant at the latch whose estimate cycle k used: its true motor 1
+    # angle gives, to the count, the encoder value the controller read.
+    out = run_rig(odrive_cfg, lockstep=False, duration=2.0)
+    assert out.result.error is None, out.result.error
+    series = out.result.series
+    ok = series["feedback_ok"] > 0.5
+    assert np.count_nonzero(ok) > 100
+    cpr = odrive_cfg.rig.sensors.motor_encoder_cpr
+    counts = np.floor(series["true_motor1_rad"][ok] * cpr / (2 * np.pi))
+    np.testing.assert_array_equal(counts, series["motor1_counts"][ok])
+    assert len(np.unique(series["motor1_counts"][ok])) > 10  # the motor moved: not a constant match
+    assert "missing_cycles" not in out.report["truth"]  # every cycle has its truth row

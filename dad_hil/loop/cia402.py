@@ -41,8 +41,7 @@ import can
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.loop.cia402_master import SDO_NO_ANSWER, Cia402Master, DriveSetup
-from dad_hil.loop.drives import shutdown_outcome
-from dad_hil.loop.plausibility import FeedbackGate
+from dad_hil.loop.drives import FeedbackCheck, send_each, shutdown_outcome, stop_at
 from dad_hil.transport.link import Link
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.cia402 import current_lsb_a, emcy_text, state_name
@@ -94,17 +93,16 @@ class Cia402Drives:
         self.cfg, self.link, self.stats = cfg, link, stats
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
-        self.counts = {n: (0, 0) for n in self.nodes}
-        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        # Encoder glitches beyond what the rig can move are rejected, as native (INTEGER32 wire).
+        self._check = FeedbackCheck(
+            cfg, stats, self._who, "no fresh TPDOs", lambda: (Unwrapper(32), Unwrapper(32))
+        )
+        self.counts = self._check.counts
+        self.stale_limit = self._check.stale_limit
         self.master = Cia402Master(cfg, link)
         self.current_lsb_a = current_lsb_a(cfg)
         """The law's setpoint resolution: one per mille of drive 1's 0x6076 once started."""
         self.setups: dict[int, DriveSetup] = {}
-        self._missing_run = dict.fromkeys(self.nodes, 0)
-        # Encoder glitches beyond what the rig can move are rejected, as native (INTEGER32 wire).
-        self._gate = FeedbackGate(cfg, self.nodes, 32, 32)
-        self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
-        self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
         self._routes: dict[int, tuple[int, int]] = {}
         self._half: dict[int, list[Any]] = {n: [None, None] for n in self.nodes}
         self._statusword = dict.fromkeys(self.nodes, 0)
@@ -158,11 +156,8 @@ class Cia402Drives:
             refused: dict[int, str] = {}
             statuswords: dict[int, int] = {}
             for cw in (w.CW_ENABLE_OPERATION, w.CW_DISABLE_VOLTAGE):
-                for n in self.nodes:
-                    try:
-                        self.link.send(self._rpdo(n, cw, 0))
-                    except Exception as exc:  # never raises: noted, the others still go out
-                        refused.setdefault(n, f"{type(exc).__name__}: {exc}")
+                for n, why in send_each(self.link, [(n, self._rpdo(n, cw, 0)) for n in self.nodes]).items():
+                    refused.setdefault(n, why)
                 with contextlib.suppress(Exception):
                     self.link.send(self.sync(0))  # synchronous RPDOs act at the next SYNC
                 statuswords = _drain(self.link, self._routes, self.setups)  # the last: disable voltage
@@ -180,10 +175,7 @@ class Cia402Drives:
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error (EMCY and statusword stops already name drive and code); a safety stop
         during the cycles (``cycle`` >= 0) names its cycle, as native (``stats.stop_cycle``)."""
-        if isinstance(error, SafetyStop) and cycle >= 0:
-            self.stats.stop_cycle = cycle
-            error = SafetyStop(f"{error} at cycle {cycle}")
-        return error
+        return stop_at(error, cycle, self.stats)
 
     # --- the cycle's frames ---------------------------------------------------------------------
 
@@ -294,36 +286,12 @@ class Cia402Drives:
                 f"{self._who(n)} sent no heartbeat for {cycles} cycles (0x1017 = {self.master.heartbeat_ms()}"
                 f" ms; limit {self.beats.limit} cycles, 3 periods); stopped the rig"
             )
-        ok = True
-        for n in self.nodes:
-            f = fb.get(n)
-            if f is None:
-                self._gate.missed(n)
-            elif f.state != DriveState.ENABLED:
-                sw = self._statusword[n]
-                why = "warning bit set, " if sw & w.SW_WARNING else ""
-                raise SafetyStop(
-                    f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
-                )
-            elif not self._gate.plausible(n, f, self.stats):
-                f = None  # an impossible position: as good as no feedback, never acted on
-            if f is None:
-                self._missing_run[n] += 1
-                self.stats.missed_feedback[self.names[n]] += 1
-                ok = False
-                if self._missing_run[n] >= self.stale_limit:
-                    why = self._gate.why.get(n) or "no fresh TPDOs"
-                    raise SafetyStop(
-                        f"{why} from {self._who(n)} for {self._missing_run[n]} cycles"
-                        f" (limit {self.stale_limit}); stopped the rig"
-                    )
-                continue
-            self._missing_run[n] = 0
-            self.counts[n] = (
-                self._load_unwrap[n].update(f.load_counts),
-                self._motor_unwrap[n].update(f.motor_counts),
-            )
-        return ok
+        return self._check.take(fb, self._not_enabled)
+
+    def _not_enabled(self, n: int, f: FeedbackFrame) -> str:
+        sw = self._statusword[n]
+        why = "warning bit set, " if sw & w.SW_WARNING else ""
+        return f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (node {n})"

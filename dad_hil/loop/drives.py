@@ -14,6 +14,7 @@ counted, never acted on, and a stop when it lasts as long.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -31,12 +32,13 @@ from dad_hil.wire.protocol import (
     Protocol,
     ProtocolError,
     StatusFrame,
+    Unwrapper,
 )
 
 if TYPE_CHECKING:
     from dad_hil.loop.controller import LoopStats
 
-__all__ = ["Drives"]
+__all__ = ["Drives", "FeedbackCheck", "send_each", "shutdown_outcome", "stop_at"]
 
 SHUTDOWN_DRAIN_S = 0.05
 """How long :meth:`Drives.shutdown` keeps receiving, so a recording has the drives' answers."""
@@ -54,14 +56,18 @@ class Drives:
         self.cfg, self.link, self.proto, self.stats = cfg, link, proto, stats
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
-        self.counts = {n: (0, 0) for n in self.nodes}
-        self.stale_limit = cfg.realtime.stale_feedback_cycles
-        """Cycles in a row without feedback (or with frames refused) that stop the run."""
-        self._missing_run = dict.fromkeys(self.nodes, 0)
-        self._load_unwrap = {n: proto.load_unwrapper() for n in self.nodes}
-        self._motor_unwrap = {n: proto.motor_unwrapper() for n in self.nodes}
         # Encoder glitches beyond what the rig can move are rejected, never acted on.
-        self._gate = FeedbackGate(cfg, self.nodes, proto.load_position_bits, proto.motor_position_bits)
+        self._check = FeedbackCheck(
+            cfg,
+            stats,
+            lambda n: f"{self.names[n]} (node {n})",
+            "no fresh feedback",
+            lambda: (proto.load_unwrapper(), proto.motor_unwrapper()),
+            (proto.load_position_bits, proto.motor_position_bits),
+        )
+        self.counts = self._check.counts
+        self.stale_limit = self._check.stale_limit
+        """Cycles in a row without feedback (or with frames refused) that stop the run."""
         self._last_status: dict[int, StatusFrame] = {}
         self._enabled = False
         self._fault_code_pending: int | None = None
@@ -91,33 +97,7 @@ class Drives:
         Raises :class:`~dad_hil.errors.SafetyStop` for feedback missing too long and for a drive
         that left ENABLED.
         """
-        ok = True
-        missing, limit = self._missing_run, self.stale_limit
-        for n in self.nodes:
-            f = fb.get(n)
-            if f is None:
-                self._gate.missed(n)
-            elif f.state != DriveState.ENABLED:
-                raise SafetyStop(self._drive_problem(n, f.state))
-            elif not self._gate.plausible(n, f, self.stats):
-                f = None  # an impossible position: as good as no feedback, never acted on
-            if f is None:
-                missing[n] += 1
-                self.stats.missed_feedback[self.names[n]] += 1
-                ok = False
-                if missing[n] >= limit:
-                    why = self._gate.why.get(n) or "no fresh feedback"
-                    raise SafetyStop(
-                        f"{why} from {self.names[n]} (node {n}) for {missing[n]} cycles"
-                        f" (limit {limit}); stopped the rig"
-                    )
-                continue
-            missing[n] = 0
-            self.counts[n] = (
-                self._load_unwrap[n].update(f.load_counts),
-                self._motor_unwrap[n].update(f.motor_counts),
-            )
-        return ok
+        return self._check.take(fb, lambda n, f: self._drive_problem(n, f.state))
 
     def final_error(self, error: DadHilError | None, cycle: int = -1) -> DadHilError | None:
         """The run's error, with the fault code when a drive reported FAULT before its STATUS came,
@@ -133,10 +113,7 @@ class Drives:
                 error = SafetyStop(
                     f"{self.names.get(node, node)} (node {node}) reported fault {st.fault.name}"
                 )
-        if isinstance(error, SafetyStop) and cycle >= 0:
-            self.stats.stop_cycle = cycle
-            error = SafetyStop(f"{error} at cycle {cycle}")
-        return error
+        return stop_at(error, cycle, self.stats)
 
     def _drive_problem(self, node: int, state: DriveState, fault: FaultCode | None = None) -> str:
         if fault is None:
@@ -208,16 +185,11 @@ class Drives:
         was = self._enabled
         self._enabled = False
         link, proto, clock = self.link, self.proto, self.link.clock
-        refused: dict[int, str] = {}
-        # Frame by frame: one refused frame (e.g. an ENETDOWN still pending from a link that has
-        # come back up) must not keep the others from going out.
-        for node, msg in [(n, proto.setpoint(n, 0.0, 0)) for n in self.nodes] + [
-            (n, proto.command(n, Command.DISABLE)) for n in self.nodes
-        ]:
-            try:
-                link.send(msg)
-            except Exception as exc:  # never raises: noted, and the other frames still go out
-                refused.setdefault(node, f"{type(exc).__name__}: {exc}")
+        refused = send_each(
+            link,
+            [(n, proto.setpoint(n, 0.0, 0)) for n in self.nodes]
+            + [(n, proto.command(n, Command.DISABLE)) for n in self.nodes],
+        )
         answered: dict[int, DriveState] = {}
         if was:
             # Drain briefly so the recording contains the drives' answers (and so we know them).
@@ -242,12 +214,95 @@ class Drives:
         return None
 
 
+class FeedbackCheck:
+    """The safety checks every profile's drive side applies to one cycle's feedback.
+
+    A drive's feedback that is not ENABLED stops the run with the profile's own line; an
+    impossible position (:class:`~dad_hil.loop.plausibility.FeedbackGate`) is as good as none,
+    never acted on; feedback missing ``realtime.stale_feedback_cycles`` cycles in a row stops the
+    run naming the drive (``who``) and why (the gate's reason, else ``nothing``). :attr:`counts`
+    holds each drive's unwrapped (load, motor) counts as of its latest accepted feedback.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        stats: LoopStats,
+        who: Callable[[int], str],
+        nothing: str,
+        unwrappers: Callable[[], tuple[Unwrapper, Unwrapper]],
+        bits: tuple[int, int] = (32, 32),
+    ) -> None:
+        self.nodes = [d.node_id for d in cfg.drives]
+        self.names = {d.node_id: d.name for d in cfg.drives}
+        self.stats, self.who, self.nothing = stats, who, nothing
+        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        self.counts = {n: (0, 0) for n in self.nodes}
+        self.gate = FeedbackGate(cfg, self.nodes, *bits)
+        self._missing_run = dict.fromkeys(self.nodes, 0)
+        self._unwrap = {n: unwrappers() for n in self.nodes}
+
+    def take(self, fb: dict[int, FeedbackFrame], not_enabled: Callable[[int, FeedbackFrame], str]) -> bool:
+        """Check and unwrap one cycle's feedback (node → frame); True when every drive's came.
+
+        Raises :class:`~dad_hil.errors.SafetyStop` with ``not_enabled(node, frame)`` for a drive
+        whose feedback is not ENABLED, and for feedback missing too long.
+        """
+        ok = True
+        missing, limit = self._missing_run, self.stale_limit
+        for n in self.nodes:
+            f = fb.get(n)
+            if f is None:
+                self.gate.missed(n)
+            elif f.state != DriveState.ENABLED:
+                raise SafetyStop(not_enabled(n, f))
+            elif not self.gate.plausible(n, f, self.stats):
+                f = None  # an impossible position: as good as no feedback, never acted on
+            if f is None:
+                missing[n] += 1
+                self.stats.missed_feedback[self.names[n]] += 1
+                ok = False
+                if missing[n] >= limit:
+                    why = self.gate.why.get(n) or self.nothing
+                    raise SafetyStop(
+                        f"{why} from {self.who(n)} for {missing[n]} cycles (limit {limit}); stopped the rig"
+                    )
+                continue
+            missing[n] = 0
+            load, motor = self._unwrap[n]
+            self.counts[n] = (load.update(f.load_counts), motor.update(f.motor_counts))
+        return ok
+
+
+def stop_at(error: DadHilError | None, cycle: int, stats: LoopStats) -> DadHilError | None:
+    """A safety stop during the cycles (``cycle`` >= 0) names its cycle, kept in
+    ``stats.stop_cycle``: one line naming the drive, the fault and the cycle (every profile)."""
+    if isinstance(error, SafetyStop) and cycle >= 0:
+        stats.stop_cycle = cycle
+        return SafetyStop(f"{error} at cycle {cycle}")
+    return error
+
+
+def send_each(link: Link, frames: Iterable[tuple[int, can.Message]]) -> dict[int, str]:
+    """Send a shutdown's frames (node, frame) one by one, never raising: one refused frame (e.g.
+    an ENETDOWN still pending from a link that has come back up) must not keep the others from
+    going out. The first refusal per node, as ``"Type: message"``."""
+    refused: dict[int, str] = {}
+    for node, msg in frames:
+        try:
+            link.send(msg)
+        except Exception as exc:  # never raises: noted, and the other frames still go out
+            refused.setdefault(node, f"{type(exc).__name__}: {exc}")
+    return refused
+
+
 ZEROED_AND_DISABLED = "zeroed and disabled"
 """A drive's shutdown outcome when its STATUS after the zero setpoint and DISABLE says DISABLED."""
 
 
-def shutdown_outcome(refused: str | None, answered: DriveState | None) -> str:
-    """One drive's shutdown in words: the bus's refusal, else its STATUS answer, else "sent"."""
+def shutdown_outcome(refused: str | None, answered: DriveState | None, sent: str = "zero and DISABLE") -> str:
+    """One drive's shutdown in words: the bus's refusal, else its STATUS answer, else ``sent``
+    (the frames the profile's shutdown sends) "sent, no answer"."""
     if refused is not None:
         return f"not reached: {refused}"
     if answered is DriveState.DISABLED:
@@ -256,4 +311,4 @@ def shutdown_outcome(refused: str | None, answered: DriveState | None) -> str:
         return "in FAULT (output off)"
     if answered is DriveState.ENABLED:
         return "still ENABLED after DISABLE"
-    return "zero and DISABLE sent, no answer"
+    return f"{sent} sent, no answer"

@@ -69,6 +69,12 @@ class MatrixRow:
     """Length of the row's run."""
 
 
+MOTOR_GLITCH: Final = MatrixRow(
+    "motor encoder glitch", {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000}, False, 0, True
+)
+"""A motor encoder's jump of 20 000 counts for one cycle (every profile's matrix has it)."""
+
+
 def matrix_rows(cfg: Config) -> list[MatrixRow]:
     """The matrix for ``cfg``: each fault class, transient and lasting where both exist."""
     from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
@@ -107,13 +113,7 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
         MatrixRow("flip bit (load)", {"kind": "flip-bit", "bit": 14}, False, 0, True),
         MatrixRow("flip bit (state)", {"kind": "flip-bit", "bit": 62}, False, 0, True),
         MatrixRow("encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
-        MatrixRow(
-            "motor encoder glitch",
-            {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000},
-            False,
-            0,
-            True,
-        ),
+        MOTOR_GLITCH,
         MatrixRow(
             "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
         ),
@@ -208,13 +208,7 @@ def _odrive_estimate_rows(cfg: Config, stale: int, longer: int) -> list[MatrixRo
             if cfg.load_encoder.present
             else []
         ),
-        MatrixRow(
-            "motor encoder glitch",
-            {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000},
-            False,
-            0,
-            True,
-        ),
+        MOTOR_GLITCH,
         MatrixRow(
             "motor encoder offset",
             {"kind": "encoder-glitch", "encoder": "motor", "counts": 20_000, "duration_cycles": longer},

@@ -22,14 +22,18 @@ cycle's frames (docs/design.md §13 has the timing):
   (:func:`~dad_hil.wire.odrive.load_counts_from_motor`, an approximation stated in the README).
   The cycle field of today's protocol becomes the controller's own cycle counter: a feedback is
   labelled with the cycle that took it, so the native collection, deadline, plausibility gate and
-  stale rules apply unchanged;
+  stale rules apply unchanged. A position that is not finite or beyond an INTEGER32 count is
+  malformed; an estimate equal byte for byte to the axis's previous one while its velocity says
+  it moved is stale (a frozen sender). The receive time of drive 1's estimate each cycle took is
+  kept (:attr:`OdriveDrives.estimate_stamps`): the real-time truth is aligned by it after the run;
 * setpoints: Set_Input_Torque, float32 ``i · K_t`` (N·m at the motor);
 * safety: a Heartbeat with an axis error or out of CLOSED_LOOP_CONTROL, or none for three
   heartbeat periods (counted in cycles), stops the run with one line naming the axis and the
   error; missing feedback for ``realtime.stale_feedback_cycles`` cycles too. After the shutdown
   the motor and encoder errors of an axis that stopped with an error are read and added;
 * shutdown, on every path: Set_Input_Torque 0 to each axis, then Set_Axis_State IDLE, then a
-  short wait for each axis's Heartbeat (its state is the shutdown's account).
+  short wait for each axis's Heartbeat (its state is the shutdown's account; a refusal or no
+  answer in the native words, :func:`~dad_hil.loop.drives.shutdown_outcome`).
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ import can
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.loop.cia402 import HeartbeatConsumer
-from dad_hil.loop.plausibility import FeedbackGate
+from dad_hil.loop.drives import FeedbackCheck, stop_at
 from dad_hil.transport.link import Link
 from dad_hil.wire import odrive as w
 from dad_hil.wire.odrive import AxisState
@@ -68,21 +72,24 @@ class OdriveDrives:
         self.cfg, self.link, self.stats, self.lockstep = cfg, link, stats, lockstep
         self.nodes = [d.node_id for d in cfg.drives]
         self.names = {d.node_id: d.name for d in cfg.drives}
-        self.counts = {n: (0, 0) for n in self.nodes}
-        self.stale_limit = cfg.realtime.stale_feedback_cycles
+        self._check = FeedbackCheck(
+            cfg, stats, self._who, "no fresh Get_Encoder_Estimates", lambda: (Unwrapper(32), Unwrapper(32))
+        )
+        self.counts = self._check.counts
+        self.stale_limit = self._check.stale_limit
         self.current_lsb_a = 0.0
         """The law's setpoint quantisation: 0.0, a float32 torque (:func:`~dad_hil.wire.odrive.wire_current`)."""
         self.kt = cfg.rig.motor.torque_constant_nm_per_a
         self.cpr = cfg.rig.sensors.motor_encoder_cpr
         self.period = cfg.control.period_s
         self.heartbeats: dict[int, w.Heartbeat] = {}
-        self._gate = FeedbackGate(cfg, self.nodes, 32, 32)
-        self._load_unwrap = {n: Unwrapper(32) for n in self.nodes}
-        self._motor_unwrap = {n: Unwrapper(32) for n in self.nodes}
-        self._missing_run = dict.fromkeys(self.nodes, 0)
         self._iq = dict.fromkeys(self.nodes, 0.0)
         self._est: dict[int, tuple[float, float] | None] = dict.fromkeys(self.nodes)
         self._last_est: dict[int, bytes] = dict.fromkeys(self.nodes, b"")
+        self._est_at = dict.fromkeys(self.nodes, 0.0)
+        self.estimate_stamps: dict[int, float] = {}
+        """Per slot, the receive time of drive 1's estimate the cycle took (else when it began):
+        what the run's plant truth is aligned by in real time (:func:`dad_hil.loop.run.run_rig`)."""
         self._iq_due: set[int] = set()
         self._errors: dict[int, tuple[int | None, int | None]] = {}
         self._failed: int | None = None  # the axis whose axis error stopped the run
@@ -136,10 +143,7 @@ class OdriveDrives:
         n = self._failed
         if isinstance(error, SafetyStop) and n is not None and self.failed_errors is not None:
             error = SafetyStop(f"{error} ({self._who(n)}: {self.failed_errors})")
-        if isinstance(error, SafetyStop) and cycle >= 0:
-            self.stats.stop_cycle = cycle
-            error = SafetyStop(f"{error} at cycle {cycle}")
-        return error
+        return stop_at(error, cycle, self.stats)
 
     # --- frames ------------------------------------------------------------------------------------
 
@@ -160,6 +164,7 @@ class OdriveDrives:
         self._slot = counter if self._slot < 0 else self._slot + (((counter - self._slot) & 0xFF) or 1)
         self._cyc = counter & 0xF
         self._t_cycle = time.time()  # received frames carry time.time() stamps
+        self.estimate_stamps[self._slot] = self._t_cycle
         self._iq_due.clear()
         self._load = None
         if self._slot % w.IQ_POLL_CYCLES == 0:
@@ -231,7 +236,7 @@ class OdriveDrives:
         self._last_est[n] = data
         if self._est[n] is not None:
             self.stats.duplicate_feedback += 1
-        self._est[n] = (pos, vel)
+        self._est[n], self._est_at[n] = (pos, vel), msg.timestamp
         return self._complete(n)
 
     def _complete(self, n: int) -> FeedbackFrame | None:
@@ -248,6 +253,8 @@ class OdriveDrives:
         else:  # motor 1 (or, for the plausibility gate only, the axis's own motor) through the gear
             load = w.load_counts_from_motor(motor, rig.sensors.load_encoder_cpr, self.cpr, rig.gear.ratio)
         self._est[n] = None
+        if n == self.nodes[0]:
+            self.estimate_stamps[self._slot] = self._est_at[n]
         hb = self.heartbeats.get(n)
         ok = hb is not None and hb.axis_error == 0 and hb.axis_state == AxisState.CLOSED_LOOP_CONTROL
         return FeedbackFrame(
@@ -288,34 +295,12 @@ class OdriveDrives:
                 f"{self._who(n)} sent no heartbeat for {cycles} cycles (limit {self.beats.limit},"
                 f" {HEARTBEAT_TIMEOUT_PERIODS} periods of {self.cfg.firmware.heartbeat_s:g} s); stopped the rig"
             )
-        ok = True
-        for n in self.nodes:
-            f = fb.get(n)
-            if f is None:
-                self._gate.missed(n)
-            elif f.state != DriveState.ENABLED:
-                hb = self.heartbeats[n]
-                self._failed = n if hb.axis_error else None
-                raise SafetyStop(f"{self._axis_problem(n, hb)}; stopped the rig")
-            elif not self._gate.plausible(n, f, self.stats):
-                f = None  # an impossible position: never acted on
-            if f is None:
-                self._missing_run[n] += 1
-                self.stats.missed_feedback[self.names[n]] += 1
-                ok = False
-                if self._missing_run[n] >= self.stale_limit:
-                    why = self._gate.why.get(n) or "no fresh Get_Encoder_Estimates"
-                    raise SafetyStop(
-                        f"{why} from {self._who(n)} for {self._missing_run[n]} cycles"
-                        f" (limit {self.stale_limit}); stopped the rig"
-                    )
-                continue
-            self._missing_run[n] = 0
-            self.counts[n] = (
-                self._load_unwrap[n].update(f.load_counts),
-                self._motor_unwrap[n].update(f.motor_counts),
-            )
-        return ok
+        return self._check.take(fb, self._not_enabled)
+
+    def _not_enabled(self, n: int, f: FeedbackFrame) -> str:
+        hb = self.heartbeats[n]
+        self._failed = n if hb.axis_error else None
+        return f"{self._axis_problem(n, hb)}; stopped the rig"
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (ODrive node {n})"

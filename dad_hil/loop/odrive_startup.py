@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import can
 
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop.drives import send_each, shutdown_outcome
 from dad_hil.wire import odrive as w
 from dad_hil.wire.odrive import AxisState, ControlMode, InputMode
 
@@ -209,30 +210,29 @@ def _left(d: OdriveDrives, n: int) -> bool:
 def shutdown(d: OdriveDrives) -> dict[str, str]:
     """Torque 0, then IDLE, to every axis; each axis's state from its next heartbeat. Never raises."""
     link = d.link
-    for n in d.nodes:
-        with contextlib.suppress(Exception):
-            link.send(d.setpoint(n, 0.0, 0))
-    sent = {}
-    for n in d.nodes:
-        with contextlib.suppress(Exception):
-            sent[n] = link.send(d._msg(n, w.SET_AXIS_STATE, w.pack_u32(AxisState.IDLE)))
+    refused = send_each(
+        link,
+        [(n, d.setpoint(n, 0.0, 0)) for n in d.nodes]
+        + [(n, d._msg(n, w.SET_AXIS_STATE, w.pack_u32(AxisState.IDLE))) for n in d.nodes],
+    )
     d._cyclic = False
     if d.encoder is not None:  # no more TPDOs
         with contextlib.suppress(Exception):
             link.send(can.Message(arbitration_id=0, data=bytes((0x80, d.encoder)), is_extended_id=False))
     d.heartbeats.clear()
     with contextlib.suppress(Exception):
-        _wait(d, 1.5 * d.cfg.firmware.heartbeat_s, lambda: all(_left(d, n) for n in d.nodes if sent.get(n)))
+        _wait(
+            d, 1.5 * d.cfg.firmware.heartbeat_s, lambda: all(_left(d, n) for n in d.nodes if n not in refused)
+        )
     if d._failed is not None:  # an axis error stopped the run: its motor and encoder errors name it
         d.failed_errors = read_errors(d, d._failed)
-    out = {}
-    for n in d.nodes:
-        hb = d.heartbeats.get(n)
-        if not sent.get(n):
-            out[d.names[n]] = "not reached"
-        elif hb is None:
-            out[d.names[n]] = "no answer"
-        else:
-            err = "" if not hb.axis_error else f", axis error {w.error_names(hb.axis_error, w.AXIS_ERRORS)}"
-            out[d.names[n]] = f"{hb.state_name}{err}"
-    return out
+    return {d.names[n]: _outcome(refused.get(n), d.heartbeats.get(n)) for n in d.nodes}
+
+
+def _outcome(refused: str | None, hb: w.Heartbeat | None) -> str:
+    """One axis's shutdown: a refusal or no answer in the native words
+    (:func:`~dad_hil.loop.drives.shutdown_outcome`), else its Heartbeat's state and axis error."""
+    if refused is not None or hb is None:
+        return shutdown_outcome(refused, None, sent="zero torque and IDLE")
+    err = "" if not hb.axis_error else f", axis error {w.error_names(hb.axis_error, w.AXIS_ERRORS)}"
+    return f"{hb.state_name}{err}"

@@ -126,7 +126,7 @@ def run_rig(
             result.stop_reason = f"stopped by {signal.Signals(got[0]).name}"
         emulator_stats = _as_plain(emu.stats) if emu is not None else None
     # After the with-block: the emulator (and its thread, if any) has stopped.
-    truth: Truth | None = emu.emulator.truth() if emu is not None else None
+    truth = _truth(emu, ctl, lockstep)
     if truth is not None:
         merge_truth(result.series, cfg.control.period_s, *truth)
     metric_spec = MetricSpec.from_config(cfg, alloc, current_lsb_a(cfg))
@@ -136,6 +136,18 @@ def run_rig(
     if emulator_stats is not None:
         report["emulator"] = emulator_stats
     return RunOutcome(result, report)
+
+
+def _truth(emu: Any, ctl: Controller, lockstep: bool) -> Truth | None:
+    """The embedded emulator's plant truth, keyed by the controller's cycle index. ODrive in real
+    time has no SYNC: the rig's latch count is not the cycle index, so each cycle gets the latch
+    whose estimate it took, from the receive times the drive side kept (``estimate_stamps``)."""
+    if emu is None:
+        return None
+    stamps = getattr(ctl.drives, "estimate_stamps", None)
+    if stamps is not None and not lockstep:
+        return emu.emulator.truth_at(stamps)
+    return emu.emulator.truth()
 
 
 def _open(

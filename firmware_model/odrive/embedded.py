@@ -5,12 +5,16 @@
 python-can virtual bus on ``channel`` and is *serviced* by the controller's link
 (:class:`dad_hil.transport.link.ServicedLink`) whenever the controller waits for frames, so it
 answers in the controller's thread without a thread of its own competing for the GIL. The
-plant truth is recorded at every latch (:meth:`OdriveRig` keys it by the session's latch count).
+plant truth is recorded at every latch (:meth:`OdriveRig` keys it by the session's latch count),
+with the true motor angles (``true_motor1_rad``, ``true_motor2_rad``) beside it. In lockstep
+the latch count is the controller's cycle index; in real time :meth:`EmbeddedOdriveRig.truth_at`
+keys each row by the cycle that took the latch's estimate (:class:`~firmware_model.odrive.latches.LatchLog`).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import can
@@ -79,5 +83,32 @@ class EmbeddedOdriveRig:
         self.rig.plant.record_truth()
 
     def truth(self) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
-        """(latch index per row, ``true_*`` arrays) of the run, or None."""
-        return self.rig.plant.truth() if self.rig is not None else None
+        """(latch index per row, ``true_*`` arrays, the true motor angles too) of the run, or None."""
+        truth = self.rig.plant.truth() if self.rig is not None else None
+        if truth is None or self.rig is None:
+            return None
+        ticks, values = truth
+        ks, _, motors = self.rig.latches.arrays()
+        row = np.minimum(np.searchsorted(ks, ticks), max(len(ks) - 1, 0))
+        found = (ks[row] == ticks) if len(ks) else np.zeros(len(ticks), dtype=bool)
+        for j in range(2):
+            angle = np.full(len(ticks), np.nan)
+            angle[found] = motors[row[found], j]
+            values[f"true_motor{j + 1}_rad"] = angle
+        return ticks, values
+
+    def truth_at(self, stamps: Mapping[int, float]) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+        """:meth:`truth` keyed by the controller's cycles: cycle k's row is the plant at the latch
+        whose estimate cycle k took, from ``stamps`` (cycle → that estimate's receive timestamp,
+        the controller's own record; it never reads the truth). Real time: the rig's latch count
+        and the cycle index differ by the phase between the two clocks, and by every skipped or
+        doubled latch."""
+        truth = self.truth()
+        if truth is None or self.rig is None:
+            return None
+        ticks, values = truth
+        index = {int(t): i for i, t in enumerate(ticks)}
+        pairs = [(c, index[k]) for c, k in self.rig.latches.latch_of(stamps).items() if k in index]
+        cycles = np.array([c for c, _ in pairs], dtype=np.int64)
+        rows = np.array([r for _, r in pairs], dtype=np.int64)
+        return cycles, {name: v[rows] for name, v in values.items()}

@@ -48,15 +48,15 @@ from dad_hil.transport.link import Link
 from dad_hil.wire import odrive as w
 from firmware_model import physics
 from firmware_model.faults import (
+    FRAME_KINDS,
     OVERCURRENT_FACTOR,
     OVERCURRENT_SAMPLES,
     UNDERVOLTAGE_FRACTION,
     ActiveFault,
     MutableLink,
-    copy_frame,
+    apply_frame_fault,
+    cycle_events,
     fault_window,
-    flip_bit,
-    noise_frames,
 )
 from firmware_model.odrive.axis import OdriveAxis
 from firmware_model.plant import Plant
@@ -72,16 +72,7 @@ SYSTEM_LEVEL: Final = 0x1000000
 SYNC_ID: Final = 0x080
 """The CiA 406 encoder latches its position value on the SYNC."""
 
-_FRAME_KINDS: Final = frozenset(
-    {
-        FaultKind.DROP_FEEDBACK,
-        FaultKind.DELAY_FEEDBACK,
-        FaultKind.DUPLICATE_FEEDBACK,
-        FaultKind.CORRUPT_FEEDBACK,
-        FaultKind.FROZEN_FEEDBACK,
-        FaultKind.FLIP_BIT,
-    }
-)
+_FRAME_KINDS: Final = FRAME_KINDS - {FaultKind.REORDER_FEEDBACK}  # reordering: refused by the config check
 
 
 class OdriveFaults:
@@ -136,30 +127,19 @@ class OdriveFaults:
 
     def begin(self, k: int) -> list[can.Message]:
         """Latch ``k`` starts: reboots, the supply, stalls; the extra frames to send first."""
-        supply, muted = self._supply_v, False
-        extra: list[can.Message] = []
-        for f in self._faults:
-            kind = f.spec.kind
-            if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
-                f.fired = True
-                self._axes[f.drive].reboot()
-                self.injected += 1
-            elif not f.on(k):
-                continue
-            elif kind == FaultKind.SUPPLY_SAG:
-                supply = min(supply, f.spec.voltage_v or 0.5 * self._supply_v)
-            elif kind == FaultKind.STALL:
-                muted = True
-            elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
-                extra += noise_frames(f.spec)
-        self._params[physics.P_VS] = supply
-        if supply < UNDERVOLTAGE_FRACTION * self._supply_v:
+        ev = cycle_events(self._faults, k, self._supply_v, self._reboot)
+        self._params[physics.P_VS] = ev.supply_v
+        if ev.supply_v < UNDERVOLTAGE_FRACTION * self._supply_v:
             for axis in self._axes:
                 if axis.closed_loop:
                     self._trip(axis, SYSTEM_LEVEL)
-        self._link.muted = muted
-        self.injected += len(extra)
-        return extra
+        self._link.muted = ev.muted
+        self.injected += len(ev.extra)
+        return ev.extra
+
+    def _reboot(self, j: int) -> None:
+        self._axes[j].reboot()
+        self.injected += 1
 
     def _trip(self, axis: OdriveAxis, motor_error: int) -> None:
         axis.motor_error |= motor_error
@@ -230,34 +210,9 @@ class OdriveFaults:
         frames = [msg]
         for f in self._faults:
             if f.drive == j and f.spec.kind in _FRAME_KINDS:
-                frames = self._frame_fault(f, k, frames)
+                frames, injected = apply_frame_fault(f, k, frames, _corrupt)
+                self.injected += injected
         return frames
-
-    def _frame_fault(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
-        kind = f.spec.kind
-        if kind == FaultKind.DELAY_FEEDBACK:
-            late, f.held = f.held, None
-            if f.hits(k) and frames:
-                f.held, frames = frames[-1], frames[:-1]
-                self.injected += 1
-            return frames if late is None else [late, *frames]
-        if kind == FaultKind.FROZEN_FEEDBACK:
-            if not f.on(k) or not frames:
-                return frames
-            if f.held is None:
-                f.held = frames[-1]
-            self.injected += 1
-            return [*frames[:-1], copy_frame(f.held)]
-        if not frames or not f.hits(k):
-            return frames
-        self.injected += 1
-        if kind == FaultKind.DROP_FEEDBACK:
-            return frames[:-1]
-        if kind == FaultKind.DUPLICATE_FEEDBACK:
-            return [*frames, copy_frame(frames[-1])]
-        if kind == FaultKind.FLIP_BIT:
-            return [*frames[:-1], flip_bit(frames[-1], f.spec.bit, f.rng)]
-        return [*frames[:-1], _corrupt(frames[-1], f.spec.mode)]
 
 
 def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:

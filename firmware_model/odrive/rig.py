@@ -50,6 +50,7 @@ from firmware_model.faults import MutableLink
 from firmware_model.odrive.axis import OdriveAxis
 from firmware_model.odrive.encoder import Cia406Encoder
 from firmware_model.odrive.faults import OdriveFaults
+from firmware_model.odrive.latches import LatchLog
 from firmware_model.physics import X_I1, X_I2, X_TL
 from firmware_model.plant import Plant
 
@@ -78,6 +79,7 @@ class OdriveRig:
         self.wall_watchdog_s = max(cfg.firmware.watchdog_s, LOCKSTEP_WALL_WATCHDOG_MIN_S)
         self.watchdog_ticks = round(cfg.firmware.watchdog_s / self.period)  # lockstep: in latches
         self.faults = OdriveFaults(cfg, self.axes, self.plant, self.link) if cfg.faults else None
+        self.latches = LatchLog()  # when each latch went out: the truth of a real-time cycle
         self.sessions = 0
         self.ticks = 0
         self._k = -1  # the session's latch index
@@ -108,13 +110,12 @@ class OdriveRig:
             return
         with self.lock:
             self._catch_up(now)
-            axis = self.axes[j]
             times = 1 if self.faults is None else self.faults.deliveries(self._k, j, msg)
             if times == 0:  # lost on its way: the axis hears nothing (the lockstep tick is the bus's)
                 if cmd == w.SET_INPUT_TORQUE:
                     self._arrived(j, now)
                 return
-            axis.fed(now, self._k)
+            self.axes[j].fed(now, self._k)
             if msg.is_remote_frame:
                 if cmd in _RTR_ANSWERS:
                     self._answer(j, cmd)
@@ -122,7 +123,7 @@ class OdriveRig:
             for i in range(times):  # a duplicate's second arrival is no tick
                 self._command(j, cmd, bytes(msg.data), now, tick=i == 0)
             if not self.lockstep:
-                self._applied[j] = axis.current_a()
+                self._applied[j] = self.axes[j].current_a()
         self.poll(now)
 
     def _encoder_frame(self, msg: can.Message, now: float) -> bool:
@@ -234,6 +235,7 @@ class OdriveRig:
         _load, m1, m2, i1, i2 = self.plant.latch(self._k)
         if self.faults is not None:
             i1, i2, m1, m2 = self.faults.latch(self._k, i1, i2, m1, m2)
+        self.latches.record(self._k, self.plant.x)
         self._latched_i = [float(np.float32(i1)), float(np.float32(i2))]
         for j, counts in enumerate((m1, m2)):
             prev = self._prev_counts[j]
@@ -303,8 +305,8 @@ class OdriveRig:
 
     def stats(self) -> dict[str, Any]:
         """Sessions, ticks and each axis's report, by drive name."""
-        out: dict[str, Any] = {"sessions": self.sessions, "ticks": self.ticks}
-        out["faults_injected"] = 0 if self.faults is None else self.faults.injected
+        injected = 0 if self.faults is None else self.faults.injected
+        out: dict[str, Any] = {"sessions": self.sessions, "ticks": self.ticks, "faults_injected": injected}
         for a, applied in zip(self.axes, self._applied, strict=True):
             out[a.name] = {**a.report(), "applied_current_a": applied}
         if self.encoder is not None:
