@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 from typing import TYPE_CHECKING, Final
 
 import can
@@ -87,9 +88,10 @@ class OdriveDrives:
         self._est: dict[int, tuple[float, float] | None] = dict.fromkeys(self.nodes)
         self._last_est: dict[int, bytes] = dict.fromkeys(self.nodes, b"")
         self._est_at = dict.fromkeys(self.nodes, 0.0)
-        self.estimate_stamps: dict[int, float] = {}
-        """Per slot, the receive time of drive 1's estimate the cycle took (else when it began):
-        what the run's plant truth is aligned by in real time (:func:`dad_hil.loop.run.run_rig`)."""
+        self.estimate_stamps = array("d")
+        """Per slot, the receive time of drive 1's estimate the cycle took (else when it began;
+        NaN: a skipped slot): what the run's plant truth is aligned by in real time
+        (:func:`dad_hil.loop.run.run_rig`). 8 bytes a cycle, as one row of the run's record."""
         self._iq_due: set[int] = set()
         self._errors: dict[int, tuple[int | None, int | None]] = {}
         self._failed: int | None = None  # the axis whose axis error stopped the run
@@ -164,7 +166,10 @@ class OdriveDrives:
         self._slot = counter if self._slot < 0 else self._slot + (((counter - self._slot) & 0xFF) or 1)
         self._cyc = counter & 0xF
         self._t_cycle = time.time()  # received frames carry time.time() stamps
-        self.estimate_stamps[self._slot] = self._t_cycle
+        stamps = self.estimate_stamps
+        if len(stamps) <= self._slot:  # the next slot, or after skipped ones (NaN: no cycle)
+            stamps.extend([math.nan] * (self._slot + 1 - len(stamps)))
+        stamps[self._slot] = self._t_cycle
         self._iq_due.clear()
         self._load = None
         if self._slot % w.IQ_POLL_CYCLES == 0:

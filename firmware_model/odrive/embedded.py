@@ -14,7 +14,7 @@ keys each row by the cycle that took the latch's estimate (:class:`~firmware_mod
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -97,9 +97,9 @@ class EmbeddedOdriveRig:
             values[f"true_motor{j + 1}_rad"] = angle
         return ticks, values
 
-    def truth_at(self, stamps: Mapping[int, float]) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
+    def truth_at(self, stamps: Sequence[float]) -> tuple[np.ndarray, dict[str, np.ndarray]] | None:
         """:meth:`truth` keyed by the controller's cycles: cycle k's row is the plant at the latch
-        whose estimate cycle k took, from ``stamps`` (cycle → that estimate's receive timestamp,
+        whose estimate cycle k took, from ``stamps`` (per cycle, that estimate's receive timestamp,
         the controller's own record; it never reads the truth). Real time: the rig's latch count
         and the cycle index differ by the phase between the two clocks, and by every skipped or
         doubled latch."""

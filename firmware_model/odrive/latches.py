@@ -14,7 +14,7 @@ before the next one is.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -46,11 +46,12 @@ class LatchLog:
         motors = np.array(self._motors, dtype=np.float64).reshape(-1, 2)
         return np.array(self._k, dtype=np.int64), np.array(self._stamp), motors
 
-    def latch_of(self, stamps: Mapping[int, float]) -> dict[int, int]:
+    def latch_of(self, stamps: Sequence[float]) -> dict[int, int]:
         """Controller cycle → the latch whose estimate it took, from each cycle's receive timestamp
-        of that estimate (``stamps``); a cycle stamped before the first latch is left out."""
+        of that estimate (``stamps[cycle]``; NaN: no such cycle); a cycle stamped before the first
+        latch is left out."""
         ks, sent, _ = self.arrays()
-        cycles = np.array(list(stamps), dtype=np.int64)
-        at = np.array(list(stamps.values()), dtype=np.float64)
-        row = np.searchsorted(sent, at, side="right") - 1
+        at = np.asarray(stamps, dtype=np.float64)
+        cycles = np.flatnonzero(~np.isnan(at))
+        row = np.searchsorted(sent, at[cycles], side="right") - 1
         return {int(c): int(ks[r]) for c, r in zip(cycles, row, strict=True) if r >= 0}
