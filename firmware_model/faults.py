@@ -42,7 +42,7 @@ nothing measurable, ``benchmarks/bench_loop.py``). What each kind does:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Final
 
@@ -66,12 +66,21 @@ if TYPE_CHECKING:
     from firmware_model.emulator import EmulatorStats
 
 __all__ = [
+    "FRAME_KINDS",
     "OVERCURRENT_FACTOR",
     "OVERCURRENT_SAMPLES",
     "UNDERVOLTAGE_FRACTION",
+    "ActiveFault",
+    "CycleEvents",
     "FaultInjector",
     "MutableLink",
+    "apply_frame_fault",
+    "copy_frame",
+    "cycle_events",
+    "fault_window",
+    "flip_bit",
     "heartbeat_silences",
+    "noise_frames",
 ]
 
 OVERCURRENT_FACTOR: Final = 1.5
@@ -89,7 +98,7 @@ _SETPOINT_KINDS: Final = frozenset(
         FaultKind.REORDER_SETPOINT,
     }
 )
-_FRAME_KINDS: Final = frozenset(
+FRAME_KINDS: Final = frozenset(
     {
         FaultKind.DROP_FEEDBACK,
         FaultKind.DELAY_FEEDBACK,
@@ -120,8 +129,9 @@ class MutableLink(Link):
 
 
 @dataclass
-class _Active:
-    """One configured fault and its state in the current session."""
+class ActiveFault:
+    """One configured fault and its state in the current session (also the ODrive rig's,
+    :mod:`firmware_model.odrive.faults`)."""
 
     spec: FaultSpec
     drive: int
@@ -168,7 +178,7 @@ class FaultInjector:
         self._oc_run = [0] * len(drives)
         names = [d.name for d in cfg.drives]
         self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
-        self._faults: list[_Active] = []
+        self._faults: list[ActiveFault] = []
         self.reset()
 
     @classmethod
@@ -228,45 +238,34 @@ class FaultInjector:
     def reset(self) -> None:
         """A new session: every fault armed again, every generator re-seeded."""
         period = self._cfg.control.period_s
-        self._faults = [_Active(s, i, *_window(s, period)) for s, i in self._specs]
+        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
         self._oc_run = [0] * len(self._drives)
         self._params[physics.P_VS] = self._supply_v
         self._link.muted = False
 
     def _begin(self, k: int) -> list[can.Message]:
-        """Session cycle ``k`` starts: reboots, sags, stalls; the extra frames (babble, error
-        frames) to send first."""
-        supply, muted = self._supply_v, False
-        extra: list[can.Message] = []
+        """Session cycle ``k`` starts: reboots, sags, stalls, bus-off; the extra frames (babble,
+        error frames) to send first."""
+        ev = cycle_events(self._faults, k, self._supply_v, self._reboot)
         off: set[int] = set()
-        for f in self._faults:
-            kind = f.spec.kind
-            if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
-                f.fired = True
-                self._drives[f.drive].reboot()
-                self.injected += 1
-            elif not f.on(k):
-                continue
-            elif kind == FaultKind.BUS_OFF:
-                off |= self._bus_off(f)
-            elif kind == FaultKind.SUPPLY_SAG:
-                supply = min(supply, f.spec.voltage_v or 0.5 * self._supply_v)
-            elif kind == FaultKind.STALL:
-                muted = True
-            elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
-                extra += _noise(f.spec)
-        self._params[physics.P_VS] = supply
-        if supply < UNDERVOLTAGE_FRACTION * self._supply_v:
+        for f in ev.bus_off:
+            off |= self._bus_off(f)
+        self._params[physics.P_VS] = ev.supply_v
+        if ev.supply_v < UNDERVOLTAGE_FRACTION * self._supply_v:
             for d in self._drives:
                 if d.state == DriveState.ENABLED:
                     d.trip(FaultCode.UNDERVOLTAGE)
                     self.injected += 1
-        self._link.muted = muted
+        self._link.muted = ev.muted
         self._link.muted_ids = frozenset(off)
-        self.injected += len(extra)
-        return extra
+        self.injected += len(ev.extra)
+        return ev.extra
 
-    def _bus_off(self, f: _Active) -> set[int]:
+    def _reboot(self, i: int) -> None:
+        self._drives[i].reboot()
+        self.injected += 1
+
+    def _bus_off(self, f: ActiveFault) -> set[int]:
         """A bus-off cycle of ``f``'s drive: the trip on its first, and the ids it cannot send."""
         drive = self._drives[f.drive]
         if not f.fired:
@@ -304,7 +303,7 @@ class FaultInjector:
         self._protect(i, drive, current)
         frames = [self._protocol.feedback(drive.node_id, load, motor, current, cycle, drive.state)]
         for f in self._faults:
-            if f.drive == i and f.spec.kind in _FRAME_KINDS:
+            if f.drive == i and f.spec.kind in FRAME_KINDS:
                 frames = self._frame_fault(f, k, frames)
         return frames
 
@@ -345,48 +344,99 @@ class FaultInjector:
             drive.trip(FaultCode.OVERCURRENT)
             self.injected += 1
 
-    def _frame_fault(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
+    def _frame_fault(self, f: ActiveFault, k: int, frames: list[can.Message]) -> list[can.Message]:
         """Apply one frame fault to this cycle's frames."""
-        kind = f.spec.kind
-        if kind == FaultKind.DELAY_FEEDBACK:
-            late, f.held = f.held, None
-            if f.hits(k):
-                f.held, frames = frames[-1], frames[:-1]
-                self.injected += 1
-            return frames if late is None else [late, *frames]
-        if kind == FaultKind.REORDER_FEEDBACK:
-            return self._reorder(f, k, frames)
-        if kind == FaultKind.FROZEN_FEEDBACK:
-            if not f.on(k):
-                return frames
-            if f.held is None:
-                f.held = frames[-1]
-            self.injected += 1
-            return [*frames[:-1], _copy(f.held)]
-        if not f.hits(k):
-            return frames
-        self.injected += 1
-        if kind == FaultKind.DROP_FEEDBACK:
-            return frames[:-1]
-        if kind == FaultKind.DUPLICATE_FEEDBACK:
-            return [*frames, _copy(frames[-1])]
-        if kind == FaultKind.FLIP_BIT:
-            return [*frames[:-1], _flip(frames[-1], f.spec.bit, f.rng)]
-        return [*frames[:-1], _corrupt(frames[-1], f.spec.mode)]
-
-    def _reorder(self, f: _Active, k: int, frames: list[can.Message]) -> list[can.Message]:
-        """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
-        late, f.held = f.held, None
-        if late is not None:
-            return [*frames, late]
-        if f.hits(k) and frames:
-            f.held = frames[-1]
-            self.injected += 1
-            return frames[:-1]
+        frames, injected = apply_frame_fault(f, k, frames)
+        self.injected += injected
         return frames
 
 
-def _window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
+@dataclass
+class CycleEvents:
+    """What a cycle's start brings (:func:`cycle_events`)."""
+
+    supply_v: float
+    """The supply now (the lowest sag on; the nominal one else)."""
+    muted: bool = False
+    """A stall: the emulator sends nothing."""
+    extra: list[can.Message] = field(default_factory=list)
+    """Babble and error frames to send first."""
+    bus_off: list[ActiveFault] = field(default_factory=list)
+    """The bus-off faults on."""
+
+
+def cycle_events(
+    faults: Sequence[ActiveFault], k: int, supply_v: float, reboot: Callable[[int], None]
+) -> CycleEvents:
+    """The start of cycle ``k`` under ``faults`` (native drives and ODrive axes alike): each
+    ``reboot`` fault's drive index handed to ``reboot`` once, at its first cycle; the supply under
+    the sags on (nominal ``supply_v``), the stall, the extra frames and the bus-off faults on."""
+    ev = CycleEvents(supply_v)
+    for f in faults:
+        kind = f.spec.kind
+        if kind == FaultKind.REBOOT and not f.fired and k >= f.first:
+            f.fired = True
+            reboot(f.drive)
+        elif not f.on(k):
+            continue
+        elif kind == FaultKind.BUS_OFF:
+            ev.bus_off.append(f)
+        elif kind == FaultKind.SUPPLY_SAG:
+            ev.supply_v = min(ev.supply_v, f.spec.voltage_v or 0.5 * supply_v)
+        elif kind == FaultKind.STALL:
+            ev.muted = True
+        elif kind in (FaultKind.BABBLE, FaultKind.ERROR_FRAMES):
+            ev.extra += noise_frames(f.spec)
+    return ev
+
+
+def apply_frame_fault(
+    f: ActiveFault,
+    k: int,
+    frames: list[can.Message],
+    corrupt: Callable[[can.Message, CorruptMode], can.Message] | None = None,
+) -> tuple[list[can.Message], int]:
+    """One frame fault (:data:`FRAME_KINDS`) applied to a cycle's frames of its drive: (the frames
+    that go out, faulty events carried out). ``corrupt`` damages a frame (default: the native
+    FEEDBACK's :func:`corrupt_frame`; the ODrive rig has its own)."""
+    kind = f.spec.kind
+    if kind == FaultKind.DELAY_FEEDBACK:
+        late, f.held = f.held, None
+        hit = f.hits(k) and bool(frames)
+        if hit:
+            f.held, frames = frames[-1], frames[:-1]
+        return (frames if late is None else [late, *frames]), int(hit)
+    if kind == FaultKind.REORDER_FEEDBACK:
+        return _reorder(f, k, frames)
+    if kind == FaultKind.FROZEN_FEEDBACK:
+        if not f.on(k) or not frames:
+            return frames, 0
+        if f.held is None:
+            f.held = frames[-1]
+        return [*frames[:-1], copy_frame(f.held)], 1
+    if not frames or not f.hits(k):
+        return frames, 0
+    if kind == FaultKind.DROP_FEEDBACK:
+        return frames[:-1], 1
+    if kind == FaultKind.DUPLICATE_FEEDBACK:
+        return [*frames, copy_frame(frames[-1])], 1
+    if kind == FaultKind.FLIP_BIT:
+        return [*frames[:-1], flip_bit(frames[-1], f.spec.bit, f.rng)], 1
+    return [*frames[:-1], (corrupt or corrupt_frame)(frames[-1], f.spec.mode)], 1
+
+
+def _reorder(f: ActiveFault, k: int, frames: list[can.Message]) -> tuple[list[can.Message], int]:
+    """Swap two cycles: a hit cycle's frame is held and sent after the next cycle's own."""
+    late, f.held = f.held, None
+    if late is not None:
+        return [*frames, late], 0
+    if f.hits(k) and frames:
+        f.held = frames[-1]
+        return frames[:-1], 1
+    return frames, 0
+
+
+def fault_window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
     """The fault's cycles; a bus-off without recovery lasts to the end of the session."""
     first, end = spec.window(period_s)
     if spec.kind == FaultKind.BUS_OFF and not spec.recover:
@@ -394,7 +444,7 @@ def _window(spec: FaultSpec, period_s: float) -> tuple[int, int]:
     return first, end
 
 
-def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
+def flip_bit(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
     """A copy with payload ``bit`` (-1: one drawn from ``rng``) flipped (a corrupted sender)."""
     data = bytearray(msg.data)
     bit = bit if 0 <= bit < 8 * len(data) else int(rng.integers(0, 8 * len(data)))
@@ -402,7 +452,7 @@ def _flip(msg: can.Message, bit: int, rng: np.random.Generator) -> can.Message:
     return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
 
 
-def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
+def corrupt_frame(msg: can.Message, mode: CorruptMode) -> can.Message:
     """A damaged copy: one byte short, or the state nibble (bits 60..63) at 15, undefined."""
     data = bytearray(msg.data)
     if mode == CorruptMode.DLC:
@@ -412,16 +462,16 @@ def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
     return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
 
 
-def _noise(spec: FaultSpec) -> list[can.Message]:
+def noise_frames(spec: FaultSpec) -> list[can.Message]:
     """One cycle of a babbling node or of an error-frame burst."""
     if spec.kind == FaultKind.BABBLE:
         frame = can.Message(arbitration_id=spec.arbitration_id, data=bytes(8), is_extended_id=False)
     else:
         frame = can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, dlc=8)
-    return [frame] + [_copy(frame) for _ in range(spec.frames - 1)]
+    return [frame] + [copy_frame(frame) for _ in range(spec.frames - 1)]
 
 
-def _copy(msg: can.Message) -> can.Message:
+def copy_frame(msg: can.Message) -> can.Message:
     """A fresh copy (a python-can message is mutable: a frame sent twice must be two objects)."""
     return can.Message(
         arbitration_id=msg.arbitration_id,
