@@ -76,8 +76,12 @@ def test_startup_configures_both_heartbeats_and_the_master_beats_every_n_cycles(
 def test_an_emulated_drive_that_loses_the_master_heartbeat_faults_with_emcy_8130(
     cia402_cfg: Config, channel: str
 ) -> None:
-    with _rig_and_buses(cia402_cfg, channel) as (rig, bus, sniffer):
-        master = Cia402Master(cia402_cfg, loop_link(bus, cia402_cfg, name="test bus", peer_in_process=True))
+    # The lockstep rig's clock runs on by the wall once no SYNC came for max(watchdog_s, 0.5 s); on a
+    # loaded machine a pause that long between this test's SYNCs made the heartbeat time out early
+    # (seen once). A long watchdog keeps the drives' time to the SYNC count alone.
+    cfg = cia402_cfg.with_changes(**{"firmware.watchdog_s": 30.0})
+    with _rig_and_buses(cfg, channel) as (rig, bus, sniffer):
+        master = Cia402Master(cfg, loop_link(bus, cfg, name="test bus", peer_in_process=True))
         master.listen()
         try:
             setups = master.configure()
