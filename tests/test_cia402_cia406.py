@@ -234,6 +234,22 @@ def test_cli_analyze_and_replay_controller(
     capsys.readouterr()
 
 
+def test_analyzing_it_without_the_encoder_in_the_config_is_one_error_naming_it(
+    recording: tuple[Path, RunResult, dict[str, object]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Without ``load_encoder`` in the config, drive 1's load angle (the encoder's TPDO1) is a
+    foreign frame: no cycle has both feedbacks. That used to be a report of zeros and exit 0."""
+    path, _, report = recording
+    a = analyze_log(path, load_config(CIA402_YAML))
+    line = a.report["error"]
+    assert line is not None and f"none of its {report['cycles']} cycles has feedback from both drives" in line
+    assert "drive1: none at all" in line
+    assert f"--set load_encoder.profile=cia406 --set load_encoder.node_id={ENC}" in line
+    assert cli.main(["analyze", "--config", str(CIA402_YAML), str(path)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("dad-hil: error:") and "load_encoder.node_id=16" in err[-1]
+
+
 def test_the_bus_load_counts_the_encoder_in_place_of_tpdo2(enc_cfg: Config) -> None:
     without = schedule_load_from_config(load_config(CIA402_YAML))
     with_enc = schedule_load_from_config(enc_cfg)

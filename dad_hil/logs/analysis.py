@@ -546,9 +546,33 @@ def analyze_log(
     )
     report["allocation"] = alloc.value  # the report is plain data (JSON)
     report.update(_log_sections(p, cfg, rec))
-    report["error"] = _damage_line(rec)
+    report["error"] = _damage_line(rec) or _mismatch_line(p, cfg, rec, report["cycle_stats"])
     bus = rec.bus.series()
     return LogAnalysis(p, report, series, rows, bus, rec.error)
+
+
+def _mismatch_line(path: str, cfg: Config, rec: Reconstruction, cycles: dict[str, Any]) -> str | None:
+    """The report's ``error`` when the log does not fit the config: cycles were read, but not one
+    has feedback from both drives (the metrics would be of nothing). Names the drive that never
+    answered and, where the foreign frames show one, a CiA 406 encoder the config lacks."""
+    if not cycles["recorded"] or cycles["law_steps"]:
+        return None
+    silent = [n for n, missed in cycles["missed_feedback"].items() if missed == cycles["recorded"]]
+    who = ", ".join(silent) if silent else "the drives"
+    line = (
+        f"{path}: none of its {cycles['recorded']} cycles has feedback from both drives ({who}: none at all):"
+        " the log does not fit this config (drive node ids, profile, load encoder)"
+    )
+    foreign = rec.decoder.stats.foreign_ids
+    drives = {d.node_id for d in cfg.drives}
+    encoders = [n for n in range(1, 128) if n not in drives and 0x180 + n in foreign and 0x700 + n in foreign]
+    if encoders and not cfg.load_encoder.present:
+        n = encoders[0]
+        line += (
+            f"; node {n} sends TPDO1 and heartbeats as a CiA 406 load encoder would: try"
+            f" --set load_encoder.profile=cia406 --set load_encoder.node_id={n}"
+        )
+    return line
 
 
 def _damage_line(rec: Reconstruction) -> str | None:
