@@ -162,6 +162,16 @@ def _stall_pattern(text: str) -> StallPattern:
 
 def main(args: argparse.Namespace) -> int:
     """Run ``run``."""
+    from dad_hil import compile_ahead
+
+    # First of all: on a cold kernel cache the law compiles in a child from now on, while this
+    # process imports, starts the emulator and compiles its physics (docs/design.md, "Cold start").
+    with contextlib.closing(compile_ahead.start_law()) as ahead:
+        return _main(args, ahead)
+
+
+def _main(args: argparse.Namespace, ahead: Any) -> int:
+    """``run`` with the law's compile-ahead started."""
     cfg = _faults.with_faults(_shared.load(args), args.fault)
     from dad_hil.transport.bus import EMBEDDED_INTERFACE, resolve_bus
 
@@ -180,7 +190,7 @@ def main(args: argparse.Namespace) -> int:
             print(banner(cfg, args, out), file=sys.stderr, flush=True)
 
     with _live(args, cfg) as live:
-        outcome = _run(args, cfg, opened, live)
+        outcome = _run(args, cfg, opened, live, ahead)
     result, report = outcome.result, outcome.report
     written = _write(args, out, result, report)
     # Where everything went, the recording included (the summary above is only the start).
@@ -208,7 +218,7 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run(args: argparse.Namespace, cfg: Config, opened: Any, live: LiveServer | None) -> Any:
+def _run(args: argparse.Namespace, cfg: Config, opened: Any, live: LiveServer | None, ahead: Any) -> Any:
     """:func:`~dad_hil.loop.run.run_rig` with the arguments; the live view told how it ended."""
     from dad_hil.loop.run import run_rig
     from dad_hil.loop.status import Observers
@@ -229,6 +239,7 @@ def _run(args: argparse.Namespace, cfg: Config, opened: Any, live: LiveServer | 
         emulator_thread=args.emulator_thread,
         stalls=args.inject_stalls,
         opened=opened,
+        ahead=ahead,
     )
     if live is not None:
         result = outcome.result

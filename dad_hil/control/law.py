@@ -127,6 +127,7 @@ from dad_hil.control.reference import reference
 from dad_hil.jit import njit
 
 __all__ = [
+    "warm_up",
     "ALLOC_CODE",
     "ALLOC_DAD_CONSTANT",
     "ALLOC_SINGLE",
@@ -619,3 +620,22 @@ def control_step(
     out[O_R] = r
     out[O_RD] = rd
     out[O_RDD] = rdd
+
+
+def warm_up(
+    c: npt.NDArray[np.float64] | None = None, q: npt.NDArray[np.float64] | None = None
+) -> None:
+    """Compile (or load from the disk cache) :func:`control_step`: one cycle from a fresh state.
+
+    ``c`` / ``q`` the controller's and the reference's parameters (default: the shipped
+    config's, with the DBC's 1 mA current step). numba types the kernel by its arguments' types, not their values, so one warm-up
+    covers every config (:mod:`dad_hil.compile_ahead` runs this in a child process).
+    """
+    if c is None or q is None:
+        from dad_hil.config import load_config
+        from dad_hil.control.reference import make_reference_params
+
+        cfg = load_config()
+        c = make_controller_params(cfg, 0.001) if c is None else c
+        q = make_reference_params(cfg.control.reference) if q is None else q
+    control_step(c, new_controller_state(), q, 0.0, 0.0, 0.0, 0.0, np.zeros(N_OUT))

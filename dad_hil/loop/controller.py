@@ -244,7 +244,7 @@ class Controller:
         self.step: Callable[..., None] = control_step  # the setpoint source (identify: an experiment's)
         self._rad_per_count = 2.0 * math.pi / cfg.rig.sensors.load_encoder_cpr
         # Compile / load the jitted law now, not inside the first cycle (that takes ~1 s).
-        control_step(self._c, new_controller_state(), self._q, 0.0, 0.0, 0.0, 0.0, np.zeros(law.N_OUT))
+        law.warm_up(self._c, self._q)
         self.drives, self._frames = _drive_side(cfg, link, self.proto, self.stats, lockstep)
         self.woke_late_max_s = 0.0
         """Real time: the latest wake-up after a slot's deadline (before any skip)."""

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from dad_hil import compile_ahead
 from dad_hil.config import Config, DriveProfile
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.ostune import os_switches
@@ -33,6 +34,7 @@ from dad_hil.loop.recording import Recorder, check_log_path
 from dad_hil.loop.status import LoopObserver
 from dad_hil.loop.timing import StallPattern
 from dad_hil.results.metrics import MetricSpec, compute_metrics, truth_extras, truth_metrics
+from dad_hil.results.metrics import warm_up as metrics_warm_up
 from dad_hil.signals import stop_on_signals
 from dad_hil.transport.bus import EMBEDDED_INTERFACE, BusSpec, open_bus, resolve_bus
 from dad_hil.wire.busload import schedule_load_from_config
@@ -75,6 +77,7 @@ def run_rig(
     stalls: StallPattern | None = None,
     opened: Callable[[], None] | None = None,
     step: Callable[..., None] | None = None,
+    ahead: compile_ahead.Ahead | None = None,
 ) -> RunOutcome:
     """Run the controller over ``bus`` (embedded emulator when configured so) and report.
 
@@ -87,7 +90,9 @@ def run_rig(
     started up (``dad-hil run`` prints its banner there). SIGINT/SIGTERM stop the run
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down. ``step`` replaces the law as the
-    setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments).
+    setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments). ``ahead`` the
+    law's compile-ahead (:func:`dad_hil.compile_ahead.start_law`) if the caller started it
+    earlier (the caller closes it); else it is started here.
     """
     if log:
         check_log_path(log)  # before anything starts: a bad --log costs nothing
@@ -103,9 +108,16 @@ def run_rig(
         # SIGINT/SIGTERM are only noted (a signal raised inside the recorder's close would leave
         # the log unfinished); the run stops at its next safe point instead.
         got = stack.enter_context(stop_on_signals())
+        # A cold kernel cache: the law compiles in a child while the emulator's physics compiles
+        # here (docs/design.md, "Cold start"); the metrics compile here while the child works.
+        if ahead is None:
+            ahead = stack.enter_context(contextlib.closing(compile_ahead.start_law()))
         emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
         if opened is not None:
             opened()
+        if ahead.started:
+            metrics_warm_up()
+            ahead.wait()
         ctl = Controller(
             cfg,
             link,

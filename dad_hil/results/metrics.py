@@ -92,6 +92,7 @@ __all__ = [
     "linear_settling_time",
     "truth_extras",
     "truth_metrics",
+    "warm_up",
 ]
 
 # What the controller sees and sends each cycle, recorded under these names by the offline
@@ -291,6 +292,15 @@ class _Sum:
     @property
     def value(self) -> float:
         return self.total + self.comp
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) the metrics' kernels, with the argument types
+    :func:`compute_metrics` and :func:`truth_metrics` give them (they are typed by those, not by
+    the values): what a run needs at its end, compiled ahead (:mod:`dad_hil.compile_ahead`)."""
+    _lowpass(np.zeros(2), 0.5, 0.0)
+    _crossings(np.zeros(2), 0.0, 0.5, 0, 0)
+    _runs(np.zeros(2, dtype=np.bool_), 0, False, 0, True, 1)
 
 
 def _nanmax(a: float, b: float) -> float:
