@@ -127,7 +127,6 @@ from dad_hil.control.reference import reference
 from dad_hil.jit import njit
 
 __all__ = [
-    "warm_up",
     "ALLOC_CODE",
     "ALLOC_DAD_CONSTANT",
     "ALLOC_SINGLE",
@@ -147,6 +146,7 @@ __all__ = [
     "control_step",
     "make_controller_params",
     "new_controller_state",
+    "warm_up",
 ]
 
 G = 9.80665
@@ -622,9 +622,7 @@ def control_step(
     out[O_RDD] = rdd
 
 
-def warm_up(
-    c: npt.NDArray[np.float64] | None = None, q: npt.NDArray[np.float64] | None = None
-) -> None:
+def warm_up(c: npt.NDArray[np.float64] | None = None, q: npt.NDArray[np.float64] | None = None) -> None:
     """Compile (or load from the disk cache) :func:`control_step`: one cycle from a fresh state.
 
     ``c`` / ``q`` the controller's and the reference's parameters (default: the shipped
