@@ -13,7 +13,7 @@ Nothing changes what is compiled -- the same kernels, signatures and options, on
 process -- so the results are identical. numba writes its cache files atomically (a temporary
 file renamed into place), so the two processes may share the folder, and a child stopped half
 way leaves no half-written entry. On a warm cache (every given kernel has a cache index) no
-child is started. If the child fails, this process simply compiles the kernels itself.
+child is started, nor with ``DAD_HIL_NO_COMPILE_AHEAD=1``. If the child fails, this process simply compiles the kernels itself.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import importlib
 import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from dad_hil import jit
@@ -32,6 +32,9 @@ __all__ = ["LAW_WARM_UP", "Ahead", "cached", "start", "start_law"]
 LAW_WARM_UP = "dad_hil.control.law:warm_up"
 """The control law's warm-up: what a run compiles ahead (its biggest kernel, needed after the
 emulator's physics)."""
+OFF = os.environ.get("DAD_HIL_NO_COMPILE_AHEAD", "") not in ("", "0")
+"""``DAD_HIL_NO_COMPILE_AHEAD=1``: never start a child (everything compiles in the command's own
+process, one kernel after the other, as before; for comparisons and debugging)."""
 WAIT_LIMIT_S = 600.0
 """The longest :meth:`Ahead.wait` waits for the child before compiling here instead."""
 
@@ -70,6 +73,15 @@ class Ahead:
         self.close()
         return ok
 
+    def join(self, meanwhile: Sequence[Callable[[], None]] = ()) -> None:
+        """If a child was started: run the ``meanwhile`` warm-ups here (kernels the child does not
+        compile and this process needs later), then :meth:`wait`. Without a child: nothing (the
+        kernels load from the cache, or compile, at their first call as always)."""
+        if self._proc is not None:
+            for warm_up in meanwhile:
+                warm_up()
+            self.wait()
+
     def close(self) -> None:
         """Stop the child if it still runs (the command ended early) and reap it."""
         if self._proc is not None:
@@ -86,7 +98,7 @@ def start(warm_ups: Sequence[str], kernels: Sequence[Any]) -> Ahead:
     Says once that kernels are being compiled (:data:`dad_hil.jit.COMPILE_NOTICE`): the child
     itself is silent, and this process may have nothing of its own to compile.
     """
-    if not jit.JIT_ENABLED or jit.CACHE_DIR is None or all(cached(k) for k in kernels):
+    if OFF or not jit.JIT_ENABLED or jit.CACHE_DIR is None or all(cached(k) for k in kernels):
         return Ahead(None)
     if jit.COMPILE_NOTICE is not None:
         jit.COMPILE_NOTICE.on_start(None)

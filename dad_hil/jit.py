@@ -12,6 +12,7 @@ and coverage -- and then numba is not even imported. The switch is read once, at
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import sys
@@ -28,6 +29,11 @@ JIT_ENABLED = os.environ.get("DAD_HIL_NO_JIT", "") in ("", "0")
 """Whether :func:`njit` compiles (numba available and ``DAD_HIL_NO_JIT`` unset or ``0``)."""
 
 
+_ROOT = Path(__file__).resolve().parent.parent
+_PACKAGES = ("dad_hil", "firmware_model")
+
+
+@functools.cache
 def _source_digest() -> str:
     """Hash of every source file of both packages.
 
@@ -36,10 +42,9 @@ def _source_digest() -> str:
     and the physics), so a stale cache could silently run old code. Keying the cache folder
     by this digest makes any source change recompile everything.
     """
-    root = Path(__file__).resolve().parent.parent
     h = hashlib.sha1()
-    for pkg in ("dad_hil", "firmware_model"):
-        for path in sorted((root / pkg).rglob("*.py")):
+    for pkg in _PACKAGES:
+        for path in sorted((_ROOT / pkg).rglob("*.py")):
             h.update(path.name.encode())
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
@@ -98,6 +103,49 @@ def _choose_cache_dir() -> str | None:
     return None
 
 
+def _cache_by_package_path() -> None:
+    """Key our kernels' cache entries by what they are, not by where the package is installed.
+
+    numba files a kernel under a hash of its source folder's absolute path and stamps the entry
+    with its source file (numba 0.60: modification time and size; later: a content hash), so a
+    reinstall of the same version -- a new virtual environment, another prefix, fresh file times
+    -- compiled everything again into the same :data:`CACHE_DIR`. For a file of our packages this
+    locator takes the folder relative to the packages' root (``dad_hil/control``) and as stamp the
+    digest of all our sources (:func:`_source_digest`, which also names the cache folder): every
+    entry is fresh exactly while no source changed. The CPU and numba's version stay in numba's
+    key, so another machine or numba release still compiles anew. Anything else, and a numba
+    without these (private) hooks, keeps numba's own locators.
+    """
+    from numba.core import caching
+
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    base = getattr(caching, "UserProvidedCacheLocator", None) or getattr(
+        caching, "_UserProvidedCacheLocator", None
+    )
+    if impl is None or base is None or not isinstance(getattr(impl, "_locator_classes", None), list):
+        return
+
+    class _PackageLocator(base):  # type: ignore[misc,valid-type]
+        """numba's locator for ``NUMBA_CACHE_DIR``, keyed by package path and source digest."""
+
+        def __init__(self, py_func: Any, py_file: str) -> None:
+            super().__init__(py_func, py_file)
+            folder = Path(py_file).resolve().parent.relative_to(_ROOT)
+            self._cache_path = os.path.join(_numba_config.CACHE_DIR, *folder.parts)  # type: ignore[attr-defined]
+
+        def get_source_stamp(self) -> str:
+            return _source_digest()
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            path = Path(py_file).resolve()
+            if not any(path.is_relative_to(_ROOT / pkg) for pkg in _PACKAGES):
+                return None
+            return super().from_function(py_func, py_file)
+
+    impl._locator_classes.insert(0, _PackageLocator)
+
+
 CACHE_DIR: str | None = None
 """The folder numba caches compiled kernels in, or ``None`` when none is writable."""
 COMPILE_NOTICE: Any = None
@@ -118,6 +166,7 @@ if JIT_ENABLED:
         if CACHE_DIR is not None:
             # numba may have been imported (and read its environment) before us.
             _numba_config.CACHE_DIR = CACHE_DIR  # type: ignore[attr-defined]
+        _cache_by_package_path()
         from numba.core import event as _numba_event
 
         class _FirstCompileNotice(_numba_event.Listener):

@@ -62,6 +62,7 @@ __all__ = [
     "mesh_torque",
     "mesh_torques",
     "sample_counts",
+    "warm_up",
 ]
 
 G = 9.80665
@@ -445,3 +446,19 @@ def initial_state(rig: RigConfig) -> npt.NDArray[np.float64]:
     x[X_TM2] = th0 * n
     x[X_WM2] = w0 * n
     return x
+
+
+def warm_up(x: npt.NDArray[np.float64] | None = None, p: npt.NDArray[np.float64] | None = None) -> None:
+    """Compile (or load from the disk cache) the kernels the emulator and the simulator step with.
+
+    ``x`` / ``p`` a state and parameters (default: the shipped rig's; ``x`` is not changed). numba
+    types the kernels by their arguments' types, not their values, so one warm-up covers every rig.
+    """
+    if x is None or p is None:
+        from dad_hil.config import load_config
+
+        rig = load_config().rig
+        x, p = initial_state(rig) if x is None else x, make_params(rig) if p is None else p
+    sample_counts(x, p)
+    advance(x.copy(), p, 0.0, 0.0, 0, np.zeros(N_DIAG))
+    mesh_torques(x, p)

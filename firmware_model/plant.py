@@ -18,7 +18,7 @@ import numpy as np
 
 from dad_hil.config import Config
 from firmware_model import physics
-from firmware_model.physics import advance, initial_state, make_params, mesh_torques, sample_counts
+from firmware_model.physics import advance, initial_state, make_params, sample_counts
 from firmware_model.truth import TruthRecorder
 
 __all__ = ["MAX_CATCHUP_S", "SUBSTEP_EPS", "Plant"]
@@ -60,9 +60,7 @@ class Plant:
         # would look like a dead drive to the controller.
         # The truth recorder's mesh torques too: compiled at the first latch, they tripped the
         # drives' 100 ms watchdog on every first run of a fresh install (cold kernel cache).
-        sample_counts(self.x, self.params)
-        advance(self.x.copy(), self.params, 0.0, 0.0, 0, self._diag)
-        mesh_torques(self.x, self.params)
+        physics.warm_up(self.x, self.params)
 
     def reset(self) -> None:
         """A new session: back to the initial condition, held there until :meth:`start`."""

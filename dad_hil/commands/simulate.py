@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 from typing import Any
 
+from dad_hil import compile_ahead
 from dad_hil.commands import _shared, add_command_parser
+from dad_hil.results import metrics
 from dad_hil.results.metrics import METRIC_KEYS, TRUTH_EXTRA_KEYS
 from dad_hil.results.output import write_run
 from dad_hil.sim.offline import progress_bar
 from dad_hil.sim.studies import SimRun, check_preload, series_title, simulate_run
+from firmware_model import physics
 
 __all__ = ["add_run_args", "add_subparser", "main", "write_sim_run"]
 
@@ -53,9 +57,13 @@ def write_sim_run(out: Path, prefix: str, run: SimRun, args: argparse.Namespace)
 
 def main(args: argparse.Namespace) -> int:
     """Run ``simulate``."""
-    cfg = _shared.load(args)
-    allocation = check_preload(cfg, args.allocation)
-    out = _shared.out_dir(args, "simulate")
+    # On a cold kernel cache the law compiles in a child while this process compiles the physics
+    # and the metrics; the simulator's loop, which calls both, after (docs/design.md, "Cold start").
+    with contextlib.closing(compile_ahead.start_law()) as ahead:
+        cfg = _shared.load(args)
+        allocation = check_preload(cfg, args.allocation)
+        out = _shared.out_dir(args, "simulate")
+        ahead.join(meanwhile=[physics.warm_up, metrics.warm_up])
     run = simulate_run(cfg, allocation, args.duration, progress_bar(f"simulate {allocation}"))
     paths = write_sim_run(out, allocation, run, args)
     if args.json:

@@ -115,9 +115,7 @@ def run_rig(
         emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
         if opened is not None:
             opened()
-        if ahead.started:
-            metrics_warm_up()
-            ahead.wait()
+        ahead.join(meanwhile=[metrics_warm_up])
         ctl = Controller(
             cfg,
             link,
