@@ -158,6 +158,14 @@ def _unwrap(ist: NDArray[np.int64], i_init: int, i_last: int, i_val: int, raw: i
     return int(val)
 
 
+# numba compiles a kernel called from another once per argument *type*, and a literal constant
+# is a type of its own (``Literal[bool](True)``, ``Literal[int](0)``): the calls below with
+# literals compiled ``_close_cycle`` three times (1.9 s of a cold ``analyze`` instead of 0.8 s).
+# Typed values (np.bool_, np.int64) are plain ``boolean`` / ``int64``: one signature for all.
+_AT_END: Final = np.bool_(True)
+_NOT_AT_END: Final = np.bool_(False)
+
+
 @njit(cache=True)
 def _close_cycle(
     ist: NDArray[np.int64],
@@ -259,7 +267,7 @@ def _cycle_kernel(
     One step per event type; they share the kernel state ``ist``/``fst`` (carried from chunk to
     chunk). Compiled without reference counts (see :func:`dad_hil.jit.njit`): it allocates nothing.
     """
-    n_out = 0
+    n_out = np.int64(0)  # not the literal 0: see _NOT_AT_END
     for row in range(len(ev)):
         e = ev[row]
         if e == EV_NONE:
@@ -293,7 +301,7 @@ def _on_sync(counter, t, period, ist, fst, out_i, out_f, n_out, load_bits, motor
         if dk == 0 and wraps == 0:
             ist[I_DUP_SYNC] += 1
             return n_out
-        n_out = _close_cycle(ist, fst, out_i, out_f, n_out, False, load_bits, motor_bits)
+        n_out = _close_cycle(ist, fst, out_i, out_f, n_out, _NOT_AT_END, load_bits, motor_bits)
         dk += wraps * _SYNC_COUNTER_MOD
         ist[I_SKIPPED] += dk - 1
         ist[I_K] += dk
@@ -371,7 +379,7 @@ def _finish_kernel(
     """Close the last open cycle at the end of the log (dropped when never answered)."""
     if ist[I_STARTED] == 0:
         return 0
-    n = _close_cycle(ist, fst, out_i, out_f, 0, True, load_bits, motor_bits)
+    n = _close_cycle(ist, fst, out_i, out_f, np.int64(0), _AT_END, load_bits, motor_bits)
     ist[I_STARTED] = 0
     return n
 
