@@ -172,11 +172,11 @@ def _close_cycle(
     fst: NDArray[np.float64],
     out_i: NDArray[np.int64],
     out_f: NDArray[np.float64],
-    n_out: int,
-    at_end: bool,
+    n_out: Any,
+    at_end: bool | np.bool_,
     load_bits: int,
     motor_bits: int,
-) -> int:
+) -> Any:
     """Finish the open cycle: record it as the real-time loop did, or drop it if never answered.
 
     The last cycle of a log (or the one the shutdown interrupted) counts only with a setpoint for
@@ -267,7 +267,7 @@ def _cycle_kernel(
     One step per event type; they share the kernel state ``ist``/``fst`` (carried from chunk to
     chunk). Compiled without reference counts (see :func:`dad_hil.jit.njit`): it allocates nothing.
     """
-    n_out = np.int64(0)  # not the literal 0: see _NOT_AT_END
+    n_out: Any = np.int64(0)  # not the literal 0: see _NOT_AT_END
     for row in range(len(ev)):
         e = ev[row]
         if e == EV_NONE:
