@@ -51,9 +51,11 @@ def _env(cache: Path, **extra: str) -> dict[str, str]:
     return env
 
 
-def _probe(mode: str, cache: Path, cwd: Path, **extra: str) -> dict[str, Any]:
+def _child(argv: list[str], cache: Path, cwd: Path, **extra: str) -> subprocess.CompletedProcess[str]:
+    """``python ARGV`` in ``cwd`` with the kernel cache in ``cache``; it must succeed."""
+    cwd.mkdir(parents=True, exist_ok=True)
     out = subprocess.run(
-        [sys.executable, "-c", _PROBE, mode],
+        [sys.executable, *argv],
         cwd=cwd,
         env=_env(cache, **extra),
         capture_output=True,
@@ -61,6 +63,11 @@ def _probe(mode: str, cache: Path, cwd: Path, **extra: str) -> dict[str, Any]:
         timeout=600,
     )
     assert out.returncode == 0, out.stderr
+    return out
+
+
+def _probe(mode: str, cache: Path, cwd: Path, **extra: str) -> dict[str, Any]:
+    out = _child(["-c", _PROBE, mode], cache, cwd, **extra)
     assert "Traceback" not in out.stderr, out.stderr
     report: dict[str, Any] = json.loads(out.stdout)
     report["stderr"] = out.stderr
@@ -93,16 +100,7 @@ def test_no_compile_ahead_switch_starts_no_child(tmp_path: Path) -> None:
 
 
 def _command(args: list[str], cache: Path, cwd: Path, **extra: str) -> dict[str, Any]:
-    cwd.mkdir(parents=True, exist_ok=True)
-    out = subprocess.run(
-        [sys.executable, "-m", "dad_hil", *args],
-        cwd=cwd,
-        env=_env(cache, **extra),
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert out.returncode == 0, out.stderr
+    out = _child(["-m", "dad_hil", *args], cache, cwd, **extra)
     assert out.stderr.count("compiling numeric kernels") == 1, out.stderr  # both cold, said once
     result: dict[str, Any] = json.loads(out.stdout)
     return result
