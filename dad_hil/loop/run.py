@@ -90,9 +90,8 @@ def run_rig(
     started up (``dad-hil run`` prints its banner there). SIGINT/SIGTERM stop the run
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down. ``step`` replaces the law as the
-    setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments). ``ahead`` the
-    law's compile-ahead (:func:`dad_hil.compile_ahead.start_law`) if the caller started it
-    earlier (the caller closes it); else it is started here.
+    setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments). ``ahead``: the
+    law's compile-ahead in a child (docs/design.md §14) if the caller started it; else started here.
     """
     if log:
         check_log_path(log)  # before anything starts: a bad --log costs nothing
@@ -108,10 +107,7 @@ def run_rig(
         # SIGINT/SIGTERM are only noted (a signal raised inside the recorder's close would leave
         # the log unfinished); the run stops at its next safe point instead.
         got = stack.enter_context(stop_on_signals())
-        # A cold kernel cache: the law compiles in a child while the emulator's physics compiles
-        # here (docs/design.md, "Cold start"); the metrics compile here while the child works.
-        if ahead is None:
-            ahead = stack.enter_context(contextlib.closing(compile_ahead.start_law()))
+        ahead = ahead or stack.enter_context(contextlib.closing(compile_ahead.start_law()))
         emu, link, name = _open(cfg, spec, stack, lockstep, emulator_thread, log)
         if opened is not None:
             opened()
