@@ -13,7 +13,8 @@ Nothing changes what is compiled -- the same kernels, signatures and options, on
 process -- so the results are identical. numba writes its cache files atomically (a temporary
 file renamed into place), so the two processes may share the folder, and a child stopped half
 way leaves no half-written entry. On a warm cache (every given kernel has a cache index) no
-child is started, nor with ``DAD_HIL_NO_COMPILE_AHEAD=1``. If the child fails, this process simply compiles the kernels itself.
+child is started, nor with ``DAD_HIL_NO_COMPILE_AHEAD=1``. If the child fails, this process
+simply compiles the kernels itself.
 """
 
 from __future__ import annotations

@@ -165,7 +165,7 @@ def main(args: argparse.Namespace) -> int:
     from dad_hil import compile_ahead
 
     # First of all: on a cold kernel cache the law compiles in a child from now on, while this
-    # process imports, starts the emulator and compiles its physics (docs/design.md §14).
+    # process imports, starts the emulator and compiles its physics (docs/design.md §15).
     with contextlib.closing(compile_ahead.start_law()) as ahead:
         return _main(args, ahead)
 

@@ -58,7 +58,7 @@ def write_sim_run(out: Path, prefix: str, run: SimRun, args: argparse.Namespace)
 def main(args: argparse.Namespace) -> int:
     """Run ``simulate``."""
     # On a cold kernel cache the law compiles in a child while this process compiles the physics
-    # and the metrics; the simulator's loop, which calls both, after (docs/design.md §14).
+    # and the metrics; the simulator's loop, which calls both, after (docs/design.md §15).
     with contextlib.closing(compile_ahead.start_law()) as ahead:
         cfg = _shared.load(args)
         allocation = check_preload(cfg, args.allocation)

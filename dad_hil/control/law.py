@@ -626,8 +626,9 @@ def warm_up(c: npt.NDArray[np.float64] | None = None, q: npt.NDArray[np.float64]
     """Compile (or load from the disk cache) :func:`control_step`: one cycle from a fresh state.
 
     ``c`` / ``q`` the controller's and the reference's parameters (default: the shipped
-    config's, with the DBC's 1 mA current step). numba types the kernel by its arguments' types, not their values, so one warm-up
-    covers every config (:mod:`dad_hil.compile_ahead` runs this in a child process).
+    config's, with the DBC's 1 mA current step). numba types the kernel by its arguments'
+    types, not their values, so one warm-up covers every config (:mod:`dad_hil.compile_ahead`
+    runs this in a child process).
     """
     if c is None or q is None:
         from dad_hil.config import load_config

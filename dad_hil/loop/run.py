@@ -91,7 +91,7 @@ def run_rig(
     cleanly at a cycle boundary (``stop_reason`` "stopped by SIGINT"). Errors that stop the run
     are in ``result.error`` after the drives were shut down. ``step`` replaces the law as the
     setpoint source (:attr:`Controller.step`; ``dad-hil identify``'s experiments). ``ahead``: the
-    law's compile-ahead in a child (docs/design.md §14) if the caller started it; else started here.
+    law's compile-ahead (design §15) if the caller started it; else it is started here.
     """
     if log:
         check_log_path(log)  # before anything starts: a bad --log costs nothing
