@@ -143,3 +143,25 @@ def test_the_kernel_cache_survives_a_reinstall_to_another_place(tmp_path: Path) 
     assert "compiling numeric kernels" not in second["stderr"]
     # Filed by package path, not by a hash of the install's folder.
     assert any((cache / "dad-hil").glob("numba-*/dad_hil/control/law.control_step-*.nbi"))
+
+
+# In the child: start the compile-ahead on a cold cache and close it at once (a command that ends
+# early, e.g. on a bad config); the compiling process must be gone, not left behind.
+_CLOSE = r"""
+import json, os
+from dad_hil import compile_ahead
+ahead = compile_ahead.start_law()
+proc = ahead._proc
+ahead.close()
+try:
+    os.kill(proc.pid, 0)
+    alive = True
+except ProcessLookupError:
+    alive = False
+print(json.dumps({"started": ahead.started, "reaped": proc.returncode is not None, "alive": alive}))
+"""
+
+
+def test_closing_early_stops_and_reaps_the_child(tmp_path: Path) -> None:
+    out = _child(["-c", _CLOSE], tmp_path / "cache", tmp_path)
+    assert json.loads(out.stdout) == {"started": True, "reaped": True, "alive": False}
