@@ -47,6 +47,7 @@ import can
 
 from dad_hil.config import Config
 from dad_hil.errors import DadHilError, SafetyStop
+from dad_hil.loop import cia406
 from dad_hil.loop.cia402 import HeartbeatConsumer
 from dad_hil.loop.drives import FeedbackCheck, stop_at
 from dad_hil.transport.link import Link
@@ -108,20 +109,13 @@ class OdriveDrives:
         enc = cfg.load_encoder
         self.encoder: int | None = enc.node_id if enc.present else None
         """The CiA 406 load encoder's node id (None: the load angle is motor 1's through the gear)."""
-        self.encoder_beats = HeartbeatConsumer([enc.node_id] if enc.present else [], self.beats.limit)
-        self._load: int | None = None  # the encoder's position value of this cycle
-        self._sdo: bytes | None = None  # the encoder's latest SDO answer (start-up)
+        self.encoder_frames: cia406.EncoderFrames | None = None
+        """The encoder's TPDO1, EMCY, heartbeat and SDO answers (:mod:`dad_hil.loop.cia406`)."""
+        if enc.present:
+            from dad_hil.loop.odrive_startup import encoder_sdo
+
+            self.encoder_frames = cia406.EncoderFrames(enc.node_id, self.beats.limit, encoder_sdo(self))
         self._sync_msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-        self._enc_routes = (
-            {}
-            if self.encoder is None
-            else {
-                0x180 + self.encoder: "tpdo",
-                0x080 + self.encoder: "emcy",
-                0x700 + self.encoder: "heartbeat",
-                0x580 + self.encoder: "sdo",
-            }
-        )
 
     # --- start-up and shutdown (dad_hil.loop.odrive_startup) ---------------------------------------
 
@@ -171,7 +165,8 @@ class OdriveDrives:
             stamps.extend([math.nan] * (self._slot + 1 - len(stamps)))
         stamps[self._slot] = self._t_cycle
         self._iq_due.clear()
-        self._load = None
+        if self.encoder_frames is not None:
+            self.encoder_frames.new_cycle()
         if self._slot % w.IQ_POLL_CYCLES == 0:
             for n in self.nodes:
                 self._iq_due.add(n)
@@ -193,9 +188,10 @@ class OdriveDrives:
         if msg.is_error_frame:
             self.stats.error_frames += 1
             return None
-        kind = self._enc_routes.get(msg.arbitration_id)
-        if kind is not None and not msg.is_remote_frame:
-            return _encoder_frame(self, kind, msg)
+        enc = self.encoder_frames
+        kind = None if enc is None else enc.route(msg)
+        if kind is not None and enc is not None:
+            return self._encoder_frame(enc, kind, msg)
         route = None if msg.is_extended_id or msg.is_remote_frame else self._by_id.get(msg.arbitration_id)
         if route is None:
             self.stats.foreign_frames += 1
@@ -251,10 +247,11 @@ class OdriveDrives:
             return None
         motor = round(est[0] * self.cpr)
         rig = self.cfg.rig
-        if self.encoder is not None and n == self.nodes[0]:  # the law reads drive 1's load angle
-            if self._load is None:
+        enc = self.encoder_frames
+        if enc is not None and n == self.nodes[0]:  # the law reads drive 1's load angle
+            if enc.position is None:
                 return None  # the encoder's TPDO of this cycle first (the estimate waits)
-            load = self._load
+            load = enc.position
         else:  # motor 1 (or, for the plausibility gate only, the axis's own motor) through the gear
             load = w.load_counts_from_motor(motor, rig.sensors.load_encoder_cpr, self.cpr, rig.gear.ratio)
         self._est[n] = None
@@ -265,6 +262,15 @@ class OdriveDrives:
         return FeedbackFrame(
             n, load, motor, self._iq[n], self._cyc, DriveState.ENABLED if ok else DriveState.FAULT
         )
+
+    def _encoder_frame(self, enc: cia406.EncoderFrames, kind: str, msg: can.Message) -> FeedbackFrame | None:
+        """The CiA 406 encoder's frame; drive 1's feedback when its TPDO completes it."""
+        stamp = None if self.lockstep else self._sync_msg.timestamp
+        before = enc.malformed, enc.stale
+        fresh = enc.take(kind, msg, cyclic=self._cyclic, slot=max(self._slot, 0), sync_stamp=stamp)
+        self.stats.malformed_frames += enc.malformed - before[0]
+        self.stats.stale_feedback += enc.stale - before[1]
+        return self._complete(self.nodes[0]) if fresh else None
 
     def _heartbeat(self, n: int, hb: w.Heartbeat) -> None:
         self.heartbeats[n] = hb
@@ -288,12 +294,8 @@ class OdriveDrives:
         heartbeat was not heard for :attr:`beats` ``.limit`` cycles.
         """
         silent = self.beats.silent(max(self._slot, 0))
-        quiet = self.encoder_beats.silent(max(self._slot, 0))
-        if quiet is not None:
-            raise SafetyStop(
-                f"load encoder (CiA 406 node {quiet[0]}) sent no heartbeat for {quiet[1]} cycles"
-                f" (limit {self.encoder_beats.limit}); stopped the rig"
-            )
+        if self.encoder_frames is not None:
+            self.encoder_frames.check(max(self._slot, 0))
         if silent is not None:
             n, cycles = silent
             raise SafetyStop(
@@ -309,33 +311,3 @@ class OdriveDrives:
 
     def _who(self, n: int) -> str:
         return f"{self.names[n]} (ODrive node {n})"
-
-
-def _encoder_frame(d: OdriveDrives, kind: str, msg: can.Message) -> FeedbackFrame | None:
-    """The CiA 406 encoder's TPDO (this cycle's load angle), EMCY, heartbeat or SDO answer."""
-    data, n = bytes(msg.data), d.encoder
-    if kind == "sdo":
-        d._sdo = data
-    elif kind == "tpdo" and d._cyclic:
-        if len(data) < 4:
-            d.stats.malformed_frames += 1
-        elif not d.lockstep and msg.timestamp < d._sync_msg.timestamp:
-            d.stats.stale_feedback += 1  # received before this cycle's SYNC left
-        else:
-            # 0x6004 is UNSIGNED32 (CiA 406); the 32-bit unwrapper places the first reading at the
-            # count congruent to it nearest 0, so a load below its zero (2^32 - 1 ...) reads as -1 ...
-            d._load = int.from_bytes(data[:4], "little")
-            return d._complete(d.nodes[0])
-    elif kind == "emcy" and len(data) >= 3 and data[0] | data[1] << 8:
-        raise SafetyStop(
-            f"load encoder (CiA 406 node {n}) sent EMCY 0x{data[0] | data[1] << 8:04X}, error register"
-            f" 0x{data[2]:02X}; stopped the rig"
-        )
-    elif kind == "heartbeat" and d._cyclic and data:
-        assert n is not None
-        d.encoder_beats.heard(n, max(d._slot, 0))
-        if data[0] != 0x05:
-            raise SafetyStop(
-                f"load encoder (CiA 406 node {n}) left NMT OPERATIONAL (heartbeat 0x{data[0]:02X}); stopped the rig"
-            )
-    return None

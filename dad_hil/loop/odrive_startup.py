@@ -13,19 +13,16 @@ import contextlib
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import can
-
 from dad_hil.errors import DadHilError, SafetyStop
 from dad_hil.loop import cia406
 from dad_hil.loop.drives import send_each, shutdown_outcome
 from dad_hil.wire import odrive as w
-from dad_hil.wire.cia402 import object_label
 from dad_hil.wire.odrive import AxisState, ControlMode, InputMode
 
 if TYPE_CHECKING:
     from dad_hil.loop.odrive import OdriveDrives
 
-__all__ = ["read_errors", "shutdown", "startup"]
+__all__ = ["encoder_sdo", "read_errors", "shutdown", "startup"]
 
 
 def _wait(d: OdriveDrives, timeout: float, done: Callable[[], bool]) -> bool:
@@ -64,54 +61,22 @@ def read_errors(d: OdriveDrives, n: int) -> str:
     return f"motor error {m}, encoder error {e}"
 
 
-def _sdo(d: OdriveDrives, request: bytes, what: str) -> bytes:
-    """One expedited SDO exchange with the load encoder; its answer, or a one-line refusal."""
+def encoder_sdo(d: OdriveDrives) -> cia406.ExpeditedSdo | None:
+    """The load encoder's SDO port: expedited transfers answered while :func:`_wait` receives
+    (no notifier thread runs here); None without an encoder."""
     from dad_hil.loop.odrive import ERROR_READ_S
 
-    n = d.encoder
-    assert n is not None
-    d._sdo = None
-    d.link.send(can.Message(arbitration_id=0x600 + n, data=request, is_extended_id=False))
-    if not _wait(d, max(ERROR_READ_S, d.cfg.realtime.startup_timeout_s), lambda: d._sdo is not None):
-        raise SafetyStop(f"{cia406.who(n)}: no SDO answer for {what}; is it on this bus?")
-    answer = d._sdo or b""
-    if answer[:1] == b"\x80":
-        from dad_hil.wire.cia402 import sdo_abort_text
-
-        code = int.from_bytes(answer[4:8], "little")
-        raise SafetyStop(
-            f"{cia406.who(n)}: {what}: SDO abort 0x{code:08X} ({sdo_abort_text(code)}); start-up refused"
-        )
-    return answer
-
-
-class _ExpeditedSdo:
-    """The encoder's :class:`~dad_hil.loop.cia406.SdoPort` here: expedited transfers by
-    :func:`_sdo`, answered while :func:`_wait` receives (no notifier thread runs)."""
-
-    def __init__(self, d: OdriveDrives) -> None:
-        self.d = d
-
-    def upload(self, index: int, sub: int, what: str) -> int:
-        """Initiate upload of ``index:sub``; its expedited data."""
-        request = bytes((0x40, index & 0xFF, index >> 8, sub, 0, 0, 0, 0))
-        answer = _sdo(self.d, request, object_label(what, index, sub))
-        return int.from_bytes(answer[4:8], "little")
-
-    def download(self, index: int, sub: int, value: int, size: int, what: str) -> None:
-        """Expedited download of ``size`` bytes of ``value`` to ``index:sub``."""
-        command = {1: 0x2F, 2: 0x2B, 4: 0x23}[size]
-        payload = value.to_bytes(size, "little") + bytes(4 - size)
-        _sdo(
-            self.d, bytes((command, index & 0xFF, index >> 8, sub)) + payload, object_label(what, index, sub)
-        )
+    if d.encoder is None:
+        return None
+    timeout = max(ERROR_READ_S, d.cfg.realtime.startup_timeout_s)
+    return cia406.ExpeditedSdo(d.link, d.encoder, timeout, lambda t, done: _wait(d, t, done))
 
 
 def startup(d: OdriveDrives, clear_faults: bool) -> None:
     """Bring every axis to CLOSED_LOOP_CONTROL in torque control, or refuse in one line."""
     timeout = d.cfg.realtime.startup_timeout_s
-    if d.encoder is not None:
-        cia406.configure_encoder(d.cfg, d.link, _ExpeditedSdo(d))
+    if d.encoder_frames is not None and d.encoder_frames.sdo is not None:
+        cia406.configure_encoder(d.cfg, d.link, d.encoder_frames.sdo)
     if clear_faults:
         for n in d.nodes:
             d.link.send(d._msg(n, w.CLEAR_ERRORS))
