@@ -331,7 +331,7 @@ class LoadEncoderProfile(enum.StrEnum):
     NONE = "none"
     """None: the load angle comes from the drives (native, cia402) or from motor 1 (odrive)."""
     CIA406 = "cia406"
-    """A CANopen CiA 406 encoder: position value 0x6004 in TPDO1 on SYNC (odrive and cia402 profiles)."""
+    """A CANopen CiA 406 encoder: position value 0x6004 in TPDO1 on SYNC (every drive profile)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -726,15 +726,17 @@ def _check_load_encoder(cfg: Config, source: str) -> None:
     enc = cfg.load_encoder
     if not enc.present:
         return
-    if cfg.profile not in (DriveProfile.ODRIVE, DriveProfile.CIA402):
-        raise _fail(
-            source,
-            "load_encoder.profile",
-            f"cia406 is supported with drive profiles odrive and cia402, not yet {cfg.profile}"
-            " (the native protocol's feedback frame carries the load angle)",
-        )
     if not 1 <= enc.node_id <= 0x7F:
         raise _fail(source, "load_encoder.node_id", f"must be a CANopen node id 1..127, got {enc.node_id}")
+    native = [d.node_id for d in cfg.drives if d.profile is DriveProfile.NATIVE]
+    if (
+        enc.node_id in native
+    ):  # its TPDO1 (0x180 + node) and heartbeat would be that drive's FEEDBACK and STATUS
+        raise _fail(
+            source,
+            "load_encoder.node_id",
+            f"{enc.node_id} is a native drive's node id (its FEEDBACK and STATUS ids); choose another",
+        )
     cpr = cfg.rig.sensors.load_encoder_cpr
     if enc.counts_per_turn not in (0, cpr):
         raise _fail(

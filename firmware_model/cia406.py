@@ -1,6 +1,6 @@
 """An emulated CiA 406 absolute rotary encoder on the load shaft (``load_encoder.profile: cia406``),
-hosted by the ODrive rig (:mod:`firmware_model.odrive.rig`) and the CiA 402 rig
-(:mod:`firmware_model.cia402.rig`).
+hosted by the ODrive rig (:mod:`firmware_model.odrive.rig`), the CiA 402 rig
+(:mod:`firmware_model.cia402.rig`) and the native emulator (:mod:`firmware_model.emulator`).
 
 :class:`Cia406Encoder` is a ``canopen`` LocalNode built from its EDS (``config/cia406_encoder.eds``
 by default): the master configures it by SDO -- canopen's own SDO server answers from the object
@@ -10,7 +10,9 @@ dictionary -- and the encoder acts on what was written:
   boot-up (0x700 + node, data 00) when it is built;
 * SYNC (0x080): in OPERATIONAL, with TPDO1 valid (0x1800:1 bit 31 clear), synchronous (0x1800:2
   in 1..240, every SYNC here) and mapping 0x6004 (0x1A00:1 = 0x60040020), it latches the load
-  angle as whole counts of 0x6001 per revolution into 0x6004 and sends TPDO1 (4 bytes);
+  angle as whole counts of 0x6001 per revolution into 0x6004 and sends TPDO1 (4 bytes); a SYNC
+  with a counter byte (native) only with 0x1019 > 0, else EMCY 0x8240 (CiA 301's "unexpected
+  SYNC data length") and no TPDO;
 * heartbeat: every 0x1017 ms (0 = none) on the clock the rig gives it.
 
 The ODrive rig feeds it in the rig's own thread (:meth:`Cia406Encoder.handle`; canopen's
@@ -39,6 +41,7 @@ UNITS_PER_REV: Final = 0x6001
 PRODUCER_HEARTBEAT: Final = 0x1017
 TPDO1_COMM: Final = 0x1800
 TPDO1_MAP: Final = 0x1A00
+SYNC_OVERFLOW: Final = 0x1019
 _MAPPED_POSITION: Final = 0x60040020
 _NMT_STATES: Final = {"OPERATIONAL": 0x05, "PRE-OPERATIONAL": 0x7F, "STOPPED": 0x04}
 _U32 = struct.Struct("<I")
@@ -64,10 +67,14 @@ class Cia406Encoder:
             setattr(self.node.nmt, name, _no_thread)
         cpr = enc.counts_per_turn or cfg.rig.sensors.load_encoder_cpr
         self.node.set_data(UNITS_PER_REV, 0, cpr.to_bytes(4, "little"))
+        self.own_ids = frozenset((0x000, 0x600 + enc.node_id))
+        """The ids it receives besides SYNC: NMT and its SDO requests."""
         self.state = "PRE-OPERATIONAL"
         self.tpdos = 0
+        self.emcys = 0
         self.heartbeats = 0
         self._next_beat: float | None = None
+        self._length_error = False  # EMCY 0x8240 sent since the last NMT start
         self._send(0x700 + enc.node_id, b"\x00")  # boot-up
 
     def _send(self, cob: int, data: bytes) -> None:
@@ -98,6 +105,7 @@ class Cia406Encoder:
         command = data[0]
         if command == 0x01:
             self.state = "OPERATIONAL"
+            self._length_error = False
         elif command == 0x02:
             self.state = "STOPPED"
         elif command in (0x80, 0x81, 0x82):
@@ -105,9 +113,19 @@ class Cia406Encoder:
         self._next_beat = now  # the producer starts (or restarts) at once
         return True
 
-    def sync(self, load_rad: float) -> None:
-        """A SYNC with the load at ``load_rad``: latch 0x6004 and send TPDO1 (module docstring)."""
+    def sync(self, load_rad: float, *, counter: bool = False) -> None:
+        """A SYNC with the load at ``load_rad``: latch 0x6004 and send TPDO1 (module docstring).
+
+        ``counter``: the SYNC carries a counter byte (the native one). CiA 301 takes that only
+        with 0x1019 (synchronous counter overflow) > 0; otherwise the length is unexpected: EMCY
+        0x8240 (once per NMT start) and no TPDO."""
         if self.state != "OPERATIONAL":
+            return
+        if counter and self._u(SYNC_OVERFLOW) == 0:
+            if not self._length_error:
+                self._length_error = True
+                self.emcys += 1
+                self._send(0x080 + self.node_id, bytes((0x40, 0x82, 0x11, 0, 0, 0, 0, 0)))
             return
         cob_id, trans = self._u(TPDO1_COMM, 1), self._u(TPDO1_COMM, 2)
         if cob_id & 0x80000000 or not 1 <= trans <= 240:
@@ -143,4 +161,5 @@ class Cia406Encoder:
             "nmt_state": self.state,
             "tpdos": self.tpdos,
             "heartbeats": self.heartbeats,
+            "emcys": self.emcys,
         }

@@ -13,6 +13,9 @@ equals the offline simulator" hold point by point). On SYNC with counter ``c``:
    encoder (:func:`~firmware_model.physics.sample_counts`) and the state's motor current
    (quantised to the protocol's current LSB when the FEEDBACK frame is built);
 2. each drive sends FEEDBACK (cycle = ``c`` mod 16, its state); both report the load encoder;
+   with a CiA 406 load encoder (``load_encoder.profile: cia406``) the emulator also hosts
+   :class:`firmware_model.cia406.Cia406Encoder` (NMT and its SDO requests go to it), which then
+   sends its heartbeat when due and TPDO1, latched from the same physics state;
 3. each drive applies its pending setpoint (:meth:`DriveFirmware.on_sync`: the setpoint
    received after the previous SYNC when ENABLED, 0 otherwise);
 4. *lockstep*: the physics advances exactly one control period
@@ -74,7 +77,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final
 
 import can
 import numpy as np
@@ -97,6 +100,7 @@ from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S, DrivePair
 from firmware_model.faults import FaultInjector, MutableLink
 from firmware_model.physics import (
     TRUTH_SIGNALS,
+    X_TL,
 )
 from firmware_model.plant import Plant
 
@@ -172,6 +176,8 @@ class EmulatorStats:
     faults_injected: int = 0
     """Faulty events the configured faults carried out (``faults:``; 0 without any)."""
     drives: tuple[DriveStats, ...] = ()
+    load_encoder: dict[str, Any] | None = None
+    """The CiA 406 load encoder's NMT state and counters (``load_encoder.profile: cia406``), else None."""
 
 
 class Emulator:
@@ -208,6 +214,11 @@ class Emulator:
         self._faults = FaultInjector.build(
             cfg, self.protocol, self.drives, self._plant.params, self._link, self._stats
         )
+        self._encoder: Any = None
+        if cfg.load_encoder.present:  # a CANopen node next to the drives (canopen only then)
+            from firmware_model.cia406 import Cia406Encoder
+
+            self._encoder = Cia406Encoder(cfg, bus)
         self._last_counter: int | None = None  # SYNC counter of this session's latest SYNC
         self._session_k = 0  # this session's latest SYNC counter, unwrapped (the cycle index)
         self._last_poll = -math.inf
@@ -238,6 +249,7 @@ class Emulator:
             tx_errors=link.failures,
             last_tx_error=link.last_error,
             drives=tuple(d.snapshot() for d in self.drives),
+            load_encoder=None if self._encoder is None else self._encoder.report(),
         )
 
     @property
@@ -276,6 +288,10 @@ class Emulator:
         st = self._stats
         st.frames_rx += 1
         self._catch_up(now)  # real time: up to the frame's arrival, under the currents in force
+        enc = self._encoder
+        if enc is not None and msg.arbitration_id in enc.own_ids and not msg.is_extended_id:
+            enc.handle(msg, 0.0, self._drives.time(now))  # NMT or SDO: no angle needed
+            return
         try:
             frame = self.protocol.parse(msg)
         except ErrorFrameError:
@@ -308,6 +324,8 @@ class Emulator:
         self._last_poll = now
         self._catch_up(now)
         self._drives.housekeeping(now)
+        if self._encoder is not None:
+            self._encoder.poll(self._drives.time(now))
 
     def shutdown(self, now: float) -> None:
         """The emulated drives power off: DISABLED, zero current, a last STATUS each (best effort)."""
@@ -396,6 +414,10 @@ class Emulator:
             for d, motor, current in zip(self.drives, (motor1, motor2), measured, strict=True):
                 if self._link.send(self.protocol.feedback(d.node_id, load, motor, current, cycle, d.state)):
                     self._stats.feedback_frames += 1
+        # 2b. The CiA 406 load encoder, latched at the same instant (its heartbeat first when due).
+        if self._encoder is not None:
+            self._encoder.poll(t)
+            self._encoder.sync(float(self._plant.x[X_TL]), counter=True)  # the native SYNC has one
         # 3. Apply the setpoints received in the previous cycle.
         i1, i2 = (d.on_sync(t) for d in self.drives)
         self._last_counter = frame.counter

@@ -455,9 +455,8 @@ def test_an_emcy_of_the_load_encoder_is_a_safe_stop_naming_it(odrive_cfg: Config
         ),
         ({"load_encoder.node_id": 0}, "load_encoder.node_id: must be a CANopen node id 1..127, got 0"),
         (
-            {"drives": [{"name": "a", "node_id": 1}, {"name": "b", "node_id": 2}]},
-            "load_encoder.profile: cia406 is supported with drive profiles odrive and cia402, not yet native"
-            " (the native protocol's feedback frame carries the load angle)",
+            {"drives": [{"name": "a", "node_id": 1}, {"name": "b", "node_id": 16}]},
+            "load_encoder.node_id: 16 is a native drive's node id (its FEEDBACK and STATUS ids); choose another",
         ),
         (
             {

@@ -462,7 +462,8 @@ def _drive_side(
     cfg: Config, link: Link, proto: Protocol, stats: LoopStats, lockstep: bool = False
 ) -> tuple[Any, Any]:
     """(the drives' start-up/checks/shutdown, the builder of the SYNC and the setpoints): the
-    DBC protocol's, or the CiA 402 master (imported only for that profile: it brings canopen)."""
+    DBC protocol's (with a CiA 406 load encoder: :mod:`dad_hil.loop.native_cia406`), the ODrive
+    axes', or the CiA 402 master (imported only for that profile: it brings canopen)."""
     if cfg.profile is DriveProfile.CIA402:
         from dad_hil.loop.cia402 import Cia402Drives
 
@@ -473,6 +474,11 @@ def _drive_side(
 
         od = OdriveDrives(cfg, link, stats, lockstep=lockstep)
         return od, od
+    if cfg.load_encoder.present:  # native with a CiA 406 load encoder
+        from dad_hil.loop.native_cia406 import EncoderDrives
+
+        nat = EncoderDrives(cfg, link, proto, stats, lockstep=lockstep)
+        return nat, nat
     return Drives(cfg, link, proto, stats), proto
 
 
