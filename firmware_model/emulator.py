@@ -15,7 +15,8 @@ equals the offline simulator" hold point by point). On SYNC with counter ``c``:
 2. each drive sends FEEDBACK (cycle = ``c`` mod 16, its state); both report the load encoder;
    with a CiA 406 load encoder (``load_encoder.profile: cia406``) the emulator also hosts
    :class:`firmware_model.cia406.Cia406Encoder` (NMT and its SDO requests go to it), which then
-   sends its heartbeat when due and TPDO1, latched from the same physics state;
+   sends its heartbeat when due and TPDO1, latched from the same physics state (the drives'
+   FEEDBACK load field is then 0: they have no encoder on the load);
 3. each drive applies its pending setpoint (:meth:`DriveFirmware.on_sync`: the setpoint
    received after the previous SYNC when ENABLED, 0 otherwise);
 4. *lockstep*: the physics advances exactly one control period
@@ -408,6 +409,8 @@ class Emulator:
         load, motor1, motor2, *measured = self._plant.latch(self._session_k)
         # 2. FEEDBACK, one per drive, both from the same latched sample.
         cycle = frame.counter % self._cycle_modulus
+        if self._encoder is not None:  # the load has its own encoder: the drives have none on it
+            load = 0
         if self._faults is not None:  # faults configured: the injector makes and sends the frames
             self._faults.cycle(self._session_k, load, (motor1, motor2), measured, cycle)
         else:

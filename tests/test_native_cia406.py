@@ -8,7 +8,8 @@ real log files read back with the exported DBC in cantools. No mocks; nothing is
 
 from __future__ import annotations
 
-import json
+import contextlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -18,12 +19,13 @@ import pytest
 
 from dad_hil import cli
 from dad_hil.config import Config, load_config, shipped_file
-from dad_hil.logs.analysis import analyze_log
-from dad_hil.logs.controller_check import check_controller
+from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.offline import simulate
 from dad_hil.wire.busload import frame_time_s, schedule_load_from_config
 from dad_hil.wire.dbc_export import dbc_text
+from firmware_model.cia406 import Cia406Encoder
+from firmware_model.embedded import InlineEmulator
 
 DEFAULT_YAML = shipped_file("default.yaml")
 ENC = 16
@@ -48,3 +50,156 @@ def test_lockstep_run_equals_simulate_bit_for_bit(enc_cfg: Config, allocation: s
         np.testing.assert_array_equal(out.result.series[name], sim[name], err_msg=name)
     assert np.any(out.result.series["i1_cmd"] != 0.0)  # the law drove the motors
     assert np.any(out.result.series["load_counts"] < 0)  # the load swung below the encoder's zero
+
+
+@contextlib.contextmanager
+def _inline(
+    cfg: Config, channel: str, rig_cfg: Config | None = None
+) -> Iterator[tuple[InlineEmulator, Controller]]:
+    """The native emulator (of ``rig_cfg``, default ``cfg``) serviced inline, and a lockstep
+    controller of ``cfg`` on the same virtual channel."""
+    with InlineEmulator(rig_cfg or cfg, channel, lockstep=True) as emu:
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            link = loop_link(bus, cfg, name="test bus", service=emu.service)
+            yield emu, Controller(cfg, link, lockstep=True)
+        finally:
+            bus.shutdown()
+
+
+def _at_sync(emu: InlineEmulator, k: int, act: Callable[[Cia406Encoder], None]) -> None:
+    """Call ``act(encoder)`` right after the emulator handled its ``k``-th SYNC (same thread)."""
+    emulator = emu.emulator
+    handle = emulator.handle
+
+    def hooked(msg: can.Message, now: float) -> None:
+        handle(msg, now)
+        if msg.arbitration_id == 0x080 and emulator.stats.syncs == k:
+            act(emulator._encoder)
+
+    emulator.handle = hooked  # type: ignore[method-assign]
+
+
+def test_startup_configures_the_encoder_for_the_native_sync(enc_cfg: Config, channel: str) -> None:
+    with _inline(enc_cfg, channel) as (emu, ctl):
+        result = ctl.run(0.2)
+        enc = emu.emulator._encoder
+    assert result.error is None, result.error
+    node = enc.node
+
+    def u(index: int, sub: int = 0) -> int:
+        return int.from_bytes(node.get_data(index, sub), "little")
+
+    assert u(0x1A00, 0) == 1 and u(0x1A00, 1) == 0x60040020  # what the start-up mapped
+    assert u(0x1800, 1) == 0x180 + ENC and u(0x1800, 2) == 1 and u(0x1017) == 100
+    assert u(0x1019) == 240  # it takes the native SYNC's counter byte
+    assert enc.tpdos == ctl.stats.cycles == 200 and enc.emcys == 0
+    assert enc.state == "PRE-OPERATIONAL"  # the shutdown's NMT
+    assert ctl.stats.stale_feedback == 0 and ctl.stats.foreign_frames == 0 and ctl.stats.malformed_frames == 0
+    assert all(d.state.name == "DISABLED" for d in emu.emulator.drives)
+
+
+def test_a_missing_encoder_is_refused_before_any_drive_is_enabled(enc_cfg: Config, channel: str) -> None:
+    cfg = enc_cfg.with_changes(**{"realtime.startup_timeout_s": 0.2})
+    with _inline(cfg, channel, enc_cfg.with_changes(**{"load_encoder.node_id": 17})) as (emu, ctl):
+        result = ctl.run(0.05)
+    assert emu.stats.commands == 2  # only the shutdown's two DISABLEs: no ENABLE was sent
+    line = str(result.error)
+    assert line == (
+        f"load encoder (CiA 406 node {ENC}): no SDO answer for device type 0x1000; is it on this bus?"
+    )
+
+
+def _stop_line(result: RunResult, emu: InlineEmulator) -> str:
+    assert result.stop_reason == "safety stop"
+    assert all(d.state.name != "ENABLED" and d.applied_current_a == 0.0 for d in emu.emulator.drives)
+    return str(result.error)
+
+
+def test_an_emcy_of_the_encoder_is_a_safe_stop_naming_it(enc_cfg: Config, channel: str) -> None:
+    with _inline(enc_cfg, channel) as (emu, ctl):
+        # After the 100th SYNC's frames (cycle 99 complete): read in cycle 100.
+        _at_sync(emu, 100, lambda enc: enc._send(0x080 + ENC, bytes((0x00, 0x50, 0x01, 0, 0, 0, 0, 0))))
+        result = ctl.run(5.0)
+        line = _stop_line(result, emu)
+    assert line == (
+        f"load encoder (CiA 406 node {ENC}) sent EMCY 0x5000, error register 0x01; stopped the rig at cycle 100"
+    )
+
+
+def test_an_encoder_that_refuses_the_counter_sync_stops_the_run(enc_cfg: Config, channel: str) -> None:
+    """0x1019 set back to 0 after the start-up: the encoder takes the native SYNC's counter byte as
+    an unexpected length (CiA 301: EMCY 0x8240) and sends no more TPDOs."""
+    with _inline(enc_cfg, channel) as (emu, ctl):
+        _at_sync(emu, 50, lambda enc: enc.node.set_data(0x1019, 0, b"\x00"))
+        result = ctl.run(5.0)
+        line = _stop_line(result, emu)
+    assert line == (
+        f"load encoder (CiA 406 node {ENC}) sent EMCY 0x8240, error register 0x11; stopped the rig at cycle 50"
+    )
+
+
+def test_a_silent_encoder_is_a_safe_stop_naming_it(enc_cfg: Config, channel: str) -> None:
+    with _inline(enc_cfg, channel) as (emu, ctl):
+        _at_sync(emu, 150, lambda enc: enc.node.set_data(0x1017, 0, (0).to_bytes(2, "little")))
+        result = ctl.run(5.0)
+        line = _stop_line(result, emu)
+    assert line.startswith(f"load encoder (CiA 406 node {ENC}) sent no heartbeat for 301 cycles (limit 300)")
+    assert 390 <= ctl.stats.stop_cycle <= 420
+
+
+# --- recordings, the exported DBC, bus load -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def recording(enc_cfg: Config, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, RunResult]:
+    path = tmp_path_factory.mktemp("native406") / "run.blf"
+    out = run_rig(enc_cfg, lockstep=True, duration=1.0, log=str(path))
+    assert out.result.error is None
+    return path, out.result
+
+
+def test_every_frame_decodes_with_the_exported_dbc(
+    enc_cfg: Config, recording: tuple[Path, RunResult]
+) -> None:
+    path, result = recording
+    db = cantools.database.load_string(dbc_text(enc_cfg), database_format="dbc")
+    known = {m.frame_id for m in db.messages}
+    positions, fb1_load, sdo, beats = [], [], 0, 0
+    with can.LogReader(str(path)) as reader:
+        for m in reader:
+            assert m.arbitration_id in known, hex(m.arbitration_id)
+            decoded = db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+            if m.arbitration_id == 0x180 + ENC:
+                positions.append(int(decoded["Position_Value"]))
+            elif m.arbitration_id == 0x181:
+                fb1_load.append(int(decoded["load_position"]))
+            sdo += m.arbitration_id in (0x580 + ENC, 0x600 + ENC)
+            beats += m.arbitration_id == 0x700 + ENC
+    n = len(result.series["t"])
+    assert sdo == 2 * 10  # the start-up: 2 uploads and 8 downloads (0x1019 too), each answered
+    assert beats >= 10 and len(positions) == n
+    assert set(fb1_load) == {0}  # the drives have no encoder on the load: the law read the TPDO1
+    wire = np.array(positions, np.int64)
+    np.testing.assert_array_equal(result.series["load_counts"].astype(np.int64) % (1 << 32), wire)
+
+
+def test_analyze_refuses_such_a_recording_in_one_line(
+    recording: tuple[Path, RunResult], capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, _ = recording
+    assert cli.main(["analyze", "--config", str(DEFAULT_YAML), *SET, str(path)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "cia406 with drive profile native" in err and "not supported yet" in err
+
+
+def test_the_bus_load_counts_the_encoder(enc_cfg: Config) -> None:
+    without = schedule_load_from_config(load_config(DEFAULT_YAML))
+    with_enc = schedule_load_from_config(enc_cfg)
+    assert with_enc.frames_per_cycle == without.frames_per_cycle + 1 == 6
+    assert with_enc.heartbeats == without.heartbeats + 1 == 3
+    bits = enc_cfg.bus.bitrate
+    extra = frame_time_s(4, bits, worst_case=True) / enc_cfg.control.period_s
+    extra += frame_time_s(1, bits, worst_case=True) / enc_cfg.firmware.heartbeat_s
+    assert with_enc.worst_load == pytest.approx(without.worst_load + extra, rel=1e-12)
+    assert round(100 * with_enc.worst_load, 1) == 60.3

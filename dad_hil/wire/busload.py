@@ -259,17 +259,21 @@ def schedule_load(
     fd: bool = False,
     data_bitrate: float | None = None,
     dlcs: Mapping[MessageKind, int] | None = None,
+    load_encoder: bool = False,
 ) -> ScheduleLoad:
     """Bus load of 1 SYNC + ``n_drives`` SETPOINT + FEEDBACK per ``period_s`` plus the heartbeats.
 
     ``dlcs`` overrides the frame lengths (default: the shipped DBC's). ``data_bitrate`` is the
     CAN FD data-phase rate (default: ``bitrate``, i.e. no bit-rate switch); ignored for classical.
+    With ``load_encoder`` (a CiA 406 encoder) its TPDO1 (0x6004, 4 bytes) comes on every SYNC and
+    its 1-byte NMT heartbeat every ``heartbeat_s``, beside the drives' STATUS frames.
     """
     d = dict(_shipped_dlcs()) if dlcs is None else dict(dlcs)
     frames = [d[MessageKind.SYNC]] + n_drives * [d[MessageKind.SETPOINT], d[MessageKind.FEEDBACK]]
-    return _frames_load(
-        period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, n_drives * [d[MessageKind.STATUS]]
-    )
+    beats = n_drives * [d[MessageKind.STATUS]]
+    if load_encoder:
+        frames, beats = [*frames, 4], [*beats, 1]
+    return _frames_load(period_s, bitrate, n_drives, heartbeat_s, fd, data_bitrate, frames, beats)
 
 
 def _frames_load(
@@ -403,7 +407,9 @@ def schedule_load_from_config(cfg: Config) -> ScheduleLoad:
         )
     proto = Protocol.from_config(cfg)
     dlcs = {k: proto.dlc(k) for k in MessageKind}
-    return schedule_load(*args, data_bitrate=cfg.bus.data_bitrate, dlcs=dlcs)
+    return schedule_load(
+        *args, data_bitrate=cfg.bus.data_bitrate, dlcs=dlcs, load_encoder=cfg.load_encoder.present
+    )
 
 
 def max_rate_hz(

@@ -247,7 +247,21 @@ def dbc_text(cfg: Config) -> str:
         return str(odrive_database([d.node_id for d in cfg.drives], MASTER_NODE_NAME, enc).as_dbc_string())
     from dad_hil.wire.protocol import Protocol
 
-    return str(Protocol.from_config(cfg).database.as_dbc_string())
+    text = str(Protocol.from_config(cfg).database.as_dbc_string())
+    if not cfg.load_encoder.present:
+        return text
+    # Native + CiA 406: the protocol's messages (a fresh copy) and the encoder's, its SYNC the native one.
+    import cantools
+
+    from dad_hil.wire.odrive import encoder_messages
+
+    db = cantools.database.load_string(text, database_format="dbc")
+    names = [n.name for n in db.nodes]
+    master = "CONTROLLER" if "CONTROLLER" in names else MASTER_NODE_NAME
+    db.messages.extend(encoder_messages(cfg.load_encoder.node_id, master, sync=False))
+    db.nodes.append(Node(f"CiA406_Encoder{cfg.load_encoder.node_id}"))
+    db.refresh()
+    return str(db.as_dbc_string())
 
 
 def export_dbc(cfg: Config, out: Path, *, force: bool = False) -> Path:

@@ -416,14 +416,15 @@ def odrive_database(nodes: Iterable[int], master: str = "master", encoder: int |
             )
     bus_nodes = [Node(master)] + [Node(f"ODrive_Axis{n}") for n in nodes]
     if encoder is not None:
-        messages += _encoder_messages(encoder, master)
+        messages += encoder_messages(encoder, master)
         bus_nodes.append(Node(f"CiA406_Encoder{encoder}"))
     return Database(messages=messages, nodes=bus_nodes)
 
 
-def _encoder_messages(node: int, master: str) -> list[Any]:
-    """The CiA 406 load encoder's traffic of the mixed schedule: NMT, SYNC, its TPDO1 (0x6004
-    position value, UNSIGNED32), EMCY and heartbeat, and its SDO start-up's request and response."""
+def encoder_messages(node: int, master: str, *, sync: bool = True) -> list[Any]:
+    """The CiA 406 load encoder's traffic of a mixed schedule: NMT, SYNC (unless ``sync`` is
+    False: the native DBC has its own), its TPDO1 (0x6004 position value, UNSIGNED32), EMCY and
+    heartbeat, and its SDO start-up's request and response (ODrive and native exports)."""
     from cantools.database.can import Message, Signal
 
     from dad_hil.wire.dbc_export import sdo_messages
@@ -447,7 +448,7 @@ def _encoder_messages(node: int, master: str) -> list[Any]:
             signals=[sig("NMT_Command", 0, 8), sig("NMT_Node", 8, 8)],
             senders=[master],
         ),
-        Message(frame_id=0x080, name="SYNC", length=0, signals=[], senders=[master]),
+        *([Message(frame_id=0x080, name="SYNC", length=0, signals=[], senders=[master])] if sync else []),
         Message(
             frame_id=0x180 + node,
             name=f"Encoder{node}_TPDO1",
