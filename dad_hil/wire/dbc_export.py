@@ -251,11 +251,10 @@ def dbc_text(cfg: Config) -> str:
     if not cfg.load_encoder.present:
         return text
     # Native + CiA 406: the protocol's messages (a fresh copy) and the encoder's, its SYNC the native one.
-    import cantools
-
     from dad_hil.wire.odrive import encoder_messages
 
-    db = cantools.database.load_string(text, database_format="dbc")
+    db = Database()
+    db.add_dbc_string(text)
     names = [n.name for n in db.nodes]
     master = "CONTROLLER" if "CONTROLLER" in names else MASTER_NODE_NAME
     db.messages.extend(encoder_messages(cfg.load_encoder.node_id, master, sync=False))
