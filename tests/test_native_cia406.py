@@ -9,6 +9,7 @@ real log files read back with the exported DBC in cantools. No mocks; nothing is
 from __future__ import annotations
 
 import contextlib
+import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -19,6 +20,8 @@ import pytest
 
 from dad_hil import cli
 from dad_hil.config import Config, load_config, shipped_file
+from dad_hil.logs.analysis import analyze_log
+from dad_hil.logs.controller_check import check_controller
 from dad_hil.loop.controller import Controller, RunResult, loop_link
 from dad_hil.loop.run import run_rig
 from dad_hil.sim.offline import simulate
@@ -184,13 +187,31 @@ def test_every_frame_decodes_with_the_exported_dbc(
     np.testing.assert_array_equal(result.series["load_counts"].astype(np.int64) % (1 << 32), wire)
 
 
-def test_analyze_refuses_such_a_recording_in_one_line(
+@pytest.mark.parametrize("chunk_frames", [1 << 16, 7])  # 7: pairs straddle the chunks
+def test_analyze_and_replay_controller_of_a_recording(
+    enc_cfg: Config, recording: tuple[Path, RunResult], chunk_frames: int
+) -> None:
+    path, result = recording
+    a = analyze_log(path, enc_cfg, chunk_frames=chunk_frames)
+    assert a.ok and a.report["error"] is None
+    for name in SIGNALS:
+        np.testing.assert_array_equal(a.series[name], result.series[name], err_msg=name)
+    log = a.report["log"]
+    assert log["foreign_frames"] == 0 and log["malformed_frames"] == 0
+    assert log["messages"][f"Encoder{ENC}_TPDO1"] == log["messages"]["FEEDBACK_DRIVE1"] == result.stats.cycles
+    assert a.report["bus_load"]["schedule_worst_case"] == schedule_load_from_config(enc_cfg).worst_load
+    check = check_controller(path, enc_cfg)
+    assert check.passed and check.equal == check.setpoints_compared == 2 * result.stats.cycles
+
+
+def test_cli_analyze_and_replay_controller(
     recording: tuple[Path, RunResult], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path, _ = recording
-    assert cli.main(["analyze", "--config", str(DEFAULT_YAML), *SET, str(path)]) != 0
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "cia406 with drive profile native" in err and "not supported yet" in err
+    path, result = recording
+    assert cli.main(["analyze", "--config", str(DEFAULT_YAML), *SET, str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["cycles"] == result.stats.cycles
+    assert cli.main(["replay", "--config", str(DEFAULT_YAML), *SET, str(path), "--controller"]) == 0
+    capsys.readouterr()
 
 
 def test_the_bus_load_counts_the_encoder(enc_cfg: Config) -> None:

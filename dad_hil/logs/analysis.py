@@ -412,11 +412,9 @@ def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, s
     if cfg.profile is DriveProfile.CIA402:
         return Cia402Decoder(cfg), "cia402", "config"
     if cfg.load_encoder.present:  # native + CiA 406: the load angle is in the encoder's TPDO1
-        raise LogError(
-            f"{cfg.source}: load_encoder.profile: cia406 with drive profile native: reading such a"
-            " recording (the load angle from the encoder's TPDO1, not drive 1's FEEDBACK) is not"
-            " supported yet; the exported DBC (dad-hil export-dbc) decodes its frames"
-        )
+        from dad_hil.logs.native_cia406 import EncoderNativeDecoder
+
+        return EncoderNativeDecoder(cfg), "native", "config"
     if first is not None and sniff_profile(first) is DriveProfile.CIA402:
         return Cia402Decoder(as_cia402(cfg)), "cia402", "log (0-byte SYNC frames: CiA 402, no counter)"
     return VectorDecoder(Protocol.from_config(cfg)), "native", "config"
