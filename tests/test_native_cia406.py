@@ -10,6 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import signal
+import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -224,3 +228,34 @@ def test_the_bus_load_counts_the_encoder(enc_cfg: Config) -> None:
     extra += frame_time_s(1, bits, worst_case=True) / enc_cfg.firmware.heartbeat_s
     assert with_enc.worst_load == pytest.approx(without.worst_load + extra, rel=1e-12)
     assert round(100 * with_enc.worst_load, 1) == 60.3
+
+
+def test_emulate_serves_the_encoder_beside_the_drives(
+    enc_cfg: Config, channel: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out: dict[str, RunResult] = {}
+
+    def controller() -> None:
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        try:
+            end = time.monotonic() + 60.0
+            booted = False
+            while not booted and time.monotonic() < end:
+                msg = bus.recv(0.1)  # the encoder's boot-up: the emulator is listening
+                booted = msg is not None and msg.arbitration_id == 0x700 + ENC
+            if booted:  # else emulate ends by its --duration
+                link = loop_link(bus, enc_cfg, name="test bus", peer_in_process=True)
+                out["result"] = Controller(enc_cfg, link, lockstep=True).run(0.2)
+            os.kill(os.getpid(), signal.SIGINT)  # emulate's handler stops it
+        finally:
+            bus.shutdown()
+
+    t = threading.Thread(target=controller, daemon=True)
+    t.start()
+    args = ["emulate", "--config", str(DEFAULT_YAML), *SET, "--interface", "virtual", "--bus", channel]
+    rc = cli.main([*args, "--lockstep", "--json", "--duration", "120"])
+    t.join(30.0)
+    assert rc == 0 and out["result"].error is None and out["result"].stats.cycles == 200
+    data = json.loads(capsys.readouterr().out)
+    enc = data["load_encoder"]
+    assert enc["tpdos"] == data["syncs"] == 200 and enc["nmt_state"] == "PRE-OPERATIONAL" and enc["emcys"] == 0

@@ -89,6 +89,8 @@ def main(args: argparse.Namespace) -> int:
             emulator = Emulator(cfg, bus, lockstep=args.lockstep)
             clock = "lockstep" if args.lockstep else "real time"
             names = ", ".join(f"{d.name} (node {d.node_id})" for d in cfg.drives)
+            if cfg.load_encoder.present:
+                names += f", CiA 406 load encoder (node {cfg.load_encoder.node_id})"
             _note(f"emulating {names} on {spec.describe()}, {clock}; Ctrl-C to stop")
             try:
                 emulator.run(stop, args.duration)
@@ -194,6 +196,7 @@ def report(stats: EmulatorStats, spec: BusSpec, *, as_json: bool) -> None:
         _shared.print_json({"interface": spec.interface, "channel": spec.channel, **data})
         return
     drives = data.pop("drives")
+    _print_encoder(data)
     for key, value in data.items():
         if value not in ("", 0, 0.0) or key in ("frames_rx", "syncs", "tx_frames"):
             print(f"{key:<22}{_shared.fmt_value(value)}")
