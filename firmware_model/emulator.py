@@ -351,38 +351,7 @@ class Emulator:
         again. So a reader delayed by scheduling (GIL, steal time) never trips a watchdog that
         the frames themselves would have fed in time.
         """
-        start = clock()
-        end = math.inf if duration_s is None else start + duration_s
-        failures = 0
-        try:
-            self.poll(start)
-            while not stop_event.is_set():
-                now = clock()
-                if now >= end:
-                    break
-                timeout = min(self.poll_interval_s, end - now)
-                try:
-                    msg = self._link.recv(timeout)
-                except can.CanOperationError as exc:
-                    failures += 1
-                    self._stats.recv_errors += 1
-                    self._stats.last_rx_error = f"receive failed: {exc}"
-                    if failures >= MAX_CONSECUTIVE_RECV_ERRORS:
-                        raise
-                    stop_event.wait(self.poll_interval_s)
-                    continue
-                failures = 0
-                later = clock()
-                if msg is None:
-                    self.poll(min(later, now + timeout))
-                    continue
-                seen = arrival_time(msg, later, time.time() - later)
-                self.handle(msg, seen)
-                if seen - self._last_poll >= self.poll_interval_s:
-                    # Frames keep arriving (no timeout): still run the watchdogs and heartbeats.
-                    self.poll(seen)
-        finally:
-            self.shutdown(clock())
+        _receive_loop(self, stop_event, duration_s, clock)
 
     # --- frame handlers ----------------------------------------------------------------------
 
@@ -447,6 +416,44 @@ class Emulator:
         SYNCs move it, nothing to do)."""
         if not self.lockstep:
             self._plant.catch_up(now, *self._drives.applied)
+
+
+def _receive_loop(
+    emu: Emulator, stop_event: threading.Event, duration_s: float | None, clock: Callable[[], float]
+) -> None:
+    """The body of :meth:`Emulator.run` (see there)."""
+    start = clock()
+    end = math.inf if duration_s is None else start + duration_s
+    failures = 0
+    try:
+        emu.poll(start)
+        while not stop_event.is_set():
+            now = clock()
+            if now >= end:
+                break
+            timeout = min(emu.poll_interval_s, end - now)
+            try:
+                msg = emu._link.recv(timeout)
+            except can.CanOperationError as exc:
+                failures += 1
+                emu._stats.recv_errors += 1
+                emu._stats.last_rx_error = f"receive failed: {exc}"
+                if failures >= MAX_CONSECUTIVE_RECV_ERRORS:
+                    raise
+                stop_event.wait(emu.poll_interval_s)
+                continue
+            failures = 0
+            later = clock()
+            if msg is None:
+                emu.poll(min(later, now + timeout))
+                continue
+            seen = arrival_time(msg, later, time.time() - later)
+            emu.handle(msg, seen)
+            if seen - emu._last_poll >= emu.poll_interval_s:
+                # Frames keep arriving (no timeout): still run the watchdogs and heartbeats.
+                emu.poll(seen)
+    finally:
+        emu.shutdown(clock())
 
 
 def _malformed(emulator: Emulator, msg: can.Message, exc: ProtocolError) -> None:
