@@ -258,4 +258,6 @@ def test_emulate_serves_the_encoder_beside_the_drives(
     assert rc == 0 and out["result"].error is None and out["result"].stats.cycles == 200
     data = json.loads(capsys.readouterr().out)
     enc = data["load_encoder"]
-    assert enc["tpdos"] == data["syncs"] == 200 and enc["nmt_state"] == "PRE-OPERATIONAL" and enc["emcys"] == 0
+    assert (
+        enc["tpdos"] == data["syncs"] == 200 and enc["nmt_state"] == "PRE-OPERATIONAL" and enc["emcys"] == 0
+    )
