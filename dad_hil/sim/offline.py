@@ -123,8 +123,10 @@ def wire_params(cfg: Config) -> npt.NDArray[np.float64]:
     cycles, else every cycle) and whether the load angle is motor 1's through the gear (odrive
     without a load encoder, :func:`dad_hil.wire.odrive.load_counts_from_motor`). A CiA 406 load
     encoder adds nothing to model: it latches the load at the drives' SYNC, ``floor(θ · cpr / 2π)``
-    as the drives' own load counts (cia402: 0x60E4:1, native), so cia402 with or without one
-    is the same simulation, and odrive with one reads the load counts as those profiles do."""
+    as the drives' own load counts (cia402: 0x60E4:1, native: FEEDBACK), so cia402 and native
+    with or without one are the same simulation (lockstep equals it bit for bit:
+    tests/test_cia402_cia406.py, tests/test_native_cia406.py), and odrive with one reads the
+    load counts as those profiles do."""
     from dad_hil.config import DriveProfile
 
     w = np.zeros(6)
