@@ -411,6 +411,10 @@ def _decoder_for(cfg: Config, first: FrameChunk | None) -> tuple[FrameDecoder, s
         return OdriveDecoder(cfg), "odrive", "config"
     if cfg.profile is DriveProfile.CIA402:
         return Cia402Decoder(cfg), "cia402", "config"
+    if cfg.load_encoder.present:  # native + CiA 406: the load angle is in the encoder's TPDO1
+        from dad_hil.logs.native_cia406 import EncoderNativeDecoder
+
+        return EncoderNativeDecoder(cfg), "native", "config"
     if first is not None and sniff_profile(first) is DriveProfile.CIA402:
         return Cia402Decoder(as_cia402(cfg)), "cia402", "log (0-byte SYNC frames: CiA 402, no counter)"
     return VectorDecoder(Protocol.from_config(cfg)), "native", "config"
