@@ -235,8 +235,11 @@ def test_emulate_serves_the_encoder_beside_the_drives(
 ) -> None:
     out: dict[str, RunResult] = {}
 
+    # Open the controller's bus before emulate starts: opened in the thread, it could miss the
+    # first frames on a loaded machine (a virtual bus delivers only to buses already open).
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
     def controller() -> None:
-        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         try:
             end = time.monotonic() + 60.0
             booted = False
