@@ -167,8 +167,30 @@ class FaultSpec:
         return start, start + length
 
 
-CIA402_FAULT_KINDS = frozenset({FaultKind.HEARTBEAT_SILENT})
-"""The kinds the emulated CiA 402 rig carries out (:mod:`firmware_model.cia402.rig`)."""
+CIA402_FAULT_KINDS = frozenset(
+    {
+        FaultKind.DROP_FEEDBACK,
+        FaultKind.DELAY_FEEDBACK,
+        FaultKind.DUPLICATE_FEEDBACK,
+        FaultKind.CORRUPT_FEEDBACK,
+        FaultKind.FROZEN_FEEDBACK,
+        FaultKind.FLIP_BIT,
+        FaultKind.ENCODER_GLITCH,
+        FaultKind.OVERCURRENT,
+        FaultKind.SUPPLY_SAG,
+        FaultKind.REBOOT,
+        FaultKind.STALL,
+        FaultKind.BABBLE,
+        FaultKind.ERROR_FRAMES,
+        FaultKind.DROP_SETPOINT,
+        FaultKind.DUPLICATE_SETPOINT,
+        FaultKind.HEARTBEAT_SILENT,
+    }
+)
+"""The kinds the emulated CiA 402 drives carry out (:mod:`firmware_model.cia402.faults`). Not:
+reordered frames and delayed or reordered RPDOs (TPDOs carry no cycle field and a synchronous
+RPDO is taken at the next SYNC, the latest one winning: these are the delayed, dropped and
+duplicated kinds again), and bus-off (no CiA 402 object reports it to the master)."""
 
 ODRIVE_FAULT_KINDS = frozenset(
     {
@@ -210,7 +232,6 @@ def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
         if f.kind == FaultKind.SUPPLY_SAG and f.voltage_v >= cfg.rig.drive.supply_voltage_v:
             yield f"{key}.voltage_v", f"must be below the supply ({cfg.rig.drive.supply_voltage_v:g} V)"
         profile = str(getattr(cfg.profile, "value", cfg.profile))
-        cia402 = profile == "cia402"
         if f.kind == FaultKind.HEARTBEAT_SILENT and profile == "native":
             yield (
                 f"{key}.kind",
@@ -218,9 +239,11 @@ def fault_problems(cfg: Config) -> Iterator[tuple[str, str]]:
             )
         if profile == "odrive":
             yield from _odrive_problems(cfg, key, f)
-        if cia402 and f.kind not in CIA402_FAULT_KINDS:
-            kinds = ", ".join(k.value for k in CIA402_FAULT_KINDS)
-            yield f"{key}.kind", f"profile cia402 injects only {kinds} (the rest is the native emulator's)"
+        if profile == "cia402" and f.kind not in CIA402_FAULT_KINDS:
+            yield (
+                f"{key}.kind",
+                f"profile cia402 does not inject {f.kind.value} (see the README's CiA 402 faults)",
+            )
         if f.kind == FaultKind.ENCODER_GLITCH and f.counts == 0:
             yield f"{key}.counts", "must not be 0 (a glitch moves the encoder)"
 

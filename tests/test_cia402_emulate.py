@@ -156,8 +156,8 @@ def test_a_drive_whose_heartbeat_stops_is_a_safe_stop_naming_it(cfg_with: Callab
 
 
 def test_fault_kinds_of_the_other_profile_are_refused(cfg_with: Callable[..., Config]) -> None:
-    with pytest.raises(DadHilError, match=r"faults\[0\].kind: profile cia402 injects only heartbeat-silent"):
-        load_config(CIA402_YAML).with_changes(faults=[{"kind": "drop-feedback"}])
+    with pytest.raises(DadHilError, match=r"faults\[0\].kind: profile cia402 does not inject bus-off"):
+        load_config(CIA402_YAML).with_changes(faults=[{"kind": "bus-off"}])
     with pytest.raises(DadHilError, match=r"faults\[0\].kind: heartbeat-silent needs profile cia402"):
         cfg_with(faults=[{"kind": "heartbeat-silent"}])
 

@@ -112,6 +112,8 @@ class Cia402Drives:
         self._statusword = dict.fromkeys(self.nodes, 0)
         self._sync_msg = can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False)
         self._cyc = 0
+        self._complete: set[int] = set()
+        """The drives whose feedback of this cycle is complete: another TPDO of theirs is a duplicate."""
         self._cyclic = False
         self.heartbeat_cycles = self.master.heartbeat_cycles()
         """The master heartbeat's period in cycles."""
@@ -201,6 +203,7 @@ class Cia402Drives:
         self._cyc = counter & 0xF
         for half in self._half.values():
             half[0] = half[1] = None
+        self._complete.clear()
         self._sync_msg = can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False)
         return self._sync_msg
 
@@ -251,6 +254,9 @@ class Cia402Drives:
         if msg.timestamp < self._sync_msg.timestamp:  # received before this cycle's SYNC left
             self.stats.stale_feedback += 1
             return None
+        if n in self._complete:  # the cycle's feedback came already: a TPDO sent twice
+            self.stats.duplicate_feedback += 1
+            return None
         values = layout.codec.unpack_from(msg.data)
         half = self._half[n]
         half[kind] = values
@@ -258,6 +264,7 @@ class Cia402Drives:
         if a is None or (b is None and s.tpdo2 is not None):
             return None
         half[0] = half[1] = None
+        self._complete.add(n)
         sw, motor, torque = a
         self._statusword[n] = sw
         state = DriveState.FAULT if sw & w.SW_FAULT else DriveState.ENABLED
@@ -301,7 +308,10 @@ class Cia402Drives:
     def _not_enabled(self, n: int, f: FeedbackFrame) -> str:
         sw = self._statusword[n]
         why = "warning bit set, " if sw & w.SW_WARNING else ""
-        return f"{self._who(n)} reported {state_name(sw)} ({why}statusword 0x{sw:04X}); stopped the rig"
+        state = state_name(sw)
+        if state.startswith("unknown"):  # it names the statusword already
+            return f"{self._who(n)} reported an {state}; stopped the rig"
+        return f"{self._who(n)} reported {state} ({why}statusword 0x{sw:04X}); stopped the rig"
 
     def _who(self, n: int) -> str:
         return self.master.who(n)

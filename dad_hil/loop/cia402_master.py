@@ -21,7 +21,9 @@ Per drive (:meth:`Cia402Master.configure`), in this order, each step named in a 
    + 0x6071 target torque; TPDO1 = 0x6041 statusword + 0x6064 position actual + 0x6077 torque
    actual; TPDO2 = 0x60E4:1 additional position actual (the load encoder), on the first drive
    only (both latch the same encoder; the law reads the first's) and not at all with a CiA 406
-   load encoder; all transmission type 1 (every SYNC); every other PDO invalidated;
+   load encoder; all transmission type 1 (every SYNC); RPDO1's event timer (sub 5, where the EDS
+   has it) = ``firmware.watchdog_s`` in ms, the drive's deadline for the setpoints; every other
+   PDO invalidated;
 4. 0x6007 abort connection option = the drive's ``abort_connection_option`` (default 1: fault
    on a communication loss); 0x1006 communication
    cycle period = the control period (SYNC supervision), where the EDS has it; heartbeats,
@@ -100,13 +102,15 @@ class _LinkNetwork(canopen.Network):
 
 
 class _Recorder(can.Listener):
-    """Gives the Link's recorder the frames the start-up notifier receives."""
+    """Gives the Link's recorder the frames the start-up notifier receives, and counts them with
+    the Link's received frames (so a recording reads back with every frame counted)."""
 
     def __init__(self, link: Link) -> None:
         self.link = link
 
     def on_message_received(self, msg: can.Message) -> None:
-        """Record one received frame."""
+        """Count and record one received frame."""
+        self.link.received += 1
         if self.link.recorder is not None:
             self.link.recorder(msg)
 
@@ -253,6 +257,10 @@ class Cia402Master:
                         " a CiA 402 CST drive must offer it; start-up refused"
                     )
             pdo.cob_id, pdo.trans_type, pdo.enabled = cob, 1, True
+            if label == "RPDO1" and 5 in pdo.com_record.od:
+                # The drive's RPDO deadline (CiA 301 event timer of a received PDO): setpoints
+                # that stop arriving while SYNC and heartbeat go on trip it (EMCY 0x8250, 0x6007).
+                pdo.event_timer = max(1, round(self.cfg.firmware.watchdog_s * 1e3))
             with self.refusal(who, pdo.com_record.od.index, 0, f"{label} configuration"):
                 pdo.save()
             entries = [(v.index, v.subindex, v.length, v.od.data_type) for v in pdo.map]

@@ -84,6 +84,8 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
     watchdog = round(cfg.firmware.watchdog_s / cfg.control.period_s)
     if str(cfg.profile) == "odrive":
         return _odrive_rows(cfg, stale, longer, watchdog)
+    if str(cfg.profile) == "cia402":
+        return _cia402_rows(cfg, stale, longer, watchdog)
     return [
         MatrixRow("none", {}, False, 0),
         MatrixRow("drop 1 frame", {"kind": "drop-feedback"}, False, 0),
@@ -194,6 +196,73 @@ def _odrive_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
     ]
 
 
+def _cia402_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[MatrixRow]:
+    """The matrix of ``profile: cia402`` (the kinds of :data:`~dad_hil.fault_spec.CIA402_FAULT_KINDS`).
+
+    A drive that trips (over-current, under-voltage, its RPDO deadline) sends its EMCY in the SYNC
+    that tripped it, and a reboot its boot-up message: the stop comes in that cycle. The setpoint
+    deadline is RPDO1's event timer (``firmware.watchdog_s``). A silent heartbeat stops the run
+    once the master's consumer limit (three periods from the last beat heard) passed.
+    """
+    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
+
+    beat = max(1, round(cfg.firmware.heartbeat_s / cfg.control.period_s))
+    silent = 3 * beat + 1
+    return [
+        MatrixRow("none", {}, False, 0),
+        MatrixRow("drop 1 TPDO", {"kind": "drop-feedback"}, False, 0),
+        MatrixRow("drop burst", {"kind": "drop-feedback", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("drop 1 RPDO", {"kind": "drop-setpoint"}, False, 0, visible=False),
+        MatrixRow(
+            "drop RPDO burst (deadline)",
+            {"kind": "drop-setpoint", "duration_cycles": watchdog + 20},
+            True,
+            watchdog + 1,
+        ),
+        MatrixRow(
+            "duplicate RPDO", {"kind": "duplicate-setpoint", "duration_cycles": 20}, False, 0, visible=False
+        ),
+        MatrixRow("delay 1 TPDO", {"kind": "delay-feedback"}, False, 0),
+        MatrixRow("duplicate TPDO", {"kind": "duplicate-feedback", "duration_cycles": 20}, False, 0),
+        MatrixRow("corrupt dlc", {"kind": "corrupt-feedback", "mode": "dlc"}, False, 0, True),
+        MatrixRow("corrupt statusword", {"kind": "corrupt-feedback", "mode": "value"}, True, 0, True),
+        # No cycle field in a TPDO: a frozen one is a drive that stands still (README: not detected).
+        MatrixRow(
+            "frozen TPDO", {"kind": "frozen-feedback", "duration_cycles": longer}, False, 0, visible=False
+        ),
+        MatrixRow("flip bit (position)", {"kind": "flip-bit", "bit": 40}, False, 0, True),
+        MatrixRow("flip bit (fault bit)", {"kind": "flip-bit", "bit": 3}, True, 0, True),
+        MatrixRow("load encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
+        MOTOR_GLITCH,
+        MatrixRow(
+            "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
+        ),
+        MatrixRow(
+            "overcurrent", {"kind": "overcurrent", "duration_cycles": longer}, True, OVERCURRENT_SAMPLES - 1
+        ),
+        MatrixRow("supply sag", {"kind": "supply-sag", "duration_cycles": longer}, True, 0),
+        MatrixRow("reboot", {"kind": "reboot"}, True, 0),
+        MatrixRow(
+            "heartbeat silent short",
+            {"kind": "heartbeat-silent", "duration_cycles": beat},
+            False,
+            0,
+            visible=False,
+        ),
+        MatrixRow(
+            "heartbeat silent",
+            {"kind": "heartbeat-silent", "duration_cycles": silent + 20},
+            True,
+            silent,
+            cycles=FAULT_CYCLE + silent + 50,
+        ),
+        MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
+        MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
+        MatrixRow("babble", {"kind": "babble", "duration_cycles": 50}, False, 0),
+        MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
+    ]
+
+
 def _odrive_estimate_rows(cfg: Config, stale: int, longer: int) -> list[MatrixRow]:
     """The ODrive matrix's rows on the axes' Get_Encoder_Estimates and the load encoder."""
     return [
@@ -294,7 +363,7 @@ def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> Fault
     zero = None
     if stop is not None:
         zero = stop + 1 - start
-        problems += _zero_problems(report, stop, str(cfg.profile) == "odrive")
+        problems += _zero_problems(report, stop, str(cfg.profile))
     if row.stops and (stop is None or stop - start > row.within):
         problems.append(f"expected a stop within {row.within} cycles, got {result.stop_reason}")
     if not row.stops and (stop is not None or result.stop_reason != "completed"):
@@ -328,13 +397,17 @@ def _judge(row: MatrixRow, cfg: Config, outcome: RunOutcome, log: Path) -> Fault
     )
 
 
-def _zero_problems(report: dict[str, Any], stop: int, odrive: bool = False) -> list[str]:
+def _zero_problems(report: dict[str, Any], stop: int, profile: str = "native") -> list[str]:
     """Whether both emulated drives were at zero current, not ENABLED, with no SYNC after the stop
     (ODrive: both axes out of CLOSED_LOOP_CONTROL at zero current, and no tick after the one of
-    the shutdown's zero torques: the plant ran under no other torque than the stop cycle's)."""
+    the shutdown's zero torques: the plant ran under no other torque than the stop cycle's;
+    CiA 402: both drives out of OPERATION ENABLED at zero current, no SYNC after the shutdown's
+    two -- the zero torques' and the disable voltage's)."""
     emulator = report.get("emulator") or {}
-    if odrive:
-        return _odrive_zero_problems(emulator, stop)
+    if profile == "odrive":
+        return _keyed_zero_problems(emulator, "CLOSED_LOOP_CONTROL", "ticks", stop + 2)
+    if profile == "cia402":
+        return _keyed_zero_problems(emulator, "OPERATION ENABLED", "syncs", stop + 3)
     problems = []
     for d in emulator.get("drives", ()):
         if d["state"] == "ENABLED" or d["applied_current_a"] != 0.0:
@@ -344,17 +417,18 @@ def _zero_problems(report: dict[str, Any], stop: int, odrive: bool = False) -> l
     return problems
 
 
-def _odrive_zero_problems(emulator: dict[str, Any], stop: int) -> list[str]:
-    """:func:`_zero_problems` for the emulated ODrive axes (their report is keyed by drive name)."""
+def _keyed_zero_problems(emulator: dict[str, Any], running: str, clock: str, most: int) -> list[str]:
+    """:func:`_zero_problems` for a report keyed by drive name (ODrive axes, CiA 402 drives): each
+    out of state ``running`` at zero current, and at most ``most`` of the ``clock`` counter (ODrive
+    ticks: the start-up's latch, one per cycle before the stop, the shutdown's zero torques)."""
     problems = []
     for name, axis in emulator.items():
         if not isinstance(axis, dict) or "applied_current_a" not in axis:
-            continue  # the counters beside the axes
-        if axis["state"] == "CLOSED_LOOP_CONTROL" or axis["applied_current_a"] != 0.0:
+            continue  # the counters beside the drives
+        if axis["state"] == running or axis["applied_current_a"] != 0.0:
             problems.append(f"{name} still {axis['state']} at {axis['applied_current_a']:g} A after the stop")
-    # Ticks: the start-up's (latch only), one per cycle before the stop, the shutdown's zero torques.
-    if emulator.get("ticks", 0) > stop + 2:
-        problems.append(f"{emulator['ticks'] - stop - 2} tick(s) after the shutdown's zero torques")
+    if emulator.get(clock, 0) > most:
+        problems.append(f"{emulator[clock] - most} {clock} after the shutdown's")
     return problems
 
 

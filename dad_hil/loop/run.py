@@ -173,7 +173,8 @@ def _open(
     channel = f"dad-hil-embedded-{uuid.uuid4().hex[:8]}-bus"
     kind: Any = EmbeddedEmulator if emulator_thread else InlineEmulator
     if cfg.profile is DriveProfile.CIA402:
-        kind, emulator_thread = _cia402_rig(cfg, lockstep), True  # canopen's thread answers
+        # canopen's thread answers; in lockstep the link waits until it has (EmbeddedCia402Rig.service)
+        kind, emulator_thread = _cia402_rig(cfg, lockstep), not lockstep
     elif cfg.profile is DriveProfile.ODRIVE:
         from firmware_model.odrive.embedded import EmbeddedOdriveRig  # harness, not law
 
@@ -190,8 +191,8 @@ def _open(
 
 
 def _cia402_rig(cfg: Config, lockstep: bool) -> Any:
-    """The embedded CiA 402 rig's class (lockstep or real time; its faults are the
-    ``heartbeat-silent`` kind only, checked with the config)."""
+    """The embedded CiA 402 rig's class (lockstep or real time; its faults are those of
+    :data:`~dad_hil.fault_spec.CIA402_FAULT_KINDS`, checked with the config)."""
     from firmware_model.cia402.embedded import EmbeddedCia402Rig  # harness, not law
 
     return EmbeddedCia402Rig

@@ -53,11 +53,12 @@ import canopen
 import numpy as np
 
 from dad_hil.config import Config
+from dad_hil.wire.cia402 import RPDO1_BASE
 from firmware_model.cia402 import objects as obj
+from firmware_model.cia402.faults import Cia402Faults
 from firmware_model.cia402.slave import Cia402Slave
 from firmware_model.cia406 import Cia406Encoder
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
-from firmware_model.faults import heartbeat_silences
 from firmware_model.physics import (
     X_I1,
     X_I2,
@@ -141,8 +142,7 @@ class Cia402Rig:
         self._started: float | None = None  # real time: rig time of the session's first SYNC
         self._done = 0  # real time: substeps integrated (or skipped) since then
         self._operational = False
-        self._silence = heartbeat_silences(cfg)
-        self.network: canopen.Network = canopen.Network(bus)
+        self.network: _Network = _Network(bus)
         # The notifier's receive timeout, which is also how long disconnect() may wait for it.
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         # Real time: a shared VM stalls a Python process for 30-70 ms at times, so the SYNC
@@ -154,6 +154,10 @@ class Cia402Rig:
         )
         for s in self.slaves:
             s.attach(self.network)
+        self.faults: Cia402Faults | None = Cia402Faults(cfg, self.slaves, self.rig.params) if cfg.faults else None
+        """The injected faults of ``cfg.faults`` (:mod:`firmware_model.cia402.faults`); None without."""
+        if self.faults is not None:
+            self.network.deliveries = self._deliveries
         enc = Cia406Encoder(cfg, bus, self.network) if cfg.load_encoder.present else None
         self.encoder: Cia406Encoder | None = enc
         """The CiA 406 load encoder, when the config has one (its SDO server on the rig's network)."""
@@ -224,7 +228,8 @@ class Cia402Rig:
             stop.wait(min(interval, max(0.0, end - self.clock())))
 
     def stats(self) -> dict[str, Any]:
-        """SYNCs, sessions and each slave's counters, NMT and CiA 402 states and error code."""
+        """SYNCs, sessions and each slave's counters, NMT and CiA 402 states, error code and
+        applied current; the faults injected, with faults."""
         with self.lock:
             out: dict[str, Any] = {"lockstep": self.lockstep, "syncs": self._syncs, "sessions": self.sessions}
             for s in self.slaves:
@@ -233,8 +238,11 @@ class Cia402Rig:
                     "nmt_state": s.nmt_state,
                     "state": s.drive.state.value,
                     "error_code": s.drive.error_code,
+                    "applied_current_a": s.drive.current_a,
                     **vars(s.counters),
                 }
+            if self.faults is not None:
+                out["faults_injected"] = self.faults.injected
             if self.encoder is not None:
                 out["load_encoder"] = self.encoder.report()
             return out
@@ -259,6 +267,8 @@ class Cia402Rig:
         self._started = None
         if self.truth is not None:
             self.truth.reset()
+        if self.faults is not None:
+            self.faults.reset()
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
@@ -276,6 +286,8 @@ class Cia402Rig:
             self._catch_up(now)
             if self._started is None:
                 self._started, self._done = now, 0
+            faults = self.faults
+            extra = [] if faults is None else faults.begin(k)  # reboots, sags, stalls first
             i1, i2 = (s.on_sync(now) for s in self.slaves)
             if self.truth is not None:
                 self.truth.latch(k, self.rig.state, self.rig.params)
@@ -283,13 +295,19 @@ class Cia402Rig:
             x = self.rig.state
             load_rad = float(x[X_TL])
             for i, (s, m, cur) in enumerate(zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True)):
-                s.latch(position=m, load_position=load, current_a=float(cur))
-                s.node.nmt.silent = any(d == i and a <= k < b for d, a, b in self._silence)
-        for s in self.slaves:
+                sensed = (m, load, float(cur)) if faults is None else faults.sensors(k, i, m, load, float(cur))
+                s.latch(position=sensed[0], load_position=sensed[1], current_a=sensed[2])
+            if faults is not None:  # a protection that tripped on this latch applies no current
+                i1, i2 = (s.drive.current_a for s in self.slaves)
+                load_rad += faults.load_rad(k)
+                self.network.muted = faults.muted
+        for msg in extra:
+            self.network.bus.send(msg)  # another node's frames: a stall does not mute them
+        for i, s in enumerate(self.slaves):
             # The beat first: a master collecting this SYNC's TPDOs has read it by the last one
             # (so in lockstep it sees the beat in this very cycle, deterministically).
             s.counters.heartbeats += s.node.produce_heartbeat(now)
-            s.send_tpdos()
+            s.send_tpdos(None if faults is None else lambda frames, i=i: faults.tpdos(k, i, frames))
         if self.encoder is not None:  # last: its TPDO completes drive 1's feedback
             self.encoder.poll(now)
             self.encoder.sync(load_rad)
@@ -299,6 +317,15 @@ class Cia402Rig:
             self._syncs += 1
             self._session_syncs += 1
             self._synced.notify_all()
+
+    def _deliveries(self, can_id: int) -> int:
+        """How often a received frame reaches the slaves: an RPDO1 under ``drop-setpoint`` or
+        ``duplicate-setpoint`` (its SYNC: the last one handled), once for anything else."""
+        assert self.faults is not None
+        for j, s in enumerate(self.slaves):
+            if can_id == RPDO1_BASE + s.node_id:
+                return self.faults.deliveries(self._session_syncs - 1, j)
+        return 1
 
     def _advance(self, i1: float, i2: float, n: int) -> None:
         advance(self.rig.state, self.rig.params, i1, i2, n, self.rig.diag)
@@ -333,6 +360,25 @@ class Cia402Rig:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class _Network(canopen.Network):
+    """The rig's CANopen network with the faults' two hooks on the wire: ``muted`` (a stall:
+    the rig sends nothing) and ``deliveries`` (how often a received frame reaches its handlers:
+    a lost or duplicated RPDO)."""
+
+    muted: bool = False
+    deliveries: Callable[[int], int] | None = None
+
+    def send_message(self, can_id: int, data: bytes | bytearray, remote: bool = False) -> None:
+        """canopen's send, unless muted."""
+        if not self.muted:
+            super().send_message(can_id, data, remote)
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """canopen's dispatch, ``deliveries(can_id)`` times (once without faults)."""
+        for _ in range(1 if self.deliveries is None else self.deliveries(can_id)):
+            super().notify(can_id, data, timestamp)
 
 
 def _warm_up(rig: Rig) -> None:

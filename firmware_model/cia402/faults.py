@@ -1,0 +1,197 @@
+"""Faults injected on purpose into the emulated CiA 402 drives (``profile: cia402``, ``faults:``).
+
+:class:`Cia402Faults` carries out the :class:`~dad_hil.fault_spec.FaultSpec` entries whose kind
+is in :data:`~dad_hil.fault_spec.CIA402_FAULT_KINDS`, keyed by the session's SYNC count (in
+lockstep the controller's cycle index, so each fault happens at the same cycle on every run; a
+random one draws from its own generator seeded by ``seed``, re-seeded at every session). It
+reuses the native injector's per-fault state (:class:`firmware_model.faults.ActiveFault`), its
+cycle events (:func:`~firmware_model.faults.cycle_events`) and its frame faults
+(:func:`~firmware_model.faults.apply_frame_fault`). What each kind does to a CiA 402 drive:
+
+* the drive's **TPDO1** (statusword, position actual, torque actual: its feedback): dropped,
+  delayed to the next SYNC (sent before that SYNC's own), duplicated, frozen (the first faulty
+  frame again and again), corrupted (``mode: dlc`` one byte short; ``mode: value`` a statusword
+  of no CiA 402 state, low byte 0x6F), one bit flipped (``bit`` 0-15 the statusword, 16-47 the
+  position, 48-63 the torque; or drawn from ``seed``); TPDO2 (the load angle) goes on;
+* ``encoder-glitch``: ``encoder: motor`` moves the drive's 0x6064 by ``counts``; ``encoder:
+  load`` the load encoder both drives latch (0x60E4:1), or a CiA 406 encoder's position value;
+* RPDOs **to** the drive: ``drop-setpoint`` -- the drive never receives them (it holds its
+  last target torque; its RPDO1 deadline, the event timer the master sets, trips it with EMCY
+  0x8250 and the 0x6007 reaction when the loss lasts longer); ``duplicate-setpoint`` -- each
+  arrives twice;
+* the drive's protections, which only an injected fault provokes here: ``overcurrent`` -- the
+  measured current (0x6077 and the protection's sample) off by ``current_a``; beyond
+  :data:`~firmware_model.faults.OVERCURRENT_FACTOR` x the current limit for
+  :data:`~firmware_model.faults.OVERCURRENT_SAMPLES` SYNCs in a row the drive trips with EMCY
+  0x2310 (continuous over-current) and goes to FAULT; ``supply-sag`` -- the shared supply (both
+  motors' voltage limit in the physics) drops to ``voltage_v``, and below
+  :data:`~firmware_model.faults.UNDERVOLTAGE_FRACTION` of nominal each drive in OPERATION
+  ENABLED trips with EMCY 0x3220 (DC link under-voltage);
+* ``reboot``: the drive restarts as on NMT reset node -- boot-up message, NMT PRE-OPERATIONAL,
+  SWITCH ON DISABLED, every object at its EDS value; ``heartbeat-silent``: its 0x1017 producer
+  is mute for the window, everything else goes on; ``stall``: the drives send nothing (their
+  transmit side hangs; they still listen); ``babble`` / ``error-frames``: extra frames at every
+  SYNC of the window.
+
+Reordered frames, delayed or reordered RPDOs and bus-off are refused by the config check (see
+:data:`~dad_hil.fault_spec.CIA402_FAULT_KINDS`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Final
+
+import can
+import numpy as np
+
+from dad_hil.config import Config, CorruptMode, Encoder, FaultKind
+from dad_hil.wire.cia402 import TPDO1_BASE
+from firmware_model import physics
+from firmware_model.cia402 import objects as obj
+from firmware_model.cia402.slave import Cia402Slave
+from firmware_model.faults import (
+    FRAME_KINDS,
+    OVERCURRENT_FACTOR,
+    OVERCURRENT_SAMPLES,
+    UNDERVOLTAGE_FRACTION,
+    ActiveFault,
+    apply_frame_fault,
+    cycle_events,
+    fault_window,
+)
+
+__all__ = ["EMCY_OVERCURRENT", "EMCY_UNDERVOLTAGE", "UNDEFINED_STATE", "Cia402Faults"]
+
+EMCY_OVERCURRENT: Final = 0x2310
+"""CiA 402 EMCY: continuous over-current (device output side)."""
+EMCY_UNDERVOLTAGE: Final = 0x3220
+"""CiA 402 EMCY: DC link under-voltage."""
+UNDEFINED_STATE: Final = 0x6F
+"""A statusword low byte no CiA 402 state has (``corrupt-feedback`` with ``mode: value``)."""
+_FRAME_KINDS: Final = FRAME_KINDS - {FaultKind.REORDER_FEEDBACK}  # refused by the config check
+_ERR_REG_CURRENT: Final = 0x02
+_ERR_REG_VOLTAGE: Final = 0x04
+
+
+class Cia402Faults:
+    """The configured faults of one emulated CiA 402 rig (see the module docstring)."""
+
+    def __init__(self, cfg: Config, slaves: Sequence[Cia402Slave], params: np.ndarray) -> None:
+        self._cfg, self._slaves, self._params = cfg, slaves, params
+        self._supply_v = cfg.rig.drive.supply_voltage_v
+        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
+        self._load_cpr = cfg.rig.sensors.load_encoder_cpr
+        names = [d.name for d in cfg.drives]
+        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
+        self._faults: list[ActiveFault] = []
+        self._oc_run = [0] * len(slaves)
+        self.muted: bool = False
+        """A stall: the drives send nothing now."""
+        self.injected: int = 0
+        """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """A new session: every fault armed again, every generator re-seeded."""
+        period = self._cfg.control.period_s
+        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
+        self._oc_run = [0] * len(self._slaves)
+        self._params[physics.P_VS] = self._supply_v
+        self.muted = False
+
+    def begin(self, k: int) -> list[can.Message]:
+        """SYNC ``k`` arrives: reboots, the supply (an under-voltage trip), stalls, the silent
+        heartbeats; the extra frames (babble, error frames) to send first."""
+        ev = cycle_events(self._faults, k, self._supply_v, self._reboot)
+        self._params[physics.P_VS] = ev.supply_v
+        if ev.supply_v < UNDERVOLTAGE_FRACTION * self._supply_v:
+            for s in self._slaves:
+                self._trip(s, EMCY_UNDERVOLTAGE, _ERR_REG_VOLTAGE)
+        self.muted = ev.muted
+        for j, s in enumerate(self._slaves):
+            s.node.nmt.silent = any(
+                f.spec.kind == FaultKind.HEARTBEAT_SILENT and f.drive == j and f.on(k) for f in self._faults
+            )
+        self.injected += len(ev.extra)
+        return ev.extra
+
+    def _reboot(self, j: int) -> None:
+        self._slaves[j].reboot()
+        self.injected += 1
+
+    def _trip(self, s: Cia402Slave, code: int, register: int) -> None:
+        """A protection of drive ``s`` trips (only while it makes torque: a drive already off has
+        nothing to protect)."""
+        if s.drive.machine.operation_enabled:
+            s.drive.trip(code, obj.ERR_REG_GENERIC | register)
+            self.injected += 1
+
+    def sensors(self, k: int, j: int, position: int, load: int, current_a: float) -> tuple[int, int, float]:
+        """Drive ``j``'s latch at SYNC ``k`` as it measures it (motor, load counts, current):
+        glitched encoders, an over-current offset; its over-current protection acts on it."""
+        for f in self._faults:
+            if f.drive != j or not f.on(k):
+                continue
+            if f.spec.kind == FaultKind.ENCODER_GLITCH and f.spec.encoder == Encoder.MOTOR:
+                position += f.spec.counts
+                self.injected += 1
+            elif f.spec.kind == FaultKind.OVERCURRENT:
+                current_a += f.spec.current_a or 2.0 * self._cfg.rig.drive.current_limit_a
+                self.injected += 1
+        load += self.load_counts(k)
+        self._oc_run[j] = self._oc_run[j] + 1 if abs(current_a) > self._oc_level else 0
+        if self._oc_run[j] >= OVERCURRENT_SAMPLES:
+            self._trip(self._slaves[j], EMCY_OVERCURRENT, _ERR_REG_CURRENT)
+        return position, load, current_a
+
+    def load_counts(self, k: int) -> int:
+        """The load encoder's error in counts at SYNC ``k`` (``encoder-glitch``, ``encoder: load``;
+        whichever drive the entry names: both latch the one encoder)."""
+        return sum(
+            f.spec.counts
+            for f in self._faults
+            if f.spec.kind == FaultKind.ENCODER_GLITCH and f.spec.encoder == Encoder.LOAD and f.on(k)
+        )
+
+    def load_rad(self, k: int) -> float:
+        """The CiA 406 load encoder's error in rad at SYNC ``k`` (a load glitch)."""
+        counts = self.load_counts(k)
+        self.injected += counts != 0
+        return counts * 2.0 * np.pi / self._load_cpr
+
+    def tpdos(self, k: int, j: int, frames: list[can.Message]) -> list[can.Message]:
+        """Drive ``j``'s TPDOs at SYNC ``k`` as the faults leave them: TPDO1 (its feedback)
+        damaged, dropped, held or added (a stall mutes the rig's network, not these)."""
+        tpdo1 = TPDO1_BASE + self._slaves[j].node_id
+        hit = [m for m in frames if m.arbitration_id == tpdo1]
+        rest = [m for m in frames if m.arbitration_id != tpdo1]
+        for f in self._faults:
+            if f.drive == j and f.spec.kind in _FRAME_KINDS:
+                hit, injected = apply_frame_fault(f, k, hit, _corrupt)
+                self.injected += injected
+        return rest + hit
+
+    def deliveries(self, k: int, j: int) -> int:
+        """How often an RPDO to drive ``j`` arriving after SYNC ``k`` reaches it: 0 (lost), 1, 2."""
+        times = 1
+        for f in self._faults:
+            if f.drive != j:
+                continue
+            if f.spec.kind == FaultKind.DROP_SETPOINT and f.hits(k):
+                self.injected += 1
+                return 0
+            if f.spec.kind == FaultKind.DUPLICATE_SETPOINT and f.hits(k):
+                self.injected += 1
+                times = 2
+        return times
+
+
+def _corrupt(msg: can.Message, mode: CorruptMode) -> can.Message:
+    """A damaged TPDO1: one byte short, or a statusword of no CiA 402 state."""
+    data = bytearray(msg.data)
+    if mode == CorruptMode.DLC:
+        del data[-1]
+    else:
+        data[0] = UNDEFINED_STATE
+    return can.Message(arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False)
