@@ -131,8 +131,7 @@ class Cia402Master:
         for d in cfg.drives:
             od = canopen.import_od(str(d.eds_path), d.node_id)
             node = self.network.add_node(canopen.RemoteNode(d.node_id, od))
-            # canopen's 0.3 s is shorter than a busy emulator process (or a VM) may take; a
-            # drive that does not answer within the start-up timeout is not there.
+            # canopen's 0.3 s is too short for a busy emulator (or a VM); silent for the start-up timeout: not there.
             node.sdo.RESPONSE_TIMEOUT = max(node.sdo.RESPONSE_TIMEOUT, cfg.realtime.startup_timeout_s)
             self.nodes[d.node_id] = node
         enc = cfg.load_encoder
@@ -257,10 +256,7 @@ class Cia402Master:
                         " a CiA 402 CST drive must offer it; start-up refused"
                     )
             pdo.cob_id, pdo.trans_type, pdo.enabled = cob, 1, True
-            if label == "RPDO1" and 5 in pdo.com_record.od:
-                # The drive's RPDO deadline (CiA 301 event timer of a received PDO): setpoints
-                # that stop arriving while SYNC and heartbeat go on trip it (EMCY 0x8250, 0x6007).
-                pdo.event_timer = max(1, round(self.cfg.firmware.watchdog_s * 1e3))
+            _set_deadline(pdo, label, self.cfg)
             with self.refusal(who, pdo.com_record.od.index, 0, f"{label} configuration"):
                 pdo.save()
             entries = [(v.index, v.subindex, v.length, v.od.data_type) for v in pdo.map]
@@ -389,6 +385,14 @@ class _EncoderSdo:
     def download(self, index: int, sub: int, value: int, size: int, what: str) -> None:
         """SDO download of ``value`` to ``index:sub`` (its size is the EDS's)."""
         self.master.write(self.node_id, index, sub, value, what)
+
+
+def _set_deadline(pdo: Any, label: str, cfg: Config) -> None:
+    """RPDO1 (where the EDS has 0x1400:5): the event timer of a received PDO = the drive's
+    deadline for the setpoints, ``firmware.watchdog_s`` -- setpoints that stop arriving while
+    SYNC and heartbeat go on trip it (EMCY 0x8250 and the 0x6007 reaction)."""
+    if label == "RPDO1" and 5 in pdo.com_record.od:
+        pdo.event_timer = max(1, round(cfg.firmware.watchdog_s * 1e3))
 
 
 def _sdo_var(node: canopen.RemoteNode, index: int, sub: int) -> Any:

@@ -26,6 +26,7 @@ from typing import Any, Final
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from dad_hil.config import Config
 from firmware_model.cia402.rig import Cia402Rig
@@ -65,7 +66,8 @@ class EmbeddedCia402Rig:
         rig = Cia402Rig(self.cfg, bus, lockstep=self.lockstep)
         rig.truth = self._truth
         self.rig = rig
-        self._received: queue.Queue[can.Message] = bus.queue  # python-can's VirtualBus receive queue
+        assert isinstance(bus, VirtualBus)
+        self._received: queue.Queue[can.Message] = bus.queue  # the frames the rig is sent, in order
         assert rig.network.notifier is not None
         rig.network.notifier.add_listener(_Handled(self._received))
         if not self.lockstep:

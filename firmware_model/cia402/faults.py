@@ -46,7 +46,7 @@ import can
 import numpy as np
 
 from dad_hil.config import Config, CorruptMode, Encoder, FaultKind
-from dad_hil.wire.cia402 import TPDO1_BASE
+from dad_hil.wire.cia402 import RPDO1_BASE, TPDO1_BASE
 from firmware_model import physics
 from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.slave import Cia402Slave
@@ -70,6 +70,8 @@ EMCY_UNDERVOLTAGE: Final = 0x3220
 UNDEFINED_STATE: Final = 0x6F
 """A statusword low byte no CiA 402 state has (``corrupt-feedback`` with ``mode: value``)."""
 _FRAME_KINDS: Final = FRAME_KINDS - {FaultKind.REORDER_FEEDBACK}  # refused by the config check
+NMT_COB_ID: Final = 0x000
+NMT_RESET_NODE: Final = 0x81
 _ERR_REG_CURRENT: Final = 0x02
 _ERR_REG_VOLTAGE: Final = 0x04
 
@@ -86,8 +88,6 @@ class Cia402Faults:
         self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
         self._faults: list[ActiveFault] = []
         self._oc_run = [0] * len(slaves)
-        self.muted: bool = False
-        """A stall: the drives send nothing now."""
         self.injected: int = 0
         """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
         self.reset()
@@ -98,26 +98,31 @@ class Cia402Faults:
         self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
         self._oc_run = [0] * len(self._slaves)
         self._params[physics.P_VS] = self._supply_v
-        self.muted = False
 
-    def begin(self, k: int) -> list[can.Message]:
-        """SYNC ``k`` arrives: reboots, the supply (an under-voltage trip), stalls, the silent
-        heartbeats; the extra frames (babble, error frames) to send first."""
+    def begin(self, k: int) -> bool:
+        """SYNC ``k`` arrives: reboots, the supply (an under-voltage trip), the silent heartbeats,
+        the extra frames (babble, error frames: another node's, sent at once, a stall does not
+        mute them); whether the drives are stalled (send nothing) now."""
         ev = cycle_events(self._faults, k, self._supply_v, self._reboot)
         self._params[physics.P_VS] = ev.supply_v
         if ev.supply_v < UNDERVOLTAGE_FRACTION * self._supply_v:
             for s in self._slaves:
                 self._trip(s, EMCY_UNDERVOLTAGE, _ERR_REG_VOLTAGE)
-        self.muted = ev.muted
         for j, s in enumerate(self._slaves):
             s.node.nmt.silent = any(
                 f.spec.kind == FaultKind.HEARTBEAT_SILENT and f.drive == j and f.on(k) for f in self._faults
             )
         self.injected += len(ev.extra)
-        return ev.extra
+        bus = self._slaves[0].node.network.bus
+        for msg in ev.extra:
+            if bus is not None:
+                bus.send(msg)
+        return ev.muted
 
     def _reboot(self, j: int) -> None:
-        self._slaves[j].reboot()
+        """Drive ``j`` restarts as on NMT reset node (the rig's network dispatches one to it)."""
+        node = self._slaves[j].node
+        node.network.notify(NMT_COB_ID, bytearray((NMT_RESET_NODE, node.node_id)), 0.0)
         self.injected += 1
 
     def _trip(self, s: Cia402Slave, code: int, register: int) -> None:
@@ -160,17 +165,36 @@ class Cia402Faults:
         self.injected += counts != 0
         return counts * 2.0 * np.pi / self._load_cpr
 
-    def tpdos(self, k: int, j: int, frames: list[can.Message]) -> list[can.Message]:
-        """Drive ``j``'s TPDOs at SYNC ``k`` as the faults leave them: TPDO1 (its feedback)
-        damaged, dropped, held or added (a stall mutes the rig's network, not these)."""
+    def tpdos(self, k: int, j: int, frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:
+        """Drive ``j``'s TPDOs (COB-ID, data) at SYNC ``k`` as the faults leave them: TPDO1 (its
+        feedback) damaged, dropped, held or added (a stall mutes the rig's network, not these)."""
         tpdo1 = TPDO1_BASE + self._slaves[j].node_id
-        hit = [m for m in frames if m.arbitration_id == tpdo1]
-        rest = [m for m in frames if m.arbitration_id != tpdo1]
+        hit = [can.Message(arbitration_id=c, data=d, is_extended_id=False) for c, d in frames if c == tpdo1]
         for f in self._faults:
             if f.drive == j and f.spec.kind in _FRAME_KINDS:
                 hit, injected = apply_frame_fault(f, k, hit, _corrupt)
                 self.injected += injected
-        return rest + hit
+        return [(c, d) for c, d in frames if c != tpdo1] + [(m.arbitration_id, bytes(m.data)) for m in hit]
+
+    def latch(
+        self, k: int, counts: tuple[int, int, int], currents: tuple[float, float]
+    ) -> tuple[float, float]:
+        """SYNC ``k``'s sensors (load, motor 1, motor 2 counts; motor currents) latched into the
+        drives as they measure them (:meth:`sensors`); the currents they apply after it (a
+        protection that tripped on this latch applies none)."""
+        load, *motors = counts
+        for j, (s, m, cur) in enumerate(zip(self._slaves, motors, currents, strict=True)):
+            position, load_position, current = self.sensors(k, j, m, load, cur)
+            s.latch(position=position, load_position=load_position, current_a=current)
+        return self._slaves[0].drive.current_a, self._slaves[1].drive.current_a
+
+    def rpdo_deliveries(self, k: int, can_id: int) -> int:
+        """How often a frame ``can_id`` arriving after SYNC ``k`` reaches the drives: an RPDO1
+        under :meth:`deliveries`, once for anything else."""
+        for j, s in enumerate(self._slaves):
+            if can_id == RPDO1_BASE + s.node_id:
+                return self.deliveries(k, j)
+        return 1
 
     def deliveries(self, k: int, j: int) -> int:
         """How often an RPDO to drive ``j`` arriving after SYNC ``k`` reaches it: 0 (lost), 1, 2."""

@@ -41,6 +41,7 @@ native emulator's sessions do.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -53,7 +54,6 @@ import canopen
 import numpy as np
 
 from dad_hil.config import Config
-from dad_hil.wire.cia402 import RPDO1_BASE
 from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.faults import Cia402Faults
 from firmware_model.cia402.slave import Cia402Slave
@@ -83,6 +83,7 @@ REALTIME_POLL_S: Final = 0.01
 the physics up to the SYNC); the poll is for when they stop, and a faster one would take the
 GIL from the SYNC handler whose TPDOs the master awaits within 0.8 of a period."""
 _NMT_START: Final = 0x01
+Currents = tuple[float, float]
 
 
 class Cia402Rig:
@@ -154,10 +155,7 @@ class Cia402Rig:
         )
         for s in self.slaves:
             s.attach(self.network)
-        self.faults: Cia402Faults | None = Cia402Faults(cfg, self.slaves, self.rig.params) if cfg.faults else None
-        """The injected faults of ``cfg.faults`` (:mod:`firmware_model.cia402.faults`); None without."""
-        if self.faults is not None:
-            self.network.deliveries = self._deliveries
+        self.faults: Cia402Faults | None = _faults(self, cfg)
         enc = Cia406Encoder(cfg, bus, self.network) if cfg.load_encoder.present else None
         self.encoder: Cia406Encoder | None = enc
         """The CiA 406 load encoder, when the config has one (its SDO server on the rig's network)."""
@@ -228,8 +226,7 @@ class Cia402Rig:
             stop.wait(min(interval, max(0.0, end - self.clock())))
 
     def stats(self) -> dict[str, Any]:
-        """SYNCs, sessions and each slave's counters, NMT and CiA 402 states, error code and
-        applied current; the faults injected, with faults."""
+        """SYNCs, sessions, faults injected; each slave's counters, states, error code and current."""
         with self.lock:
             out: dict[str, Any] = {"lockstep": self.lockstep, "syncs": self._syncs, "sessions": self.sessions}
             for s in self.slaves:
@@ -241,8 +238,7 @@ class Cia402Rig:
                     "applied_current_a": s.drive.current_a,
                     **vars(s.counters),
                 }
-            if self.faults is not None:
-                out["faults_injected"] = self.faults.injected
+            out["faults_injected"] = 0 if self.faults is None else self.faults.injected
             if self.encoder is not None:
                 out["load_encoder"] = self.encoder.report()
             return out
@@ -255,6 +251,7 @@ class Cia402Rig:
                 self._operational,
                 any(s.nmt_state == "OPERATIONAL" for s in self.slaves),
             )
+            self.network.muted &= self._operational  # a stall ends with its session: SDO answers again
             if len(data) >= 1 and data[0] == _NMT_START and not before and self._operational:
                 self._new_session()
 
@@ -265,10 +262,9 @@ class Cia402Rig:
         self.rig.diag[:] = 0.0
         self._session_syncs = 0
         self._started = None
-        if self.truth is not None:
-            self.truth.reset()
-        if self.faults is not None:
-            self.faults.reset()
+        for part in (self.truth, self.faults):
+            if part is not None:
+                part.reset()
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
@@ -286,28 +282,17 @@ class Cia402Rig:
             self._catch_up(now)
             if self._started is None:
                 self._started, self._done = now, 0
-            faults = self.faults
-            extra = [] if faults is None else faults.begin(k)  # reboots, sags, stalls first
+            if (faults := self.faults) is not None:  # reboots, sags, stalls, babble first
+                self.network.muted = faults.begin(k)
             i1, i2 = (s.on_sync(now) for s in self.slaves)
             if self.truth is not None:
                 self.truth.latch(k, self.rig.state, self.rig.params)
-            load, m1, m2 = self.rig.counts()
-            x = self.rig.state
-            load_rad = float(x[X_TL])
-            for i, (s, m, cur) in enumerate(zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True)):
-                sensed = (m, load, float(cur)) if faults is None else faults.sensors(k, i, m, load, float(cur))
-                s.latch(position=sensed[0], load_position=sensed[1], current_a=sensed[2])
-            if faults is not None:  # a protection that tripped on this latch applies no current
-                i1, i2 = (s.drive.current_a for s in self.slaves)
-                load_rad += faults.load_rad(k)
-                self.network.muted = faults.muted
-        for msg in extra:
-            self.network.bus.send(msg)  # another node's frames: a stall does not mute them
+            i1, i2, load_rad = _latch(self.rig, self.slaves, faults, k, (i1, i2))
         for i, s in enumerate(self.slaves):
             # The beat first: a master collecting this SYNC's TPDOs has read it by the last one
             # (so in lockstep it sees the beat in this very cycle, deterministically).
             s.counters.heartbeats += s.node.produce_heartbeat(now)
-            s.send_tpdos(None if faults is None else lambda frames, i=i: faults.tpdos(k, i, frames))
+            s.send_tpdos(None if faults is None else functools.partial(faults.tpdos, k, i))
         if self.encoder is not None:  # last: its TPDO completes drive 1's feedback
             self.encoder.poll(now)
             self.encoder.sync(load_rad)
@@ -317,15 +302,6 @@ class Cia402Rig:
             self._syncs += 1
             self._session_syncs += 1
             self._synced.notify_all()
-
-    def _deliveries(self, can_id: int) -> int:
-        """How often a received frame reaches the slaves: an RPDO1 under ``drop-setpoint`` or
-        ``duplicate-setpoint`` (its SYNC: the last one handled), once for anything else."""
-        assert self.faults is not None
-        for j, s in enumerate(self.slaves):
-            if can_id == RPDO1_BASE + s.node_id:
-                return self.faults.deliveries(self._session_syncs - 1, j)
-        return 1
 
     def _advance(self, i1: float, i2: float, n: int) -> None:
         advance(self.rig.state, self.rig.params, i1, i2, n, self.rig.diag)
@@ -370,7 +346,7 @@ class _Network(canopen.Network):
     muted: bool = False
     deliveries: Callable[[int], int] | None = None
 
-    def send_message(self, can_id: int, data: bytes | bytearray, remote: bool = False) -> None:
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
         """canopen's send, unless muted."""
         if not self.muted:
             super().send_message(can_id, data, remote)
@@ -379,6 +355,34 @@ class _Network(canopen.Network):
         """canopen's dispatch, ``deliveries(can_id)`` times (once without faults)."""
         for _ in range(1 if self.deliveries is None else self.deliveries(can_id)):
             super().notify(can_id, data, timestamp)
+
+
+def _faults(rig: Cia402Rig, cfg: Config) -> Cia402Faults | None:
+    """The injected faults of ``cfg.faults`` (:mod:`firmware_model.cia402.faults`), hooked on the
+    rig's network (None without faults: nothing is hooked)."""
+    if not cfg.faults:
+        return None
+    faults = Cia402Faults(cfg, rig.slaves, rig.rig.params)
+    # The RPDOs arriving now belong to the last SYNC handled (the session's count, the faults' index).
+    rig.network.deliveries = lambda can_id: faults.rpdo_deliveries(rig._session_syncs - 1, can_id)
+    return faults
+
+
+def _latch(
+    rig: Rig, slaves: tuple[Cia402Slave, Cia402Slave], faults: Cia402Faults | None, k: int, applied: Currents
+) -> tuple[float, float, float]:
+    """SYNC ``k``'s sensors latched into the drives (through ``faults``, with them): the currents
+    the drives apply now (``applied`` unless a protection tripped on this latch) and the load
+    angle a CiA 406 encoder latches."""
+    load, m1, m2 = rig.counts()
+    x = rig.state
+    load_rad = float(x[X_TL])
+    if faults is None:
+        for s, m, cur in zip(slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True):
+            s.latch(position=m, load_position=load, current_a=float(cur))
+        return applied[0], applied[1], load_rad
+    i1, i2 = faults.latch(k, (load, m1, m2), (float(x[X_I1]), float(x[X_I2])))
+    return i1, i2, load_rad + faults.load_rad(k)
 
 
 def _warm_up(rig: Rig) -> None:

@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
 import canopen
 from canopen import LocalNode
 from canopen.nmt import NmtSlave
@@ -42,7 +41,10 @@ from firmware_model.cia402.drive import Cia402Drive
 from firmware_model.cia402.pdo import PdoChannel, PdoTable
 from firmware_model.cia402.supervision import SYNC_TIMEOUT_FACTOR, CommSupervisor
 
-__all__ = ["Cia402Slave", "Sensors", "SlaveCounters"]
+__all__ = ["Cia402Slave", "Sensors", "SlaveCounters", "TpdoEdit"]
+
+TpdoEdit = Callable[[list[tuple[int, bytes]]], list[tuple[int, bytes]]]
+"""What injected faults make of a SYNC's TPDOs, each (COB-ID, data)."""
 
 _NMT_RESET_NODE = 0x81
 _NMT_RESET_COMM = 0x82
@@ -267,13 +269,6 @@ class Cia402Slave:
         with self.lock:
             self.drive.power_up()
 
-    def reboot(self) -> None:
-        """The drive restarts (an injected fault), as on NMT reset node: every object at its EDS
-        value, boot-up message, NMT PRE-OPERATIONAL, SWITCH ON DISABLED."""
-        with self.lock:
-            self._reset(application=True)
-        self.boot()
-
     def close(self) -> None:
         """Stop the heartbeat and leave the network's subscriptions (the network stays up)."""
         self.node.nmt.stop_heartbeat()
@@ -312,9 +307,8 @@ class Cia402Slave:
             self.sensors.load_position = _int32(load_position)
             self.sensors.current_a = current_a
 
-    def send_tpdos(self, edit: Callable[[list[can.Message]], list[can.Message]] | None = None) -> None:
-        """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC);
-        ``edit`` (injected faults) turns them into the frames that go out."""
+    def send_tpdos(self, edit: TpdoEdit | None = None) -> None:
+        """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC), ``edit``-ed."""
         with self.lock:
             if self.nmt_state != "OPERATIONAL":
                 return
@@ -326,9 +320,8 @@ class Cia402Slave:
                 self._tpdo_syncs[ch.number] = 0 if count >= ch.trans_type else count
                 if count >= ch.trans_type:
                     frames.append((ch.cob_id, self.tpdo.pack(ch)))
-        if edit is not None:
-            sent = edit([can.Message(arbitration_id=c, data=d, is_extended_id=False) for c, d in frames])
-            frames = [(m.arbitration_id, bytes(m.data)) for m in sent]
+        if edit is not None:  # injected faults: (COB-ID, data) of the frames that go out instead
+            frames = edit(frames)
         for cob, data in frames:  # outside the lock: a send may block on a full bus
             self.node.network.send_message(cob, data)
             self.counters.tpdos += 1

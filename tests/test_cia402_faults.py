@@ -1,0 +1,112 @@
+"""Faults injected into the emulated CiA 402 drives (``profile: cia402``) and the controller's reactions.
+
+Real lockstep runs over python-can virtual buses against the embedded CiA 402 rig (canopen's
+real LocalNodes, no mocks, no timing assertions): the fault matrix of ``config/cia402.yaml`` has
+no unsafe row for either allocation, a random fault is the same on every run, the drive's own
+RPDO deadline trips it with EMCY 0x8250 when setpoints stop arriving, its protections send their
+EMCY, a reboot is seen by its boot-up message, and the kinds a CiA 402 drive cannot carry out are
+refused in one line naming the kind and the profile.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dad_hil import cli
+from dad_hil.config import Config, ConfigError, load_config, shipped_file
+from dad_hil.fault_spec import CIA402_FAULT_KINDS, FaultKind
+from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
+from dad_hil.loop.run import RunOutcome, run_rig
+
+CIA402_YAML = shipped_file("cia402.yaml")
+
+
+@pytest.fixture(scope="module")
+def cia402_yaml_cfg() -> Config:
+    return load_config(CIA402_YAML)
+
+
+def _run(cfg: Config, cycles: int, *faults: dict[str, Any]) -> RunOutcome:
+    run_cfg = cfg.with_changes(faults=[{"start_cycle": FAULT_CYCLE, **f} for f in faults])
+    return run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True)
+
+
+@pytest.mark.parametrize("allocation", ["single", "dad-constant"])
+def test_the_cia402_fault_matrix_has_no_unsafe_row(cia402_yaml_cfg: Config, allocation: str) -> None:
+    matrix = run_fault_matrix(cia402_yaml_cfg, allocation=allocation)
+    assert [(r.name, r.problems) for r in matrix.unsafe] == []
+    rows = {r.name: r for r in matrix.rows}
+    assert {r.kind for r in matrix.rows} - {"none"} == {k.value for k in CIA402_FAULT_KINDS}
+    assert not rows["none"].detected and rows["drop 1 TPDO"].detect_cycles == 0
+    assert all(r.recording_complete for r in matrix.rows)
+    assert all(r.max_current_a <= cia402_yaml_cfg.rig.drive.current_limit_a for r in matrix.rows)
+    # The drives' own reactions are named with the drive and the EMCY code.
+    assert "drive1 (node 1) sent EMCY 0x8250 (RPDO timeout)" in rows["drop RPDO burst (deadline)"].reaction
+    assert "EMCY 0x2310 (continuous over-current)" in rows["overcurrent"].reaction
+    assert "EMCY 0x3220 (DC link under-voltage)" in rows["supply sag"].reaction
+    assert "left NMT OPERATIONAL (heartbeat: boot-up)" in rows["reboot"].reaction
+    assert "sent no heartbeat" in rows["heartbeat silent"].reaction
+    assert "reported an unknown state (statusword 0x" in rows["corrupt statusword"].reaction
+    assert "duplicate feedback 20" in rows["duplicate TPDO"].reaction
+    assert "malformed frames 1" in rows["corrupt dlc"].reaction
+    assert "implausible feedback 1" in rows["flip bit (position)"].reaction
+    for r in matrix.rows:
+        if r.expected.startswith("stop"):
+            assert r.zero_cycles == r.detect_cycles + 1  # zero torques in the stop cycle
+
+
+def test_a_random_fault_is_the_same_on_every_run(cia402_yaml_cfg: Config) -> None:
+    fault = {"kind": "drop-feedback", "probability": 0.3, "seed": 7, "duration_cycles": 60}
+    a, b = (_run(cia402_yaml_cfg, 300, fault) for _ in range(2))
+    assert a.result.stop_reason == b.result.stop_reason == "completed"
+    missed = a.report["loop"]["missed_feedback"]
+    assert 0 < sum(missed.values()) == sum(b.report["loop"]["missed_feedback"].values())
+    for name in ("i1_cmd", "i2_cmd", "feedback_ok", "true_theta"):
+        np.testing.assert_array_equal(a.result.series[name], b.result.series[name], err_msg=name)
+    assert a.report["emulator"]["faults_injected"] == b.report["emulator"]["faults_injected"] > 0
+
+
+def test_the_drive_trips_on_its_rpdo_deadline_when_setpoints_stop_arriving(cia402_yaml_cfg: Config) -> None:
+    cfg = cia402_yaml_cfg
+    deadline = round(cfg.firmware.watchdog_s / cfg.control.period_s)
+    fault = {"kind": "drop-setpoint", "drive": "drive2", "duration_cycles": 250}
+    out = _run(cfg, 500, fault)
+    assert out.result.stop_reason == "safety stop"
+    error = str(out.result.error)
+    assert error.startswith("drive2 (node 2) sent EMCY 0x8250 (RPDO timeout)") and "\n" not in error
+    # The last RPDO drive2 heard was cycle FAULT_CYCLE - 1's; its deadline passes 100 ms later.
+    assert out.report["loop"]["stop_cycle"] == FAULT_CYCLE + deadline + 1
+    emu = out.report["emulator"]
+    assert emu["drive2"]["error_code"] == 0x8250 and emu["drive1"]["error_code"] == 0
+    for d in ("drive1", "drive2"):
+        assert emu[d]["state"] != "OPERATION ENABLED" and emu[d]["applied_current_a"] == 0.0
+    # Until the trip drive2 held its last target torque: in plant truth its current stayed on.
+    series = out.result.series
+    assert abs(series["true_i2"][FAULT_CYCLE + deadline - 1]) > 1e-3
+
+
+def test_an_overcurrent_trips_the_drive_with_its_emcy_and_zero_current(cia402_yaml_cfg: Config) -> None:
+    out = _run(cia402_yaml_cfg, 300, {"kind": "overcurrent", "drive": "drive2", "duration_cycles": 50})
+    assert str(out.result.error).startswith("drive2 (node 2) sent EMCY 0x2310 (continuous over-current)")
+    emu = out.report["emulator"]
+    assert emu["drive2"]["state"] == "FAULT" and emu["drive2"]["error_code"] == 0x2310
+    assert emu["drive2"]["applied_current_a"] == 0.0
+
+
+@pytest.mark.parametrize("kind", sorted(k.value for k in FaultKind if k not in CIA402_FAULT_KINDS))
+def test_kinds_a_cia402_drive_has_not_are_refused_in_one_line(cia402_yaml_cfg: Config, kind: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        cia402_yaml_cfg.with_changes(faults=[{"kind": kind}])
+    message = str(err.value)
+    assert f"faults[0].kind: profile cia402 does not inject {kind}" in message and "\n" not in message
+
+
+def test_faults_json_for_the_cia402_config_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["faults", "--config", str(CIA402_YAML), "--json", "--allocation", "single"]) == 0
+    (matrix,) = json.loads(capsys.readouterr().out)
+    assert matrix["allocation"] == "single" and all(r["safe"] for r in matrix["rows"])
+    assert {r["kind"] for r in matrix["rows"]} - {"none"} == {k.value for k in CIA402_FAULT_KINDS}
