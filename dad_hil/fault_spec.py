@@ -167,51 +167,25 @@ class FaultSpec:
         return start, start + length
 
 
-CIA402_FAULT_KINDS = frozenset(
+_NOT_ON_STANDARD_DRIVES = frozenset(
     {
-        FaultKind.DROP_FEEDBACK,
-        FaultKind.DELAY_FEEDBACK,
-        FaultKind.DUPLICATE_FEEDBACK,
-        FaultKind.CORRUPT_FEEDBACK,
-        FaultKind.FROZEN_FEEDBACK,
-        FaultKind.FLIP_BIT,
-        FaultKind.ENCODER_GLITCH,
-        FaultKind.OVERCURRENT,
-        FaultKind.SUPPLY_SAG,
-        FaultKind.REBOOT,
-        FaultKind.STALL,
-        FaultKind.BABBLE,
-        FaultKind.ERROR_FRAMES,
-        FaultKind.DROP_SETPOINT,
-        FaultKind.DUPLICATE_SETPOINT,
-        FaultKind.HEARTBEAT_SILENT,
+        FaultKind.REORDER_FEEDBACK,
+        FaultKind.REORDER_SETPOINT,
+        FaultKind.DELAY_SETPOINT,
+        FaultKind.REORDER_DRIVES,
+        FaultKind.BUS_OFF,
     }
 )
+"""What the native emulator alone injects: frames carry a cycle field only there, and only its
+drives report bus-off."""
+
+CIA402_FAULT_KINDS = frozenset(FaultKind) - _NOT_ON_STANDARD_DRIVES
 """The kinds the emulated CiA 402 drives carry out (:mod:`firmware_model.cia402.faults`). Not:
 reordered frames and delayed or reordered RPDOs (TPDOs carry no cycle field and a synchronous
 RPDO is taken at the next SYNC, the latest one winning: these are the delayed, dropped and
 duplicated kinds again), and bus-off (no CiA 402 object reports it to the master)."""
 
-ODRIVE_FAULT_KINDS = frozenset(
-    {
-        FaultKind.DROP_FEEDBACK,
-        FaultKind.DELAY_FEEDBACK,
-        FaultKind.DUPLICATE_FEEDBACK,
-        FaultKind.CORRUPT_FEEDBACK,
-        FaultKind.FROZEN_FEEDBACK,
-        FaultKind.FLIP_BIT,
-        FaultKind.ENCODER_GLITCH,
-        FaultKind.OVERCURRENT,
-        FaultKind.SUPPLY_SAG,
-        FaultKind.REBOOT,
-        FaultKind.STALL,
-        FaultKind.BABBLE,
-        FaultKind.ERROR_FRAMES,
-        FaultKind.DROP_SETPOINT,
-        FaultKind.DUPLICATE_SETPOINT,
-        FaultKind.HEARTBEAT_SILENT,
-    }
-)
+ODRIVE_FAULT_KINDS = frozenset(FaultKind) - _NOT_ON_STANDARD_DRIVES
 """The kinds the emulated ODrive axes carry out (:mod:`firmware_model.odrive.faults`). Not:
 reordered or delayed frames between cycles and drives (an axis applies a torque on arrival and
 its estimates carry no cycle field, so these are the delayed and duplicated kinds again), and

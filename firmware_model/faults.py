@@ -79,7 +79,6 @@ __all__ = [
     "cycle_events",
     "fault_window",
     "flip_bit",
-    "heartbeat_silences",
     "noise_frames",
 ]
 
@@ -480,19 +479,3 @@ def copy_frame(msg: can.Message) -> can.Message:
         is_error_frame=msg.is_error_frame,
         dlc=msg.dlc,
     )
-
-
-def heartbeat_silences(cfg: Config) -> list[tuple[int, int, int]]:
-    """(drive index, first, end) session cycles of each ``heartbeat-silent`` fault of ``cfg``.
-
-    The emulated CiA 402 rig (:mod:`firmware_model.cia402.rig`) carries them out: the drive's
-    heartbeat producer is mute for the window, its TPDOs and everything else go on, so a master
-    that supervises the drives' heartbeats must notice it.
-    """
-    names = [d.name for d in cfg.drives]
-    out = []
-    for f in cfg.faults:
-        if f.kind == FaultKind.HEARTBEAT_SILENT:
-            first, end = f.window(cfg.control.period_s)
-            out.append((names.index(f.drive) if f.drive else 0, first, end))
-    return out

@@ -77,7 +77,6 @@ MOTOR_GLITCH: Final = MatrixRow(
 
 def matrix_rows(cfg: Config) -> list[MatrixRow]:
     """The matrix for ``cfg``: each fault class, transient and lasting where both exist."""
-    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
 
     stale = cfg.realtime.stale_feedback_cycles
     longer = 2 * stale + 10
@@ -115,15 +114,7 @@ def matrix_rows(cfg: Config) -> list[MatrixRow]:
         MatrixRow("flip bit (load)", {"kind": "flip-bit", "bit": 14}, False, 0, True),
         MatrixRow("flip bit (state)", {"kind": "flip-bit", "bit": 62}, False, 0, True),
         MatrixRow("encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
-        MOTOR_GLITCH,
-        MatrixRow(
-            "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
-        ),
-        MatrixRow(
-            "overcurrent", {"kind": "overcurrent", "duration_cycles": longer}, True, OVERCURRENT_SAMPLES - 1
-        ),
-        MatrixRow("supply sag", {"kind": "supply-sag", "duration_cycles": longer}, True, 0),
-        MatrixRow("reboot", {"kind": "reboot"}, True, 0),
+        *_trip_rows(stale, longer),
         MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
         MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
         MatrixRow(
@@ -173,22 +164,7 @@ def _odrive_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
         ),
         MatrixRow("supply sag (DC bus)", {"kind": "supply-sag", "duration_cycles": longer}, True, beat),
         MatrixRow("reboot", {"kind": "reboot"}, True, beat),
-        MatrixRow(
-            "heartbeat silent short",
-            {"kind": "heartbeat-silent", "duration_cycles": beat},
-            False,
-            0,
-            visible=False,
-        ),
-        MatrixRow(
-            "heartbeat silent",
-            {"kind": "heartbeat-silent", "duration_cycles": silent + 20},
-            True,
-            silent,
-            cycles=FAULT_CYCLE + silent + 50,
-        ),
-        MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
-        MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
+        *_silence_rows(stale, longer, beat, silent),
         # Every 11-bit id is some ODrive node's: the babbler floods the lowest id of a node that
         # is not ours (one of ours, e.g. 0x001 = node 0's Heartbeat, would impersonate the axis).
         MatrixRow("babble", {"kind": "babble", "duration_cycles": 50, "arbitration_id": foreign}, False, 0),
@@ -204,7 +180,6 @@ def _cia402_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
     deadline is RPDO1's event timer (``firmware.watchdog_s``). A silent heartbeat stops the run
     once the master's consumer limit (three periods from the last beat heard) passed.
     """
-    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
 
     beat = max(1, round(cfg.firmware.heartbeat_s / cfg.control.period_s))
     silent = 3 * beat + 1
@@ -233,6 +208,19 @@ def _cia402_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
         MatrixRow("flip bit (position)", {"kind": "flip-bit", "bit": 40}, False, 0, True),
         MatrixRow("flip bit (fault bit)", {"kind": "flip-bit", "bit": 3}, True, 0, True),
         MatrixRow("load encoder glitch", {"kind": "encoder-glitch"}, False, 0, True),
+        *_trip_rows(stale, longer),
+        *_silence_rows(stale, longer, beat, silent),
+        MatrixRow("babble", {"kind": "babble", "duration_cycles": 50}, False, 0),
+        MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
+    ]
+
+
+def _trip_rows(stale: int, longer: int) -> list[MatrixRow]:
+    """The encoder and protection rows of the native and CiA 402 matrices: a drive that trips
+    reports it in the cycle it trips (native STATUS, CiA 402 EMCY / boot-up)."""
+    from firmware_model.faults import OVERCURRENT_SAMPLES  # the emulator's protection (harness)
+
+    return [
         MOTOR_GLITCH,
         MatrixRow(
             "encoder offset", {"kind": "encoder-glitch", "duration_cycles": longer}, True, stale - 1, True
@@ -242,6 +230,13 @@ def _cia402_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
         ),
         MatrixRow("supply sag", {"kind": "supply-sag", "duration_cycles": longer}, True, 0),
         MatrixRow("reboot", {"kind": "reboot"}, True, 0),
+    ]
+
+
+def _silence_rows(stale: int, longer: int, beat: int, silent: int) -> list[MatrixRow]:
+    """The heartbeat and stall rows of the CiA 402 and ODrive matrices: a heartbeat silent for
+    ``beat`` cycles rides through, for longer the consumer's limit stops the run within ``silent``."""
+    return [
         MatrixRow(
             "heartbeat silent short",
             {"kind": "heartbeat-silent", "duration_cycles": beat},
@@ -258,8 +253,6 @@ def _cia402_rows(cfg: Config, stale: int, longer: int, watchdog: int) -> list[Ma
         ),
         MatrixRow("stall short", {"kind": "stall", "duration_cycles": stale // 2}, False, 0),
         MatrixRow("stall long", {"kind": "stall", "duration_cycles": longer}, True, stale - 1),
-        MatrixRow("babble", {"kind": "babble", "duration_cycles": 50}, False, 0),
-        MatrixRow("error frames", {"kind": "error-frames", "duration_cycles": 50}, False, 0),
     ]
 
 
