@@ -87,15 +87,17 @@ def test_an_emulated_drive_that_loses_the_master_heartbeat_faults_with_emcy_8130
         _received(sniffer)
 
         def syncs(count: int) -> None:
+            # The setpoints keep coming (RPDO1's deadline, the master's event timer, stays fed):
+            # only the master's heartbeat stops. Some torque, so "torque 0" below means something.
             target = rig.syncs + count
             for _ in range(count):
+                for s in setups:
+                    data = s.rpdo1.codec.pack(w.CW_ENABLE_OPERATION, 100)
+                    bus.send(can.Message(arbitration_id=s.rpdo1.cob_id, data=data, is_extended_id=False))
                 bus.send(can.Message(arbitration_id=w.SYNC_COB_ID, data=b"", is_extended_id=False))
             assert rig.wait_for_syncs(target, timeout=30.0)
 
         bus.send(can.Message(arbitration_id=MASTER_BEAT, data=b"\x05", is_extended_id=False))
-        for s in setups:  # some torque, so "torque 0" below means something
-            data = s.rpdo1.codec.pack(w.CW_ENABLE_OPERATION, 100)
-            bus.send(can.Message(arbitration_id=s.rpdo1.cob_id, data=data, is_extended_id=False))
         syncs(301)  # 300 ms after the last master heartbeat: the 3-period timeout, not past it
         for slave in rig.slaves:
             assert slave.drive.state is State.OPERATION_ENABLED and slave.drive.current_a != 0.0
