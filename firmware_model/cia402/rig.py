@@ -41,6 +41,7 @@ native emulator's sessions do.
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -54,10 +55,10 @@ import numpy as np
 
 from dad_hil.config import Config
 from firmware_model.cia402 import objects as obj
+from firmware_model.cia402.faults import Cia402Faults
 from firmware_model.cia402.slave import Cia402Slave
 from firmware_model.cia406 import Cia406Encoder
 from firmware_model.drive_pair import LOCKSTEP_WALL_WATCHDOG_MIN_S
-from firmware_model.faults import heartbeat_silences
 from firmware_model.physics import (
     X_I1,
     X_I2,
@@ -82,6 +83,7 @@ REALTIME_POLL_S: Final = 0.01
 the physics up to the SYNC); the poll is for when they stop, and a faster one would take the
 GIL from the SYNC handler whose TPDOs the master awaits within 0.8 of a period."""
 _NMT_START: Final = 0x01
+Currents = tuple[float, float]
 
 
 class Cia402Rig:
@@ -141,8 +143,7 @@ class Cia402Rig:
         self._started: float | None = None  # real time: rig time of the session's first SYNC
         self._done = 0  # real time: substeps integrated (or skipped) since then
         self._operational = False
-        self._silence = heartbeat_silences(cfg)
-        self.network: canopen.Network = canopen.Network(bus)
+        self.network: _Network = _Network(bus)
         # The notifier's receive timeout, which is also how long disconnect() may wait for it.
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         # Real time: a shared VM stalls a Python process for 30-70 ms at times, so the SYNC
@@ -154,6 +155,7 @@ class Cia402Rig:
         )
         for s in self.slaves:
             s.attach(self.network)
+        self.faults: Cia402Faults | None = _faults(self, cfg)
         enc = Cia406Encoder(cfg, bus, self.network) if cfg.load_encoder.present else None
         self.encoder: Cia406Encoder | None = enc
         """The CiA 406 load encoder, when the config has one (its SDO server on the rig's network)."""
@@ -224,7 +226,7 @@ class Cia402Rig:
             stop.wait(min(interval, max(0.0, end - self.clock())))
 
     def stats(self) -> dict[str, Any]:
-        """SYNCs, sessions and each slave's counters, NMT and CiA 402 states and error code."""
+        """SYNCs, sessions, faults injected; each slave's counters, states, error code and current."""
         with self.lock:
             out: dict[str, Any] = {"lockstep": self.lockstep, "syncs": self._syncs, "sessions": self.sessions}
             for s in self.slaves:
@@ -233,8 +235,10 @@ class Cia402Rig:
                     "nmt_state": s.nmt_state,
                     "state": s.drive.state.value,
                     "error_code": s.drive.error_code,
+                    "applied_current_a": s.drive.current_a,
                     **vars(s.counters),
                 }
+            out["faults_injected"] = 0 if self.faults is None else self.faults.injected
             if self.encoder is not None:
                 out["load_encoder"] = self.encoder.report()
             return out
@@ -247,6 +251,7 @@ class Cia402Rig:
                 self._operational,
                 any(s.nmt_state == "OPERATIONAL" for s in self.slaves),
             )
+            self.network.muted &= self._operational  # a stall ends with its session: SDO answers again
             if len(data) >= 1 and data[0] == _NMT_START and not before and self._operational:
                 self._new_session()
 
@@ -257,8 +262,9 @@ class Cia402Rig:
         self.rig.diag[:] = 0.0
         self._session_syncs = 0
         self._started = None
-        if self.truth is not None:
-            self.truth.reset()
+        for part in (self.truth, self.faults):
+            if part is not None:
+                part.reset()
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self.lock:
@@ -276,20 +282,17 @@ class Cia402Rig:
             self._catch_up(now)
             if self._started is None:
                 self._started, self._done = now, 0
+            if (faults := self.faults) is not None:  # reboots, sags, stalls, babble first
+                self.network.muted = faults.begin(k)
             i1, i2 = (s.on_sync(now) for s in self.slaves)
             if self.truth is not None:
                 self.truth.latch(k, self.rig.state, self.rig.params)
-            load, m1, m2 = self.rig.counts()
-            x = self.rig.state
-            load_rad = float(x[X_TL])
-            for i, (s, m, cur) in enumerate(zip(self.slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True)):
-                s.latch(position=m, load_position=load, current_a=float(cur))
-                s.node.nmt.silent = any(d == i and a <= k < b for d, a, b in self._silence)
-        for s in self.slaves:
+            i1, i2, load_rad = _latch(self.rig, self.slaves, faults, k, (i1, i2))
+        for i, s in enumerate(self.slaves):
             # The beat first: a master collecting this SYNC's TPDOs has read it by the last one
             # (so in lockstep it sees the beat in this very cycle, deterministically).
             s.counters.heartbeats += s.node.produce_heartbeat(now)
-            s.send_tpdos()
+            s.send_tpdos(None if faults is None else functools.partial(faults.tpdos, k, i))
         if self.encoder is not None:  # last: its TPDO completes drive 1's feedback
             self.encoder.poll(now)
             self.encoder.sync(load_rad)
@@ -333,6 +336,53 @@ class Cia402Rig:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class _Network(canopen.Network):
+    """The rig's CANopen network with the faults' two hooks on the wire: ``muted`` (a stall:
+    the rig sends nothing) and ``deliveries`` (how often a received frame reaches its handlers:
+    a lost or duplicated RPDO)."""
+
+    muted: bool = False
+    deliveries: Callable[[int], int] | None = None
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """canopen's send, unless muted."""
+        if not self.muted:
+            super().send_message(can_id, data, remote)
+
+    def notify(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """canopen's dispatch, ``deliveries(can_id)`` times (once without faults)."""
+        for _ in range(1 if self.deliveries is None else self.deliveries(can_id)):
+            super().notify(can_id, data, timestamp)
+
+
+def _faults(rig: Cia402Rig, cfg: Config) -> Cia402Faults | None:
+    """The injected faults of ``cfg.faults`` (:mod:`firmware_model.cia402.faults`), hooked on the
+    rig's network (None without faults: nothing is hooked)."""
+    if not cfg.faults:
+        return None
+    faults = Cia402Faults(cfg, rig.slaves, rig.rig.params)
+    # The RPDOs arriving now belong to the last SYNC handled (the session's count, the faults' index).
+    rig.network.deliveries = lambda can_id: faults.rpdo_deliveries(rig._session_syncs - 1, can_id)
+    return faults
+
+
+def _latch(
+    rig: Rig, slaves: tuple[Cia402Slave, Cia402Slave], faults: Cia402Faults | None, k: int, applied: Currents
+) -> tuple[float, float, float]:
+    """SYNC ``k``'s sensors latched into the drives (through ``faults``, with them): the currents
+    the drives apply now (``applied`` unless a protection tripped on this latch) and the load
+    angle a CiA 406 encoder latches."""
+    load, m1, m2 = rig.counts()
+    x = rig.state
+    load_rad = float(x[X_TL])
+    if faults is None:
+        for s, m, cur in zip(slaves, (m1, m2), (x[X_I1], x[X_I2]), strict=True):
+            s.latch(position=m, load_position=load, current_a=float(cur))
+        return applied[0], applied[1], load_rad
+    i1, i2 = faults.latch(k, (load, m1, m2), (float(x[X_I1]), float(x[X_I2])))
+    return i1, i2, load_rad + faults.load_rad(k)
 
 
 def _warm_up(rig: Rig) -> None:

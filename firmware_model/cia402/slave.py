@@ -41,7 +41,10 @@ from firmware_model.cia402.drive import Cia402Drive
 from firmware_model.cia402.pdo import PdoChannel, PdoTable
 from firmware_model.cia402.supervision import SYNC_TIMEOUT_FACTOR, CommSupervisor
 
-__all__ = ["Cia402Slave", "Sensors", "SlaveCounters"]
+__all__ = ["Cia402Slave", "Sensors", "SlaveCounters", "TpdoEdit"]
+
+TpdoEdit = Callable[[list[tuple[int, bytes]]], list[tuple[int, bytes]]]
+"""What injected faults make of a SYNC's TPDOs, each (COB-ID, data)."""
 
 _NMT_RESET_NODE = 0x81
 _NMT_RESET_COMM = 0x82
@@ -304,8 +307,8 @@ class Cia402Slave:
             self.sensors.load_position = _int32(load_position)
             self.sensors.current_a = current_a
 
-    def send_tpdos(self) -> None:
-        """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC)."""
+    def send_tpdos(self, edit: TpdoEdit | None = None) -> None:
+        """Send the TPDOs due at this SYNC (NMT OPERATIONAL only; type n = every n-th SYNC), ``edit``-ed."""
         with self.lock:
             if self.nmt_state != "OPERATIONAL":
                 return
@@ -317,6 +320,8 @@ class Cia402Slave:
                 self._tpdo_syncs[ch.number] = 0 if count >= ch.trans_type else count
                 if count >= ch.trans_type:
                     frames.append((ch.cob_id, self.tpdo.pack(ch)))
+        if edit is not None:  # injected faults: (COB-ID, data) of the frames that go out instead
+            frames = edit(frames)
         for cob, data in frames:  # outside the lock: a send may block on a full bus
             self.node.network.send_message(cob, data)
             self.counters.tpdos += 1
