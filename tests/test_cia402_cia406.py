@@ -261,6 +261,16 @@ def test_the_bus_load_counts_the_encoder_in_place_of_tpdo2(enc_cfg: Config) -> N
     assert round(100 * with_enc.worst_load, 1) == 61.3
 
 
+def wait_for_pre_operational(bus: can.BusABC, node: int) -> None:
+    """After the run's shutdown: until the encoder's heartbeat says PRE-OPERATIONAL (0x7F), so the
+    rig's canopen thread has handled the controller's NMT before emulate is stopped (bounded)."""
+    end = time.monotonic() + 30.0
+    while time.monotonic() < end:
+        msg = bus.recv(0.1)
+        if msg is not None and msg.arbitration_id == 0x700 + node and bytes(msg.data) == b"\x7f":
+            return
+
+
 def test_emulate_serves_the_encoder_beside_the_drives(
     channel: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -282,6 +292,7 @@ def test_emulate_serves_the_encoder_beside_the_drives(
             if booted == {0x701, 0x702, 0x700 + ENC}:  # else emulate ends by its --duration
                 link = loop_link(bus, cfg, name="test bus", peer_in_process=True)
                 out["result"] = Controller(cfg, link, lockstep=True).run(0.2)
+                wait_for_pre_operational(bus, ENC)
             os.kill(os.getpid(), signal.SIGINT)  # emulate's handler stops it
         finally:
             bus.shutdown()

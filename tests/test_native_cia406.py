@@ -33,6 +33,7 @@ from dad_hil.wire.busload import frame_time_s, schedule_load_from_config
 from dad_hil.wire.dbc_export import dbc_text
 from firmware_model.cia406 import Cia406Encoder
 from firmware_model.embedded import InlineEmulator
+from tests.test_cia402_cia406 import wait_for_pre_operational
 
 DEFAULT_YAML = shipped_file("default.yaml")
 ENC = 16
@@ -249,6 +250,7 @@ def test_emulate_serves_the_encoder_beside_the_drives(
             if booted:  # else emulate ends by its --duration
                 link = loop_link(bus, enc_cfg, name="test bus", peer_in_process=True)
                 out["result"] = Controller(enc_cfg, link, lockstep=True).run(0.2)
+                wait_for_pre_operational(bus, ENC)
             os.kill(os.getpid(), signal.SIGINT)  # emulate's handler stops it
         finally:
             bus.shutdown()
