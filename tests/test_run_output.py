@@ -20,6 +20,8 @@ from dad_hil.loop.run import run_rig
 from dad_hil.loop.status import ProgressLines
 from dad_hil.wire.protocol import DriveState
 
+COMPILE_LINE = "dad-hil: compiling numeric kernels"  # dad_hil.jit's first-compile notice
+
 
 def test_run_says_what_it_starts_how_it_ran_how_it_stopped_and_what_it_wrote(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -112,6 +114,8 @@ def test_ctrl_c_on_a_piped_run_shows_progress_then_says_the_drives_were_zeroed(t
     seen = [proc.stderr.readline()]
     while not seen[-1].startswith("run: t=") and seen[-1]:  # the first progress line (stderr is a pipe)
         seen.append(proc.stderr.readline())
+    # A kernel missing from the cache (whatever ran before) adds the one compile notice: not the subject.
+    seen = [line for line in seen if not line.startswith(COMPILE_LINE)]
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
     assert seen[0].startswith("dad-hil run: bus embedded emulator"), seen

@@ -21,6 +21,8 @@ from dad_hil.loop.run import merge_truth, run_rig
 from dad_hil.loop.timing import MAX_SKIPPED_FRACTION, StallPattern, timing_limits, timing_verdict
 from firmware_model.emulator import TRUTH_SIGNALS
 
+COMPILE_LINE = "dad-hil: compiling numeric kernels"  # dad_hil.jit's first-compile notice
+
 # --- the threshold --------------------------------------------------------------------------
 
 
@@ -132,7 +134,8 @@ def test_cli_run_with_injected_stalls_warns_in_one_line() -> None:
         timeout=120,
     )
     assert res.returncode == 0, res.stderr
-    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    # A kernel missing from the cache (whatever ran before) adds the one compile notice: not the subject.
+    lines = [line for line in res.stderr.splitlines() if line.strip() and not line.startswith(COMPILE_LINE)]
     assert len(lines) == 1 and lines[0].startswith("dad-hil: warning: timing broke the control"), res.stderr
     report = json.loads(res.stdout)
     assert report["loop"]["timing"]["broke_control"] is True
