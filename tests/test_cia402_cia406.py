@@ -271,12 +271,13 @@ def wait_for_pre_operational(bus: can.BusABC, node: int) -> None:
             return
 
 
-def test_emulate_serves_the_encoder_beside_the_drives(
-    channel: str, capsys: pytest.CaptureFixture[str]
-) -> None:
-    cfg = load_config(CIA402_YAML).with_changes(**WITH_ENCODER)
+def emulate_with_a_controller(
+    cfg: Config, channel: str, config_file: Path, boot_ids: set[int]
+) -> tuple[int, RunResult | None]:
+    """``dad-hil emulate --lockstep`` of ``cfg`` on a virtual channel, a 200-cycle lockstep
+    controller run against it from a thread once every id in ``boot_ids`` sent its boot-up, then
+    SIGINT (emulate's handler stops it): (emulate's exit code, the controller's result)."""
     out: dict[str, RunResult] = {}
-
     # Open the controller's bus before emulate starts: opened in the thread, it could miss the
     # boot-ups on a loaded machine (a virtual bus delivers only to buses already open).
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -285,24 +286,32 @@ def test_emulate_serves_the_encoder_beside_the_drives(
         try:
             end = time.monotonic() + 60.0
             booted: set[int] = set()
-            while booted != {0x701, 0x702, 0x700 + ENC} and time.monotonic() < end:
+            while booted != boot_ids and time.monotonic() < end:
                 msg = bus.recv(0.1)
-                if msg is not None and bytes(msg.data) == b"\x00":
+                if msg is not None and msg.arbitration_id in boot_ids and bytes(msg.data) == b"\x00":
                     booted.add(msg.arbitration_id)
-            if booted == {0x701, 0x702, 0x700 + ENC}:  # else emulate ends by its --duration
+            if booted == boot_ids:  # else emulate ends by its --duration
                 link = loop_link(bus, cfg, name="test bus", peer_in_process=True)
                 out["result"] = Controller(cfg, link, lockstep=True).run(0.2)
                 wait_for_pre_operational(bus, ENC)
-            os.kill(os.getpid(), signal.SIGINT)  # emulate's handler stops it
+            os.kill(os.getpid(), signal.SIGINT)
         finally:
             bus.shutdown()
 
     t = threading.Thread(target=controller, daemon=True)
     t.start()
-    args = ["emulate", "--config", str(CIA402_YAML), *SET, "--interface", "virtual", "--bus", channel]
+    args = ["emulate", "--config", str(config_file), *SET, "--interface", "virtual", "--bus", channel]
     rc = cli.main([*args, "--lockstep", "--json", "--duration", "120"])
     t.join(30.0)
-    assert rc == 0 and out["result"].error is None and out["result"].stats.cycles == 200
+    return rc, out.get("result")
+
+
+def test_emulate_serves_the_encoder_beside_the_drives(
+    channel: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = load_config(CIA402_YAML).with_changes(**WITH_ENCODER)
+    rc, result = emulate_with_a_controller(cfg, channel, CIA402_YAML, {0x701, 0x702, 0x700 + ENC})
+    assert rc == 0 and result is not None and result.error is None and result.stats.cycles == 200
     captured = capsys.readouterr()
     data = json.loads(captured.out)
     assert f"CiA 406 load encoder (node {ENC})" in captured.err

@@ -10,10 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import signal
-import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -33,7 +29,7 @@ from dad_hil.wire.busload import frame_time_s, schedule_load_from_config
 from dad_hil.wire.dbc_export import dbc_text
 from firmware_model.cia406 import Cia406Encoder
 from firmware_model.embedded import InlineEmulator
-from tests.test_cia402_cia406 import wait_for_pre_operational
+from tests.test_cia402_cia406 import emulate_with_a_controller
 
 DEFAULT_YAML = shipped_file("default.yaml")
 ENC = 16
@@ -234,33 +230,8 @@ def test_the_bus_load_counts_the_encoder(enc_cfg: Config) -> None:
 def test_emulate_serves_the_encoder_beside_the_drives(
     enc_cfg: Config, channel: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    out: dict[str, RunResult] = {}
-
-    # Open the controller's bus before emulate starts: opened in the thread, it could miss the
-    # first frames on a loaded machine (a virtual bus delivers only to buses already open).
-    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-
-    def controller() -> None:
-        try:
-            end = time.monotonic() + 60.0
-            booted = False
-            while not booted and time.monotonic() < end:
-                msg = bus.recv(0.1)  # the encoder's boot-up: the emulator is listening
-                booted = msg is not None and msg.arbitration_id == 0x700 + ENC
-            if booted:  # else emulate ends by its --duration
-                link = loop_link(bus, enc_cfg, name="test bus", peer_in_process=True)
-                out["result"] = Controller(enc_cfg, link, lockstep=True).run(0.2)
-                wait_for_pre_operational(bus, ENC)
-            os.kill(os.getpid(), signal.SIGINT)  # emulate's handler stops it
-        finally:
-            bus.shutdown()
-
-    t = threading.Thread(target=controller, daemon=True)
-    t.start()
-    args = ["emulate", "--config", str(DEFAULT_YAML), *SET, "--interface", "virtual", "--bus", channel]
-    rc = cli.main([*args, "--lockstep", "--json", "--duration", "120"])
-    t.join(30.0)
-    assert rc == 0 and out["result"].error is None and out["result"].stats.cycles == 200
+    rc, result = emulate_with_a_controller(enc_cfg, channel, DEFAULT_YAML, {0x700 + ENC})
+    assert rc == 0 and result is not None and result.error is None and result.stats.cycles == 200
     data = json.loads(capsys.readouterr().out)
     enc = data["load_encoder"]
     assert (
