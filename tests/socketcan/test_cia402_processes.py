@@ -70,8 +70,8 @@ RPDO1 = {
     for n in (1, 2)
 }
 TPDO2_DRIVE1 = w.TPDO2_BASE + 1
-HEARTBEAT_CONSUMER_TIMEOUT = 0x8130
-"""CiA 301 EMCY "life guard error or heartbeat consumer timeout"."""
+LOSS_CODES = {w.EMCY_HEARTBEAT, w.EMCY_SYNC_TIMEOUT, w.EMCY_RPDO_TIMEOUT}
+"""The EMCYs a drive sends when a deadline for its master's traffic expires."""
 
 
 def _emulate_args(cfg_path: Path) -> list[str]:
@@ -168,10 +168,11 @@ def test_two_process_cia402_lockstep_run_completes_and_equals_the_in_process_run
     assert emu["syncs"] == loop["cycles"] + 2  # and the shutdown's two SYNCs
     assert emu["sessions"] == 1
     for d in ("drive1", "drive2"):
-        # 0 or 0x8130: once the controller has exited, its heartbeat stops and each drive's 0x1016
+        # 0 or a loss: once the controller has exited, its heartbeat stops and each drive's 0x1016
         # consumer times out (3 periods, 0.3 s) while the emulator waits for its SIGTERM, as a real
-        # drive's would (seen in the VM: 33072 = 0x8130). The run itself had no EMCY: it completed.
-        assert emu[d]["error_code"] in (0, HEARTBEAT_CONSUMER_TIMEOUT), (d, hex(emu[d]["error_code"]))
+        # drive's would (seen in the VM: 33072 = 0x8130); the RPDO event timer may report too. The
+        # run itself had no EMCY: it completed.
+        assert emu[d]["error_code"] in {0} | LOSS_CODES, (d, hex(emu[d]["error_code"]))
         assert emu[d]["rpdo_length_errors"] == 0
 
 
@@ -284,9 +285,18 @@ def test_sigkilled_cia402_controller_leaves_the_drives_in_fault_with_torque_0(
         ]
         assert all(state_name(sw) == "FAULT" for sw, _p, _t in probes), probes
         assert probes[-1][2] == 0, probes  # torque actual 0 once a period at 0 A has passed
+    # The RPDO event timer (0x1400:5) is as long as the heartbeat deadline, so an RPDO timeout
+    # (0x8250) may be reported in the same check, before or after 0x8130: the drive's 0x603F holds
+    # the last loss it reported, which must be the last loss EMCY it sent on the bus.
     emulator = emu.json()
-    for d in ("drive1", "drive2"):
-        assert emulator[d]["state"] == "FAULT" and emulator[d]["error_code"] == 0x8130
+    for n, d in ((1, "drive1"), (2, "drive2")):
+        losses = [
+            int.from_bytes(bytes(m.data[:2]), "little")
+            for m in frames
+            if m.arbitration_id == w.EMCY_BASE + n and bytes(m.data[:2]) != b"\x00\x00"
+        ]
+        assert 0x8130 in losses and set(losses) <= LOSS_CODES, [hex(c) for c in losses]
+        assert emulator[d]["state"] == "FAULT" and emulator[d]["error_code"] == losses[-1]
 
 
 def _sdo_statuswords() -> list[int]:
