@@ -239,11 +239,6 @@ def test_two_process_lockstep_run_equals_the_in_process_run(clean_run: CleanRun)
         assert emu[counter] == 0, (counter, emu[counter])
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="fresh-clone CI, 2026-12-23: one FEEDBACK_DRIVE2 of cycle 11 appeared in candump after SYNC 28 while"
-    " the same run equalled the in-process run bit for bit; cause not read (a late duplicate send?)",
-)
 def test_candump_recording_of_the_run_decodes_with_the_dbc(clean_run: CleanRun) -> None:
     """Every frame candump saw on the clean vcan0 is ours and decodes with cantools and the DBC.
 
@@ -253,7 +248,11 @@ def test_candump_recording_of_the_run_decodes_with_the_dbc(clean_run: CleanRun) 
     db = cantools.database.load_file(str(clean_run.proto.dbc_path))
     assert isinstance(db, cantools.database.can.Database)
     with can.LogReader(clean_run.candump_log) as reader:
-        frames = list(reader)
+        # In candump's file a frame can come after one it caused: the kernel delivers a frame to
+        # each socket in turn, and a vCPU paused between the receiver's socket and candump's lets
+        # the receiver's answer reach candump first. The timestamp is the one the frame got on
+        # entering the stack, before any socket had it, so ordering by it restores the causal order.
+        frames = sorted(reader, key=lambda m: m.timestamp)
     assert frames, "candump recorded nothing"
     cycles = clean_run.controller["loop"]["cycles"]
     names: list[str] = []
@@ -275,11 +274,16 @@ def test_candump_recording_of_the_run_decodes_with_the_dbc(clean_run: CleanRun) 
     assert sync_counters == [k % 256 for k in range(cycles)]
     last_sync: int | None = None
     answered = {"FEEDBACK_DRIVE1": 0, "FEEDBACK_DRIVE2": 0}
-    for name, d in zip(names, decoded, strict=True):
+    for i, (name, d) in enumerate(zip(names, decoded, strict=True)):
         if name == "SYNC":
             last_sync = int(d["counter"])
         elif name in answered:
-            assert last_sync is not None and d["cycle"] == last_sync % 16, (name, d)
+            # The neighbourhood with candump's timestamps, so a failure says late, early or duplicate.
+            around = "\n".join(
+                f"{j}: {frames[j].timestamp:.6f} {names[j]} {decoded[j]}"
+                for j in range(max(0, i - 6), min(len(frames), i + 4))
+            )
+            assert last_sync is not None and d["cycle"] == last_sync % 16, f"{name} {d}\n{around}"
             assert d["state"] == DriveState.ENABLED, (name, d)
             answered[name] += 1
     assert answered == {"FEEDBACK_DRIVE1": cycles, "FEEDBACK_DRIVE2": cycles}
