@@ -205,6 +205,27 @@ def test_analyze_and_replay_controller_of_a_recording(
     assert check.passed and check.equal == check.setpoints_compared == 2 * result.stats.cycles
 
 
+def test_a_high_resolution_encoder_far_from_its_zero_reads_back_whole(
+    enc_cfg: Config, tmp_path: Path
+) -> None:
+    """A 20-bit encoder with the load 0.5 rad from its zero: 83 443 counts, beyond what drive 1's
+    16-bit FEEDBACK field holds. The log reader carries the whole UNSIGNED32, as the controller
+    read it (with the low 16 bits alone ``analyze`` read 0.107 rad instead of 0.5)."""
+    cfg = enc_cfg.with_changes(
+        **{"rig.sensors.load_encoder_cpr": 1 << 20, "rig.pendulum.initial_angle_rad": 0.5}
+    )
+    path = tmp_path / "run.blf"
+    result = run_rig(cfg, lockstep=True, duration=0.5, log=str(path)).result
+    assert result.error is None
+    assert result.series["load_counts"][0] > 1 << 15
+    a = analyze_log(path, cfg, chunk_frames=7)
+    assert a.ok and a.report["error"] is None
+    for name in SIGNALS:
+        np.testing.assert_array_equal(a.series[name], result.series[name], err_msg=name)
+    check = check_controller(path, cfg)
+    assert check.passed and check.equal == check.setpoints_compared == 2 * result.stats.cycles
+
+
 def test_cli_analyze_and_replay_controller(
     recording: tuple[Path, RunResult], capsys: pytest.CaptureFixture[str]
 ) -> None:
