@@ -158,7 +158,54 @@ class ActiveFault:
         return p >= 1.0 or float(self.rng.random()) < p
 
 
-class FaultInjector:
+class FaultSet:
+    """What the fault injectors of every drive profile share (native :class:`FaultInjector`,
+    :mod:`firmware_model.cia402.faults`, :mod:`firmware_model.odrive.faults`): the configured
+    faults, armed again for each session, the supply they sag, and each drive's over-current
+    protection, which counts its samples beyond the trip level."""
+
+    def __init__(
+        self, cfg: Config, n_drives: int, params: np.ndarray, link: MutableLink | None = None
+    ) -> None:
+        self._cfg, self._params, self._link = cfg, params, link
+        self._n_drives = n_drives
+        self._supply_v = cfg.rig.drive.supply_voltage_v
+        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
+        names = [d.name for d in cfg.drives]
+        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
+        self._faults: list[ActiveFault] = []
+        self._oc_run = [0] * n_drives
+
+    def reset(self) -> None:
+        """A new session: every fault armed again, every generator re-seeded, the supply whole,
+        the link unmuted."""
+        period = self._cfg.control.period_s
+        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
+        self._oc_run = [0] * self._n_drives
+        self._params[physics.P_VS] = self._supply_v
+        if self._link is not None:
+            self._link.muted = False
+
+    def _over_current(self, j: int, measured_a: float) -> bool:
+        """Drive ``j``'s protection sees this sample's measured current: whether it has been
+        beyond the trip level for :data:`OVERCURRENT_SAMPLES` samples in a row now."""
+        self._oc_run[j] = self._oc_run[j] + 1 if abs(measured_a) > self._oc_level else 0
+        return self._oc_run[j] >= OVERCURRENT_SAMPLES
+
+    def _overcurrent_offset(self, k: int, j: int) -> float:
+        """The error ``overcurrent`` faults add to drive ``j``'s measured current at ``k`` (A)."""
+        offset = 0.0
+        for f in self._faults:
+            if f.drive == j and f.spec.kind == FaultKind.OVERCURRENT and f.on(k):
+                offset += f.spec.current_a or 2.0 * self._cfg.rig.drive.current_limit_a
+                self.injected += 1
+        return offset
+
+    injected: int
+    """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
+
+
+class FaultInjector(FaultSet):
     """The configured faults of one emulator (see the module docstring)."""
 
     def __init__(
@@ -170,14 +217,9 @@ class FaultInjector:
         link: MutableLink,
         stats: EmulatorStats,
     ) -> None:
-        self._cfg, self._protocol, self._drives = cfg, protocol, drives
-        self._params, self._link, self._stats = params, link, stats
-        self._supply_v = cfg.rig.drive.supply_voltage_v
-        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
-        self._oc_run = [0] * len(drives)
-        names = [d.name for d in cfg.drives]
-        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
-        self._faults: list[ActiveFault] = []
+        super().__init__(cfg, len(drives), params, link)
+        self._protocol, self._drives, self._stats = protocol, drives, stats
+        self._link: MutableLink = link
         self.reset()
 
     @classmethod
@@ -233,14 +275,6 @@ class FaultInjector:
                 order.append(f.drive)
                 self.injected += 1
         return order
-
-    def reset(self) -> None:
-        """A new session: every fault armed again, every generator re-seeded."""
-        period = self._cfg.control.period_s
-        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
-        self._oc_run = [0] * len(self._drives)
-        self._params[physics.P_VS] = self._supply_v
-        self._link.muted = False
 
     def _begin(self, k: int) -> list[can.Message]:
         """Session cycle ``k`` starts: reboots, sags, stalls, bus-off; the extra frames (babble,
@@ -338,8 +372,7 @@ class FaultInjector:
 
     def _protect(self, i: int, drive: DriveFirmware, measured: float) -> None:
         """The over-current protection on the measured current of this SYNC's sample."""
-        self._oc_run[i] = self._oc_run[i] + 1 if abs(measured) > self._oc_level else 0
-        if self._oc_run[i] >= OVERCURRENT_SAMPLES and drive.state == DriveState.ENABLED:
+        if self._over_current(i, measured) and drive.state == DriveState.ENABLED:
             drive.trip(FaultCode.OVERCURRENT)
             self.injected += 1
 

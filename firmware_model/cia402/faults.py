@@ -52,13 +52,10 @@ from firmware_model.cia402 import objects as obj
 from firmware_model.cia402.slave import Cia402Slave
 from firmware_model.faults import (
     FRAME_KINDS,
-    OVERCURRENT_FACTOR,
-    OVERCURRENT_SAMPLES,
     UNDERVOLTAGE_FRACTION,
-    ActiveFault,
+    FaultSet,
     apply_frame_fault,
     cycle_events,
-    fault_window,
 )
 
 __all__ = ["EMCY_OVERCURRENT", "EMCY_UNDERVOLTAGE", "UNDEFINED_STATE", "Cia402Faults"]
@@ -76,28 +73,15 @@ _ERR_REG_CURRENT: Final = 0x02
 _ERR_REG_VOLTAGE: Final = 0x04
 
 
-class Cia402Faults:
+class Cia402Faults(FaultSet):
     """The configured faults of one emulated CiA 402 rig (see the module docstring)."""
 
     def __init__(self, cfg: Config, slaves: Sequence[Cia402Slave], params: np.ndarray) -> None:
-        self._cfg, self._slaves, self._params = cfg, slaves, params
-        self._supply_v = cfg.rig.drive.supply_voltage_v
-        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
+        super().__init__(cfg, len(slaves), params)
+        self._slaves = slaves
         self._load_cpr = cfg.rig.sensors.load_encoder_cpr
-        names = [d.name for d in cfg.drives]
-        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
-        self._faults: list[ActiveFault] = []
-        self._oc_run = [0] * len(slaves)
-        self.injected: int = 0
-        """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
+        self.injected = 0
         self.reset()
-
-    def reset(self) -> None:
-        """A new session: every fault armed again, every generator re-seeded."""
-        period = self._cfg.control.period_s
-        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
-        self._oc_run = [0] * len(self._slaves)
-        self._params[physics.P_VS] = self._supply_v
 
     def begin(self, k: int) -> bool:
         """SYNC ``k`` arrives: reboots, the supply (an under-voltage trip), the silent heartbeats,
@@ -141,12 +125,9 @@ class Cia402Faults:
             if f.spec.kind == FaultKind.ENCODER_GLITCH and f.spec.encoder == Encoder.MOTOR:
                 position += f.spec.counts
                 self.injected += 1
-            elif f.spec.kind == FaultKind.OVERCURRENT:
-                current_a += f.spec.current_a or 2.0 * self._cfg.rig.drive.current_limit_a
-                self.injected += 1
+        current_a += self._overcurrent_offset(k, j)
         load += self.load_counts(k)
-        self._oc_run[j] = self._oc_run[j] + 1 if abs(current_a) > self._oc_level else 0
-        if self._oc_run[j] >= OVERCURRENT_SAMPLES:
+        if self._over_current(j, current_a):
             self._trip(self._slaves[j], EMCY_OVERCURRENT, _ERR_REG_CURRENT)
         return position, load, current_a
 

@@ -49,14 +49,11 @@ from dad_hil.wire import odrive as w
 from firmware_model import physics
 from firmware_model.faults import (
     FRAME_KINDS,
-    OVERCURRENT_FACTOR,
-    OVERCURRENT_SAMPLES,
     UNDERVOLTAGE_FRACTION,
-    ActiveFault,
+    FaultSet,
     MutableLink,
     apply_frame_fault,
     cycle_events,
-    fault_window,
 )
 from firmware_model.odrive.axis import OdriveAxis
 from firmware_model.plant import Plant
@@ -75,34 +72,25 @@ SYNC_ID: Final = 0x080
 _FRAME_KINDS: Final = FRAME_KINDS - {FaultKind.REORDER_FEEDBACK}  # reordering: refused by the config check
 
 
-class OdriveFaults:
+class OdriveFaults(FaultSet):
     """The configured faults of one emulated ODrive rig (see the module docstring)."""
 
     def __init__(self, cfg: Config, axes: Sequence[OdriveAxis], plant: Plant, link: Link) -> None:
         if not isinstance(link, MutableLink):
             raise TypeError("faults need the rig's MutableLink (a stall mutes it)")
-        self._cfg, self._axes, self._params, self._link = cfg, axes, plant.params, link
+        super().__init__(cfg, len(axes), plant.params, link)
+        self._axes = axes
+        self._link: MutableLink = link
         self._index = {a.node: j for j, a in enumerate(axes)}
-        self._supply_v = cfg.rig.drive.supply_voltage_v
-        self._oc_level = OVERCURRENT_FACTOR * cfg.rig.drive.current_limit_a
-        names = [d.name for d in cfg.drives]
-        self._specs = [(s, names.index(s.drive) if s.drive else 0) for s in cfg.faults]
-        self._faults: list[ActiveFault] = []
-        self._oc_run = [0] * len(axes)
         self.offset_a = [0.0] * len(axes)
         """Each axis's error of the measured current now (``overcurrent``)."""
         self.injected = 0
-        """Faulty events carried out (frames damaged, dropped or added; trips; reboots)."""
         self.reset()
 
     def reset(self) -> None:
-        """A new session: every fault armed again, every generator re-seeded."""
-        period = self._cfg.control.period_s
-        self._faults = [ActiveFault(s, i, *fault_window(s, period)) for s, i in self._specs]
-        self._oc_run = [0] * len(self._axes)
+        """A new session (:meth:`FaultSet.reset`), no current error."""
+        super().reset()
         self.offset_a = [0.0] * len(self._axes)
-        self._params[physics.P_VS] = self._supply_v
-        self._link.muted = False
 
     def latch(self, k: int, i1: float, i2: float, m1: int, m2: int) -> tuple[float, float, int, int]:
         """The sensors latched at ``k`` (currents, motor counts) as the axes measure them, after
@@ -176,16 +164,11 @@ class OdriveFaults:
 
     def measured(self, k: int, j: int, current_a: float) -> float:
         """Axis ``j``'s measured current at latch ``k`` (over-current: off); its protection acts."""
-        offset = 0.0
-        for f in self._faults:
-            if f.drive == j and f.spec.kind == FaultKind.OVERCURRENT and f.on(k):
-                offset += f.spec.current_a or 2.0 * self._cfg.rig.drive.current_limit_a
-                self.injected += 1
+        offset = self._overcurrent_offset(k, j)
         self.offset_a[j] = offset
         measured = current_a + offset
-        self._oc_run[j] = self._oc_run[j] + 1 if abs(measured) > self._oc_level else 0
         axis = self._axes[j]
-        if self._oc_run[j] >= OVERCURRENT_SAMPLES and axis.closed_loop:
+        if self._over_current(j, measured) and axis.closed_loop:
             self._trip(axis, CURRENT_LIMIT_VIOLATION)
         return measured
 
