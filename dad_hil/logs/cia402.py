@@ -59,19 +59,18 @@ from dad_hil.jit import njit
 from dad_hil.logs.chunk import FrameChunk
 from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
-    CODE_ERROR_FRAME,
     CODE_FOREIGN,
-    CODE_MALFORMED,
-    MALFORMED_REASONS,
     DecodedChunk,
     DecodedMessage,
     DecodeStats,
     MessageLayout,
+    mark_rejected,
+    payload_head,
 )
 from dad_hil.wire import cia402 as w
 from dad_hil.wire.dbc_export import ENCODER_NODE_NAME, cia402_database, signal_name
-from dad_hil.wire.layout import WORD_BYTES, SignalLayout
 from dad_hil.wire.layout import MessageLayout as WireMessageLayout
+from dad_hil.wire.layout import SignalLayout
 from dad_hil.wire.protocol import SYNC_NODE, Command, DriveState, MessageKind
 
 __all__ = ["Cia402Decoder", "Cia402Wire", "as_cia402", "cycle_index", "sniff_profile"]
@@ -403,14 +402,10 @@ class Cia402Decoder(_ServiceFrames):
             ours & chunk.is_remote,
             ours & (want >= 0) & (chunk.length != want),
         ]
-        bad = reasons[0] | reasons[1] | reasons[2]
-        codes = np.where(bad, np.int16(CODE_MALFORMED), codes)
-        codes = np.where(chunk.is_error, np.int16(CODE_ERROR_FRAME), codes)
-        head = (
-            chunk.data
-            if chunk.data.shape[1] == WORD_BYTES
-            else np.ascontiguousarray(chunk.data[:, :WORD_BYTES])
-        )
+        if count:
+            self.stats.count_malformed(codes, reasons, chunk.length, self._names)
+        codes = mark_rejected(codes, reasons[0] | reasons[1] | reasons[2], chunk.is_error)
+        head = payload_head(chunk.data)
         words = head.view("<u8").reshape(len(head))
         values = np.zeros((len(codes), 3), np.int64)
         for code, sigs in self._sig.items():
@@ -420,43 +415,8 @@ class Cia402Decoder(_ServiceFrames):
         self._rated_torque(codes, head)
         self._services(codes, chunk.timestamp, values)
         if count:
-            self._count(chunk, codes, reasons)
+            self.stats.count(chunk, codes, self._names)
         return codes, values
-
-    def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
-        st = self.stats
-        if not len(codes):
-            return
-        st.frames += len(codes)
-        per = np.bincount(codes, minlength=len(self._names))
-        for code in np.flatnonzero(per[C_SYNC:]) + C_SYNC:
-            name = self._names[int(code)]
-            st.messages[name] = st.messages.get(name, 0) + int(per[code])
-        st.error_frames += int(per[CODE_ERROR_FRAME])
-        st.malformed_frames += int(per[CODE_MALFORMED])
-        raw_codes = self._lut[np.minimum(chunk.arbitration_id, _STD_ID_SPACE)]
-        taken = np.zeros(len(codes), bool)
-        for r, mask in enumerate(reasons):
-            mask = mask & ~taken
-            taken |= mask
-            for code in np.flatnonzero(np.bincount(raw_codes[mask], minlength=len(self._names))):
-                name = self._names[int(code)]
-                entry = st.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
-                entry[MALFORMED_REASONS[r]] += int(np.count_nonzero(raw_codes[mask] == code))
-                if MALFORMED_REASONS[r] == "length":
-                    lens, cnt = np.unique(chunk.length[mask & (raw_codes == code)], return_counts=True)
-                    seen = st.lengths_seen.setdefault(name, {})
-                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
-                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
-        foreign = codes == CODE_FOREIGN
-        if foreign.any():
-            st.foreign_frames += int(np.count_nonzero(foreign))
-            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
-            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
-                st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
-        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
-        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
-        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
 
     def _translate(
         self, codes: NDArray[np.int16], ts: NDArray[np.float64], values: NDArray[np.int64]

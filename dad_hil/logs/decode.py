@@ -20,9 +20,9 @@ checked, because some log formats (CSV) do not store it.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 from typing import Protocol as TypingProtocol
 
 import numpy as np
@@ -45,6 +45,8 @@ __all__ = [
     "MessageLayout",
     "SignalLayout",
     "VectorDecoder",
+    "mark_rejected",
+    "payload_head",
 ]
 
 # --- row codes ---------------------------------------------------------------------------------
@@ -155,6 +157,86 @@ class DecodeStats:
             "last_timestamp": self.last_timestamp,
         }
 
+    def count(self, chunk: FrameChunk, codes: NDArray[np.signedinteger[Any]], names: Sequence[str]) -> None:
+        """Add one chunk's frames by their final row codes ``codes`` (code ``c`` of message
+        ``names[c]``; what :meth:`count_malformed` counts is not counted again here)."""
+        n = len(codes)
+        if n == 0:
+            return
+        self.frames += n
+        per = np.bincount(codes, minlength=len(names))
+        for code in np.flatnonzero(per[_FIRST_MESSAGE_CODE:]) + _FIRST_MESSAGE_CODE:
+            name = names[int(code)]
+            self.messages[name] = self.messages.get(name, 0) + int(per[code])
+        self.error_frames += int(np.count_nonzero(chunk.is_error))
+        foreign = codes == CODE_FOREIGN
+        n_foreign = int(np.count_nonzero(foreign))
+        if n_foreign:
+            self.foreign_frames += n_foreign
+            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
+            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
+                if i in self.foreign_ids or len(self.foreign_ids) < _FOREIGN_IDS_KEPT:
+                    self.foreign_ids[i] = self.foreign_ids.get(i, 0) + c
+                else:
+                    self.foreign_other += c
+        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
+        self.first_timestamp = lo if self.first_timestamp is None else min(self.first_timestamp, lo)
+        self.last_timestamp = hi if self.last_timestamp is None else max(self.last_timestamp, hi)
+
+    def count_malformed(
+        self,
+        codes: NDArray[np.signedinteger[Any]],
+        reasons: Sequence[NDArray[np.bool_]],
+        length: NDArray[np.uint8],
+        names: Sequence[str],
+    ) -> None:
+        """Add the frames a receiver rejects: ``reasons[r]`` marks the rows rejected for
+        ``MALFORMED_REASONS[r]``, each named by its code as looked up by id (``names[codes[row]]``);
+        for the length reason the lengths seen are kept too."""
+        # First reason wins, so each frame is counted once.
+        taken = np.zeros(len(codes), np.bool_)
+        for r, mask in enumerate(reasons):
+            mask = mask & ~taken
+            taken |= mask
+            if not mask.any():
+                continue
+            per_code = np.bincount(codes[mask], minlength=len(names))
+            for code in np.flatnonzero(per_code):
+                name = names[int(code)]
+                self.add_malformed(name, r, int(per_code[code]))
+                if r == _R_LENGTH:
+                    lens, cnt = np.unique(length[mask & (codes == code)], return_counts=True)
+                    seen = self.lengths_seen.setdefault(name, {})
+                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
+                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
+
+    def add_malformed(self, name: str, reason: int, n: int) -> None:
+        """Add ``n`` frames of message ``name`` rejected for ``MALFORMED_REASONS[reason]``."""
+        per = self.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
+        per[MALFORMED_REASONS[reason]] += n
+        self.malformed_frames += n
+
+
+_Code = TypeVar("_Code", np.int8, np.int16)
+
+
+def mark_rejected(
+    codes: NDArray[_Code], bad: NDArray[np.bool_], is_error: NDArray[np.bool_]
+) -> NDArray[_Code]:
+    """``codes`` with the ``bad`` rows malformed and every error frame an error frame (an error
+    frame is only ever that), as the receivers rule."""
+    kind = codes.dtype.type
+    if bad.any():
+        codes = np.where(bad, kind(CODE_MALFORMED), codes)
+    if is_error.any():
+        codes = np.where(is_error, kind(CODE_ERROR_FRAME), codes)
+    return codes
+
+
+def payload_head(data: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The first 8 payload bytes of every row, contiguous (bytes past a frame's length are 0)."""
+    return data if data.shape[1] == WORD_BYTES else np.ascontiguousarray(data[:, :WORD_BYTES])
+
 
 # --- the decoder ---------------------------------------------------------------------------------
 
@@ -215,6 +297,7 @@ class VectorDecoder:
         self.by_name: dict[str, MessageLayout] = {m.name: m for m in self.layouts}
         self.by_code: dict[int, MessageLayout] = {m.code: m for m in self.layouts}
         self.n_codes = _FIRST_MESSAGE_CODE + len(self.layouts)
+        self._code_names = ["foreign", "error frame", "malformed"] + [m.name for m in self.layouts]
         # id -> code for 11-bit ids; one extra slot for every larger id (foreign)
         self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int8)
         self._dlc = np.zeros(self.n_codes, np.int16)
@@ -242,12 +325,9 @@ class VectorDecoder:
             ours & (chunk.length != self._dlc[codes]),
         ]
         bad = reasons[0] | reasons[1] | reasons[2]
-        any_bad = bool(bad.any())
-        if any_bad and count:
-            self._count_malformed(codes, reasons, chunk.length)
-        codes = np.where(bad, np.int8(CODE_MALFORMED), codes) if any_bad else codes
-        if chunk.is_error.any():
-            codes = np.where(chunk.is_error, np.int8(CODE_ERROR_FRAME), codes)
+        if count and bad.any():
+            self.stats.count_malformed(codes, reasons, chunk.length, self._code_names)
+        codes = mark_rejected(codes, bad, chunk.is_error)
 
         words = self._words(chunk.data)
         # One stable sort groups the rows of every code, each group in log order.
@@ -270,7 +350,7 @@ class VectorDecoder:
             if ok is not None and not ok.all():
                 value_bad.append(rows[~ok])
                 if count:
-                    self._reason(m.name, _R_VALUE, int(np.count_nonzero(~ok)))
+                    self.stats.add_malformed(m.name, _R_VALUE, int(np.count_nonzero(~ok)))
                 rows = rows[ok]
                 raw = {k: v[ok] for k, v in raw.items()}
             if len(rows):
@@ -278,7 +358,7 @@ class VectorDecoder:
         if value_bad:
             codes[np.concatenate(value_bad)] = CODE_MALFORMED
         if count:
-            self._count(chunk, codes, messages)
+            self.stats.count(chunk, codes, self._code_names)
         return DecodedChunk(codes, chunk.timestamp, messages)
 
     def flush(self) -> DecodedChunk | None:
@@ -288,59 +368,8 @@ class VectorDecoder:
     @staticmethod
     def _words(data: NDArray[np.uint8]) -> NDArray[np.uint64]:
         """The first 8 payload bytes of every row as one little-endian uint64 (bytes past length are 0)."""
-        head = data if data.shape[1] == WORD_BYTES else np.ascontiguousarray(data[:, :WORD_BYTES])
+        head = payload_head(data)
         return head.view("<u8").reshape(len(head))
-
-    def _reason(self, name: str, reason: int, n: int) -> None:
-        per = self.stats.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
-        per[MALFORMED_REASONS[reason]] += n
-        self.stats.malformed_frames += n
-
-    def _count_malformed(
-        self, codes: NDArray[np.int8], reasons: list[NDArray[np.bool_]], length: NDArray[np.uint8]
-    ) -> None:
-        # First reason wins, so each frame is counted once.
-        taken = np.zeros(len(codes), np.bool_)
-        for r, mask in enumerate(reasons):
-            mask = mask & ~taken
-            taken |= mask
-            if not mask.any():
-                continue
-            per_code = np.bincount(codes[mask], minlength=self.n_codes)
-            for code in np.flatnonzero(per_code):
-                self._reason(self.by_code[int(code)].name, r, int(per_code[code]))
-            if r == _R_LENGTH:
-                for code in np.flatnonzero(per_code):
-                    name = self.by_code[int(code)].name
-                    lens, cnt = np.unique(length[mask & (codes == code)], return_counts=True)
-                    seen = self.stats.lengths_seen.setdefault(name, {})
-                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
-                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
-
-    def _count(
-        self, chunk: FrameChunk, codes: NDArray[np.int8], messages: Mapping[str, DecodedMessage]
-    ) -> None:
-        st = self.stats
-        n = len(codes)
-        if n == 0:
-            return
-        st.frames += n
-        for name, dm in messages.items():
-            st.messages[name] = st.messages.get(name, 0) + len(dm)
-        st.error_frames += int(np.count_nonzero(chunk.is_error))
-        foreign = codes == CODE_FOREIGN
-        n_foreign = int(np.count_nonzero(foreign))
-        if n_foreign:
-            st.foreign_frames += n_foreign
-            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
-            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
-                if i in st.foreign_ids or len(st.foreign_ids) < _FOREIGN_IDS_KEPT:
-                    st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
-                else:
-                    st.foreign_other += c
-        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
-        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
-        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
 
 
 def decode_signals(decoder: VectorDecoder, chunks: Iterable[FrameChunk]) -> dict[str, dict[str, Any]]:

@@ -54,17 +54,17 @@ from dad_hil.logs.chunk import FrameChunk
 from dad_hil.logs.cia402 import _virtual, cycle_index
 from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
-    CODE_ERROR_FRAME,
     CODE_FOREIGN,
     CODE_MALFORMED,
-    MALFORMED_REASONS,
     DecodedChunk,
     DecodedMessage,
     DecodeStats,
     MessageLayout,
+    mark_rejected,
+    payload_head,
 )
 from dad_hil.wire import odrive as w
-from dad_hil.wire.layout import WORD_BYTES, SignalLayout
+from dad_hil.wire.layout import SignalLayout
 from dad_hil.wire.protocol import SYNC_NODE, Command, DriveState, MessageKind
 
 __all__ = ["Float32Signal", "OdriveDecoder", "OdriveWire"]
@@ -122,14 +122,11 @@ def _float_signal(s: SignalLayout, divisor: float) -> Float32Signal:
 
 
 class _ServiceFrames:
-    """What an ODrive recording shows besides the cycles: the frame counts, each axis's heartbeats
-    (last state, axis errors) for the report (a part of :class:`OdriveDecoder`)."""
+    """What an ODrive recording shows besides the cycles: each axis's heartbeats (last state,
+    axis errors) for the report (a part of :class:`OdriveDecoder`)."""
 
     cfg: Config
     encoder: int | None
-    stats: DecodeStats
-    _names: list[str]
-    _lut: NDArray[np.int16]
     _heard: list[dict[str, Any]]
     _axis_errors: list[list[dict[str, Any]]]
 
@@ -174,41 +171,6 @@ class _ServiceFrames:
             for d, e in zip(self.cfg.drives, self._axis_errors, strict=True)
             if e
         ]
-
-    def _count(self, chunk: FrameChunk, codes: NDArray[np.int16], reasons: list[NDArray[np.bool_]]) -> None:
-        st = self.stats
-        if not len(codes):
-            return
-        st.frames += len(codes)
-        per = np.bincount(codes, minlength=_N_CODES)
-        for code in np.flatnonzero(per[C_SYNC:]) + C_SYNC:
-            name = self._names[int(code)]
-            st.messages[name] = st.messages.get(name, 0) + int(per[code])
-        st.error_frames += int(per[CODE_ERROR_FRAME])
-        st.malformed_frames += int(per[CODE_MALFORMED])
-        raw_codes = self._lut[np.minimum(chunk.arbitration_id, _STD_ID_SPACE)]
-        taken = np.zeros(len(codes), bool)
-        for r, mask in enumerate(reasons):
-            mask = mask & ~taken
-            taken |= mask
-            for code in np.flatnonzero(np.bincount(raw_codes[mask], minlength=_N_CODES)):
-                name = self._names[int(code)]
-                entry = st.malformed.setdefault(name, dict.fromkeys(MALFORMED_REASONS, 0))
-                entry[MALFORMED_REASONS[r]] += int(np.count_nonzero(raw_codes[mask] == code))
-                if MALFORMED_REASONS[r] == "length":
-                    lens, cnt = np.unique(chunk.length[mask & (raw_codes == code)], return_counts=True)
-                    seen = st.lengths_seen.setdefault(name, {})
-                    for ln, c in zip(lens.tolist(), cnt.tolist(), strict=True):
-                        seen[int(ln)] = seen.get(int(ln), 0) + int(c)
-        foreign = codes == CODE_FOREIGN
-        if foreign.any():
-            st.foreign_frames += int(np.count_nonzero(foreign))
-            ids, cnt = np.unique(chunk.arbitration_id[foreign], return_counts=True)
-            for i, c in zip(ids.tolist(), cnt.tolist(), strict=True):
-                st.foreign_ids[i] = st.foreign_ids.get(i, 0) + c
-        lo, hi = float(chunk.timestamp.min()), float(chunk.timestamp.max())
-        st.first_timestamp = lo if st.first_timestamp is None else min(st.first_timestamp, lo)
-        st.last_timestamp = hi if st.last_timestamp is None else max(st.last_timestamp, hi)
 
 
 class OdriveDecoder(_ServiceFrames):
@@ -338,8 +300,9 @@ class OdriveDecoder(_ServiceFrames):
     def _rows(self, chunk: FrameChunk, count: bool) -> tuple[NDArray[np.int16], NDArray[np.int64]]:
         """Row codes and up to two values per row (see :func:`_row_values`)."""
         aid = np.minimum(chunk.arbitration_id, _STD_ID_SPACE)
-        codes = np.where(chunk.is_remote, self._rtr_lut[aid], self._lut[aid])
-        codes = np.where(chunk.is_remote & (self._lut[aid] == CODE_FOREIGN), np.int16(CODE_FOREIGN), codes)
+        by_id = self._lut[aid]  # a remote frame is counted under its id's data frame
+        codes = np.where(chunk.is_remote, self._rtr_lut[aid], by_id)
+        codes = np.where(chunk.is_remote & (by_id == CODE_FOREIGN), np.int16(CODE_FOREIGN), codes)
         ours = (codes != CODE_FOREIGN) & ~chunk.is_error
         want = self._dlc[codes]
         reasons = [
@@ -347,18 +310,13 @@ class OdriveDecoder(_ServiceFrames):
             ours & chunk.is_remote & (codes == CODE_MALFORMED),
             ours & ~chunk.is_remote & (want >= 0) & (chunk.length != want),
         ]
-        bad = reasons[0] | reasons[1] | reasons[2]
-        codes = np.where(bad, np.int16(CODE_MALFORMED), codes)
-        codes = np.where(chunk.is_error, np.int16(CODE_ERROR_FRAME), codes)
-        head = (
-            chunk.data
-            if chunk.data.shape[1] == WORD_BYTES
-            else np.ascontiguousarray(chunk.data[:, :WORD_BYTES])
-        )
-        values = self._row_values(codes, head)
+        if count:
+            self.stats.count_malformed(by_id, reasons, chunk.length, self._names)
+        codes = mark_rejected(codes, reasons[0] | reasons[1] | reasons[2], chunk.is_error)
+        values = self._row_values(codes, payload_head(chunk.data))
         self._services(codes, chunk.timestamp, values)
         if count:
-            self._count(chunk, codes, reasons)
+            self.stats.count(chunk, codes, self._names)
         return codes, values
 
     def _row_values(self, codes: NDArray[np.int16], head: NDArray[np.uint8]) -> NDArray[np.int64]:
