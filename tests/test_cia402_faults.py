@@ -10,17 +10,17 @@ refused in one line naming the kind and the profile.
 
 from __future__ import annotations
 
-import json
-from typing import Any
-
-import numpy as np
 import pytest
 
-from dad_hil import cli
 from dad_hil.config import Config, ConfigError, load_config, shipped_file
 from dad_hil.fault_spec import CIA402_FAULT_KINDS, FaultKind
 from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
-from dad_hil.loop.run import RunOutcome, run_rig
+from tests.fault_runs import (
+    assert_a_random_fault_is_the_same_on_every_run,
+    assert_stop_rows_zero_in_the_stop_cycle,
+    faults_json,
+    run_with_faults,
+)
 
 CIA402_YAML = shipped_file("cia402.yaml")
 
@@ -28,11 +28,6 @@ CIA402_YAML = shipped_file("cia402.yaml")
 @pytest.fixture(scope="module")
 def cia402_yaml_cfg() -> Config:
     return load_config(CIA402_YAML)
-
-
-def _run(cfg: Config, cycles: int, *faults: dict[str, Any]) -> RunOutcome:
-    run_cfg = cfg.with_changes(faults=[{"start_cycle": FAULT_CYCLE, **f} for f in faults])
-    return run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True)
 
 
 @pytest.mark.parametrize("allocation", ["single", "dad-constant"])
@@ -54,27 +49,18 @@ def test_the_cia402_fault_matrix_has_no_unsafe_row(cia402_yaml_cfg: Config, allo
     assert "duplicate feedback 20" in rows["duplicate TPDO"].reaction
     assert "malformed frames 1" in rows["corrupt dlc"].reaction
     assert "implausible feedback 1" in rows["flip bit (position)"].reaction
-    for r in matrix.rows:
-        if r.expected.startswith("stop"):
-            assert r.zero_cycles == r.detect_cycles + 1  # zero torques in the stop cycle
+    assert_stop_rows_zero_in_the_stop_cycle(matrix)
 
 
 def test_a_random_fault_is_the_same_on_every_run(cia402_yaml_cfg: Config) -> None:
-    fault = {"kind": "drop-feedback", "probability": 0.3, "seed": 7, "duration_cycles": 60}
-    a, b = (_run(cia402_yaml_cfg, 300, fault) for _ in range(2))
-    assert a.result.stop_reason == b.result.stop_reason == "completed"
-    missed = a.report["loop"]["missed_feedback"]
-    assert 0 < sum(missed.values()) == sum(b.report["loop"]["missed_feedback"].values())
-    for name in ("i1_cmd", "i2_cmd", "feedback_ok", "true_theta"):
-        np.testing.assert_array_equal(a.result.series[name], b.result.series[name], err_msg=name)
-    assert a.report["emulator"]["faults_injected"] == b.report["emulator"]["faults_injected"] > 0
+    assert_a_random_fault_is_the_same_on_every_run(cia402_yaml_cfg)
 
 
 def test_the_drive_trips_on_its_rpdo_deadline_when_setpoints_stop_arriving(cia402_yaml_cfg: Config) -> None:
     cfg = cia402_yaml_cfg
     deadline = round(cfg.firmware.watchdog_s / cfg.control.period_s)
     fault = {"kind": "drop-setpoint", "drive": "drive2", "duration_cycles": 250}
-    out = _run(cfg, 500, fault)
+    out = run_with_faults(cfg, 500, fault)
     assert out.result.stop_reason == "safety stop"
     error = str(out.result.error)
     assert error.startswith("drive2 (node 2) sent EMCY 0x8250 (RPDO timeout)") and "\n" not in error
@@ -90,7 +76,9 @@ def test_the_drive_trips_on_its_rpdo_deadline_when_setpoints_stop_arriving(cia40
 
 
 def test_an_overcurrent_trips_the_drive_with_its_emcy_and_zero_current(cia402_yaml_cfg: Config) -> None:
-    out = _run(cia402_yaml_cfg, 300, {"kind": "overcurrent", "drive": "drive2", "duration_cycles": 50})
+    out = run_with_faults(
+        cia402_yaml_cfg, 300, {"kind": "overcurrent", "drive": "drive2", "duration_cycles": 50}
+    )
     assert str(out.result.error).startswith("drive2 (node 2) sent EMCY 0x2310 (continuous over-current)")
     emu = out.report["emulator"]
     assert emu["drive2"]["state"] == "FAULT" and emu["drive2"]["error_code"] == 0x2310
@@ -106,7 +94,5 @@ def test_kinds_a_cia402_drive_has_not_are_refused_in_one_line(cia402_yaml_cfg: C
 
 
 def test_faults_json_for_the_cia402_config_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["faults", "--config", str(CIA402_YAML), "--json", "--allocation", "single"]) == 0
-    (matrix,) = json.loads(capsys.readouterr().out)
-    assert matrix["allocation"] == "single" and all(r["safe"] for r in matrix["rows"])
+    matrix = faults_json(str(CIA402_YAML), capsys)
     assert {r["kind"] for r in matrix["rows"]} - {"none"} == {k.value for k in CIA402_FAULT_KINDS}

@@ -9,17 +9,18 @@ in one line naming the kind and the profile.
 
 from __future__ import annotations
 
-import json
-from typing import Any
-
 import numpy as np
 import pytest
 
-from dad_hil import cli
 from dad_hil.config import Config, ConfigError, load_config, shipped_file
 from dad_hil.fault_spec import ODRIVE_FAULT_KINDS, FaultKind
-from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
-from dad_hil.loop.run import RunOutcome, run_rig
+from dad_hil.loop.fault_matrix import run_fault_matrix
+from tests.fault_runs import (
+    assert_a_random_fault_is_the_same_on_every_run,
+    assert_stop_rows_zero_in_the_stop_cycle,
+    faults_json,
+    run_with_faults,
+)
 
 ODRIVE_YAML = shipped_file("odrive.yaml")
 
@@ -27,11 +28,6 @@ ODRIVE_YAML = shipped_file("odrive.yaml")
 @pytest.fixture(scope="module")
 def odrive_cfg() -> Config:
     return load_config(ODRIVE_YAML)
-
-
-def _run(cfg: Config, cycles: int, *faults: dict[str, Any]) -> RunOutcome:
-    run_cfg = cfg.with_changes(faults=[{"start_cycle": FAULT_CYCLE, **f} for f in faults])
-    return run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True)
 
 
 @pytest.mark.parametrize("allocation", ["single", "dad-constant"])
@@ -50,27 +46,18 @@ def test_the_odrive_fault_matrix_has_no_unsafe_row(odrive_cfg: Config, allocatio
     assert "heartbeat: IDLE" in rows["reboot"].reaction
     assert "sent no heartbeat" in rows["heartbeat silent"].reaction
     assert "malformed frames 1" in rows["corrupt value (NaN)"].reaction  # a NaN is never a count
-    for r in matrix.rows:
-        if r.expected.startswith("stop"):
-            assert r.zero_cycles == r.detect_cycles + 1  # zero torques in the stop cycle
+    assert_stop_rows_zero_in_the_stop_cycle(matrix)
 
 
 def test_a_random_fault_is_the_same_on_every_run(odrive_cfg: Config) -> None:
-    fault = {"kind": "drop-feedback", "probability": 0.3, "seed": 7, "duration_cycles": 60}
-    a, b = (_run(odrive_cfg, 300, fault) for _ in range(2))
-    assert a.result.stop_reason == b.result.stop_reason == "completed"
-    missed = a.report["loop"]["missed_feedback"]
-    assert 0 < sum(missed.values()) == sum(b.report["loop"]["missed_feedback"].values())
-    for name in ("i1_cmd", "i2_cmd", "feedback_ok", "true_theta"):
-        np.testing.assert_array_equal(a.result.series[name], b.result.series[name], err_msg=name)
-    assert a.report["emulator"]["faults_injected"] == b.report["emulator"]["faults_injected"] > 0
+    assert_a_random_fault_is_the_same_on_every_run(odrive_cfg)
 
 
 def test_the_axis_watchdog_trips_on_the_rig_clock_when_torques_stop_arriving(odrive_cfg: Config) -> None:
     watchdog = round(odrive_cfg.firmware.watchdog_s / odrive_cfg.control.period_s)
     start = 150  # the trip then falls between two heartbeats: the axis zeroes before the controller knows
     fault = {"kind": "drop-setpoint", "drive": "drive2", "duration_cycles": 250, "start_cycle": start}
-    out = _run(odrive_cfg, 500, fault)
+    out = run_with_faults(odrive_cfg, 500, fault)
     assert out.result.stop_reason == "safety stop"
     assert "drive2 (ODrive node 1)" in str(out.result.error)
     assert "WATCHDOG_TIMER_EXPIRED" in str(out.result.error) and "\n" not in str(out.result.error)
@@ -107,6 +94,4 @@ def test_a_load_glitch_without_a_load_encoder_is_refused(odrive_cfg: Config) -> 
 
 
 def test_faults_json_for_the_odrive_config_exits_zero(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli.main(["faults", "--config", str(ODRIVE_YAML), "--json", "--allocation", "single"]) == 0
-    (matrix,) = json.loads(capsys.readouterr().out)
-    assert matrix["allocation"] == "single" and all(r["safe"] for r in matrix["rows"])
+    faults_json(str(ODRIVE_YAML), capsys)
