@@ -8,6 +8,7 @@ on what only its drives do.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,8 @@ import pytest
 
 from dad_hil import cli
 from dad_hil.config import Config
-from dad_hil.loop.fault_matrix import FAULT_CYCLE, FaultMatrix
+from dad_hil.fault_spec import FaultKind
+from dad_hil.loop.fault_matrix import FAULT_CYCLE, FaultRow, run_fault_matrix
 from dad_hil.loop.run import RunOutcome, run_rig
 
 
@@ -25,11 +27,24 @@ def run_with_faults(cfg: Config, cycles: int, *faults: dict[str, Any]) -> RunOut
     return run_rig(run_cfg, duration=cycles * cfg.control.period_s, lockstep=True)
 
 
-def assert_stop_rows_zero_in_the_stop_cycle(matrix: FaultMatrix) -> None:
-    """Every row expected to stop has zero torques from its detection up to the stop cycle."""
+def assert_a_safe_fault_matrix(
+    cfg: Config, allocation: str, kinds: Collection[FaultKind], drop_one: str
+) -> dict[str, FaultRow]:
+    """The fault matrix of ``cfg`` with ``allocation``: no unsafe row, a row of every kind in
+    ``kinds``, nothing detected without a fault and the one lost feedback ``drop_one`` ridden
+    through at once, every recording complete, no current over the drive's limit, zero torques in
+    each stop cycle. Returns the rows by name (for what only the profile's drives do)."""
+    matrix = run_fault_matrix(cfg, allocation=allocation)
+    assert [(r.name, r.problems) for r in matrix.unsafe] == []
+    rows = {r.name: r for r in matrix.rows}
+    assert {r.kind for r in matrix.rows} - {"none"} == {k.value for k in kinds}
+    assert not rows["none"].detected and rows[drop_one].detect_cycles == 0
+    assert all(r.recording_complete for r in matrix.rows)
+    assert all(r.max_current_a <= cfg.rig.drive.current_limit_a for r in matrix.rows)
     for r in matrix.rows:
         if r.expected.startswith("stop"):
             assert r.zero_cycles == r.detect_cycles + 1  # zero torques in the stop cycle
+    return rows
 
 
 def assert_a_random_fault_is_the_same_on_every_run(cfg: Config) -> None:

@@ -14,10 +14,10 @@ import pytest
 
 from dad_hil.config import Config, ConfigError, load_config, shipped_file
 from dad_hil.fault_spec import CIA402_FAULT_KINDS, FaultKind
-from dad_hil.loop.fault_matrix import FAULT_CYCLE, run_fault_matrix
+from dad_hil.loop.fault_matrix import FAULT_CYCLE
 from tests.fault_runs import (
     assert_a_random_fault_is_the_same_on_every_run,
-    assert_stop_rows_zero_in_the_stop_cycle,
+    assert_a_safe_fault_matrix,
     faults_json,
     run_with_faults,
 )
@@ -32,13 +32,7 @@ def cia402_yaml_cfg() -> Config:
 
 @pytest.mark.parametrize("allocation", ["single", "dad-constant"])
 def test_the_cia402_fault_matrix_has_no_unsafe_row(cia402_yaml_cfg: Config, allocation: str) -> None:
-    matrix = run_fault_matrix(cia402_yaml_cfg, allocation=allocation)
-    assert [(r.name, r.problems) for r in matrix.unsafe] == []
-    rows = {r.name: r for r in matrix.rows}
-    assert {r.kind for r in matrix.rows} - {"none"} == {k.value for k in CIA402_FAULT_KINDS}
-    assert not rows["none"].detected and rows["drop 1 TPDO"].detect_cycles == 0
-    assert all(r.recording_complete for r in matrix.rows)
-    assert all(r.max_current_a <= cia402_yaml_cfg.rig.drive.current_limit_a for r in matrix.rows)
+    rows = assert_a_safe_fault_matrix(cia402_yaml_cfg, allocation, CIA402_FAULT_KINDS, "drop 1 TPDO")
     # The drives' own reactions are named with the drive and the EMCY code.
     assert "drive1 (node 1) sent EMCY 0x8250 (RPDO timeout)" in rows["drop RPDO burst (deadline)"].reaction
     assert "EMCY 0x2310 (continuous over-current)" in rows["overcurrent"].reaction
@@ -49,7 +43,6 @@ def test_the_cia402_fault_matrix_has_no_unsafe_row(cia402_yaml_cfg: Config, allo
     assert "duplicate feedback 20" in rows["duplicate TPDO"].reaction
     assert "malformed frames 1" in rows["corrupt dlc"].reaction
     assert "implausible feedback 1" in rows["flip bit (position)"].reaction
-    assert_stop_rows_zero_in_the_stop_cycle(matrix)
 
 
 def test_a_random_fault_is_the_same_on_every_run(cia402_yaml_cfg: Config) -> None:

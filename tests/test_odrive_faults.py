@@ -14,10 +14,9 @@ import pytest
 
 from dad_hil.config import Config, ConfigError, load_config, shipped_file
 from dad_hil.fault_spec import ODRIVE_FAULT_KINDS, FaultKind
-from dad_hil.loop.fault_matrix import run_fault_matrix
 from tests.fault_runs import (
     assert_a_random_fault_is_the_same_on_every_run,
-    assert_stop_rows_zero_in_the_stop_cycle,
+    assert_a_safe_fault_matrix,
     faults_json,
     run_with_faults,
 )
@@ -32,13 +31,7 @@ def odrive_cfg() -> Config:
 
 @pytest.mark.parametrize("allocation", ["single", "dad-constant"])
 def test_the_odrive_fault_matrix_has_no_unsafe_row(odrive_cfg: Config, allocation: str) -> None:
-    matrix = run_fault_matrix(odrive_cfg, allocation=allocation)
-    assert [(r.name, r.problems) for r in matrix.unsafe] == []
-    rows = {r.name: r for r in matrix.rows}
-    assert {r.kind for r in matrix.rows} - {"none"} == {k.value for k in ODRIVE_FAULT_KINDS}
-    assert not rows["none"].detected and rows["drop 1 estimate"].detect_cycles == 0
-    assert all(r.recording_complete for r in matrix.rows)
-    assert all(r.max_current_a <= odrive_cfg.rig.drive.current_limit_a for r in matrix.rows)
+    rows = assert_a_safe_fault_matrix(odrive_cfg, allocation, ODRIVE_FAULT_KINDS, "drop 1 estimate")
     # The axis's own protections are named with the axis and its errors.
     assert "WATCHDOG_TIMER_EXPIRED" in rows["drop torque burst (watchdog)"].reaction
     assert "CURRENT_LIMIT_VIOLATION" in rows["overcurrent"].reaction
@@ -46,7 +39,6 @@ def test_the_odrive_fault_matrix_has_no_unsafe_row(odrive_cfg: Config, allocatio
     assert "heartbeat: IDLE" in rows["reboot"].reaction
     assert "sent no heartbeat" in rows["heartbeat silent"].reaction
     assert "malformed frames 1" in rows["corrupt value (NaN)"].reaction  # a NaN is never a count
-    assert_stop_rows_zero_in_the_stop_cycle(matrix)
 
 
 def test_a_random_fault_is_the_same_on_every_run(odrive_cfg: Config) -> None:
