@@ -148,6 +148,40 @@ def _virtual(
     return MessageLayout(name, -1, _VIRTUAL_DLC, sigs, kind=kind, node=node, code=code)
 
 
+_Rows = tuple[NDArray[np.int16], NDArray[np.float64], NDArray[np.int64]]
+"""A reader's rows: codes, timestamps, values."""
+
+
+def _after_carry(
+    carry: _Rows | None, codes: NDArray[np.int16], values: NDArray[np.int64], ts: NDArray[np.float64]
+) -> _Rows:
+    """The rows held back from the chunks before (``carry``), then this chunk's (the ODrive
+    reader's too)."""
+    if carry is None:
+        return codes, ts, values
+    c0, t0, v0 = carry
+    return np.concatenate((c0, codes)), np.concatenate((t0, ts)), np.concatenate((v0, values))
+
+
+def _kernel_messages(
+    layouts: list[MessageLayout], ev: NDArray[np.int8], out: NDArray[np.int64], ts: NDArray[np.float64]
+) -> dict[str, DecodedMessage]:
+    """The native cycle kernel's messages of a translation: the rows of each event in ``ev`` with
+    their signals from ``out`` (``layouts``: SYNC, then per drive feedback, setpoint, command,
+    status, as ``_virtual_layouts`` builds them; the ODrive reader's too)."""
+    messages: dict[str, DecodedMessage] = {}
+    plan = [(layouts[0], EV_SYNC, 1)]
+    for j in range(2):
+        fb, sp, cmd, _status = layouts[1 + 4 * j : 5 + 4 * j]
+        plan += [(fb, EV_FB0 + j, 5), (sp, EV_SP0 + j, 2), (cmd, EV_CMD0 + j, 1)]
+    for layout, event, width in plan:
+        rows = np.flatnonzero(ev == event)
+        if len(rows):
+            raw = {s.name: out[rows, i] for i, s in enumerate(layout.signals[:width])}
+            messages[layout.name] = DecodedMessage(layout, rows, ts[rows], raw)
+    return messages
+
+
 class _ServiceFrames:
     """What a CiA 402 recording shows besides the cycles: each drive's rated torque 0x6076 (from
     the SDO answers), EMCY errors, the last heartbeat state (a part of :class:`Cia402Decoder`)."""
@@ -290,7 +324,7 @@ class Cia402Decoder(_ServiceFrames):
         self._virtual_layouts()
         self._ist = np.zeros(_N_ISTATE, np.int64)
         self._fst = np.full(_N_FSTATE, np.nan)
-        self._carry: tuple[NDArray[np.int16], NDArray[np.float64], NDArray[np.int64]] | None = None
+        self._carry: _Rows | None = None
 
     def _add(self, db: Any, name: str, code: int) -> None:
         """Row code ``code`` for the DBC's message ``name`` (its id, length and signals)."""
@@ -360,15 +394,7 @@ class Cia402Decoder(_ServiceFrames):
     def decode(self, chunk: FrameChunk, *, count: bool = True) -> DecodedChunk:
         """Classify and count ``chunk``'s frames, then translate the rows up to its last SYNC (the
         rest waits for the next chunk, or :meth:`flush`)."""
-        codes, values = self._rows(chunk, count)
-        ts = chunk.timestamp
-        if self._carry is not None:
-            c0, t0, v0 = self._carry
-            codes, ts, values = (
-                np.concatenate((c0, codes)),
-                np.concatenate((t0, ts)),
-                np.concatenate((v0, values)),
-            )
+        codes, ts, values = _after_carry(self._carry, *self._rows(chunk, count), chunk.timestamp)
         # Only a SYNC whose first RPDO has not come yet is undecided (shutdown or not): hold the
         # rows from it back; the rest can be translated (the kernel's state carries over).
         syncs = np.flatnonzero(codes == C_SYNC)
@@ -429,17 +455,7 @@ class Cia402Decoder(_ServiceFrames):
             codes, ts, values, self.period, int(Command.DISABLE), _FIRST_DRIVE_CODE, _PER_DRIVE,
             self._ist, self._fst, ev, out,
         )  # fmt: skip
-        messages: dict[str, DecodedMessage] = {}
-        plan = [(self.layouts[0], EV_SYNC, 1)]
-        for j in range(2):
-            fb, sp, cmd, _status = self.layouts[1 + 4 * j : 5 + 4 * j]
-            plan += [(fb, EV_FB0 + j, 5), (sp, EV_SP0 + j, 2), (cmd, EV_CMD0 + j, 1)]
-        for layout, event, width in plan:
-            rows = np.flatnonzero(ev == event)
-            if len(rows):
-                raw = {s.name: out[rows, i] for i, s in enumerate(layout.signals[:width])}
-                messages[layout.name] = DecodedMessage(layout, rows, ts[rows], raw)
-        return DecodedChunk(codes.astype(np.int8), ts, messages)
+        return DecodedChunk(codes.astype(np.int8), ts, _kernel_messages(self.layouts, ev, out, ts))
 
 
 # Kernel state (carried from chunk to chunk).

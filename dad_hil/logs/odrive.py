@@ -51,13 +51,12 @@ from dad_hil.config import Config
 from dad_hil.errors import LogError
 from dad_hil.jit import njit
 from dad_hil.logs.chunk import FrameChunk
-from dad_hil.logs.cia402 import _virtual, cycle_index
+from dad_hil.logs.cia402 import _after_carry, _kernel_messages, _Rows, _virtual, cycle_index
 from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
     CODE_FOREIGN,
     CODE_MALFORMED,
     DecodedChunk,
-    DecodedMessage,
     DecodeStats,
     MessageLayout,
     mark_rejected,
@@ -232,7 +231,7 @@ class OdriveDecoder(_ServiceFrames):
         self._axis_errors: list[list[dict[str, Any]]] = [[], []]
         self._ist = np.zeros(_N_ISTATE, np.int64)
         self._fst = np.full(_N_FSTATE, np.nan)
-        self._carry: tuple[NDArray[np.int16], NDArray[np.float64], NDArray[np.int64]] | None = None
+        self._carry: _Rows | None = None
 
     def _virtual_layouts(self) -> None:
         """The native kernel's messages; the current signals read float32 bit patterns."""
@@ -272,15 +271,7 @@ class OdriveDecoder(_ServiceFrames):
     def decode(self, chunk: FrameChunk, *, count: bool = True) -> DecodedChunk:
         """Classify and count ``chunk``'s frames, then translate the rows whose cycle is decided:
         the rows from the third-last command (torque or axis state) wait for the next chunk."""
-        codes, values = self._rows(chunk, count)
-        ts = chunk.timestamp
-        if self._carry is not None:
-            c0, t0, v0 = self._carry
-            codes, ts, values = (
-                np.concatenate((c0, codes)),
-                np.concatenate((t0, ts)),
-                np.concatenate((v0, values)),
-            )
+        codes, ts, values = _after_carry(self._carry, *self._rows(chunk, count), chunk.timestamp)
         cmds = np.flatnonzero(_is_command(codes))
         cut = int(cmds[-_CMD_LOOKAHEAD]) if len(cmds) >= _CMD_LOOKAHEAD else 0
         if len(codes) - cut >= _MAX_CARRY:  # bounded: a recording without commands decides nothing
@@ -368,16 +359,7 @@ class OdriveDecoder(_ServiceFrames):
             self._ist, self._fst, ev, out,
         )  # fmt: skip
         ts_out = np.repeat(ts[:cut], _SLOTS)
-        messages: dict[str, DecodedMessage] = {}
-        plan = [(self.layouts[0], EV_SYNC, 1)]
-        for j in range(2):
-            fb, sp, cmd, _status = self.layouts[1 + 4 * j : 5 + 4 * j]
-            plan += [(fb, EV_FB0 + j, 5), (sp, EV_SP0 + j, 2), (cmd, EV_CMD0 + j, 1)]
-        for layout, event, width in plan:
-            rows = np.flatnonzero(ev == event)
-            if len(rows):
-                raw = {s.name: out[rows, i] for i, s in enumerate(layout.signals[:width])}
-                messages[layout.name] = DecodedMessage(layout, rows, ts_out[rows], raw)
+        messages = _kernel_messages(self.layouts, ev, out, ts_out)
         return DecodedChunk(np.repeat(codes[:cut], _SLOTS).astype(np.int8), ts_out, messages)
 
 
