@@ -25,4 +25,17 @@ def test_every_package_of_the_tree_is_in_the_wheel() -> None:
         for init in (ROOT / top).rglob("__init__.py")
     }
     assert tree - listed == set(), f"packages missing from pyproject.toml: {sorted(tree - listed)}"
-    assert listed - tree == {"dad_hil.data"}  # config/, mapped in by package-dir
+    # config/, mapped in by package-dir, and the live view's page: data-only packages.
+    assert listed - tree == {"dad_hil.data", "dad_hil.liveview.static"}
+
+
+def test_every_file_of_the_live_view_page_is_shipped() -> None:
+    """A new file in ``dad_hil/liveview/static/`` that no package-data pattern names is left out of the
+    wheel, and the installed live view answers 404 for it."""
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))["tool"]["setuptools"][
+        "package-data"
+    ]["dad_hil.liveview.static"]
+    files = sorted(p for p in (ROOT / "dad_hil" / "liveview" / "static").iterdir() if p.is_file())
+    assert files, "the live view's static folder is empty"
+    unshipped = [p.name for p in files if not any(p.match(pat) for pat in patterns)]
+    assert unshipped == [], f"not named by package-data: {unshipped}"
