@@ -85,6 +85,15 @@ def _drives_off(emulator: dict[str, Any]) -> None:
         assert d["state"] != "ENABLED" and d["applied_current_a"] == 0.0, d
 
 
+def _ours_lost_at_the_emulator(loop: dict[str, Any], emulator: dict[str, Any]) -> int:
+    """How many of the controller's frames the emulator never handled (its socket's receive
+    buffer overflowed): the controller sends only SYNCs, COMMANDs and SETPOINTs, and an emulator
+    that heard them all counted exactly as many (an undisturbed 200-cycle run: 610 and 610)."""
+    heard = emulator["syncs"] + emulator["commands"] + emulator["setpoints"]
+    assert heard <= loop["frames_sent"], (heard, loop["frames_sent"])
+    return int(loop["frames_sent"] - heard)
+
+
 def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
     tmp_path: Path, can_tool: Callable[[str], str]
 ) -> None:
@@ -110,24 +119,28 @@ def test_a_babbling_node_at_full_rate_is_ignored_or_a_safe_stop(
     _log_is_complete(log, loop)
     assert 0 < loop["foreign_frames"] <= BABBLE_FRAMES
     assert 0 < emulator["foreign_frames"] <= BABBLE_FRAMES
+    lost = _ours_lost_at_the_emulator(loop, emulator)
     print(
         f"babble: controller counted {loop['foreign_frames']}, emulator {emulator['foreign_frames']}"
-        f" of {BABBLE_FRAMES}; run {loop['stop_reason']}, missed {loop['missed_feedback']}"
+        f" of {BABBLE_FRAMES}; run {loop['stop_reason']}, missed {loop['missed_feedback']},"
+        f" controller frames lost at the emulator {lost}"
     )
     if rc == 0:
         assert loop["stop_reason"] == "completed"
-        missed = sum(loop["missed_feedback"].values())
+        missed = sum(loop["missed_feedback"].values()) + lost
         if missed == 0:
-            # Lockstep with every frame of ours through: not one flood frame was taken as data,
-            # so the run is the undisturbed one to the last bit.
+            # Lockstep with every frame of ours through, both ways: not one flood frame was
+            # taken as data, so the run is the undisturbed one to the last bit.
             for key in METRIC_KEYS:
                 want = reference[key]
                 assert report[key] == (
                     pytest.approx(want, rel=1e-9, abs=1e-12) if isinstance(want, float) else want
                 )
         else:
-            # The kernel dropped some of our frames (a full receive buffer): each was held and
-            # counted (the run completed, so never the stale limit in a row), and the run stayed
+            # The kernel dropped some of our frames (a full receive buffer): a FEEDBACK lost on
+            # the controller's side was held and counted (the run completed, so never the stale
+            # limit in a row); a SETPOINT lost on the emulator's side left that drive at its last
+            # current for a cycle (seen in CI: missed feedback 0, a metric 0.76 % off). The run stayed
             # the same run within the effect of a few held cycles (seen in CI: one held cycle,
             # 5e-4 relative on the IAE). A few: under 5 % of the run's 200 cycles.
             assert missed < 0.05 * RUN_S * 100, loop
