@@ -60,6 +60,7 @@ from dad_hil.logs.chunk import FrameChunk
 from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
     CODE_FOREIGN,
+    RESERVED_CODE_NAMES,
     DecodedChunk,
     DecodedMessage,
     DecodeStats,
@@ -293,7 +294,7 @@ class Cia402Decoder(_ServiceFrames):
         self.wire: dict[int, MessageLayout] = {}
         self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int16)
         self._dlc = np.full(_N_CODES, -1, np.int16)  # -1: any length
-        self._names = ["foreign", "error frame", "malformed", "SYNC", "NMT", "MASTER_HEARTBEAT"]
+        self._names = [*RESERVED_CODE_NAMES, "SYNC", "NMT", "MASTER_HEARTBEAT"]
         self._names += [""] * (_N_CODES - len(self._names))
         encoder = cfg.load_encoder.node_id if cfg.load_encoder.present else None
         self._sig: dict[int, tuple[SignalLayout, ...]] = {}

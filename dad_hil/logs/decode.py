@@ -38,6 +38,7 @@ __all__ = [
     "CODE_ERROR_FRAME",
     "CODE_FOREIGN",
     "CODE_MALFORMED",
+    "RESERVED_CODE_NAMES",
     "DecodeStats",
     "DecodedChunk",
     "DecodedMessage",
@@ -58,6 +59,12 @@ CODE_ERROR_FRAME: Final = 1
 CODE_MALFORMED: Final = 2
 """A frame of one of our ids that the receiver rejects (wrong length, remote, extended, bad value)."""
 _FIRST_MESSAGE_CODE: Final = 3
+RESERVED_CODE_NAMES: Final[tuple[str, ...]] = tuple(
+    {CODE_FOREIGN: "foreign", CODE_ERROR_FRAME: "error frame", CODE_MALFORMED: "malformed"}[c]
+    for c in range(_FIRST_MESSAGE_CODE)
+)
+"""The names of the row codes below the first message's, indexed by code (the start of every
+decoder's code-name table; these codes are never counted as messages)."""
 
 _STD_ID_SPACE: Final = 1 << 11
 """Size of the 11-bit id space; larger ids index the table's last slot (foreign)."""
@@ -297,7 +304,7 @@ class VectorDecoder:
         self.by_name: dict[str, MessageLayout] = {m.name: m for m in self.layouts}
         self.by_code: dict[int, MessageLayout] = {m.code: m for m in self.layouts}
         self.n_codes = _FIRST_MESSAGE_CODE + len(self.layouts)
-        self._code_names = ["foreign", "error frame", "malformed"] + [m.name for m in self.layouts]
+        self._code_names = [*RESERVED_CODE_NAMES, *(m.name for m in self.layouts)]
         # id -> code for 11-bit ids; one extra slot for every larger id (foreign)
         self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int8)
         self._dlc = np.zeros(self.n_codes, np.int16)

@@ -56,6 +56,7 @@ from dad_hil.logs.cycles import EV_CMD0, EV_FB0, EV_NONE, EV_SP0, EV_SYNC
 from dad_hil.logs.decode import (
     CODE_FOREIGN,
     CODE_MALFORMED,
+    RESERVED_CODE_NAMES,
     DecodedChunk,
     DecodeStats,
     MessageLayout,
@@ -189,7 +190,7 @@ class OdriveDecoder(_ServiceFrames):
         self._lut = np.full(_STD_ID_SPACE + 1, CODE_FOREIGN, np.int16)
         self._rtr_lut = np.full(_STD_ID_SPACE + 1, CODE_MALFORMED, np.int16)
         self._dlc = np.full(_N_CODES, -1, np.int16)  # -1: any length
-        self._names = ["foreign", "error frame", "malformed"] + [""] * (_N_CODES - 3)
+        self._names = [*RESERVED_CODE_NAMES] + [""] * (_N_CODES - len(RESERVED_CODE_NAMES))
         self.wire: dict[int, MessageLayout] = {}
 
         def add(name: str, fid: int, code: int, *, dlc: int | None = None) -> None:
